@@ -1,0 +1,37 @@
+# All set-up happens here: a fresh machine needs nothing but Python 3.10+.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+STAMP  := $(VENV)/.installed
+TORCH  ?= torch==2.13.0
+export MPLBACKEND := Agg
+
+.PHONY: install test test-slow demo bench clean
+
+install: $(STAMP)
+
+# torch first and pinned (the CPU build on this disk); every later step sees it
+# already satisfied, so nothing can pull a multi-GB CUDA build of another version.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet "$(TORCH)"
+	$(PIP) install --quiet -e ".[dev]"
+	$(PY) -c "import torch, transfusionodom; print('torch', torch.__version__, '| transfusionodom', transfusionodom.__version__)"
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow
+
+demo: $(STAMP)
+	$(VENV)/bin/tfodom demo --out runs/demo
+
+bench: $(STAMP)
+	$(VENV)/bin/tfodom bench --what all
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,3 @@
+from transfusionodom.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,238 @@
+"""Configuration: YAML -> typed, validated dataclasses (OmegaConf structured configs).
+
+One :class:`Config` holds every section. ``load_config(path, overrides)`` merges
+the defaults below, a YAML file (which may name a ``base:`` YAML to start from)
+and ``key=value`` overrides, refuses unknown keys and wrong types with a
+:class:`UserError`, and returns the typed object. ``save_config`` writes the
+resolved config that every run directory carries.
+
+Sections, in the order data flows: ``data`` (which sequences), ``preprocess``
+(paper Sec. III.A), ``model`` (III.B-D), ``loss`` (III.E), ``optim`` and
+``trainer`` (IV.A).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from transfusionodom.errors import UserError
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class DataConfig:
+    source: str = "kitti"              # kitti | gazebo (simulator output uses the kitti layout)
+    root: str = "data/kitti"           # dataset root (KITTI odometry layout)
+    cache: str = ""                    # pre-processed cache folder; "" -> <root>/cache/<key>
+    imu_source: str = "oxts"           # oxts (raw OXTS under root/raw) | mat (pre-aligned .mat) | none
+    imu_root: str = ""                 # where oxts drives or NN.mat files live; "" -> <root>/raw or <root>/imu
+    train_seqs: list[str] = field(default_factory=lambda: ["00", "01", "02", "04", "05", "06", "07", "08"])
+    val_seqs: list[str] = field(default_factory=lambda: ["09", "10"])
+    window: int = 8                    # W consecutive pairs per sample (paper: 8)
+    stride: int = 4                    # windows start every `stride` pairs in training
+    modalities: list[str] = field(default_factory=lambda: ["vertex", "normal", "imu"])
+    num_workers: int = 0
+
+
+@dataclass
+class PreprocessConfig:
+    # spherical projection (eq. 1); paper's implementation table: 60 x 720
+    height: int = 64
+    width: int = 720
+    fov_up: float = 3.0                # degrees
+    fov_down: float = -25.0            # degrees
+    min_range: float = 1.0             # metres
+    max_range: float = 120.0
+    # IMU image (eq. 3)
+    imu_gamma: int = 10                # IMU samples per scan pair after resampling
+    savgol_window: int = 11            # Savitzky-Golay window (samples of the 100 Hz stream)
+    savgol_order: int = 3
+    imu_height: int = 0                # 0 -> the LiDAR image height
+    imu_width: int = 0                 # 0 -> the LiDAR image width
+    imu_channels: int = 1              # 1 (grey image) or 3 (the row repeated)
+    # camera images for the generalisation experiments
+    image_height: int = 0              # 0 -> LiDAR height
+    image_width: int = 0
+
+
+@dataclass
+class ModelConfig:
+    name: str = "transfusionodom"
+    lidar_layers: list[int] = field(default_factory=lambda: [3, 4, 6, 3])   # ResNet34
+    imu_layers: list[int] = field(default_factory=lambda: [2, 2, 2, 2])     # ResNet18
+    widths: list[int] = field(default_factory=lambda: [64, 128, 256, 512])
+    stem_width: int = 64
+    share_lidar_backbone: bool = True  # vertex and normal branches share weights (Sec. IV.C)
+    # fusion: homogeneous (within a group) and heterogeneous (between groups)
+    homogeneous_fusion: str = "smaf"   # smaf | concat | transformer
+    heterogeneous_fusion: str = "transformer"  # transformer | concat | smaf
+    transformer_mode: str = "two_stage"  # for homogeneous=transformer: two_stage | joint (three token sets)
+    multi_layer: bool = True           # fuse after every layer (False: after layer 4 only)
+    multi_task: bool = True            # four decoders incl. log-variances (False: pose only)
+    token_grids: list[list[int]] = field(default_factory=lambda: [[15, 18], [12, 15], [10, 12], [6, 10]])
+    fixed_token_grid: bool = False     # case (7): every layer uses the layer-4 grid
+    heads: int = 4
+    depth: int = 1                     # Transformer encoder layers per stage
+    mlp_ratio: float = 4.0
+    dropout: float = 0.1
+    head_width: int = 1024             # [SMAF_l4; IMU_l4] pooled to this width
+    rotation_dim: int = 3              # 3, or 4 for quaternions (set from loss.f2f_rotation)
+
+
+@dataclass
+class LossConfig:
+    f2f_rotation: str = "euler"        # euler | axis_angle | quaternion | se3
+    f2g_rotation: str = "se3"
+    distance: str = "l2"               # l1 | l2
+    weighting: str = "uncertainty"     # uncertainty (eq. 19-21) | fixed (eq. 15) | learned_scalar (eq. 16)
+    beta: float = 100.0                # eq. 15 weight of rotation
+    f2g_weight: float = 1.0
+    log_var_min: float = -12.0         # soft bounds on s = log sigma^2
+    log_var_max: float = 8.0
+
+
+@dataclass
+class OptimConfig:
+    optimizer: str = "adamw"
+    lr: float = 1e-4                   # the paper is silent; AdamW 1e-4 (TransFuser / MLF-VO practice)
+    weight_decay: float = 1e-2
+    scheduler: str = "cosine"          # cosine | none
+    warmup_steps: int = 0
+    batch_size: int = 16               # windows per batch (paper: 16)
+    grad_clip: float = 1.0
+
+
+@dataclass
+class TrainerConfig:
+    """Passed to lightning.Trainer (only the keys set here)."""
+    accelerator: str = "auto"
+    devices: Any = "auto"
+    num_nodes: int = 1
+    strategy: str = "auto"
+    precision: str = "bf16-mixed"
+    max_epochs: int = 250
+    max_steps: int = -1
+    max_time: Optional[str] = None     # "DD:HH:MM:SS"
+    log_every_n_steps: int = 10
+    check_val_every_n_epoch: int = 1
+    checkpoint_every_n_steps: int = 200
+    deterministic: bool = False
+
+
+@dataclass
+class Config:
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """A path as given, else relative to the packaged configs/ (``paper.yaml``, ``ablation/case6.yaml``)."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    for cand in (CONFIG_DIR / p, CONFIG_DIR / p.name, CONFIG_DIR / Path(*p.parts[1:]) if p.parts and p.parts[0] == "configs" else None):
+        if cand is not None and cand.is_file():
+            return cand
+    raise UserError("config file not found", path)
+
+
+def _load_yaml_chain(path: Path, seen: tuple[Path, ...] = ()):
+    from omegaconf import OmegaConf
+
+    if path in seen:
+        raise UserError("config 'base:' chain loops back to itself", path)
+    try:
+        node = OmegaConf.load(path)
+    except Exception as exc:  # yaml errors
+        raise UserError(f"not valid YAML ({exc.__class__.__name__}: {exc})".splitlines()[0], path) from None
+    base = node.pop("base", None)
+    if base is None:
+        return [node]
+    base_path = (path.parent / base) if (path.parent / base).is_file() else resolve_config_path(base)
+    return _load_yaml_chain(base_path, seen + (path,)) + [node]
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Defaults <- YAML (with its ``base:`` chain) <- ``key=value`` overrides -> :class:`Config`."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    schema = OmegaConf.structured(Config)
+    layers = _load_yaml_chain(resolve_config_path(path)) if path is not None else []
+    where = str(path) if path is not None else "defaults"
+    try:
+        merged = OmegaConf.merge(schema, *layers)
+    except OmegaConfBaseException as exc:
+        raise UserError(f"invalid config: {str(exc).splitlines()[0]}", where) from None
+    for ov in overrides:
+        if "=" not in ov:
+            raise UserError(f"override {ov!r} is not key=value", where)
+        try:
+            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([ov]))
+        except OmegaConfBaseException as exc:
+            raise UserError(f"override {ov!r}: {str(exc).splitlines()[0]}", where) from None
+    cfg: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
+    validate(cfg, where)
+    return cfg
+
+
+_CHOICES = {
+    ("loss", "f2f_rotation"): ("euler", "axis_angle", "quaternion", "se3"),
+    ("loss", "f2g_rotation"): ("euler", "axis_angle", "quaternion", "se3"),
+    ("loss", "distance"): ("l1", "l2"),
+    ("loss", "weighting"): ("uncertainty", "fixed", "learned_scalar"),
+    ("model", "homogeneous_fusion"): ("smaf", "concat", "transformer"),
+    ("model", "heterogeneous_fusion"): ("transformer", "concat", "smaf"),
+    ("model", "transformer_mode"): ("two_stage", "joint"),
+    ("data", "source"): ("kitti", "gazebo"),
+    ("data", "imu_source"): ("oxts", "mat", "none"),
+}
+MODALITIES = ("vertex", "normal", "imu", "rgb", "depth")
+
+
+def validate(cfg: Config, where: str = "config") -> None:
+    for (sec, key), choices in _CHOICES.items():
+        val = getattr(getattr(cfg, sec), key)
+        if val not in choices:
+            raise UserError(f"{sec}.{key}={val!r} is not one of {', '.join(choices)}", where)
+    bad = [m for m in cfg.data.modalities if m not in MODALITIES]
+    if bad or not cfg.data.modalities:
+        raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
+    if cfg.data.window < 1:
+        raise UserError("data.window must be >= 1", where)
+    if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
+        raise UserError("model.token_grids must be four [h, w] pairs", where)
+    if cfg.model.widths and len(cfg.model.widths) != 4:
+        raise UserError("model.widths must have four entries", where)
+    # the rotation head follows the f2f representation: 4 numbers for quaternions
+    cfg.model.rotation_dim = 4 if cfg.loss.f2f_rotation == "quaternion" else 3
+
+
+def to_dict(cfg: Config) -> dict:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)  # type: ignore[return-value]
+
+
+def from_dict(d: dict) -> Config:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), d))
+    validate(cfg)  # type: ignore[arg-type]
+    return cfg  # type: ignore[return-value]
+
+
+def save_config(cfg: Config, path: str | Path) -> Path:
+    import yaml
+
+    from transfusionodom.fsutil import write_text
+
+    return write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))
