@@ -198,7 +198,15 @@ _CHOICES = {
 MODALITIES = ("vertex", "normal", "imu", "rgb", "depth")
 
 
+def normalize_seq(name: object) -> str:
+    """Sequence names are strings; YAML reads ``[00, 01]`` as integers, so pad digits to two."""
+    s = str(name)
+    return s.zfill(2) if s.isdigit() else s
+
+
 def validate(cfg: Config, where: str = "config") -> None:
+    cfg.data.train_seqs = [normalize_seq(s) for s in cfg.data.train_seqs]
+    cfg.data.val_seqs = [normalize_seq(s) for s in cfg.data.val_seqs]
     for (sec, key), choices in _CHOICES.items():
         val = getattr(getattr(cfg, sec), key)
         if val not in choices:

@@ -1,0 +1,33 @@
+"""Shared test helpers: where the real KITTI samples live, and a quiet, single-thread torch."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+KITTI = SHARED / "data" / "kitti"
+
+
+@pytest.fixture(scope="session")
+def kitti_dir() -> Path:
+    """../shared/data/kitti (real KITTI GT poses, aligned IMU, one scan); skip if absent."""
+    if not (KITTI / "poses" / "00.txt").is_file():
+        pytest.skip(f"real KITTI samples not found at {KITTI} (the repo's sibling shared/ folder)")
+    return KITTI
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _torch_threads():
+    try:
+        import torch
+
+        torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    except ImportError:  # pragma: no cover
+        pass
+    yield
