@@ -1,0 +1,301 @@
+"""Uncertainty evaluation (paper Fig. 12): relative-pose error against predicted sigma.
+
+``tfodom uncertainty --pred PRED_DIR --gt GT_DIR --seq NN --out DIR``
+
+For every pair i of a sequence the error of the predicted frame-to-frame (f2f)
+pose against the ground-truth f2f pose is taken per axis, in the LiDAR
+(Velodyne) frame: ``e = [t_pred - t_gt, euler_pred - euler_gt]`` (metres for
+x, y, z; radians for roll, pitch, yaw, wrapped to (-pi, pi]). These are the six
+numbers the network regresses and whose log-variances ``s = log sigma^2`` it
+predicts, so ``e / sigma`` is standard normal when the sigmas are calibrated.
+
+Outputs in DIR:
+
+- ``NN_uncertainty.png`` (+ ``.pdf``): six panels, error over time with the
+  predicted +-1 sigma band;
+- ``NN_calibration.png`` (+ ``.pdf``): fraction of errors inside 1, 2, 3 sigma
+  per axis against the Gaussian 68.3 / 95.4 / 99.7 %, and the Gaussian negative
+  log-likelihood per axis;
+- ``NN_uncertainty.npz``: ``errors`` (N-1, 6), ``sigmas`` (N-1, 6), ``times`` (N-1,);
+- ``NN_calibration.json``: what :func:`calibration` returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_path, write_text
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+UNITS = ("m", "m", "m", "deg", "deg", "deg")
+SIGMA_LEVELS = (1, 2, 3)
+
+
+def gaussian_coverage(k: float) -> float:
+    """P(|X| <= k sigma) for a zero-mean Gaussian X: 0.683, 0.954, 0.997 for k = 1, 2, 3."""
+    return math.erf(k / math.sqrt(2.0))
+
+
+# ----------------------------------------------------------------------------- statistics
+def calibration(errors: np.ndarray, sigmas: np.ndarray, levels=SIGMA_LEVELS) -> dict:
+    """Calibration of predicted standard deviations against observed errors.
+
+    Args:
+        errors: (N, 6) prediction minus ground truth, per axis (x, y, z, roll, pitch, yaw).
+        sigmas: (N, 6) predicted standard deviations, same units, > 0.
+        levels: the k of the "inside k sigma" fractions.
+
+    Returns a JSON-ready dict::
+
+        {"axes": [...], "n": N, "levels": [1, 2, 3],
+         "expected": {"1": 0.683, ...},                    # Gaussian reference
+         "inside": {"x": {"1": frac, "2": frac, "3": frac}, ..., "all": {...}},
+         "nll": {"x": mean NLL, ..., "all": mean over axes},  # 0.5 log(2 pi s^2) + e^2 / (2 s^2), nats
+         "rmse": {...}, "mean_sigma": {...},
+         "z_std": {...}}                                    # std of e / sigma (1 when calibrated)
+
+    Rows with a non-finite error or sigma are ignored.
+    """
+    e = np.asarray(errors, dtype=np.float64)
+    s = np.asarray(sigmas, dtype=np.float64)
+    if e.ndim != 2 or e.shape != s.shape:
+        raise ValueError(f"errors {e.shape} and sigmas {s.shape} must both be (N, D)")
+    axes = list(AXES) if e.shape[1] == len(AXES) else [f"axis{i}" for i in range(e.shape[1])]
+    ok = np.all(np.isfinite(e) & np.isfinite(s) & (s > 0), axis=1)
+    e, s = e[ok], s[ok]
+    z = np.abs(e) / s if len(e) else np.zeros_like(e)
+    nll = 0.5 * np.log(2.0 * np.pi * s**2) + 0.5 * z**2   # (N, D)
+    out: dict = {
+        "axes": axes,
+        "n": int(len(e)),
+        "levels": list(levels),
+        "expected": {str(k): gaussian_coverage(k) for k in levels},
+        "inside": {},
+        "nll": {},
+        "rmse": {},
+        "mean_sigma": {},
+        "z_std": {},
+    }
+    nan = float("nan")
+    for j, name in enumerate(axes):
+        out["inside"][name] = {str(k): float(np.mean(z[:, j] <= k)) if len(e) else nan for k in levels}
+        out["nll"][name] = float(np.mean(nll[:, j])) if len(e) else nan
+        out["rmse"][name] = float(np.sqrt(np.mean(e[:, j] ** 2))) if len(e) else nan
+        out["mean_sigma"][name] = float(np.mean(s[:, j])) if len(e) else nan
+        out["z_std"][name] = float(np.sqrt(np.mean((e[:, j] / s[:, j]) ** 2))) if len(e) else nan
+    out["inside"]["all"] = {str(k): float(np.mean(z <= k)) if len(e) else nan for k in levels}
+    out["nll"]["all"] = float(np.mean(nll)) if len(e) else nan
+    return out
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+
+
+def relative_poses(poses: np.ndarray) -> np.ndarray:
+    """f2f poses ``inv(T_i) @ T_{i+1}``: (N, 4, 4) -> (N-1, 4, 4)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    return np.linalg.inv(poses[:-1]) @ poses[1:]
+
+
+def pose_components(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6): translation (m) and roll, pitch, yaw (rad), ARCHITECTURE.md's Euler convention."""
+    import torch
+
+    from transfusionodom.geometry import matrix_to_euler
+
+    T = np.asarray(T, dtype=np.float64)
+    eul = matrix_to_euler(torch.as_tensor(T[..., :3, :3])).numpy()
+    return np.concatenate([T[..., :3, 3], eul], axis=-1)
+
+
+def relative_errors(pred_velo: np.ndarray, gt_velo: np.ndarray) -> np.ndarray:
+    """Per-axis f2f error (N-1, 6) of two trajectories given in the LiDAR frame.
+
+    Translation in metres, Euler angles in radians (wrapped); prediction minus ground truth.
+    """
+    pred_velo = np.asarray(pred_velo, dtype=np.float64)
+    gt_velo = np.asarray(gt_velo, dtype=np.float64)
+    if pred_velo.shape != gt_velo.shape:
+        raise ValueError(f"trajectories differ in length: {pred_velo.shape} vs {gt_velo.shape}")
+    d = pose_components(relative_poses(pred_velo)) - pose_components(relative_poses(gt_velo))
+    d[:, 3:] = _wrap(d[:, 3:])
+    return d
+
+
+# ----------------------------------------------------------------------------- files
+def read_sigmas(path: str | Path, n_pairs: int | None = None) -> np.ndarray:
+    """Read ``NN_sigma.txt``: one line per pair, six standard deviations (x, y, z, roll, pitch, yaw).
+
+    Lines starting with ``#`` are comments; a seventh leading column (pair index) is dropped.
+    Units: metres and radians, LiDAR frame (predict.py's format).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError("sigma file not found (run tfodom predict, which writes NN_sigma.txt)", path)
+    try:
+        s = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
+    except ValueError as exc:
+        raise UserError(f"not a table of numbers ({str(exc).splitlines()[0]})", path) from None
+    if s.shape[1] == 7:
+        s = s[:, 1:]
+    if s.shape[1] != 6:
+        raise UserError(f"expected 6 sigmas per line (x y z roll pitch yaw), got {s.shape[1]}", path)
+    if n_pairs is not None and len(s) != n_pairs:
+        raise UserError(f"{len(s)} sigma lines but the trajectory has {n_pairs} pairs", path)
+    if np.any(~np.isfinite(s)) or np.any(s <= 0):
+        raise UserError("sigmas must be finite and positive", path)
+    return s
+
+
+def _find_tr(gt_dir: Path, seq: str, pred_dir: Path) -> np.ndarray:
+    """Velodyne-to-cam0 ``Tr``: DATA/sequences/NN/calib.txt beside GT_DIR, else KITTI's, else identity."""
+    from transfusionodom.io.formats import read_calib
+    from transfusionodom.io.kitti_calib import kitti_tr
+
+    for cand in (gt_dir.parent / "sequences" / seq / "calib.txt", gt_dir / seq / "calib.txt",
+                 pred_dir / f"{seq}_calib.txt"):
+        if cand.is_file():
+            return read_calib(cand)["Tr"]
+    try:
+        return kitti_tr(seq)
+    except KeyError:
+        return np.eye(4)
+
+
+def _read_times(gt_dir: Path, seq: str, n: int) -> np.ndarray:
+    from transfusionodom.io.formats import read_times
+
+    cand = gt_dir.parent / "sequences" / seq / "times.txt"
+    if cand.is_file():
+        t = read_times(cand)
+        if len(t) == n:
+            return t
+    return np.arange(n) * 0.1
+
+
+# ----------------------------------------------------------------------------- plots
+def plot_errors(times: np.ndarray, errors: np.ndarray, sigmas: np.ndarray, title: str):
+    """Six panels: error per axis over time with the +-1 sigma band. Returns the figure."""
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(3, 2, figsize=(12, 8), sharex=True)
+    for j, name in enumerate(AXES):
+        ax = axs[j % 3, j // 3]
+        scale = 180.0 / np.pi if j >= 3 else 1.0
+        ax.fill_between(times, -sigmas[:, j] * scale, sigmas[:, j] * scale, color="tab:orange",
+                        alpha=0.35, lw=0, label="predicted ±1σ")
+        ax.plot(times, errors[:, j] * scale, color="tab:blue", lw=0.9, label="error (pred − GT)")
+        ax.axhline(0.0, color="k", lw=0.5)
+        inside = float(np.mean(np.abs(errors[:, j]) <= sigmas[:, j])) * 100 if len(errors) else float("nan")
+        ax.set_title(f"{name}  ({inside:.0f} % inside 1σ)")
+        ax.set_ylabel(f"{name} error [{UNITS[j]}]")
+        ax.grid(alpha=0.3)
+    for ax in axs[-1]:
+        ax.set_xlabel("time [s]")
+    axs[0, 0].legend(loc="upper right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_calibration(cal: dict, title: str):
+    """Left: fraction inside k sigma per axis vs the Gaussian; right: NLL per axis."""
+    import matplotlib.pyplot as plt
+
+    axes = [a for a in cal["axes"]]
+    levels = cal["levels"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2, 1]})
+    x = np.arange(len(axes))
+    w = 0.8 / len(levels)
+    colors = ["tab:blue", "tab:green", "tab:purple"]
+    for i, k in enumerate(levels):
+        vals = [100 * cal["inside"][a][str(k)] for a in axes]
+        a1.bar(x + (i - (len(levels) - 1) / 2) * w, vals, w, color=colors[i % 3], label=f"inside {k}σ")
+        a1.axhline(100 * cal["expected"][str(k)], color=colors[i % 3], ls="--", lw=1,
+                   label=f"Gaussian {100 * cal['expected'][str(k)]:.1f} %")
+    a1.set_xticks(x, axes)
+    a1.set_ylim(0, 105)
+    a1.set_ylabel("errors inside k·σ [%]")
+    a1.set_title(f"coverage (n = {cal['n']} pairs)")
+    a1.legend(fontsize=7, ncol=2, loc="lower right")
+    a1.grid(axis="y", alpha=0.3)
+    nll = [cal["nll"][a] for a in axes]
+    a2.bar(x, nll, color="tab:red")
+    a2.set_xticks(x, axes)
+    a2.set_ylabel("mean Gaussian NLL [nats]")
+    a2.set_title(f"negative log-likelihood (all: {cal['nll']['all']:.2f})")
+    a2.grid(axis="y", alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig, path: Path, pdf: bool = False) -> list[Path]:
+    """Save ``fig`` as PNG (and PDF) atomically, close it; return the paths written."""
+    import matplotlib.pyplot as plt
+
+    written = []
+    for suffix in (".png", ".pdf") if pdf else (".png",):
+        target = path.with_suffix(suffix)
+        with atomic_path(target) as tmp:
+            fig.savefig(tmp, dpi=120)
+        written.append(target)
+    plt.close(fig)
+    return written
+
+
+# ----------------------------------------------------------------------------- command
+def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf: bool = False) -> dict:
+    """Compute errors, sigmas and calibration of one sequence and write figures + data to ``out_dir``."""
+    from transfusionodom.geometry import velo_from_cam
+    from transfusionodom.io.formats import read_poses
+
+    pred_cam, _ = read_poses(pred_dir / f"{seq}.txt")
+    gt_cam, _ = read_poses(gt_dir / f"{seq}.txt")
+    if len(pred_cam) != len(gt_cam):
+        raise UserError(f"{len(pred_cam)} predicted poses but {len(gt_cam)} ground-truth poses",
+                        pred_dir / f"{seq}.txt")
+    if len(gt_cam) < 2:
+        raise UserError("need at least two poses", gt_dir / f"{seq}.txt")
+    sig = read_sigmas(pred_dir / f"{seq}_sigma.txt", len(gt_cam) - 1)
+    Tr = _find_tr(gt_dir, seq, pred_dir)
+    err = relative_errors(velo_from_cam(pred_cam, Tr), velo_from_cam(gt_cam, Tr))
+    times = _read_times(gt_dir, seq, len(gt_cam))[1:]
+    cal = calibration(err, sig)
+    cal["seq"] = seq
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_dir / f"{seq}_uncertainty.npz") as tmp:
+        np.savez(tmp, errors=err, sigmas=sig, times=times, axes=np.array(AXES))
+    write_text(out_dir / f"{seq}_calibration.json", json.dumps(cal, indent=2) + "\n")
+    figs = save_figure(plot_errors(times, err, sig, f"Sequence {seq}: f2f error and predicted ±1σ (LiDAR frame)"),
+                       out_dir / f"{seq}_uncertainty.png", pdf)
+    figs += save_figure(plot_calibration(cal, f"Sequence {seq}: uncertainty calibration"),
+                        out_dir / f"{seq}_calibration.png", pdf)
+    cal["figures"] = [str(p) for p in figs]
+    return cal
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pred", required=True, type=Path, help="prediction folder with NN.txt and NN_sigma.txt")
+    p.add_argument("--gt", required=True, type=Path, help="ground-truth pose folder (KITTI cam0 NN.txt), e.g. DATA/poses")
+    p.add_argument("--seq", required=True, nargs="+", help="sequence name(s), e.g. 09")
+    p.add_argument("--out", required=True, type=Path, help="output folder for figures and numbers")
+    p.add_argument("--pdf", action="store_true", help="also write PDF figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    for seq in args.seq:
+        cal = evaluate_sequence(args.pred, args.gt, seq, args.out, args.pdf)
+        inside = cal["inside"]["all"]
+        print(f"{seq}: {cal['n']} pairs, inside 1/2/3 sigma = "
+              f"{100 * inside['1']:.1f} / {100 * inside['2']:.1f} / {100 * inside['3']:.1f} % "
+              f"(Gaussian 68.3 / 95.4 / 99.7), NLL {cal['nll']['all']:.3f}; wrote {args.out}")
+    return 0
