@@ -1,0 +1,124 @@
+"""Attention statistics, overlays and SMAF summaries (interpret_stats), their plots, and `tfodom attention`."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from transfusionodom import interpret_stats as S
+
+
+def _hand_built(n_l: int = 6, n_i: int = 4) -> np.ndarray:
+    """Attention (1 sample, 2 heads, M, M) with a known answer.
+
+    Head 0: every query attends only to its own modality (top-5 of a 6-token LiDAR block
+    are all LiDAR; IMU rows give 4 IMU keys + 1 LiDAR key). Head 1: LiDAR rows 0..2 put
+    their top-5 mass on the 4 IMU keys (+1 LiDAR) -> 4 other >= 3; LiDAR rows 3..5 put 2 on
+    IMU keys and 3 on LiDAR keys -> 2 other < 3; all IMU rows put top-5 on LiDAR keys.
+    """
+    M = n_l + n_i
+    A = np.full((2, M, M), 1e-3)
+    A[0, :n_l, :n_l] = 1.0
+    A[0, n_l:, n_l:] = 1.0
+    A[0, n_l:, 0] = 0.5                         # 5th-best key of IMU rows: one LiDAR token
+    for q in range(3):
+        A[1, q, n_l:] = 1.0
+        A[1, q, q] = 0.5
+    for q in range(3, n_l):
+        A[1, q, [0, 1, 2]] = 1.0
+        A[1, q, [n_l, n_l + 1]] = 0.9
+    A[1, n_l:, :5] = 1.0
+    A /= A.sum(-1, keepdims=True)
+    return A[None]
+
+
+def test_cross_topk_counts_on_a_hand_built_matrix():
+    A = _hand_built()
+    c = S.cross_topk_counts(A, n_lidar=6)
+    assert c.tolist() == [[0, 0], [3, 4]]
+
+
+def test_cross_attention_stats_accumulate_percentages_over_frames_and_render_paper_table():
+    A = _hand_built()
+    st = S.CrossAttentionStats()
+    st.update([A, A], [(6, 4), (6, 4)])
+    st.update([A, A[:, ::-1]], [(6, 4), (6, 4)])      # heads swapped in T2 for the second frame
+    pct = st.percentages()
+    assert pct.shape == (2, 2, 2)
+    np.testing.assert_allclose(pct[0], [[0, 0], [50, 100]])
+    np.testing.assert_allclose(pct[1], [[25, 50], [25, 50]])
+    d = st.to_dict()
+    assert d["frames"] == 2 and d["stages"] == ["T1", "T2"]
+    md = S.markdown_table(d)
+    lines = md.splitlines()
+    assert lines[0] == "| Head | T1 L_t | T1 I_t | T2 L_t | T2 I_t |"
+    assert lines[3] == "| 2 | 50.0 | 100.0 | 25.0 | 50.0 |"
+
+
+def test_block_split_matches_token_counts_and_rows_partition_mass():
+    rng = np.random.default_rng(0)
+    nl, ni = 12, 5
+    A = rng.random((3, 2, nl + ni, nl + ni))
+    A /= A.sum(-1, keepdims=True)
+    b = S.split_blocks(A, nl, ni)
+    assert b["lidar_self"].shape[-2:] == (nl, nl)
+    assert b["lidar_to_imu"].shape[-2:] == (nl, ni)
+    assert b["imu_to_lidar"].shape[-2:] == (ni, nl)
+    assert b["imu_self"].shape[-2:] == (ni, ni)
+    m = S.block_mass(A, nl, ni)
+    assert m["lidar_self"] + m["lidar_to_imu"] == pytest.approx(1.0)
+    assert m["imu_self"] + m["imu_to_lidar"] == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        S.split_blocks(A, nl, ni + 1)
+
+
+def test_overlay_reshapes_the_query_row_to_the_other_modality_grid():
+    gl, gi = (2, 3), (2, 2)
+    nl, ni = 6, 4
+    A = np.zeros((nl + ni, nl + ni))
+    A[nl + 1, :nl] = np.arange(nl) / 100.0          # IMU query 1 -> LiDAR keys 0..5
+    A[nl + 1, nl + 1] = 1 - A[nl + 1, :nl].sum()
+    ov = S.overlay(A, "imu", 1, nl, gl, gi)
+    assert ov.other.shape == gl
+    assert ov.other[1, 2] == pytest.approx(0.05)    # token 5 = row 1, col 2 (row-major)
+    assert ov.own_sum == pytest.approx(0.85)
+    img = S.upsample_grid(ov.other, (4, 9))
+    assert img.shape == (4, 9) and img[3, 8] == pytest.approx(0.05) and img[0, 0] == 0
+    assert S.token_box(5, gl, (4, 9)) == (6.0, 2.0, 3.0, 2.0)
+
+
+def test_query_rules_pick_the_expected_tokens():
+    grid = (2, 4)
+    imu = np.zeros((4, 8))
+    imu[2:, 2:4] = 5.0          # acc half (cols 0..3): token row 1, col 1 -> 5
+    imu[0:2, 6:8] = 9.0         # gyro half: token 3 highest
+    imu[2:, 4:6] = -3.0         # gyro half: token 6 lowest
+    assert S.pick_query("max_acc", grid, imu_image=imu) == ("imu", 5)
+    assert S.pick_query("max_gyro", grid, imu_image=imu) == ("imu", 3)
+    assert S.pick_query("min_gyro", grid, imu_image=imu) == ("imu", 6)
+    rng_img = np.full((8, 16), 10.0)
+    rng_img[:4, 12:] = 30.0     # a depth edge inside token row 0, col 3 (and its neighbour)
+    mod, idx = S.pick_query("lidar_corner", grid, range_image=rng_img)
+    assert mod == "lidar" and idx == 3
+
+
+def test_pool_to_grid_matches_torch_adaptive_avg_pool():
+    import torch
+
+    x = np.random.default_rng(1).random((13, 29))
+    ref = torch.nn.functional.adaptive_avg_pool2d(torch.tensor(x)[None, None], (4, 6))[0, 0].numpy()
+    np.testing.assert_allclose(S.pool_to_grid(x, (4, 6)), ref, atol=1e-12)
+
+
+def test_smaf_means_and_turning_spans():
+    v = np.stack([np.full((2, 3), 0.2), np.full((2, 3), 0.4)])
+    n = 1 - v
+    m = S.smaf_means([(v, n), (v[:, :1, :1], n[:, :1, :1])])
+    assert m.shape == (2, 2, 2)
+    np.testing.assert_allclose(m[:, 0, 0], [0.2, 0.4])
+    np.testing.assert_allclose(m[:, 1, 1], [0.8, 0.6])
+    assert S.turning_spans([0, 1, 1, 0, 0, 1]) == [(1, 3), (5, 6)]
+    T = np.tile(np.eye(4), (2, 1, 1))
+    c, s = np.cos(0.1), np.sin(0.1)
+    T[1, :2, :2] = [[c, -s], [s, c]]
+    np.testing.assert_allclose(S.yaw_rates(T, np.array([0.1, 0.1])), [0.0, 1.0])
