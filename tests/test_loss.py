@@ -1,0 +1,162 @@
+"""The multi-task loss (paper eq. 15-21): zero at the truth, finite gradients, f2g composition."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+
+from transfusionodom import geometry
+from transfusionodom.config import LossConfig
+from transfusionodom.loss import (AXES, NonFiniteLossError, OdometryLoss, bound_log_var, check_finite,
+                                  compose_window)
+
+REPS = geometry.REPRESENTATIONS
+SETTINGS = [(a, b, d) for a, b in itertools.product(REPS, REPS) for d in ("l1", "l2")]
+
+
+def random_rel(B, W, scale=1.0, seed=0):
+    """Random small relative motions (B, W, 4, 4), like consecutive LiDAR frames."""
+    g = torch.Generator().manual_seed(seed)
+    rho = torch.randn(B, W, 3, generator=g, dtype=torch.float64) * torch.tensor([1.0, 0.1, 0.05]) * scale
+    phi = torch.randn(B, W, 3, generator=g, dtype=torch.float64) * 0.05 * scale
+    return geometry.se3_exp(torch.cat([rho, phi], -1))
+
+
+def perfect_output(f2f, rep, log_var=0.0):
+    t, r = geometry.pose_to_representation(f2f, rep)
+    B, W = f2f.shape[:2]
+    return {"translation": t.reshape(B * W, 3).float(), "rotation": r.reshape(B * W, -1).float(),
+            "log_var": torch.full((B * W, 6), float(log_var))}
+
+
+def targets(f2f):
+    return f2f, compose_window(f2f)
+
+
+@pytest.mark.parametrize("f2f_rep,f2g_rep,dist", SETTINGS)
+def test_loss_is_zero_for_perfect_prediction(f2f_rep, f2g_rep, dist):
+    f2f = random_rel(3, 5)
+    a, b = targets(f2f)
+    loss = OdometryLoss(LossConfig(f2f_rotation=f2f_rep, f2g_rotation=f2g_rep, distance=dist))
+    terms = loss(perfect_output(f2f, f2f_rep), a, b)
+    for k in ("f2f_t", "f2f_r", "f2g_t", "f2g_r"):
+        assert float(terms[k]) < 1e-5, (k, float(terms[k]))
+    # s = 0: only the (zero) s terms remain
+    assert abs(float(terms["loss"])) < 1e-4
+    # s = -1: loss is exactly the s terms, 0.5 * s * 6
+    terms = loss(perfect_output(f2f, f2f_rep, log_var=-1.0), a, b)
+    s = float(bound_log_var(torch.tensor(-1.0), -12.0, 8.0))
+    assert float(terms["loss"]) == pytest.approx(3 * s, abs=2e-3)
+
+
+@pytest.mark.parametrize("f2f_rep,f2g_rep,dist", SETTINGS)
+def test_loss_gradient_finite_including_identity(f2f_rep, f2g_rep, dist):
+    loss = OdometryLoss(LossConfig(f2f_rotation=f2f_rep, f2g_rotation=f2g_rep, distance=dist))
+    f2f = random_rel(2, 4)
+    f2f[0] = torch.eye(4, dtype=f2f.dtype)  # identity motions in the first window
+    a, b = targets(f2f)
+    for out in (perfect_output(f2f, f2f_rep),                        # exactly at the truth
+                perfect_output(torch.eye(4).expand(2, 4, 4, 4).clone(), f2f_rep),  # predict identity
+                perfect_output(random_rel(2, 4, seed=5), f2f_rep)):  # somewhere else
+        leaves = {k: v.clone().requires_grad_(True) for k, v in out.items()}
+        terms = loss(leaves, a, b)
+        terms["loss"].backward()
+        for k, v in leaves.items():
+            assert v.grad is not None and torch.isfinite(v.grad).all(), (k, f2f_rep, f2g_rep, dist)
+
+
+def test_loss_grows_with_error_and_learns_direction():
+    f2f = random_rel(2, 4)
+    a, b = targets(f2f)
+    loss = OdometryLoss(LossConfig())
+    out = perfect_output(f2f, "euler")
+    out["translation"] = out["translation"] + 0.1
+    t = out["translation"].clone().requires_grad_(True)
+    terms = loss({**out, "translation": t}, a, b)
+    terms["loss"].backward()
+    assert float(terms["f2f_t"]) == pytest.approx(3 * 0.01, rel=1e-3)  # L2: 3 axes x 0.1^2
+    assert float(terms["f2g_t"]) > float(terms["f2f_t"])  # offsets accumulate along the window
+    assert (t.grad > 0).all()  # gradient points back towards the truth
+
+
+def test_f2g_composition_matches_geometry_chain_and_gt_definition():
+    # absolute poses -> f2f = inv(T_i) T_{i+1}; f2g = inv(T_s) T_{i+1} (ARCHITECTURE.md)
+    rel = random_rel(1, 7, seed=3)[0]
+    T = geometry.chain(rel)  # (8, 4, 4)
+    s = 2
+    f2f = geometry.se3_inverse(T[s:-1]) @ T[s + 1:]
+    f2g = geometry.se3_inverse(T[s]) @ T[s + 1:]
+    assert torch.allclose(compose_window(f2f), f2g, atol=1e-10)
+    assert torch.allclose(compose_window(rel), geometry.chain(rel)[1:], atol=1e-12)
+
+
+def test_uncertainty_weighting_optimum_is_the_error():
+    # for L2, d/ds [0.5 exp(-s) e + 0.5 s] = 0 at s = log e: sigma^2 learns the error
+    f2f = random_rel(1, 3)
+    a, b = targets(f2f)
+    loss = OdometryLoss(LossConfig(f2g_weight=0.0))
+    out = perfect_output(f2f, "euler")
+    out["translation"] = out["translation"] + torch.tensor([0.2, 0.0, 0.0])
+    s = torch.zeros(3, 6, requires_grad=True)
+    opt = torch.optim.Adam([s], lr=0.05)
+    for _ in range(600):
+        opt.zero_grad()
+        loss({**out, "log_var": s}, a, b)["loss"].backward()
+        opt.step()
+    sb = bound_log_var(s.detach(), -12.0, 8.0)
+    assert float(sb[:, 0].mean()) == pytest.approx(math.log(0.04), abs=0.05)
+
+
+@pytest.mark.parametrize("weighting", ["fixed", "learned_scalar"])
+def test_ablation_weightings(weighting):
+    f2f = random_rel(2, 3)
+    a, b = targets(f2f)
+    loss = OdometryLoss(LossConfig(weighting=weighting, beta=10.0))
+    out = perfect_output(f2f, "euler")
+    out["rotation"] = out["rotation"] + 0.01
+    terms = loss(out, a, b)
+    D_r = float(terms["f2f_r"] + terms["f2g_r"])
+    D_t = float(terms["f2f_t"] + terms["f2g_t"])  # rotation errors move the composed f2g translations
+    assert D_t > 0
+    if weighting == "fixed":
+        assert float(terms["loss"]) == pytest.approx(D_t + 10.0 * D_r, rel=1e-4)
+    else:
+        assert len(list(loss.parameters())) == 2
+        expected = D_t + D_r * math.exp(3.0) - 3.0
+        assert float(terms["loss"].detach()) == pytest.approx(expected, rel=1e-4)
+        terms["loss"].backward()
+        assert loss.s_q.grad is not None
+
+
+def test_invalid_pairs_do_not_count_and_terms_logged():
+    f2f = random_rel(2, 3)
+    a, b = targets(f2f)
+    loss = OdometryLoss(LossConfig())
+    out = perfect_output(f2f, "euler")
+    out["translation"] = out["translation"].clone()
+    out["translation"][0] += 5.0  # pair 0 of window 0 badly wrong ...
+    valid = torch.ones(2, 3, dtype=torch.bool)
+    valid[0, 0] = False  # ... but marked invalid
+    terms = loss(out, a, b, valid)
+    assert float(terms["f2f_t"]) < 1e-6
+    assert set(f"sigma_{k}" for k in AXES) <= set(terms)
+
+
+def test_log_var_bound_is_soft_and_bounded():
+    s = torch.linspace(-100, 100, 101, requires_grad=True)
+    b = bound_log_var(s, -12.0, 8.0)
+    assert float(b.min()) >= -12.0 and float(b.max()) <= 8.0
+    assert float(bound_log_var(torch.tensor(-0.01), -12.0, 8.0)) == pytest.approx(-0.01, abs=1e-6)
+    assert float(bound_log_var(torch.tensor(0.0), -12.0, 8.0)) == 0.0
+    assert (b.diff() >= 0).all()
+    b.sum().backward()
+    assert torch.isfinite(s.grad).all()
+
+
+def test_non_finite_loss_raises_with_step_and_batch():
+    with pytest.raises(NonFiniteLossError, match="global step 17, batch 3"):
+        check_finite({"loss": torch.tensor(float("nan")), "f2f_t": torch.tensor(1.0)}, step=17, batch_idx=3)
+    check_finite({"loss": torch.tensor(1.0)}, step=0, batch_idx=0)
