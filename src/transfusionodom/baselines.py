@@ -1,0 +1,281 @@
+"""Baselines on the same sequences as the learned models.
+
+``tfodom baseline NAME --data DIR --seqs NN ... --out PRED_DIR``
+
+NAME is one of :data:`BASELINES`:
+
+- ``kiss-icp``: KISS-ICP (Vizzo et al., RA-L 2023), the geometric LiDAR odometry, on the
+  raw scans; range limits per sensor (HDL-64 120 m, VLP-16 100 m), deskew off, voxel size by
+  KISS-ICP's own rule (max_range / 100).
+- ``imu``: strapdown integration of the IMU alone, from the true initial pose and velocity.
+- ``zero``: no motion (every pose is the first one).
+- ``constant-velocity``: the ground-truth motion of the first pair, repeated for every pair
+  (the floor a method with no sensor at all reaches once told the initial speed).
+
+Each writes, per sequence, ``PRED_DIR/NN.txt`` (KITTI format, cam0 frame, converted from
+the LiDAR frame with the sequence's ``Tr``, the same as ``tfodom predict``) and
+``PRED_DIR/NN_time.txt`` (one line per frame: seconds spent on that frame), and a summary
+``PRED_DIR/baseline_NAME.json`` (options, per-sequence frame count and timing).
+
+All functions below work on arrays in the LiDAR frame; only :func:`run` touches files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from transfusionodom.errors import UserError
+
+BASELINES = ("kiss-icp", "imu", "zero", "constant-velocity")
+GRAVITY = 9.81                                       # m/s^2
+# sensor -> (min_range, max_range) in metres for KISS-ICP
+SENSOR_RANGES = {"hdl64": (1.0, 120.0), "vlp16": (1.0, 100.0)}
+
+
+# ----------------------------------------------------------------------------- floors
+def zero_motion(n: int) -> np.ndarray:
+    """(n, 4, 4) identity poses: the vehicle never moves."""
+    return np.tile(np.eye(4), (n, 1, 1))
+
+
+def constant_velocity(first_f2f: np.ndarray, n: int) -> np.ndarray:
+    """(n, 4, 4) poses from repeating one relative motion (4, 4): ``T_i = first_f2f ** i``."""
+    out = [np.eye(4)]
+    for _ in range(n - 1):
+        out.append(out[-1] @ first_f2f)
+    return np.stack(out)
+
+
+# ----------------------------------------------------------------------------- IMU strapdown
+def _so3_exp(phi: np.ndarray) -> np.ndarray:
+    import torch
+
+    from transfusionodom.geometry import so3_exp
+
+    return so3_exp(torch.as_tensor(np.asarray(phi, dtype=np.float64))).numpy()
+
+
+def strapdown(t: np.ndarray, f: np.ndarray, w: np.ndarray, R0: np.ndarray, p0: np.ndarray,
+              v0: np.ndarray, gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate specific force and angular rate (body frame) into world orientation, velocity, position.
+
+    Args:
+        t: (K,) sample times, s, increasing.
+        f: (K, 3) specific force, m/s^2 (accelerometer: acceleration minus gravity, body frame).
+        w: (K, 3) angular rate, rad/s, body frame.
+        R0, p0, v0: world-from-body rotation (3, 3), position (3,) m and velocity (3,) m/s at t[0].
+        gravity: (3,) gravity in the world frame, m/s^2 (e.g. (0, 0, -9.81)).
+    Returns:
+        R (K, 3, 3), v (K, 3), p (K, 3) at the sample times.
+
+    Orientation: ``R_{k+1} = R_k exp((w_k + w_{k+1}) / 2 * dt)`` (trapezoid on the rate).
+    World acceleration ``a = R f + g`` taken linear over each step, which integrates
+    velocity (trapezoid) and position (``dt^2 (a_k / 3 + a_{k+1} / 6)``) exactly for it.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    dt = np.diff(t)                                              # (K-1,)
+    dR = _so3_exp(0.5 * (w[:-1] + w[1:]) * dt[:, None])          # (K-1, 3, 3)
+    R = np.empty((len(t), 3, 3))
+    R[0] = R0
+    for k in range(len(dt)):
+        R[k + 1] = R[k] @ dR[k]
+    a = np.einsum("kij,kj->ki", R, f) + gravity                  # (K, 3) world acceleration
+    dv = 0.5 * (a[:-1] + a[1:]) * dt[:, None]
+    v = np.concatenate([v0[None], v0 + np.cumsum(dv, axis=0)])
+    dp = v[:-1] * dt[:, None] + dt[:, None] ** 2 * (a[:-1] / 3.0 + a[1:] / 6.0)
+    p = np.concatenate([p0[None], p0 + np.cumsum(dp, axis=0)])
+    return R, v, p
+
+
+def _orthonormalise(R: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def imu_only(times: np.ndarray, imu: np.ndarray, gt_first: np.ndarray, gravity=(0.0, 0.0, -GRAVITY),
+             T_lidar_imu: np.ndarray | None = None) -> np.ndarray:
+    """Strapdown odometry of the IMU alone, given the true first two poses.
+
+    Args:
+        times: (N,) scan times, s.
+        imu: (M, 7) ``[t, ax, ay, az, wx, wy, wz]``, body (IMU) frame, same clock.
+        gt_first: (2, 4, 4) ground-truth LiDAR poses of frames 0 and 1 in the LiDAR frame of frame 0
+            (the world of the integration).
+        gravity: gravity in that world frame, m/s^2.
+        T_lidar_imu: (4, 4) IMU-to-LiDAR extrinsics (maps IMU-frame points into the LiDAR frame);
+            identity when the IMU is the LiDAR frame (simulator).
+    Returns:
+        (N, 4, 4) LiDAR poses in the LiDAR frame of frame 0.
+
+    The initial velocity is the one that, integrated with the IMU over the first pair, lands
+    exactly on the ground-truth position of frame 1: the finite difference of the first two
+    poses corrected by the IMU's own double integral over that pair (the plain finite
+    difference is the mean velocity of the pair, off by a * dt / 2). The IMU is linearly
+    interpolated at the scan times; gaps in the stream are bridged the same way.
+    """
+    times = np.asarray(times, dtype=np.float64)
+    imu = np.asarray(imu, dtype=np.float64)
+    T_li = np.eye(4) if T_lidar_imu is None else np.asarray(T_lidar_imu, dtype=np.float64)
+    T_il = np.linalg.inv(T_li)
+    g = np.asarray(gravity, dtype=np.float64)
+    ts = imu[:, 0]
+    inside = (ts > times[0]) & (ts < times[-1])
+    grid = np.union1d(ts[inside], times)                         # (K,) sample + scan times
+    meas = np.stack([np.interp(grid, ts, imu[:, c]) for c in range(1, 7)], axis=1)   # (K, 6)
+    at = np.searchsorted(grid, times)                            # scan time -> grid index
+    T0 = gt_first[0] @ T_li                                       # world-from-IMU at frame 0
+    T1 = gt_first[1] @ T_li
+    R, _, p = strapdown(grid, meas[:, :3], meas[:, 3:], T0[:3, :3], T0[:3, 3], np.zeros(3), g)
+    dt1 = times[1] - times[0]
+    v0 = (T1[:3, 3] - p[at[1]]) / dt1                            # p(t1) = p0 + v0 dt + (IMU part)
+    p = p + v0[None] * (grid - grid[0])[:, None]
+    out = np.tile(np.eye(4), (len(times), 1, 1))
+    out[:, :3, :3] = np.stack([_orthonormalise(r) for r in R[at]])
+    out[:, :3, 3] = p[at]
+    return out @ T_il                                             # world-from-LiDAR
+
+
+# ----------------------------------------------------------------------------- KISS-ICP
+@dataclass
+class KissOptions:
+    """How KISS-ICP is configured for a sensor (metres)."""
+    sensor: str = "hdl64"
+    min_range: float = 1.0
+    max_range: float = 120.0
+    voxel_size: float = 0.0          # 0 -> KISS-ICP's rule: max_range / 100
+    deskew: bool = False
+    threads: int = 0                 # 0 -> all cores
+
+
+def kiss_options(sensor: str, min_range: float | None = None, max_range: float | None = None,
+                 voxel_size: float | None = None, threads: int = 0) -> KissOptions:
+    if sensor not in SENSOR_RANGES:
+        raise UserError(f"unknown sensor {sensor!r} (choose from {', '.join(SENSOR_RANGES)})")
+    lo, hi = SENSOR_RANGES[sensor]
+    lo = lo if min_range is None else float(min_range)
+    hi = hi if max_range is None else float(max_range)
+    vs = hi / 100.0 if not voxel_size else float(voxel_size)
+    return KissOptions(sensor=sensor, min_range=lo, max_range=hi, voxel_size=vs, threads=threads)
+
+
+def kiss_icp(scans, opts: KissOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Run KISS-ICP over an iterable of (K, >=3) scans (LiDAR frame).
+
+    Returns poses (N, 4, 4) relative to the first scan and per-frame seconds (N,).
+    """
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = load_config(None)
+    cfg.data.max_range = opts.max_range
+    cfg.data.min_range = opts.min_range
+    cfg.data.deskew = opts.deskew
+    cfg.mapping.voxel_size = opts.voxel_size
+    cfg.registration.max_num_threads = opts.threads
+    odom = KissICP(config=cfg)
+    poses, secs = [], []
+    empty = np.array([])
+    for pts in scans:
+        pts = np.asarray(pts[:, :3], dtype=np.float64)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        t0 = time.perf_counter()
+        odom.register_frame(pts, empty)
+        secs.append(time.perf_counter() - t0)
+        poses.append(np.asarray(odom.last_pose, dtype=np.float64).copy())
+    return np.stack(poses), np.asarray(secs)
+
+
+# ----------------------------------------------------------------------------- command
+def _detect_sensor(data: Path) -> str:
+    """``vlp16`` if DIR/dataset.json names a VLP-16, else ``hdl64`` (KITTI's)."""
+    meta = data / "dataset.json"
+    if meta.is_file():
+        try:
+            text = meta.read_text().lower()
+        except OSError:
+            return "hdl64"
+        if "vlp16" in text or "vlp-16" in text or "vlp_16" in text:
+            return "vlp16"
+    return "hdl64"
+
+
+def run_baseline(name: str, seq, opts: KissOptions | None = None,
+                 gravity=(0.0, 0.0, -GRAVITY)) -> tuple[np.ndarray, np.ndarray]:
+    """Poses (N, 4, 4) in the LiDAR frame of frame 0 and per-frame seconds (N,) for one Sequence."""
+    n = len(seq)
+    needs_gt = name in ("imu", "constant-velocity")
+    if needs_gt and (seq.poses is None or n < 2):
+        raise UserError(f"the {name} baseline needs ground-truth poses (its initial velocity comes from them)",
+                        getattr(seq, "name", None))
+    t0 = time.perf_counter()
+    if name == "zero":
+        poses = zero_motion(n)
+    elif name == "constant-velocity":
+        poses = seq.poses[0] @ constant_velocity(np.linalg.inv(seq.poses[0]) @ seq.poses[1], n)
+    elif name == "imu":
+        if seq.imu is None or len(seq.imu) < 2:
+            raise UserError("the imu baseline needs an IMU stream", seq.name)
+        T_li = seq.info.get("T_lidar_imu") if hasattr(seq, "info") else None
+        g = seq.info.get("gravity", gravity) if hasattr(seq, "info") else gravity
+        poses = imu_only(seq.times, seq.imu, seq.poses[:2], g, T_li)
+    elif name == "kiss-icp":
+        poses, secs = kiss_icp((seq.scan(i) for i in range(n)), opts or kiss_options("hdl64"))
+        return poses, secs
+    else:
+        raise UserError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
+    secs = np.full(n, (time.perf_counter() - t0) / max(n, 1))
+    return poses, secs
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", choices=BASELINES, help="which baseline")
+    p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout, e.g. tfodom simulate output)")
+    p.add_argument("--seqs", nargs="*", default=None, help="sequences (default: all under --data)")
+    p.add_argument("--out", required=True, type=Path, help="prediction folder (NN.txt, NN_time.txt)")
+    p.add_argument("--source", default="kitti", help="data source (kitti | gazebo)")
+    p.add_argument("--sensor", default="auto", choices=("auto", *SENSOR_RANGES),
+                   help="LiDAR model for KISS-ICP's range limits (auto: from DIR/dataset.json, else hdl64)")
+    p.add_argument("--min-range", type=float, default=None, help="KISS-ICP min range, m (default per sensor)")
+    p.add_argument("--max-range", type=float, default=None, help="KISS-ICP max range, m (default per sensor)")
+    p.add_argument("--voxel-size", type=float, default=None, help="KISS-ICP voxel size, m (default max_range/100)")
+    p.add_argument("--threads", type=int, default=0, help="KISS-ICP registration threads (0: all)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from transfusionodom.fsutil import write_text
+    from transfusionodom.geometry import cam_from_velo
+    from transfusionodom.io.formats import write_poses
+    from transfusionodom.io.sources import list_sequences, open_sequence
+
+    seqs = args.seqs or list_sequences(args.source, args.data)
+    if not seqs:
+        raise UserError("no sequences found", args.data)
+    opts = None
+    if args.name == "kiss-icp":
+        sensor = _detect_sensor(args.data) if args.sensor == "auto" else args.sensor
+        opts = kiss_options(sensor, args.min_range, args.max_range, args.voxel_size, args.threads)
+    summary = {"baseline": args.name, "data": str(args.data), "options": asdict(opts) if opts else {},
+               "sequences": {}}
+    if args.name == "constant-velocity":
+        summary["options"]["rule"] = "ground-truth f2f motion of pair 0 repeated for every pair"
+    if args.name == "imu":
+        summary["options"]["rule"] = ("strapdown from the GT pose of frame 0 and the velocity fitting GT frame 1; "
+                                      "gravity 9.81 m/s^2 along -z of the LiDAR frame of frame 0 unless the "
+                                      "sequence gives its own")
+    # open everything first so that a bad sequence fails before anything is written
+    opened = [open_sequence(args.source, args.data, s) for s in seqs]
+    for s, seq in zip(seqs, opened):
+        poses, secs = run_baseline(args.name, seq, opts)
+        write_poses(args.out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
+        write_text(args.out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
+        summary["sequences"][s] = {"frames": len(seq), "total_s": float(secs.sum()),
+                                   "mean_ms": float(1e3 * secs.mean()), "median_ms": float(1e3 * np.median(secs))}
+        print(f"{args.name} {s}: {len(seq)} frames, {1e3 * secs.mean():.2f} ms/frame -> {args.out / (s + '.txt')}")
+    write_text(args.out / f"baseline_{args.name}.json", json.dumps(summary, indent=2) + "\n")
+    return 0

@@ -1,0 +1,132 @@
+"""Baselines: zero, constant velocity, IMU strapdown, KISS-ICP, and the `tfodom baseline` command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from transfusionodom import baselines as B
+
+
+def _analytic_drive(duration: float = 3.0, rate: float = 100.0, scan_hz: float = 10.0):
+    """A smooth 3-D drive with exact IMU: returns scan times, GT LiDAR poses, IMU (M, 7)."""
+    g = np.array([0.0, 0.0, -B.GRAVITY])
+
+    def pos(t):
+        return np.stack([6 * t + 0.4 * t**2, 2.0 * np.sin(0.8 * t), 0.05 * t], -1)
+
+    def acc(t):
+        return np.stack([0.8 + 0 * t, -1.28 * np.sin(0.8 * t), 0 * t], -1)
+
+    def eul(t):     # roll, pitch, yaw
+        return np.stack([0.02 * np.sin(t), 0.01 * t, 0.3 * t + 0.1 * np.sin(2 * t)], -1)
+
+    def rate_body(t, h=1e-5):
+        R0 = Rotation.from_euler("xyz", eul(t - h))
+        R1 = Rotation.from_euler("xyz", eul(t + h))
+        return (R0.inv() * R1).as_rotvec() / (2 * h)
+
+    ts = np.arange(0, duration + 1e-9, 1 / rate)
+    R = Rotation.from_euler("xyz", eul(ts))
+    f = R.inv().apply(acc(ts) - g)          # specific force in the body frame
+    w = rate_body(ts)
+    imu = np.column_stack([ts, f, w])
+    times = np.arange(0, duration - 0.05, 1 / scan_hz) + 0.013     # scans off the IMU grid
+    Rs = Rotation.from_euler("xyz", eul(times))
+    T = np.tile(np.eye(4), (len(times), 1, 1))
+    T[:, :3, :3] = Rs.as_matrix()
+    T[:, :3, 3] = pos(times)
+    T = np.linalg.inv(T[0]) @ T                 # in the frame of frame 0 ...
+    grav0 = Rs[0].inv().apply(g)                # ... where gravity is no longer along -z
+    return times, T, imu, grav0
+
+
+def test_imu_strapdown_reproduces_an_analytic_drive_from_exact_imu():
+    times, gt, imu, grav0 = _analytic_drive()
+    est = B.imu_only(times, imu, gt[:2], gravity=grav0)
+    err_t = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    dist = np.linalg.norm(gt[-1, :3, 3])
+    assert dist > 15
+    assert err_t.max() < 1e-3, err_t.max()         # 20 m in 3 s: exact to well under a mm
+    rot_err = Rotation.from_matrix(np.linalg.inv(est[:, :3, :3]) @ gt[:, :3, :3]).magnitude()
+    assert rot_err.max() < 1e-4
+    # a wrong gravity direction must show: the test can fail
+    bad = B.imu_only(times, imu, gt[:2], gravity=(0, 0, -B.GRAVITY))
+    assert np.linalg.norm(bad[-1, :3, 3] - gt[-1, :3, 3]) > 10 * err_t.max()
+
+
+def test_imu_strapdown_with_a_lever_arm_extrinsic():
+    times, gt_imu, imu, grav0 = _analytic_drive()
+    T_li = np.eye(4)
+    T_li[:3, :3] = Rotation.from_euler("z", 0.05).as_matrix()
+    T_li[:3, 3] = [-0.8, 0.3, -0.8]
+    # the drive above is the IMU's; the LiDAR rides at inv(T_li) from it, expressed from LiDAR frame 0
+    gt_lidar = gt_imu @ np.linalg.inv(T_li)
+    gt_lidar = np.linalg.inv(gt_lidar[0]) @ gt_lidar
+    grav_l0 = T_li[:3, :3] @ grav0
+    est = B.imu_only(times, imu, gt_lidar[:2], gravity=grav_l0, T_lidar_imu=T_li)
+    assert np.abs(est[:, :3, 3] - gt_lidar[:, :3, 3]).max() < 1e-3
+
+
+def test_zero_and_constant_velocity_floors():
+    z = B.zero_motion(4)
+    assert z.shape == (4, 4, 4) and np.allclose(z, np.eye(4))
+    d = np.eye(4)
+    d[:3, :3] = Rotation.from_euler("z", 0.1).as_matrix()
+    d[:3, 3] = [1, 0, 0]
+    cv = B.constant_velocity(d, 5)
+    np.testing.assert_allclose(np.linalg.inv(cv[2]) @ cv[3], d, atol=1e-12)
+    assert np.allclose(Rotation.from_matrix(cv[4, :3, :3]).as_euler("xyz")[2], 0.4)
+
+
+def test_kiss_options_follow_the_sensor_and_kiss_voxel_rule():
+    o = B.kiss_options("hdl64")
+    assert (o.max_range, o.voxel_size, o.deskew) == (120.0, 1.2, False)
+    o = B.kiss_options("vlp16", max_range=80.0)
+    assert (o.max_range, o.voxel_size) == (80.0, 0.8)
+    from transfusionodom.errors import UserError
+
+    with pytest.raises(UserError):
+        B.kiss_options("os1")
+
+
+def _box_world_scan(pose: np.ndarray, rng) -> np.ndarray:
+    """Points of a textured room-like scene (walls with bumps, ground, pillars) seen from ``pose``."""
+    pts = []
+    u = rng.uniform(-40, 40, 6000)
+    v = rng.uniform(0, 6, 6000)
+    for wall in ((0, 15.0), (0, -12.0), (1, 45.0), (1, -35.0)):
+        ax, c = wall
+        bump = 0.3 * np.sin(u * 0.7) * np.cos(v * 1.3)
+        xyz = np.zeros((6000, 3))
+        xyz[:, ax] = u
+        xyz[:, 1 - ax] = c + bump
+        xyz[:, 2] = v - 1.7
+        pts.append(xyz)
+    gx, gy = rng.uniform(-35, 45, 8000), rng.uniform(-12, 15, 8000)
+    pts.append(np.column_stack([gx, gy, -1.7 + 0.1 * np.sin(gx) * np.sin(gy * 0.5)]))
+    for cx, cy in ((8, 6), (20, -5), (-10, 4), (30, 9)):
+        a = rng.uniform(0, 2 * np.pi, 800)
+        h = rng.uniform(-1.7, 3, 800)
+        pts.append(np.column_stack([cx + 0.5 * np.cos(a), cy + 0.5 * np.sin(a), h]))
+    W = np.concatenate(pts)
+    inv = np.linalg.inv(pose)
+    L = W @ inv[:3, :3].T + inv[:3, 3]
+    return np.column_stack([L, np.zeros(len(L))]).astype(np.float32)
+
+
+def test_kiss_icp_tracks_a_synthetic_drive_and_beats_zero():
+    rng = np.random.default_rng(0)
+    n = 12
+    gt = B.constant_velocity(np.array([[np.cos(0.02), -np.sin(0.02), 0, 0.8],
+                                       [np.sin(0.02), np.cos(0.02), 0, 0.05],
+                                       [0, 0, 1, 0], [0, 0, 0, 1]]), n)
+    scans = [_box_world_scan(T, rng) for T in gt]
+    poses, secs = B.kiss_icp(scans, B.kiss_options("vlp16", threads=1))
+    assert poses.shape == (n, 4, 4) and secs.shape == (n,) and np.all(secs > 0)
+    err = np.linalg.norm(poses[:, :3, 3] - gt[:, :3, 3], axis=1)
+    err_zero = np.linalg.norm(gt[:, :3, 3], axis=1)
+    assert err[-1] < 0.25 * err_zero[-1], (err[-1], err_zero[-1])
