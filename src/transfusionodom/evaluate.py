@@ -1,0 +1,435 @@
+"""``tfodom evaluate``: KITTI odometry metrics, ATE and RPE of trajectory files, with a report.
+
+    tfodom evaluate --gt GT_DIR --pred NAME=PRED_DIR [--pred ...] [--seqs 09 10] --out OUT_DIR
+
+Files are ``GT_DIR/NN.txt`` and ``PRED_DIR/NN.txt`` in KITTI format (12 numbers a line, or 13
+with a leading frame index). The metrics themselves live in :mod:`transfusionodom.metrics`;
+this module reads and checks the files, and writes ``metrics.json``, ``metrics.md`` and the
+plots into OUT_DIR atomically (a refused or failed run writes nothing).
+
+Python API (used by training validation, the demo and the experiments):
+
+- :func:`transfusionodom.metrics.evaluate_sequence` (re-exported here) for arrays;
+- :func:`evaluate_dirs` for folders (optionally writing the report);
+- :func:`perturb_poses` to make a drifting copy of a trajectory (docs, tests, benchmarks);
+- :func:`bench_evaluate` for ``tfodom bench``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_dir
+from transfusionodom.io.formats import read_poses
+from transfusionodom.metrics import (KITTI_LENGTHS, KITTI_STEP, RAD2DEG, SequenceErrors,
+                                     evaluate_sequence, relative_summary, rpe_summary,
+                                     sequence_errors, summarize_sequence)
+
+__all__ = ["evaluate_sequence", "evaluate_dirs", "perturb_poses", "bench_evaluate",
+           "add_arguments", "run"]
+
+_SEQ_FILE = re.compile(r"^(\d+)\.txt$")
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _seq_name(s: str) -> str:
+    s = str(s).strip()
+    return f"{int(s):02d}" if s.isdigit() else s
+
+
+def parse_pred(spec: str) -> tuple[str, Path]:
+    """``NAME=DIR`` -> (NAME, DIR); a bare ``DIR`` is named after its folder."""
+    name, sep, rest = spec.partition("=")
+    if sep and name and "/" not in name and rest:
+        return name, Path(rest)
+    path = Path(spec)
+    return (path.resolve().name or str(path)), path
+
+
+def _line_of_row(path: Path, row: int) -> int:
+    """1-based line number of the ``row``-th (0-based) non-blank line of ``path``."""
+    k = -1
+    with open(path) as fh:
+        for n, line in enumerate(fh, start=1):
+            if line.strip():
+                k += 1
+                if k == row:
+                    return n
+    return n
+
+
+def _load_gt(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise UserError("ground-truth pose file not found", path)
+    G, idx = read_poses(path)
+    if idx is not None and not np.array_equal(idx, np.arange(len(G))):
+        raise UserError("ground truth in the 13-number form must list every frame 0, 1, 2, ...", path)
+    return G
+
+
+def _load_pred(path: Path, n_gt: int, gt_path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    if not path.is_file():
+        raise UserError("prediction pose file not found", path)
+    P, idx = read_poses(path)
+    if idx is None:
+        if len(P) < n_gt:
+            raise UserError(
+                f"has {len(P)} poses but the ground truth {gt_path} has {n_gt}: a prediction needs one "
+                "pose per frame (or the 13-number form 'frame r11 ... tz' to leave frames out)", path)
+        if len(P) > n_gt:
+            raise UserError(f"has {len(P)} poses, more than the {n_gt} of the ground truth {gt_path}", path)
+    else:
+        bad = np.nonzero(idx >= n_gt)[0]
+        if bad.size:
+            raise UserError(f"line {_line_of_row(path, int(bad[0]))}: frame index {int(idx[bad[0]])} is "
+                            f"beyond the last ground-truth frame {n_gt - 1} of {gt_path}", path)
+    return P, idx
+
+
+def _discover_seqs(preds: dict[str, Path]) -> list[str]:
+    seqs: set[str] = set()
+    for name, d in preds.items():
+        if not d.is_dir():
+            raise UserError(f"prediction folder of {name!r} not found", d)
+        found = [_seq_name(m.group(1)) for f in d.iterdir() if (m := _SEQ_FILE.match(f.name))]
+        if not found:
+            raise UserError("no sequence pose files (NN.txt) in this prediction folder", d)
+        seqs.update(found)
+    return sorted(seqs)
+
+
+def _check_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError("--out exists and is not a folder", out)
+    if out.is_dir() and any(out.iterdir()) and not (out / "metrics.json").is_file():
+        raise UserError("--out is a non-empty folder that is not an earlier evaluation "
+                        "(no metrics.json); choose a new folder", out)
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def evaluate_dirs(gt_dir, preds, seqs=None, out_dir=None, lengths=KITTI_LENGTHS,
+                  step: int = KITTI_STEP, plots: bool = True) -> dict:
+    """Evaluate prediction folders against a ground-truth folder.
+
+    Args:
+        gt_dir: folder with ``NN.txt`` ground-truth poses (KITTI cam0 format).
+        preds: ``{name: folder}``, or a list of ``"NAME=DIR"`` / ``"DIR"`` strings.
+        seqs: sequence names (``"09"``, ``9``); default: every ``NN.txt`` in any prediction folder
+            (each method must then have each of them).
+        out_dir: if given, write ``metrics.json``, ``metrics.md`` and ``plots/*.png`` there
+            (atomically; an existing earlier evaluation there is replaced).
+        lengths, step: KITTI segment lengths (m) and start-frame step.
+        plots: write the PNG plots (with ``out_dir``).
+    Returns:
+        The metrics.json dict: ``{"methods": {NAME: {"sequences": {SEQ: {...}}, "all": {...}}},
+        "sequences": [...], "lengths": [...], "step": step, ...}`` with NaN where a metric is
+        undefined (``null`` in the written JSON).
+    Raises:
+        UserError: missing or malformed files, a prediction with fewer poses than its ground
+            truth (12-number form), non-rigid or NaN poses; nothing is written then.
+    """
+    gt_dir = Path(gt_dir)
+    if isinstance(preds, dict):
+        preds = {str(k): Path(v) for k, v in preds.items()}
+    else:
+        parsed = [parse_pred(p) for p in preds]
+        preds = {}
+        for name, d in parsed:
+            if name in preds:
+                raise UserError(f"two predictions are named {name!r}; use NAME=DIR to tell them apart")
+            preds[name] = d
+    if not preds:
+        raise UserError("no prediction given (--pred NAME=DIR)")
+    for name in preds:
+        if "|" in name or not name.strip():
+            raise UserError(f"prediction name {name!r} is empty or contains '|'")
+    if not gt_dir.is_dir():
+        raise UserError("ground-truth folder not found", gt_dir)
+    if out_dir is not None:
+        _check_out_dir(Path(out_dir))
+    seqs = [_seq_name(s) for s in seqs] if seqs else _discover_seqs(preds)
+
+    # Read and check every file before computing or writing anything.
+    gts: dict[str, np.ndarray] = {s: _load_gt(gt_dir / f"{s}.txt") for s in seqs}
+    loaded: dict[str, dict[str, tuple[np.ndarray, np.ndarray | None]]] = {}
+    for name, d in preds.items():
+        if not d.is_dir():
+            raise UserError(f"prediction folder of {name!r} not found", d)
+        loaded[name] = {s: _load_pred(d / f"{s}.txt", len(gts[s]), gt_dir / f"{s}.txt") for s in seqs}
+
+    errors: dict[str, dict[str, SequenceErrors]] = {}
+    methods: dict[str, dict] = {}
+    for name in preds:
+        errors[name] = {s: sequence_errors(gts[s], *loaded[name][s], lengths=lengths, step=step) for s in seqs}
+        per_seq = {s: summarize_sequence(e) for s, e in errors[name].items()}
+        pooled = relative_summary(list(errors[name].values()))
+        pooled.update(rpe_summary(list(errors[name].values())))
+        methods[name] = {"sequences": per_seq, "all": pooled}
+    result = {
+        "methods": methods,
+        "sequences": seqs,
+        "lengths": [float(v) for v in lengths],
+        "step": int(step),
+        "gt_dir": str(gt_dir),
+        "pred_dirs": {k: str(v) for k, v in preds.items()},
+        "units": {"t_rel": "%", "r_rel": "deg/100m", "ate_rmse": "m", "ate_rmse_aligned": "m",
+                  "rpe_trans_mean": "m", "rpe_trans_rmse": "m", "rpe_rot_mean_deg": "deg",
+                  "rpe_rot_rmse_deg": "deg"},
+    }
+    if out_dir is not None:
+        with atomic_dir(out_dir, overwrite=True) as tmp:
+            (tmp / "metrics.json").write_text(json.dumps(_json_safe(result), indent=2) + "\n")
+            (tmp / "metrics.md").write_text(format_markdown(result))
+            if plots:
+                write_plots(tmp / "plots", gts, loaded, errors)
+    return result
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+# --------------------------------------------------------------------------- report
+
+
+_TABLES = [
+    ("t_rel", "t_rel (%): KITTI average translational error over the 100-800 m segments", "{:.3f}"),
+    ("r_rel", "r_rel (deg/100 m): KITTI average rotational error over the same segments", "{:.3f}"),
+    ("ate_rmse", "ATE RMSE (m), no alignment (both trajectories start at the identity)", "{:.3f}"),
+    ("ate_rmse_aligned", "ATE RMSE (m) after SE(3) Umeyama alignment", "{:.3f}"),
+    ("rpe_trans_rmse", "RPE translation RMSE (m), consecutive frames", "{:.4f}"),
+    ("rpe_rot_rmse_deg", "RPE rotation RMSE (deg), consecutive frames", "{:.4f}"),
+    ("segments", "KITTI segments counted (skipped: ends without a prediction, 13-number form)", None),
+]
+
+
+def _fmt(v, fmt) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return fmt.format(v) if fmt else str(v)
+
+
+def format_markdown(result: dict) -> str:
+    """metrics.md: one table per metric, methods as columns, sequences (and "all") as rows."""
+    names = list(result["methods"])
+    lines = ["# Odometry evaluation", "",
+             f"Ground truth: `{result['gt_dir']}`; sequences {', '.join(result['sequences'])}.",
+             "Predictions: " + ", ".join(f"**{n}** = `{d}`" for n, d in result["pred_dirs"].items()) + ".",
+             f"Segment lengths {', '.join(f'{v:g}' for v in result['lengths'])} m, a start every "
+             f"{result['step']} frames (KITTI devkit). \"all\" pools the segments (and frame pairs) "
+             "of every sequence; ATE has no pooled value.", ""]
+    for key, title, fmt in _TABLES:
+        lines += [f"## {title}", "", "| seq | " + " | ".join(names) + " |",
+                  "|---|" + "---:|" * len(names)]
+        for s in result["sequences"] + ["all"]:
+            cells = []
+            for n in names:
+                m = result["methods"][n]
+                entry = m["all"] if s == "all" else m["sequences"][s]
+                if key not in entry:
+                    cells.append("")
+                    continue
+                cell = _fmt(entry[key], fmt)
+                if key == "segments" and entry.get("skipped_segments"):
+                    cell += f" (skipped {entry['skipped_segments']})"
+                cells.append(cell)
+            if s == "all" and not any(cells):
+                continue
+            lines.append(f"| {s} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_plots(plot_dir: Path, gts: dict, loaded: dict, errors: dict) -> list[Path]:
+    """PNG plots: per sequence the top view (x-z, cam0), errors against segment length and the
+    frame-to-frame RPE; plus the pooled errors against segment length."""
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, safe in threads
+
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    names = list(errors)
+    colors = {n: f"C{k % 10}" for k, n in enumerate(names)}
+    written = []
+
+    def save(fig, fname):
+        path = plot_dir / fname
+        fig.savefig(path, dpi=110)
+        written.append(path)
+
+    for s, G in gts.items():
+        # Top view: x right, z forward (KITTI cam0: y points down).
+        fig = Figure(figsize=(7, 6.5), layout="constrained")
+        ax = fig.add_subplot()
+        ax.plot(G[:, 0, 3], G[:, 2, 3], color="k", lw=2, label="ground truth")
+        for n in names:
+            P, idx = loaded[n][s]
+            ax.plot(P[:, 0, 3], P[:, 2, 3], color=colors[n], lw=1.2, label=n)
+        ax.plot(G[0, 0, 3], G[0, 2, 3], "ko", ms=6, label="start")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set(xlabel="x (m)", ylabel="z (m)", title=f"Sequence {s}: top view (cam0 x-z)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        save(fig, f"{s}_trajectory.png")
+
+        save(_length_figure({n: [errors[n][s]] for n in names}, colors, f"Sequence {s}"),
+             f"{s}_errors_vs_length.png")
+
+        fig = Figure(figsize=(9, 5), layout="constrained")
+        ax_t, ax_r = fig.subplots(2, 1, sharex=True)
+        for n in names:
+            e = errors[n][s]
+            for a, v in ((ax_t, e.rpe_trans), (ax_r, e.rpe_rot * RAD2DEG)):
+                a.plot(e.rpe_frame, v, color=colors[n], lw=0.6, alpha=0.35)
+                a.plot(e.rpe_frame, _running_mean(v, 25), color=colors[n], lw=1.6, label=f"{n} (mean of 25)")
+        ax_t.set(ylabel="translation (m)", title=f"Sequence {s}: frame-to-frame RPE")
+        ax_r.set(ylabel="rotation (deg)", xlabel="frame i (pair i -> i+1)")
+        for a in (ax_t, ax_r):
+            a.grid(alpha=0.3)
+        ax_t.legend(loc="upper right", fontsize=8)
+        save(fig, f"{s}_rpe.png")
+
+    save(_length_figure({n: list(errors[n].values()) for n in names}, colors,
+                        f"All sequences ({', '.join(gts)})"), "all_errors_vs_length.png")
+    return written
+
+
+def _running_mean(v: np.ndarray, k: int) -> np.ndarray:
+    """Centred running mean over ``k`` samples (shorter at the ends), same length as ``v``."""
+    if len(v) == 0:
+        return v
+    c = np.concatenate([[0.0], np.cumsum(v)])
+    i = np.arange(len(v))
+    lo, hi = np.maximum(i - k // 2, 0), np.minimum(i + k // 2 + 1, len(v))
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+def _length_figure(errs_by_method: dict[str, list[SequenceErrors]], colors: dict, title: str):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    ax_t, ax_r = fig.subplots(1, 2)
+    for n, errs in errs_by_method.items():
+        per = relative_summary(errs)["per_length"]
+        L = [float(k) for k in per]
+        t = [per[k]["t_rel"] for k in per]
+        r = [per[k]["r_rel"] for k in per]
+        ax_t.plot(L, t, "o-", color=colors[n], label=n)
+        ax_r.plot(L, r, "o-", color=colors[n], label=n)
+    ax_t.set(xlabel="path length (m)", ylabel="translation error (%)", title=f"{title}: translation")
+    ax_r.set(xlabel="path length (m)", ylabel="rotation error (deg/100 m)", title=f"{title}: rotation")
+    for a in (ax_t, ax_r):
+        a.grid(alpha=0.3)
+        a.set_ylim(bottom=0)
+    ax_t.legend(fontsize=8)
+    return fig
+
+
+# --------------------------------------------------------------------------- helpers for users
+
+
+def perturb_poses(poses, seed: int = 0, trans_sigma: float = 0.02, rot_sigma_deg: float = 0.05,
+                  scale: float = 1.0) -> np.ndarray:
+    """A drifting copy of a trajectory (N, 4, 4), like odometry output.
+
+    Each relative motion ``inv(T_i) T_{i+1}`` has its translation scaled by ``scale`` and gets
+    Gaussian noise (``trans_sigma`` m per axis, ``rot_sigma_deg`` deg per axis as a rotation
+    vector); the noisy motions are chained again from ``poses[0]``, so errors accumulate.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from transfusionodom.geometry import chain
+
+    G = np.asarray(poses, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    rel = np.linalg.solve(G[:-1], G[1:])                          # (N-1, 4, 4)
+    noise = np.tile(np.eye(4), (len(rel), 1, 1))
+    noise[:, :3, :3] = Rotation.from_rotvec(rng.normal(0.0, np.radians(rot_sigma_deg), (len(rel), 3))).as_matrix()
+    noise[:, :3, 3] = rng.normal(0.0, trans_sigma, (len(rel), 3))
+    rel = rel.copy()
+    rel[:, :3, 3] *= scale
+    return G[0] @ chain(rel @ noise)
+
+
+def bench_evaluate(repeats: int = 3) -> dict:
+    """Time :func:`evaluate_sequence` on KITTI sequence 00 (4541 poses) against a perturbed copy.
+
+    Uses the real ground truth in ../shared/data/kitti/poses/00.txt when present, else a
+    synthetic 4541-pose trajectory. Returns ``{"name", "poses", "segments", "seconds"
+    (best of ``repeats``), "read_seconds" (parsing the file, when real), "source"}``.
+    """
+    path = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti" / "poses" / "00.txt"
+    read_s = None
+    if path.is_file():
+        t0 = time.perf_counter()
+        G, _ = read_poses(path)
+        read_s = time.perf_counter() - t0
+        source = str(path)
+    else:
+        n = 4541
+        yaw = np.cumsum(np.full(n, 0.002))
+        G = np.tile(np.eye(4), (n, 1, 1))
+        G[:, 0, 0] = G[:, 2, 2] = np.cos(yaw)
+        G[:, 0, 2], G[:, 2, 0] = np.sin(yaw), -np.sin(yaw)
+        G[:, 0, 3], G[:, 2, 3] = np.cumsum(np.sin(yaw)), np.cumsum(np.cos(yaw))
+        source = "synthetic"
+    P = perturb_poses(G, seed=0)
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        res = evaluate_sequence(G, P)
+        best = min(best, time.perf_counter() - t0)
+    return {"name": "evaluate_sequence", "poses": int(len(G)), "segments": res["segments"],
+            "seconds": best, "read_seconds": read_s, "source": source}
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--gt", required=True, type=Path, metavar="GT_DIR",
+                        help="folder of ground-truth poses NN.txt (KITTI format, cam0)")
+    parser.add_argument("--pred", required=True, action="append", metavar="NAME=DIR",
+                        help="a method's folder of predicted poses NN.txt; repeat for several methods "
+                             "(a bare DIR is named after its folder)")
+    parser.add_argument("--seqs", nargs="+", metavar="SEQ",
+                        help="sequences to evaluate (default: every NN.txt in the prediction folders)")
+    parser.add_argument("--out", required=True, type=Path, metavar="OUT_DIR",
+                        help="output folder for metrics.json, metrics.md and plots/ (replaced if it "
+                             "holds an earlier evaluation)")
+    parser.add_argument("--lengths", nargs="+", type=float, default=list(KITTI_LENGTHS), metavar="M",
+                        help="segment lengths in metres (default: KITTI's 100 200 ... 800)")
+    parser.add_argument("--step", type=int, default=KITTI_STEP,
+                        help="frames between segment starts (default: 10, like the devkit)")
+    parser.add_argument("--no-plots", action="store_true", help="write metrics only")
+
+
+def run(args: argparse.Namespace) -> int:
+    if any(v <= 0 for v in args.lengths):
+        raise UserError("--lengths must be positive")
+    if args.step < 1:
+        raise UserError("--step must be at least 1")
+    res = evaluate_dirs(args.gt, args.pred, seqs=args.seqs, out_dir=args.out,
+                        lengths=tuple(args.lengths), step=args.step, plots=not args.no_plots)
+    for name, m in res["methods"].items():
+        a = m["all"]
+        print(f"{name}: t_rel {_fmt(a['t_rel'], '{:.3f}')} %  r_rel {_fmt(a['r_rel'], '{:.3f}')} deg/100m  "
+              f"({a['segments']} segments over {', '.join(res['sequences'])})")
+    print(f"wrote {args.out}/metrics.json, metrics.md" + ("" if args.no_plots else ", plots/"))
+    return 0
