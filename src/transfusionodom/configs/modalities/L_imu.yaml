@@ -1,0 +1,5 @@
+# Generalisation table (Sec. IV.E), L-(4) LiDAR + IMU (= TransFusionOdom).
+# Same-kind modalities (vertex/normal, rgb/depth) are fused by SMAF, groups by T1..T4.
+base: ../paper.yaml
+data:
+  modalities: [vertex, normal, imu]

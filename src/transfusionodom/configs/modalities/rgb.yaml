@@ -1,0 +1,5 @@
+# Generalisation table (Sec. IV.E), RGB only (RGB-based row).
+# Same-kind modalities (vertex/normal, rgb/depth) are fused by SMAF, groups by T1..T4.
+base: ../paper.yaml
+data:
+  modalities: [rgb]

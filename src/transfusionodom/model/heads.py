@@ -1,0 +1,51 @@
+"""The multi-task regressor (Sec. III.E, last row of the implementation table).
+
+output_T4 = [SMAF_l4; IMU_l4] is globally average-pooled to one vector per pair
+(512 + 512 = 1024 for the paper's widths) and read by four linear decoders:
+translation (3), rotation (3, or 4 for quaternions), and the log-variances
+s = log sigma^2 of translation (x, y, z) and of rotation (roll, pitch, yaw).
+When the pooled width differs from ``head_width`` (uni-modal models, three groups,
+small configs) a Linear + ReLU maps it to ``head_width`` first.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class PoseHead(nn.Module):
+    """Pooled features -> translation (N,3), rotation (N,rotation_dim), log_var (N,6).
+
+    With ``multi_task=False`` (the ablation switch) the two uncertainty decoders do not
+    exist and ``log_var`` is all zeros (sigma = 1, i.e. unweighted losses).
+    Outputs are float32 even under bfloat16 autocast, so losses see full precision.
+    """
+
+    def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True):
+        super().__init__()
+        self.proj: nn.Module = nn.Identity()
+        if in_features != width:
+            self.proj = nn.Sequential(nn.Linear(in_features, width), nn.ReLU(inplace=True))
+        self.translation = nn.Linear(width, 3)
+        self.rotation = nn.Linear(width, rotation_dim)
+        self.multi_task = multi_task
+        decoders = [self.translation, self.rotation]
+        if multi_task:
+            self.log_var_translation = nn.Linear(width, 3)
+            self.log_var_rotation = nn.Linear(width, 3)
+            decoders += [self.log_var_translation, self.log_var_rotation]
+        for dec in decoders:   # start near zero motion and sigma = 1, whatever the feature scale
+            nn.init.normal_(dec.weight, std=1e-3)
+            nn.init.zeros_(dec.bias)
+
+    def forward(self, maps: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+        """maps: one layer-4 map (N, C_g, H_g, W_g) per group -> the pose dict."""
+        pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
+        h = self.proj(pooled)                                            # (N, head_width)
+        out = {"translation": self.translation(h).float(), "rotation": self.rotation(h).float()}
+        if self.multi_task:
+            out["log_var"] = torch.cat([self.log_var_translation(h), self.log_var_rotation(h)], dim=1).float()
+        else:
+            out["log_var"] = h.new_zeros(h.shape[0], 6, dtype=torch.float32)
+        return out

@@ -1,0 +1,216 @@
+"""TransFusionOdom (Fig. 2): one network class for the paper's model, its ablation cases,
+the uni-modal models and the generalisation to other modality sets (Sec. IV.E).
+
+Modalities form groups of the same kind; each group has one :class:`Branch`:
+
+    lidar  = vertex + normal   ResNet34 layers (``model.lidar_layers``), shared by the members
+    camera = rgb + depth       ResNet34 layers, shared by the members
+    imu    = imu               ResNet18 layers (``model.imu_layers``)
+
+After ResNet layer l (every layer, or only layer 4 when ``multi_layer`` is off) one
+:class:`FusionStage` runs: the members of each group are fused by the homogeneous fusion
+(SMAF in the paper) into one map per group, the groups by the heterogeneous fusion (the
+Transformer T_l), which returns one map per group (S_l for LiDAR, IMU_l for the IMU).
+The next layer of a two-member group takes ``member_l + S_l`` (v_l + S_l, n_l + S_l);
+a one-member group continues with its fused map (IMU_l). The head reads the groups'
+layer-4 maps ([SMAF_l4; IMU_l4]).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import nn
+
+from transfusionodom.model.backbone import Branch, init_resnet_
+from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
+                                          TransformerFusion, TransformerSpec)
+from transfusionodom.model.heads import PoseHead
+
+# group name -> its members in token order, and which block counts its backbone uses
+GROUPS: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("lidar", ("vertex", "normal"), "lidar_layers"),
+    ("camera", ("rgb", "depth"), "lidar_layers"),
+    ("imu", ("imu",), "imu_layers"),
+)
+DEFAULT_IN_CHANNELS = {"vertex": 6, "normal": 6, "imu": 1, "rgb": 6, "depth": 2}
+
+
+def group_modalities(modalities: list[str] | tuple[str, ...]) -> list[tuple[str, list[str]]]:
+    """["vertex", "normal", "imu"] -> [("lidar", ["vertex", "normal"]), ("imu", ["imu"])]."""
+    unknown = set(modalities) - set(DEFAULT_IN_CHANNELS)
+    if unknown or not modalities:
+        raise ValueError(f"modalities {list(modalities)} must be a non-empty subset of {list(DEFAULT_IN_CHANNELS)}")
+    groups = []
+    for name, members, _ in GROUPS:
+        present = [m for m in members if m in modalities]
+        if present:
+            groups.append((name, present))
+    return groups
+
+
+class FusionStage(nn.Module):
+    """The fusion after one ResNet layer: homogeneous within groups, heterogeneous between.
+
+    ``forward(feats)`` takes the members' maps per group and returns one map per group
+    plus what it saw: attention matrices, SMAF masks and token counts.
+    """
+
+    def __init__(self, cfg, groups: list[tuple[str, list[str]]], channels: int,
+                 grid: tuple[int, int], spec: TransformerSpec):
+        super().__init__()
+        self.group_names = [g for g, _ in groups]
+        self.joint = cfg.homogeneous_fusion == "transformer" and cfg.transformer_mode == "joint"
+        self.homogeneous = nn.ModuleDict()
+        self.heterogeneous: Optional[nn.Module] = None
+        self.jointly: Optional[JointFusion] = None
+        if self.joint:
+            self.jointly = JointFusion(channels, [len(m) for _, m in groups], grid, spec)
+            self.token_sets = [m for _, ms in groups for m in ms]
+            return
+        for name, members in groups:
+            if len(members) > 1:
+                self.homogeneous[name] = HomogeneousFusion(cfg.homogeneous_fusion, channels, len(members), grid, spec)
+        # a single group still gets a Transformer (self-attention over its own tokens: the
+        # uni-modal rows of the generalisation figure); concat / SMAF need two groups.
+        if len(groups) > 1 or cfg.heterogeneous_fusion == "transformer":
+            self.heterogeneous = HeterogeneousFusion(cfg.heterogeneous_fusion, channels, len(groups), grid, spec)
+        self.token_sets = self.group_names
+
+    def main_transformer(self) -> Optional[TransformerFusion]:
+        """The Transformer whose attention is reported as T_l (joint or heterogeneous)."""
+        if self.jointly is not None:
+            return self.jointly.fuse
+        if self.heterogeneous is not None and self.heterogeneous.kind == "transformer":
+            return self.heterogeneous.fuse
+        return None
+
+    def forward(self, feats: list[list[torch.Tensor]], return_attention: bool = False):
+        info: dict = {"attention": None, "homogeneous_attention": [], "masks": None, "token_counts": None}
+        t = self.main_transformer()
+        if self.jointly is not None:
+            maps, info["attention"] = self.jointly(feats, return_attention)
+            info["token_counts"] = tuple(_count(t, x) for xs in feats for x in xs)
+            return maps, info
+        maps = []
+        for name, xs in zip(self.group_names, feats):
+            if len(xs) == 1:
+                maps.append(xs[0])
+                continue
+            fused, masks, attn = self.homogeneous[name](xs, return_attention)
+            if masks is not None and info["masks"] is None:
+                info["masks"] = tuple(masks)                 # k x (N, H_l, W_l)
+            if attn is not None:
+                info["homogeneous_attention"].append(attn)
+            maps.append(fused)
+        if self.heterogeneous is not None:
+            if t is not None:
+                info["token_counts"] = tuple(_count(t, m) for m in maps)
+            maps, info["attention"] = self.heterogeneous(maps, return_attention)
+        return maps, info
+
+
+def _count(t: TransformerFusion, x: torch.Tensor) -> int:
+    gh, gw = t.token_grid(tuple(x.shape[-2:]))
+    return int(gh * gw)
+
+
+class TransFusionOdom(nn.Module):
+    """inputs {modality: (N, C, H, W)} -> {translation (N,3), rotation (N,r), log_var (N,6), ...}.
+
+    N is batch x window (pairs). See docs/ARCHITECTURE.md "Model" for the output dict.
+    """
+
+    def __init__(self, cfg, modalities: list[str] | tuple[str, ...], in_channels: dict[str, int] | None = None):
+        super().__init__()
+        channels = dict(DEFAULT_IN_CHANNELS, **(in_channels or {}))
+        self.modalities = list(modalities)
+        self.groups = group_modalities(self.modalities)
+        widths = list(cfg.widths)
+        blocks = {name: list(getattr(cfg, attr)) for name, _, attr in GROUPS}
+        self.branches = nn.ModuleList(
+            Branch(members, channels, cfg.stem_width, widths, blocks[name], shared=cfg.share_lidar_backbone)
+            for name, members in self.groups
+        )
+        spec = TransformerSpec(heads=cfg.heads, depth=cfg.depth, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout)
+        grids = [tuple(cfg.token_grids[3])] * 4 if cfg.fixed_token_grid else [tuple(g) for g in cfg.token_grids]
+        self.fused_layers = [0, 1, 2, 3] if cfg.multi_layer else [3]
+        self.stages = nn.ModuleDict({
+            f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
+        })
+        self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task)
+        for b in self.branches:
+            init_resnet_(b)
+
+    def forward(self, inputs: dict[str, torch.Tensor], return_attention: bool = False) -> dict:
+        missing = [m for m in self.modalities if m not in inputs]
+        if missing:
+            raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
+        feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
+        attention, homo_attention, masks, tokens = [], [], [], []
+        maps: list[torch.Tensor] = []
+        for l in range(4):
+            feats = [b.layer(l, xs) for b, xs in zip(self.branches, feats)]   # (N, C_l, H_l, W_l)
+            if l not in self.fused_layers:
+                continue
+            maps, info = self.stages[f"l{l + 1}"](feats, return_attention)
+            if info["attention"] is not None:
+                attention.append(info["attention"])            # (N, heads, M, M)
+            homo_attention += info["homogeneous_attention"]
+            if info["masks"] is not None:
+                masks.append(info["masks"])
+            if info["token_counts"] is not None:
+                tokens.append(info["token_counts"])
+            if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
+                feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
+        out = self.head(maps)
+        out["smaf_masks"] = masks
+        out["token_counts"] = tokens
+        if return_attention:
+            out["attention"] = attention
+            if homo_attention:
+                out["attention_homogeneous"] = homo_attention
+        return out
+
+    def describe(self) -> dict:
+        """Which fusion each stage uses (module types), for model-info and tests."""
+        d = {"groups": {n: m for n, m in self.groups},
+             "shared_layers": {n: b.shared for (n, _), b in zip(self.groups, self.branches)},
+             "fused_layers": [f"l{l + 1}" for l in self.fused_layers], "stages": {}}
+        for name, st in self.stages.items():
+            t = st.main_transformer()
+            d["stages"][name] = {
+                "homogeneous": {g: type(h.fuse).__name__ for g, h in st.homogeneous.items()},
+                "heterogeneous": None if st.heterogeneous is None else type(st.heterogeneous.fuse).__name__,
+                "joint": st.jointly is not None,
+                "token_sets": list(st.token_sets),
+                "token_grid": None if t is None else list(t.grid),
+            }
+        return d
+
+
+def build_model(model_cfg, modalities=("vertex", "normal", "imu"), in_channels: dict[str, int] | None = None) -> TransFusionOdom:
+    """The network for ``model_cfg`` (ModelConfig) and ``modalities`` (data.modalities)."""
+    return TransFusionOdom(model_cfg, list(modalities), in_channels)
+
+
+def in_channels_from_config(cfg) -> dict[str, int]:
+    """Input channels per modality for a full Config (IMU: preprocess.imu_channels)."""
+    return dict(DEFAULT_IN_CHANNELS, imu=int(cfg.preprocess.imu_channels))
+
+
+def model_from_config(cfg) -> TransFusionOdom:
+    """build_model for a full Config (model section, data.modalities, IMU channels)."""
+    return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
+
+
+def optimize_for_inference(model: TransFusionOdom, channels_last: bool = True) -> TransFusionOdom:
+    """A copy of ``model`` for prediction: eval mode, BatchNorm folded into the convolutions,
+    channels-last memory format. Outputs equal the eval-mode model's up to rounding."""
+    import copy
+
+    from transfusionodom.model.backbone import fold_batchnorm_
+
+    fast = fold_batchnorm_(copy.deepcopy(model).eval())
+    return fast.to(memory_format=torch.channels_last) if channels_last else fast
