@@ -1,0 +1,193 @@
+"""Figures of the fusion's attention and SMAF masks (paper Fig. 8a, 10, 11), from arrays.
+
+Each function returns a matplotlib Figure; :func:`save` writes PNG (and PDF) atomically.
+The numbers behind each figure are saved by the caller (interpret.py) beside it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from transfusionodom.interpret_stats import Overlay, token_box, turning_spans, upsample_grid
+
+BLOCK_LABELS = {"lidar_self": "LiDAR self", "lidar_to_imu": "LiDAR→IMU",
+                "imu_to_lidar": "IMU→LiDAR", "imu_self": "IMU self"}
+
+
+def save(fig, path: Path, pdf: bool = False) -> list[Path]:
+    """PNG (+ PDF) next to each other, written atomically; closes the figure."""
+    import matplotlib.pyplot as plt
+
+    from transfusionodom.fsutil import atomic_path
+
+    out = []
+    for suffix in (".png", ".pdf") if pdf else (".png",):
+        target = Path(path).with_suffix(suffix)
+        with atomic_path(target) as tmp:
+            fig.savefig(tmp, dpi=110)
+        out.append(target)
+    plt.close(fig)
+    return out
+
+
+def attention_matrices(att: list[np.ndarray], token_counts: list[tuple[int, int]], heads: list[int],
+                       title: str, stage_names: list[str] | None = None):
+    """Grid of attention matrices: rows T1..T4, columns heads (paper Fig. 10).
+
+    Args:
+        att: per stage (heads, M, M) attention of one frame pair (row = query, column = key).
+        token_counts: per stage (n_lidar, n_imu); the four blocks are outlined and named.
+        heads: 0-based head indices to draw.
+    """
+    import matplotlib.pyplot as plt
+
+    stage_names = stage_names or [f"T{s + 1}" for s in range(len(att))]
+    rows, cols = len(att), len(heads)
+    fig, axs = plt.subplots(rows, cols, figsize=(3.2 * cols + 0.6, 3.0 * rows + 0.6), squeeze=False)
+    for s, (a, (nl, ni)) in enumerate(zip(att, token_counts)):
+        M = nl + ni
+        for c, h in enumerate(heads):
+            ax = axs[s, c]
+            im = ax.imshow(a[h], cmap="viridis", interpolation="nearest", vmin=0.0,
+                           vmax=max(float(np.percentile(a[h], 99.5)), 1e-12))
+            ax.axhline(nl - 0.5, color="w", lw=1.2)
+            ax.axvline(nl - 0.5, color="w", lw=1.2)
+            kw = dict(color="w", fontsize=7, ha="center", va="center",
+                      bbox=dict(facecolor="k", alpha=0.45, lw=0, pad=1))
+            ax.text(nl / 2, nl / 2, BLOCK_LABELS["lidar_self"], **kw)
+            ax.text(nl + ni / 2, nl / 2, BLOCK_LABELS["lidar_to_imu"], **kw)
+            ax.text(nl / 2, nl + ni / 2, BLOCK_LABELS["imu_to_lidar"], **kw)
+            ax.text(nl + ni / 2, nl + ni / 2, BLOCK_LABELS["imu_self"], **kw)
+            ax.set_xlim(-0.5, M - 0.5)
+            ax.set_ylim(M - 0.5, -0.5)
+            ax.set_title(f"{stage_names[s]} head {h + 1}  ({nl}+{ni} tokens)", fontsize=9)
+            if c == 0:
+                ax.set_ylabel("query token (LiDAR | IMU)")
+            if s == rows - 1:
+                ax.set_xlabel("key (attended) token")
+            cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.03)
+            cb.ax.tick_params(labelsize=7)
+            cb.set_label("attention weight", fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def _image_axes(ax, image: np.ndarray, kind: str):
+    im = ax.imshow(image, cmap="gray", aspect="auto", interpolation="nearest")
+    if kind == "imu":
+        H, W = image.shape
+        ax.set_xticks([W / 12 + k * W / 6 for k in range(6)], ["ax", "ay", "az", "wx", "wy", "wz"])
+        ax.set_ylabel("time in the pair (row)")
+    else:
+        ax.set_xlabel("azimuth column")
+        ax.set_ylabel("elevation row")
+    return im
+
+
+def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, tuple[int, int]], title: str):
+    """Fig. 11: the query's modality with the query token boxed in red (and its own-modality
+    attention), and the attention over the other modality, upsampled onto that modality's image.
+
+    Args:
+        ov: from :func:`interpret_stats.overlay`.
+        images: {"lidar": range image (H, W) m, "imu": IMU image (H_i, W_i)}.
+        grids: {"lidar": (h, w), "imu": (h, w)} token grids of the stage.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    own, other = ov.modality, "imu" if ov.modality == "lidar" else "lidar"
+    names = {"lidar": "LiDAR range image", "imu": "IMU image"}
+    wide = {k: images[k].shape[1] / images[k].shape[0] > 3 for k in images}
+    fig, axs = plt.subplots(2, 1 if all(wide.values()) else 2,
+                            figsize=(11, 6) if all(wide.values()) else (12, 4.5), squeeze=False)
+    axs = axs.ravel()
+    for ax, kind, values, label in ((axs[0], own, ov.own, f"attention inside own modality (sum {ov.own_sum:.2f})"),
+                                    (axs[1], other, ov.other, f"attention over {other.upper()} "
+                                                                f"(sum {1 - ov.own_sum:.2f})")):
+        img = images[kind]
+        im = _image_axes(ax, img, kind)
+        cb = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.08, location="left")
+        cb.set_label("range [m]" if kind == "lidar" else "IMU image value", fontsize=8)
+        heat = upsample_grid(values, img.shape)
+        hm = ax.imshow(heat, cmap="jet", alpha=0.5, aspect="auto", interpolation="nearest",
+                       vmin=0.0, vmax=max(float(values.max()), 1e-12))
+        cb2 = fig.colorbar(hm, ax=ax, fraction=0.04, pad=0.01)
+        cb2.set_label("attention weight", fontsize=8)
+        ax.set_title(f"{names[kind]}: {label}", fontsize=9)
+        if kind == own:
+            x0, y0, w, h = token_box(ov.index, grids[own], img.shape)
+            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), w, h, fill=False, edgecolor="red", lw=2.0,
+                                   label=f"query token {ov.index}"))
+            ax.legend(loc="upper right", fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def smaf_figure(frames: np.ndarray, means: np.ndarray, yaw_rate: np.ndarray | None, turning: np.ndarray | None,
+                threshold_deg: float, title: str):
+    """Fig. 8a: mean vertex and normal SMAF mask per layer against the frame index, turns shaded.
+
+    Args:
+        frames: (N,) frame index of each pair.
+        means: (N, layers, 2) from :func:`interpret_stats.smaf_means` ([..., 0] vertex, [..., 1] normal).
+        yaw_rate: (N,) GT yaw rate, rad/s, or None; drawn in a bottom panel.
+        turning: (N,) bool, |yaw rate| above ``threshold_deg`` deg/s.
+    """
+    import matplotlib.pyplot as plt
+
+    L = means.shape[1]
+    rows = L + (yaw_rate is not None)
+    fig, axs = plt.subplots(rows, 1, figsize=(10, 1.9 * rows + 0.8), sharex=True, squeeze=False)
+    axs = axs.ravel()
+    spans = turning_spans(turning) if turning is not None else []
+
+    def shade(ax):
+        for k, (a, b) in enumerate(spans):
+            ax.axvspan(frames[a] - 0.5, frames[b - 1] + 0.5, color="tab:orange", alpha=0.2, lw=0,
+                       label=f"turning (|yaw rate| > {threshold_deg:g}°/s)" if k == 0 else None)
+
+    for l in range(L):
+        ax = axs[l]
+        shade(ax)
+        ax.plot(frames, means[:, l, 0], color="tab:blue", lw=1.2, label="vertex mask $M_{vertex}$")
+        ax.plot(frames, means[:, l, 1], color="tab:green", lw=1.2, label="normal mask $M_{normal}$")
+        ax.set_ylabel(f"layer {l + 1}\nmean mask")
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="upper right", fontsize=7, ncol=3)
+    if yaw_rate is not None:
+        ax = axs[-1]
+        shade(ax)
+        ax.plot(frames, np.degrees(yaw_rate), color="k", lw=1.0)
+        ax.axhline(threshold_deg, color="tab:orange", ls="--", lw=0.8)
+        ax.axhline(-threshold_deg, color="tab:orange", ls="--", lw=0.8)
+        ax.set_ylabel("GT yaw rate\n[deg/s]")
+        ax.grid(alpha=0.3)
+    axs[-1].set_xlabel("frame index")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def cross_table_figure(stats: dict, title: str):
+    """The cross-attention table as a heat map: rows heads, columns T1..T4 x (L_t, I_t), in %."""
+    import matplotlib.pyplot as plt
+
+    L = np.asarray(stats["L_t"])   # (stages, heads)
+    I = np.asarray(stats["I_t"])
+    grid = np.stack([L, I], axis=-1).transpose(1, 0, 2).reshape(L.shape[1], -1)   # (heads, stages*2)
+    fig, ax = plt.subplots(figsize=(1.1 * grid.shape[1] + 2, 0.6 * grid.shape[0] + 1.6))
+    im = ax.imshow(grid, cmap="Blues", vmin=0, vmax=100, aspect="auto")
+    for (r, c), v in np.ndenumerate(grid):
+        ax.text(c, r, f"{v:.1f}", ha="center", va="center", fontsize=8, color="k" if v < 60 else "w")
+    ax.set_xticks(range(grid.shape[1]), [f"{s}\n{m}" for s in stats["stages"] for m in ("L_t", "I_t")])
+    ax.set_yticks(range(grid.shape[0]), [f"head {h}" for h in stats["heads"]])
+    cb = fig.colorbar(im, ax=ax)
+    cb.set_label(f"% tokens with ≥{stats['min_other']} of top-{stats['k']} in other modality")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
