@@ -71,8 +71,7 @@ def save_figure(path: Path, rng: np.ndarray, mask: np.ndarray, normal: np.ndarra
     fig_w = 16.0
     img_h = fig_w * 0.82 * H / W * 2.0          # pixels stretched x2 vertically for legibility
     fig, axes = plt.subplots(2, 1, figsize=(fig_w, 2 * img_h + 1.6), constrained_layout=True)
-    cmap = plt.get_cmap("turbo").copy()
-    cmap.set_bad("black")
+    cmap = plt.get_cmap("turbo").with_extremes(bad="black")
     extent = (180.0, -180.0, params.fov_down, params.fov_up)   # azimuth (deg) left to right, elevation
     im = axes[0].imshow(shown, cmap=cmap, aspect="auto", interpolation="nearest", extent=extent)
     fig.colorbar(im, ax=axes[0], label="range (m)", pad=0.01, fraction=0.03)
