@@ -129,6 +129,8 @@ def read_times(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise UserError("times file not found", path)
+    if not path.read_text().strip():
+        raise UserError("times file is empty", path)
     try:
         t = np.loadtxt(path, dtype=np.float64, ndmin=1)
     except ValueError as exc:
