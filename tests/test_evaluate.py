@@ -10,7 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from transfusionodom import cli
-from transfusionodom.evaluate import bench_evaluate, evaluate_dirs, parse_pred, perturb_poses
+from transfusionodom.evaluate import (bench_evaluate, evaluate_dirs, evaluate_poses, parse_pred,
+                                      perturb_poses)
 from transfusionodom.io.formats import format_poses, read_poses, write_poses
 from transfusionodom.metrics import (KITTI_LENGTHS, evaluate_sequence, kitti_segments,
                                      path_distances, umeyama_se3)
@@ -326,7 +327,7 @@ def test_cli_end_to_end_real_seq04(real04, capsys):
     assert 1.9 < scaled["t_rel"] < 2.2 and scaled["r_rel"] < 1e-6
     md = (out / "metrics.md").read_text()
     assert "| seq | noisy | scaled |" in md and "| 04 |" in md and "| all |" in md
-    assert md.count("## ") == 7
+    assert md.count("## ") == 8
     for f in ("04_trajectory.png", "04_errors_vs_length.png", "04_rpe.png", "all_errors_vs_length.png"):
         png = (out / "plots" / f).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, f
@@ -412,3 +413,22 @@ def test_13_number_prediction_via_cli(real04, capsys):
     assert seq["segments"] + seq["skipped_segments"] == full["segments"]
     assert seq["t_rel"] < 1e-9
     assert "skipped" in (tmp / "o" / "metrics.md").read_text()
+
+
+def test_evaluate_poses_in_memory_matches_dirs(tmp_path):
+    G = perturb_poses(line(1100), seed=4)
+    P = perturb_poses(G, seed=5, scale=1.01)
+    res = evaluate_poses({"3": G}, {"m": {"03": P}, "part": {"03": (P[:900], np.arange(900))}},
+                         out_dir=tmp_path / "o")
+    assert res["sequences"] == ["03"]
+    assert res["methods"]["m"]["sequences"]["03"]["t_rel"] == pytest.approx(evaluate_sequence(G, P)["t_rel"])
+    assert res["methods"]["part"]["all"]["skipped_segments"] > 0
+    assert (tmp_path / "o" / "plots" / "03_trajectory.png").is_file()
+    with pytest.raises(ValueError, match="no trajectory"):
+        evaluate_poses({"03": G, "04": G}, {"m": {"03": P}})
+
+
+def test_plots_survive_a_sequence_without_segments(tmp_path):
+    res = evaluate_poses({"00": line(30)}, {"m": {"00": line(30)}}, out_dir=tmp_path / "o")
+    assert res["methods"]["m"]["all"]["segments"] == 0
+    assert (tmp_path / "o" / "plots" / "00_errors_vs_length.png").is_file()

@@ -10,7 +10,8 @@ plots into OUT_DIR atomically (a refused or failed run writes nothing).
 Python API (used by training validation, the demo and the experiments):
 
 - :func:`transfusionodom.metrics.evaluate_sequence` (re-exported here) for arrays;
-- :func:`evaluate_dirs` for folders (optionally writing the report);
+- :func:`evaluate_dirs` for folders and :func:`evaluate_poses` for in-memory trajectories of
+  several sequences and methods (both optionally write the report);
 - :func:`perturb_poses` to make a drifting copy of a trajectory (docs, tests, benchmarks);
 - :func:`bench_evaluate` for ``tfodom bench``.
 """
@@ -33,7 +34,7 @@ from transfusionodom.metrics import (KITTI_LENGTHS, KITTI_STEP, RAD2DEG, Sequenc
                                      evaluate_sequence, relative_summary, rpe_summary,
                                      sequence_errors, summarize_sequence)
 
-__all__ = ["evaluate_sequence", "evaluate_dirs", "perturb_poses", "bench_evaluate",
+__all__ = ["evaluate_sequence", "evaluate_dirs", "evaluate_poses", "perturb_poses", "bench_evaluate",
            "add_arguments", "run"]
 
 _SEQ_FILE = re.compile(r"^(\d+)\.txt$")
@@ -169,9 +170,38 @@ def evaluate_dirs(gt_dir, preds, seqs=None, out_dir=None, lengths=KITTI_LENGTHS,
             raise UserError(f"prediction folder of {name!r} not found", d)
         loaded[name] = {s: _load_pred(d / f"{s}.txt", len(gts[s]), gt_dir / f"{s}.txt") for s in seqs}
 
+    return evaluate_poses(gts, loaded, out_dir=out_dir, lengths=lengths, step=step, plots=plots,
+                          gt_dir=str(gt_dir), pred_dirs={k: str(v) for k, v in preds.items()})
+
+
+def evaluate_poses(gts: dict, preds: dict, out_dir=None, lengths=KITTI_LENGTHS, step: int = KITTI_STEP,
+                   plots: bool = True, gt_dir: str = "(arrays)", pred_dirs: dict | None = None) -> dict:
+    """Like :func:`evaluate_dirs` for trajectories already in memory.
+
+    Args:
+        gts: ``{seq: (N, 4, 4)}`` ground truth (cam0 for KITTI).
+        preds: ``{name: {seq: (N, 4, 4)}}``, or ``{name: {seq: (poses (M, 4, 4), indices (M,))}}``
+            for predictions that leave frames out. Every method needs every sequence of ``gts``.
+        out_dir, lengths, step, plots: as for :func:`evaluate_dirs`; ``gt_dir`` and ``pred_dirs``
+            only label the report.
+    Returns:
+        The metrics.json dict.
+    """
+    gts = {_seq_name(s): np.asarray(G, dtype=np.float64) for s, G in gts.items()}
+    seqs = list(gts)
+    loaded: dict[str, dict[str, tuple[np.ndarray, np.ndarray | None]]] = {}
+    for name, per_seq in preds.items():
+        per_seq = {_seq_name(s): v for s, v in per_seq.items()}
+        missing = [s for s in seqs if s not in per_seq]
+        if missing:
+            raise ValueError(f"method {name!r} has no trajectory for sequence(s) {', '.join(missing)}")
+        loaded[name] = {s: (tuple(per_seq[s]) if isinstance(per_seq[s], tuple) else (per_seq[s], None))
+                        for s in seqs}
+    if out_dir is not None:
+        _check_out_dir(Path(out_dir))
     errors: dict[str, dict[str, SequenceErrors]] = {}
     methods: dict[str, dict] = {}
-    for name in preds:
+    for name in loaded:
         errors[name] = {s: sequence_errors(gts[s], *loaded[name][s], lengths=lengths, step=step) for s in seqs}
         per_seq = {s: summarize_sequence(e) for s, e in errors[name].items()}
         pooled = relative_summary(list(errors[name].values()))
@@ -182,8 +212,8 @@ def evaluate_dirs(gt_dir, preds, seqs=None, out_dir=None, lengths=KITTI_LENGTHS,
         "sequences": seqs,
         "lengths": [float(v) for v in lengths],
         "step": int(step),
-        "gt_dir": str(gt_dir),
-        "pred_dirs": {k: str(v) for k, v in preds.items()},
+        "gt_dir": gt_dir,
+        "pred_dirs": pred_dirs if pred_dirs is not None else {k: "(arrays)" for k in loaded},
         "units": {"t_rel": "%", "r_rel": "deg/100m", "ate_rmse": "m", "ate_rmse_aligned": "m",
                   "rpe_trans_mean": "m", "rpe_trans_rmse": "m", "rpe_rot_mean_deg": "deg",
                   "rpe_rot_rmse_deg": "deg"},
@@ -255,6 +285,16 @@ def format_markdown(result: dict) -> str:
                 continue
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
         lines.append("")
+    lines += ["## Errors by segment length, all sequences pooled: t_rel (%) / r_rel (deg/100 m)", "",
+              "| length (m) | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
+    for length in result["lengths"]:
+        key = f"{length:g}"
+        cells = []
+        for n in names:
+            e = result["methods"][n]["all"]["per_length"][key]
+            cells.append(f"{_fmt(e['t_rel'], '{:.3f}')} / {_fmt(e['r_rel'], '{:.3f}')} ({e['segments']})")
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -430,6 +470,8 @@ def run(args: argparse.Namespace) -> int:
     for name, m in res["methods"].items():
         a = m["all"]
         print(f"{name}: t_rel {_fmt(a['t_rel'], '{:.3f}')} %  r_rel {_fmt(a['r_rel'], '{:.3f}')} deg/100m  "
-              f"({a['segments']} segments over {', '.join(res['sequences'])})")
+              f"({a['segments']} segments over {', '.join(res['sequences'])}"
+              + (f"; {a['skipped_segments']} skipped: ends not predicted" if a["skipped_segments"] else "")
+              + ")")
     print(f"wrote {args.out}/metrics.json, metrics.md" + ("" if args.no_plots else ", plots/"))
     return 0
