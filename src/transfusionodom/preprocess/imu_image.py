@@ -164,7 +164,7 @@ def imu_image(window_samples: np.ndarray, height: int, width: int, channels: int
 
 
 def plot_imu_image(raw: np.ndarray, image: np.ndarray, path: str | Path, title: str | None = None,
-                   dt: float | None = None) -> Path:
+                   dt: float | None = None, image_label: str = "image value") -> Path:
     """Figure like the paper's Fig. 3: the raw signal curves and the resized IMU image.
 
     ``raw`` (gamma, 6) ``[ax..wz]``; ``image`` (C, H, W) or (H, W) (the first plane is
@@ -202,7 +202,7 @@ def plot_imu_image(raw: np.ndarray, image: np.ndarray, path: str | Path, title: 
     ax_i.set_xticks(range(6), CHANNELS)
     ax_i.set(title=f"IMU image {img.shape[0]} x {img.shape[1]} (bilinear from {raw.shape[0]} x 6)",
              ylabel="sample (time)")
-    fig.colorbar(im, ax=ax_i, label="value (normalised if the input was)")
+    fig.colorbar(im, ax=ax_i, label=image_label)
     if title:
         fig.suptitle(title)
     path = Path(path)
