@@ -1,0 +1,320 @@
+"""The TransFusionOdom network: every config builds and runs, the variants are what they say,
+weights are shared, attention is well-formed, gradients reach everything, export works."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from transfusionodom.config import CONFIG_DIR, load_config
+from transfusionodom.model import model_from_config
+from transfusionodom.model.fusion import (Attention, ConcatFusion, SMAF, TransformerFusion,
+                                          TransformerSpec)
+from transfusionodom.model.info import example_inputs, model_info
+from transfusionodom.model.network import optimize_for_inference
+
+# the size fields of configs/tiny.yaml, applied to any config: structure stays, sizes shrink
+TINY = [
+    "preprocess.height=16", "preprocess.width=64",
+    "model.lidar_layers=[1,1,1,1]", "model.imu_layers=[1,1,1,1]",
+    "model.widths=[8,16,16,32]", "model.stem_width=8", "model.head_width=64",
+    "model.token_grids=[[4,8],[2,4],[2,4],[1,2]]",
+]
+ALL_CONFIGS = sorted(str(p.relative_to(CONFIG_DIR)) for p in CONFIG_DIR.rglob("*.yaml"))
+
+
+def tiny(name: str, *extra: str):
+    return load_config(name, TINY + list(extra))
+
+
+def build(name: str, *extra: str, seed: int = 0):
+    cfg = tiny(name, *extra)
+    torch.manual_seed(seed)
+    return cfg, model_from_config(cfg)
+
+
+def test_config_sweep_finds_every_family():
+    for must in ("paper.yaml", "small.yaml", "tiny.yaml", "lidar_only.yaml", "imu_only.yaml",
+                 "ablation/case3_joint.yaml", "ablation/case3_two_stage.yaml", "ablation/case4_concat_smaf.yaml",
+                 "ablation/case4_smaf_concat.yaml", "ablation/case5_concat_transformer.yaml",
+                 "ablation/case5_transformer_concat.yaml", "ablation/case7.yaml",
+                 "ablation/multi_layer_off.yaml", "ablation/multi_task_off.yaml", "modalities/rgb_depth_imu.yaml"):
+        assert must in ALL_CONFIGS
+
+
+@pytest.mark.parametrize("name", ALL_CONFIGS)
+def test_every_config_shapes_and_finite(name):
+    cfg, model = build(name)
+    n = 3
+    x = example_inputs(cfg, batch=n)
+    out = model(x, return_attention=True)
+    assert out["translation"].shape == (n, 3)
+    assert out["rotation"].shape == (n, cfg.model.rotation_dim)
+    assert out["log_var"].shape == (n, 6)
+    for k in ("translation", "rotation", "log_var"):
+        assert torch.isfinite(out[k]).all(), k
+    n_fused = 4 if cfg.model.multi_layer else 1
+    has_t = cfg.model.heterogeneous_fusion == "transformer" or cfg.model.transformer_mode == "joint" \
+        and cfg.model.homogeneous_fusion == "transformer"
+    assert len(out["attention"]) == (n_fused if has_t else 0)
+    assert len(out["token_counts"]) == len(out["attention"])
+    for attn, counts in zip(out["attention"], out["token_counts"]):
+        m = sum(counts)
+        assert attn.shape == (n, cfg.model.heads, m, m)
+
+
+@pytest.mark.parametrize("name", ["paper.yaml", "ablation/case3_joint.yaml", "ablation/case1.yaml",
+                                  "ablation/multi_task_off.yaml", "modalities/rgb_depth_imu.yaml",
+                                  "ablation/case5_transformer_concat.yaml", "imu_only.yaml"])
+def test_gradient_reaches_every_parameter(name):
+    cfg, model = build(name)
+    model.train()
+    out = model(example_inputs(cfg, batch=4))
+    loss = out["translation"].square().sum() + out["rotation"].square().sum() + out["log_var"].sum()
+    loss.backward()
+    dead = [k for k, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()
+            or p.grad.abs().sum() == 0]
+    assert not dead, dead
+
+
+def test_vertex_and_normal_share_one_parameter_set():
+    cfg, shared = build("paper.yaml")
+    _, separate = build("ablation/no_sharing.yaml")
+    lidar = shared.branches[0]
+    assert lidar.members == ["vertex", "normal"] and lidar.shared
+    assert isinstance(lidar.layers, torch.nn.ModuleList) and len(lidar.layers) == 4
+    # one set of ResNet layers: sharing saves exactly one copy of the lidar layers
+    n_layers = sum(p.numel() for p in lidar.layers.parameters())
+    n_shared = sum(p.numel() for p in shared.parameters())
+    n_sep = sum(p.numel() for p in separate.parameters())
+    assert n_sep - n_shared == n_layers
+    # gradients from both branches: each input changes the shared layers' gradient
+    shared.eval()
+    w = lidar.layers[0][0].conv1.weight
+
+    def grad_of(x):
+        shared.zero_grad()
+        shared(x)["translation"].sum().backward()
+        return w.grad.clone()
+
+    x = example_inputs(cfg, batch=2)
+    g = grad_of(x)
+    g_n = grad_of(dict(x, normal=torch.zeros_like(x["normal"])))
+    g_v = grad_of(dict(x, vertex=torch.zeros_like(x["vertex"])))
+    assert not torch.allclose(g, g_n) and not torch.allclose(g, g_v)
+    assert lidar.stems["normal"].conv.weight.grad.abs().sum() > 0   # only reachable through the shared layers
+
+
+def test_attention_row_stochastic_with_four_blocks():
+    cfg, model = build("paper.yaml")
+    model.eval()
+    out = model(example_inputs(cfg, batch=2), return_attention=True)
+    # tiny sizes: features 4x16, 2x8, 1x4, 1x2; grids (4,8), (2,4), (2,4)->(1,4), (1,2)
+    assert out["token_counts"] == [(32, 32), (8, 8), (4, 4), (2, 2)]
+    for attn, (n_l, n_i) in zip(out["attention"], out["token_counts"]):
+        assert torch.allclose(attn.sum(-1), torch.ones(()), atol=1e-5)
+        assert (attn >= 0).all()
+        blocks = {"lidar_self": attn[..., :n_l, :n_l], "lidar_to_imu": attn[..., :n_l, n_l:],
+                  "imu_to_lidar": attn[..., n_l:, :n_l], "imu_self": attn[..., n_l:, n_l:]}
+        assert blocks["lidar_self"].shape[-2:] == (n_l, n_l) and blocks["lidar_to_imu"].shape[-2:] == (n_l, n_i)
+        assert blocks["imu_to_lidar"].shape[-2:] == (n_i, n_l) and blocks["imu_self"].shape[-2:] == (n_i, n_i)
+        row_mass = blocks["lidar_self"].sum(-1) + blocks["lidar_to_imu"].sum(-1)
+        assert torch.allclose(row_mass, torch.ones(()), atol=1e-5)
+        assert blocks["lidar_to_imu"].sum() > 0 and blocks["imu_to_lidar"].sum() > 0
+
+
+def test_attention_capture_changes_nothing_and_matches_fused_path():
+    cfg, model = build("paper.yaml")
+    model.eval()
+    x = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        a, b = model(x), model(x, return_attention=True)
+    for k in ("translation", "rotation", "log_var"):
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+    att = Attention(16, 4, dropout=0.0).eval()
+    t = torch.randn(2, 7, 16)
+    fused, none = att(t)
+    explicit, mats = att(t, return_attention=True)
+    assert none is None and mats.shape == (2, 4, 7, 7)
+    torch.testing.assert_close(fused, explicit, rtol=1e-5, atol=1e-6)
+
+
+def test_deterministic_in_eval_mode():
+    cfg, model = build("paper.yaml")
+    model.eval()
+    x = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        a, b = model(x), model(x)
+    for k in ("translation", "rotation", "log_var"):
+        assert torch.equal(a[k], b[k])
+    model.train()   # dropout + batch statistics: training mode does differ
+    torch.manual_seed(1)
+    c = model(x)
+    assert not torch.equal(a["translation"], c["translation"])
+
+
+EXPECTED = {
+    # config: (homogeneous module, heterogeneous module, joint)
+    "ablation/case1.yaml": (ConcatFusion, ConcatFusion, False),
+    "ablation/case2.yaml": (SMAF, SMAF, False),
+    "ablation/case3_joint.yaml": (None, None, True),
+    "ablation/case3_two_stage.yaml": (TransformerFusion, TransformerFusion, False),
+    "ablation/case4_concat_smaf.yaml": (ConcatFusion, SMAF, False),
+    "ablation/case4_smaf_concat.yaml": (SMAF, ConcatFusion, False),
+    "ablation/case5_concat_transformer.yaml": (ConcatFusion, TransformerFusion, False),
+    "ablation/case5_transformer_concat.yaml": (TransformerFusion, ConcatFusion, False),
+    "ablation/case6.yaml": (SMAF, TransformerFusion, False),
+    "ablation/case7.yaml": (SMAF, TransformerFusion, False),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_ablation_config_builds_the_variant_it_names(name):
+    homo, hetero, joint = EXPECTED[name]
+    _, model = build(name)
+    assert list(model.stages) == ["l1", "l2", "l3", "l4"]
+    grids = []
+    for stage in model.stages.values():
+        if joint:
+            assert stage.jointly is not None and stage.heterogeneous is None and not stage.homogeneous
+            assert stage.token_sets == ["vertex", "normal", "imu"]
+            assert len(stage.jointly.fuse.pos_embed) == 3
+            grids.append(stage.jointly.fuse.grid)
+            continue
+        assert isinstance(stage.homogeneous["lidar"].fuse, homo)
+        assert isinstance(stage.heterogeneous.fuse, hetero)
+        if isinstance(stage.heterogeneous.fuse, TransformerFusion):
+            grids.append(stage.heterogeneous.fuse.grid)
+    if name == "ablation/case7.yaml":
+        assert grids == [(1, 2)] * 4                      # the layer-4 grid everywhere
+    elif grids:
+        assert grids == [(4, 8), (2, 4), (2, 4), (1, 2)]  # multi-scale
+
+
+def test_switches_multi_layer_multi_task_sharing():
+    cfg, model = build("ablation/multi_layer_off.yaml")
+    assert list(model.stages) == ["l4"]
+    out = model(example_inputs(cfg, batch=2), return_attention=True)
+    assert len(out["attention"]) == 1 and len(out["smaf_masks"]) == 1
+    cfg, model = build("ablation/multi_task_off.yaml")
+    assert not hasattr(model.head, "log_var_translation")
+    assert torch.equal(model(example_inputs(cfg, batch=2))["log_var"], torch.zeros(2, 6))
+    _, model = build("ablation/no_sharing.yaml")
+    assert not model.branches[0].shared and set(model.branches[0].layers) == {"vertex", "normal"}
+
+
+@pytest.mark.parametrize("name,groups", [
+    ("lidar_only.yaml", {"lidar": ["vertex", "normal"]}),
+    ("imu_only.yaml", {"imu": ["imu"]}),
+    ("modalities/L_rgb.yaml", {"lidar": ["vertex", "normal"], "camera": ["rgb"]}),
+    ("modalities/rgb_depth.yaml", {"camera": ["rgb", "depth"]}),
+    ("modalities/rgb_depth_imu.yaml", {"camera": ["rgb", "depth"], "imu": ["imu"]}),
+])
+def test_modality_groups(name, groups):
+    _, model = build(name)
+    assert dict(model.groups) == groups
+    for stage in model.stages.values():
+        assert set(stage.homogeneous) == {g for g, m in groups.items() if len(m) > 1}
+        assert all(isinstance(h.fuse, SMAF) for h in stage.homogeneous.values())
+        assert isinstance(stage.heterogeneous.fuse, TransformerFusion)
+        assert stage.token_sets == list(groups)
+
+
+def test_smaf_masks_are_probabilities_of_layer_size():
+    cfg, model = build("paper.yaml")
+    out = model(example_inputs(cfg, batch=2))
+    sizes = [(4, 16), (2, 8), (1, 4), (1, 2)]
+    assert len(out["smaf_masks"]) == 4
+    for (mv, mn), hw in zip(out["smaf_masks"], sizes):
+        assert mv.shape == (2, *hw) and mn.shape == (2, *hw)
+        assert ((mv > 0) & (mv < 1)).all() and ((mn > 0) & (mn < 1)).all()
+
+
+def test_token_grid_larger_than_feature_map_is_clamped():
+    t = TransformerFusion(8, 2, (15, 18), TransformerSpec(heads=2, dropout=0.0))
+    xs = [torch.randn(2, 8, 3, 5), torch.randn(2, 8, 6, 40)]
+    outs, attn = t(xs, return_attention=True)
+    assert [o.shape for o in outs] == [x.shape for x in xs]
+    assert attn.shape == (2, 2, 15 + 6 * 18, 15 + 6 * 18)
+
+
+def test_folded_batchnorm_and_channels_last_give_the_same_outputs():
+    cfg, model = build("paper.yaml")
+    model.train()
+    model(example_inputs(cfg, batch=4, channels_last=False))   # non-trivial running statistics
+    model.eval()
+    fast = optimize_for_inference(model)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    x = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        a = model(x)
+        b = fast({k: v.contiguous(memory_format=torch.channels_last) for k, v in x.items()})
+    torch.testing.assert_close(a["translation"], b["translation"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(a["log_var"], b["log_var"], rtol=1e-4, atol=1e-5)
+
+
+def test_torch_export_of_forward():
+    cfg, model = build("paper.yaml")
+    model.eval()
+    x = example_inputs(cfg, batch=2)
+
+    class PoseOnly(torch.nn.Module):   # tensor outputs only (what ONNX export needs)
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, vertex, normal, imu):
+            out = self.net({"vertex": vertex, "normal": normal, "imu": imu})
+            return out["translation"], out["rotation"], out["log_var"]
+
+    wrapped = PoseOnly(model).eval()
+    exported = torch.export.export(wrapped, (x["vertex"], x["normal"], x["imu"]))
+    with torch.no_grad():
+        ref = wrapped(x["vertex"], x["normal"], x["imu"])
+        got = exported.module()(x["vertex"], x["normal"], x["imu"])
+    for r, g in zip(ref, got):
+        torch.testing.assert_close(r, g, rtol=1e-5, atol=1e-6)
+
+
+def test_missing_modality_is_a_clear_error():
+    cfg, model = build("paper.yaml")
+    x = example_inputs(cfg, batch=1)
+    del x["imu"]
+    with pytest.raises(KeyError, match="imu"):
+        model(x)
+
+
+def test_model_info_tiny_and_cli(capsys):
+    from transfusionodom.cli import main
+
+    cfg = load_config("tiny.yaml")
+    info = model_info(cfg)
+    assert info["parameters"] == sum(info["parameters_per_block"].values())
+    assert info["flops_per_pair"] > 0
+    assert abs(sum(info["gflops_per_block"].values()) - info["gflops_per_pair"]) < 1e-3 + 1e-3 * info["gflops_per_pair"]
+    assert info["token_counts"] == [[32, 32], [8, 8], [4, 4], [2, 2]]
+    assert info["plain_resnet_parameters"]["resnet34"] == 21797672   # torchvision's resnet34
+    assert info["plain_resnet_parameters"]["resnet18"] == 11689512   # torchvision's resnet18
+    assert main(["model-info", "--config", "tiny.yaml", "--no-flops"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()
+    assert len(line) == 1 and json.loads(line[0])["parameters"] == info["parameters"]
+    assert main(["model-info", "--config", "no/such.yaml"]) == 2
+
+
+def test_paper_parameter_count_follows_the_table():
+    """ResNet34 layers (shared) + ResNet18 layers + 3 stems + SMAF + T1..T4 + four Linear(1024, 3)."""
+    cfg = load_config("paper.yaml")
+    model = model_from_config(cfg)
+    from transfusionodom.model.info import parameter_blocks, plain_resnet_parameters
+
+    blocks, plain = parameter_blocks(model), plain_resnet_parameters()
+    stem3 = 3 * 64 * 49 + 2 * 64
+    assert blocks["lidar.layers"] == plain["resnet34_without_fc"] - stem3
+    assert blocks["imu.layers"] == plain["resnet18_without_fc"] - stem3
+    assert blocks["head"] == 4 * (1024 * 3 + 3)
+    smaf = sum(2 * (2 * c * c + c) for c in (64, 128, 256, 512))
+    assert sum(v for k, v in blocks.items() if "smaf" in k) == smaf
+    assert sum(p.numel() for p in model.parameters()) == 38_287_884
