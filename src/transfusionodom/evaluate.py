@@ -374,9 +374,12 @@ def _length_figure(errs_by_method: dict[str, list[SequenceErrors]], colors: dict
         ax_r.plot(L, r, "o-", color=colors[n], label=n)
     ax_t.set(xlabel="path length (m)", ylabel="translation error (%)", title=f"{title}: translation")
     ax_r.set(xlabel="path length (m)", ylabel="rotation error (deg/100 m)", title=f"{title}: rotation")
+    lengths = next(iter(errs_by_method.values()))[0].lengths if errs_by_method else ()
     for a in (ax_t, ax_r):
         a.grid(alpha=0.3)
         a.set_ylim(bottom=0)
+        if lengths:
+            a.set_xticks(lengths)
     ax_t.legend(fontsize=8)
     return fig
 
