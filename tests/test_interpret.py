@@ -122,3 +122,99 @@ def test_smaf_means_and_turning_spans():
     c, s = np.cos(0.1), np.sin(0.1)
     T[1, :2, :2] = [[c, -s], [s, c]]
     np.testing.assert_allclose(S.yaw_rates(T, np.array([0.1, 0.1])), [0.0, 1.0])
+
+
+# ----------------------------------------------------------------------------- tiny model
+@pytest.fixture(scope="module")
+def tiny_model():
+    import torch
+
+    from transfusionodom.config import load_config
+    from transfusionodom.model.network import model_from_config
+
+    torch.manual_seed(0)
+    cfg = load_config("tiny.yaml")
+    return model_from_config(cfg).eval(), cfg
+
+
+def _pairs(n: int, turning_from: int = 3):
+    import torch
+
+    from transfusionodom.interpret import Pair
+
+    g = torch.Generator().manual_seed(1)
+    out = []
+    for i in range(n):
+        f2f = np.eye(4)
+        yaw = 0.05 if i >= turning_from else 0.0          # 0.5 rad/s = 28.6 deg/s
+        f2f[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        out.append(Pair(i, {"vertex": torch.rand(1, 6, 16, 64, generator=g) * 30,
+                            "normal": torch.rand(1, 6, 16, 64, generator=g) * 2 - 1,
+                            "imu": torch.randn(1, 1, 16, 64, generator=g)}, f2f, 0.1))
+    return out
+
+
+def test_attention_capture_does_not_change_the_prediction(tiny_model):
+    from transfusionodom.interpret import forward_both
+
+    model, _ = tiny_model
+    plain, captured = forward_both(model, _pairs(1)[0].inputs)
+    for key in ("translation", "rotation", "log_var"):
+        np.testing.assert_allclose(plain[key].numpy(), captured[key].numpy(), rtol=1e-5, atol=1e-6)
+    assert "attention" not in plain and len(captured["attention"]) == 4
+
+
+def test_recorded_token_grids_match_token_counts_and_attention_shape(tiny_model):
+    from transfusionodom.interpret import analyse, lidar_grid
+
+    model, cfg = tiny_model
+    res = analyse(model, _pairs(2))
+    for s, (grids, (nl, ni), att) in enumerate(zip(res.grids, res.token_counts, res.shown["attention"])):
+        assert lidar_grid(grids)[0] * lidar_grid(grids)[1] == nl
+        assert grids[-1][0] * grids[-1][1] == ni
+        assert att.shape == (cfg.model.heads, nl + ni, nl + ni)
+        blocks = S.split_blocks(att, nl, ni)
+        assert blocks["lidar_to_imu"].shape == (cfg.model.heads, nl, ni)
+    assert res.cross.frames == 2
+    assert res.cross.totals[0].tolist() == [2 * res.token_counts[0][0], 2 * res.token_counts[0][1]]
+
+
+def test_figures_and_data_written_for_a_short_sequence(tiny_model, tmp_path):
+    import json
+
+    from transfusionodom.interpret import analyse, write_outputs
+
+    model, _ = tiny_model
+    res = analyse(model, _pairs(6), show_frame=4)
+    summary = write_outputs(res, tmp_path, heads=[1, 4], queries=["max_gyro", "lidar_corner", "imu:1"],
+                            turn_threshold_deg=10.0)
+    assert summary["shown_frame"] == 4 and summary["pairs"] == 6
+    for name in ("attention_matrices.png", "cross_attention.png", "smaf.png", "overlay_T1_imu1.png", "overlay_T4_lidar_corner.png", "overlay_T1_max_gyro.png"):
+        assert (tmp_path / name).stat().st_size > 5000, name
+    table = json.loads((tmp_path / "cross_attention.json").read_text())
+    assert len(table["L_t"]) == 4 and len(table["L_t"][0]) == 4
+    assert all(0 <= v <= 100 for row in table["L_t"] + table["I_t"] for v in row)
+    md = (tmp_path / "cross_attention.md").read_text()
+    assert "| Head | T1 L_t | T1 I_t |" in md and md.count("\n| ") == 5
+    smaf = np.load(tmp_path / "smaf.npz")
+    assert smaf["vertex"].shape == (6, 4)
+    assert smaf["turning"].tolist() == [False] * 3 + [True] * 3
+    assert np.all((smaf["vertex"] > 0) & (smaf["vertex"] < 1))
+    ov = np.load(tmp_path / "overlay_T4_max_gyro.npz")
+    assert ov["own_sum"] + ov["other"].sum() == pytest.approx(1.0, abs=1e-5)
+    for m in summary["block_mass"].values():
+        assert m["lidar_self"] + m["lidar_to_imu"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
+    from transfusionodom.errors import UserError
+    from transfusionodom.interpret import analyse, parse_frames, write_outputs
+
+    model, _ = tiny_model
+    res = analyse(model, _pairs(1))
+    with pytest.raises(UserError):
+        write_outputs(res, tmp_path, heads=[9])
+    assert parse_frames("2:5", 10) == range(2, 5)
+    assert parse_frames(":", 4) == range(0, 4)
+    with pytest.raises(UserError):
+        parse_frames("8:9", 5)
