@@ -316,18 +316,41 @@ def load_model(checkpoint: Path):
     return module.model, module.cfg, hp.get("norm_stats") or {}
 
 
+def open_pairs(cfg, norm_stats: dict, data: Path, seq: str, cache: Path | None = None):
+    """The pair dataset of ``seq`` (data.windows.SequencePairs) over the pre-processed cache.
+
+    The cache is ``--cache`` or the config's default under DATA; a missing or stale one is
+    (re)built for this sequence with ``tfodom preprocess``'s code. IMU normalisation: the
+    checkpoint's statistics (the training split's).
+    """
+    from transfusionodom.data.windows import SequencePairs
+    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess
+    from transfusionodom.preprocess.imu_image import ImuNormalizer
+
+    cfg.data.root = str(data)
+    if cache is not None:
+        cfg.data.cache = str(cache)
+    cdir = cache_dir_for(cfg)
+    if not is_fresh(cdir, cfg, [seq]):
+        preprocess(cfg, cdir, seqs=[seq], progress=False)
+    cached = load_cache(cdir, cfg, [seq])[seq]
+    norm = ImuNormalizer.from_dict(norm_stats) if norm_stats and "mean" in norm_stats else None
+    p = cfg.preprocess
+    imu_size = (p.imu_height, p.imu_width) if p.imu_height and p.imu_width else None
+    ds = SequencePairs(cached, cfg.data.modalities, norm, imu_size, p.imu_channels)
+    return ds, cached
+
+
 def sequence_pairs(cfg, norm_stats: dict, data: Path, seq: str, frames: str | None,
                    cache: Path | None = None) -> Iterator[Pair]:
-    """Model inputs of each pair of ``seq``, built by the project's data code (cache + pair dataset)."""
-    from transfusionodom.data.windows import SequencePairs   # the pair dataset predict.py uses
-
-    ds = SequencePairs.from_config(cfg, data=data, seq=seq, norm_stats=norm_stats, cache=cache)
-    rng = parse_frames(frames, len(ds))
-    for i in rng:
-        item = ds[i]
-        yield Pair(frame=i, inputs={m: x[None] for m, x in item["inputs"].items()},
-                   f2f=None if item.get("f2f") is None else np.asarray(item["f2f"], dtype=np.float64),
-                   dt=float(item.get("dt", 0.1)))
+    """Model inputs {modality: (1, C, H, W)}, GT f2f and duration of each pair of ``seq`` in ``frames``."""
+    ds, cached = open_pairs(cfg, norm_stats, data, seq, cache)
+    for i in parse_frames(frames, len(ds)):
+        item = ds[i]                                       # a window of one pair: (1, C, H, W) inputs
+        f2f = np.asarray(item["f2f"][0], dtype=np.float64)
+        yield Pair(frame=i, inputs={m: x for m, x in item["inputs"].items()},
+                   f2f=f2f if np.all(np.isfinite(f2f)) else None,
+                   dt=float(cached.times[i + 1] - cached.times[i]))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
