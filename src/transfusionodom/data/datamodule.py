@@ -1,0 +1,165 @@
+"""The Lightning data module: cache -> train / val window loaders, with the IMU normaliser of the train split.
+
+    dm = TFOdomDataModule(cfg)            # reads only the cache (cfg.data.cache or the default key folder)
+    dm.setup()
+    dm.normalization_stats                # {"mean": [6], "std": [6], "channels": [...]}: store it with the model
+    dm.train_dataloader(); dm.val_dataloader(); dm.predict_dataloader()   # one SequencePairs loader per val seq
+
+The cache is never built implicitly; :func:`ensure_cache` does that on request.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader
+
+from transfusionodom.errors import UserError
+from transfusionodom.io.sources import warn
+from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
+from transfusionodom.preprocess.imu_image import ImuNormalizer
+from transfusionodom.data.windows import SequencePairs, WindowDataset, collate_windows, fit_normalizer
+
+
+def ensure_cache(cfg, workers: int = 1, progress: bool = True) -> Path:
+    """Build (or bring up to date) the cache of ``cfg`` for its train + val sequences; returns its folder."""
+    out = cache_dir_for(cfg)
+    seqs = list(dict.fromkeys([*cfg.data.train_seqs, *cfg.data.val_seqs]))
+    if not is_fresh(out, cfg, _present(out, seqs)) or not set(seqs) <= _known(out):
+        preprocess(cfg, out, seqs, workers=workers, progress=progress)
+    return out
+
+
+def _known(out: Path) -> set[str]:
+    try:
+        m = read_manifest(out)
+    except UserError:
+        return set()
+    return set(m["sequences"]) | set(m.get("skipped", []))
+
+
+def _present(out: Path, seqs) -> list[str]:
+    try:
+        have = read_manifest(out)["sequences"]
+    except UserError:
+        return list(seqs)
+    return [s for s in seqs if s in have]
+
+
+def imu_image_size(cfg) -> tuple[int, int]:
+    p = cfg.preprocess
+    return (int(p.imu_height) or int(p.height), int(p.imu_width) or int(p.width))
+
+
+class TFOdomDataModule(L.LightningDataModule):
+    """Windows of ``cfg.data.window`` pairs from the cache; training windows every ``cfg.data.stride`` pairs.
+
+    Validation windows do not overlap (stride = window). Windows with a pair the IMU
+    does not cover are left out of both when "imu" is a modality. Sequences the cache
+    skipped (no IMU, e.g. KITTI 03) are dropped with a warning.
+
+    Args:
+        cfg: the :class:`~transfusionodom.config.Config`.
+        normalization_stats: IMU normaliser to use instead of fitting one on the train
+            split (e.g. the one stored in a checkpoint).
+        cache_dir: the cache folder (default: :func:`cache_dir_for`).
+        check_sources: refuse the cache when its input files changed (needs the data).
+    """
+
+    def __init__(self, cfg, normalization_stats: dict | None = None, cache_dir: str | Path | None = None,
+                 check_sources: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        self.cache_dir = Path(cache_dir) if cache_dir else cache_dir_for(cfg)
+        self.check_sources = check_sources
+        self._stats = normalization_stats
+        self.normalizer: ImuNormalizer | None = None
+        self.train_set: WindowDataset | None = None
+        self.val_set: WindowDataset | None = None
+        self.cached = {}
+
+    # ------------------------------------------------------------------ setup
+
+    def _split(self, names, skipped) -> list[str]:
+        out = []
+        for s in names:
+            if s in skipped:
+                warn(f"sequence {s} left out: the cache skipped it ({self.cache_dir})")
+            else:
+                out.append(s)
+        return out
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.cached:
+            return
+        m = read_manifest(self.cache_dir)
+        skipped = set(m.get("skipped", []))
+        train = self._split(self.cfg.data.train_seqs, skipped)
+        val = self._split(self.cfg.data.val_seqs, skipped)
+        self.train_seqs, self.val_seqs = train, val
+        self.cached = load_cache(self.cache_dir, self.cfg, list(dict.fromkeys(train + val)), self.check_sources)
+        mods = tuple(self.cfg.data.modalities)
+        if self._stats is not None:
+            self.normalizer = ImuNormalizer.from_dict(self._stats)
+        elif "imu" in mods and train:
+            self.normalizer = fit_normalizer(self.cached[s] for s in train)
+        else:
+            self.normalizer = ImuNormalizer.identity()
+        common = dict(modalities=mods, normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
+                      imu_channels=int(self.cfg.preprocess.imu_channels), batched=True)
+        W = int(self.cfg.data.window)
+        if train:
+            self.train_set = WindowDataset({s: self.cached[s] for s in train}, W, int(self.cfg.data.stride), **common)
+            if len(self.train_set) == 0:
+                raise UserError(f"no training window of {W} pairs in sequences {train}", self.cache_dir)
+        if val:
+            self.val_set = WindowDataset({s: self.cached[s] for s in val}, W, W, **common)
+
+    @property
+    def normalization_stats(self) -> dict:
+        """The IMU normaliser (train-split statistics) as a dict; store it with the model."""
+        if self.normalizer is None:
+            self.setup()
+        return self.normalizer.to_dict()
+
+    def state_dict(self) -> dict:
+        return {"normalization_stats": self.normalization_stats} if self.normalizer is not None else {}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "normalization_stats" in state:
+            self._stats = state["normalization_stats"]
+            self.normalizer = ImuNormalizer.from_dict(self._stats)
+
+    # ------------------------------------------------------------------ loaders
+
+    def _loader(self, ds, shuffle: bool, drop_last: bool = False, batch_size: int | None = None) -> DataLoader:
+        nw = int(self.cfg.data.num_workers)
+        return DataLoader(ds, batch_size=batch_size or int(self.cfg.optim.batch_size), shuffle=shuffle,
+                          num_workers=nw, collate_fn=collate_windows, drop_last=drop_last,
+                          persistent_workers=nw > 0, pin_memory=torch.cuda.is_available())
+
+    def train_dataloader(self) -> DataLoader:
+        self.setup()
+        if self.train_set is None:
+            raise UserError("no training sequences (data.train_seqs)")
+        return self._loader(self.train_set, shuffle=True, drop_last=len(self.train_set) > int(self.cfg.optim.batch_size))
+
+    def val_dataloader(self) -> DataLoader | list:
+        self.setup()
+        return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
+
+    def pairs_dataset(self, seq: str) -> SequencePairs:
+        """Every pair of one cached sequence (W = 1 samples), for prediction."""
+        self.setup()
+        if seq not in self.cached:
+            self.cached.update(load_cache(self.cache_dir, self.cfg, [seq], self.check_sources))
+        return SequencePairs(self.cached[seq], modalities=tuple(self.cfg.data.modalities),
+                             normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
+                             imu_channels=int(self.cfg.preprocess.imu_channels), batched=True)
+
+    def predict_dataloader(self) -> list[DataLoader]:
+        """One in-order loader of every pair per validation sequence (``self.val_seqs``)."""
+        self.setup()
+        return [self._loader(self.pairs_dataset(s), shuffle=False) for s in self.val_seqs]

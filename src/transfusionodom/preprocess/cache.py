@@ -1,0 +1,617 @@
+"""The pre-processing cache: ``tfodom preprocess --data DIR --out CACHE``.
+
+Every sequence is pre-processed once (paper Sec. III.A: vertex and normal maps,
+SG-filtered IMU resampled to gamma rows a pair) into memory-mappable ``.npy``
+arrays; training reads only the cache. Layout::
+
+    CACHE/manifest.json         version, pre-processing config, source, per-sequence
+                                fingerprints of the input files, shapes, IMU statistics
+    CACHE/NN/vertex.npy         (N, 3, H, W) float16 (or float32), LiDAR frame, m; 0 where empty
+    CACHE/NN/normal.npy         (N, 3, H, W) float16 unit normals (eq. 2); 0 where empty
+    CACHE/NN/mask.npy           (N, H, W) bool, a point landed in the pixel
+    CACHE/NN/imu.npy            (N-1, gamma, 6) float32 [ax..wz], SG-filtered, resampled, not normalised
+    CACHE/NN/imu_valid.npy      (N-1,) bool, pair covered by the IMU
+    CACHE/NN/times.npy          (N,) float64 s
+    CACHE/NN/poses.npy          (N, 4, 4) float64 GT, LiDAR frame of frame 0 (only with GT)
+    CACHE/NN/rgb.npy            (N, 3, Hc, Wc) uint8     (only when the source has images)
+    CACHE/NN/depth.npy          (N, Hc, Wc) float16 m    (only when the source has depth)
+
+Maps are stored channels-first so that a window is one contiguous slice (the
+loader is twice as fast as with (N, H, W, 3)). The per-channel IMU normalisation
+is *not* applied here: it depends on the training split and is fitted by the
+data module from these arrays.
+
+A cache is refused (:class:`UserError`, "re-run tfodom preprocess") when its
+version, pre-processing config, source or input files (size + mtime of every file
+a sequence was read from) differ from what the caller has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from transfusionodom.errors import UserError
+from transfusionodom.io.sources import Sequence, list_sequences, open_sequence, warn
+
+CACHE_VERSION = 1
+MANIFEST = "manifest.json"
+# PreprocessConfig fields applied when the cache is read (not baked into the arrays)
+LOAD_TIME_FIELDS = ("imu_height", "imu_width", "imu_channels")
+VERTEX_DTYPES = ("float16", "float32")
+CHUNK = 64            # frames per parallel task
+
+
+# --------------------------------------------------------------------------- config keys
+
+def cache_config(pcfg) -> dict:
+    """The PreprocessConfig fields that shape the cached arrays (all but the IMU image size)."""
+    d = asdict(pcfg) if not isinstance(pcfg, dict) else dict(pcfg)
+    return {k: v for k, v in d.items() if k not in LOAD_TIME_FIELDS}
+
+
+def source_options(cfg) -> dict:
+    """What a source needs beyond root and sequence name, from ``cfg.data``."""
+    opts = {}
+    if cfg.data.source == "kitti":
+        opts["imu_source"] = cfg.data.imu_source
+        if cfg.data.imu_root:
+            opts["imu_root"] = cfg.data.imu_root
+    elif cfg.data.source == "gazebo":
+        opts["imu"] = cfg.data.imu_source != "none"
+    return opts
+
+
+def cache_key(cfg, vertex_dtype: str = "float16") -> str:
+    blob = json.dumps({"v": CACHE_VERSION, "pre": cache_config(cfg.preprocess), "source": cfg.data.source,
+                       "imu": cfg.data.imu_source, "vertex": vertex_dtype}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:10]
+
+
+def cache_dir_for(cfg) -> Path:
+    """``cfg.data.cache``, or ``<data.root>/cache/<key of the pre-processing config>``."""
+    if cfg.data.cache:
+        return Path(cfg.data.cache)
+    return Path(cfg.data.root) / "cache" / cache_key(cfg)
+
+
+# --------------------------------------------------------------------------- fingerprints
+
+def _rel(p: Path, root: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(p.resolve())
+
+
+def fingerprint(files, root: Path) -> dict:
+    """Hash of (path relative to ``root``, size, mtime_ns) of each file: changes when any input changes."""
+    h = hashlib.sha1()
+    total = 0
+    for p in sorted(Path(f) for f in files):
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            h.update(f"{_rel(p, root)}\0missing\n".encode())
+            continue
+        total += st.st_size
+        h.update(f"{_rel(p, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return {"sha1": h.hexdigest(), "files": len(files), "bytes": total}
+
+
+def file_groups(files, root: Path) -> list[dict]:
+    """Compact description of a file list: per folder, a suffix when every such file is included, else names."""
+    by: dict[tuple[Path, str], list[Path]] = {}
+    for f in files:
+        f = Path(f)
+        by.setdefault((f.parent, f.suffix), []).append(f)
+    groups = []
+    for (parent, suffix), fs in sorted(by.items(), key=lambda kv: str(kv[0])):
+        every = sorted(parent.glob(f"*{suffix}")) if suffix else []
+        if len(fs) > 3 and sorted(fs) == every:
+            groups.append({"dir": _rel(parent, root), "suffix": suffix})
+        else:
+            groups.append({"dir": _rel(parent, root), "names": sorted(f.name for f in fs)})
+    return groups
+
+
+def expand_groups(groups: list[dict], root: Path) -> list[Path]:
+    out = []
+    for g in groups:
+        d = Path(g["dir"]) if os.path.isabs(g["dir"]) else root / g["dir"]
+        out += sorted(d.glob(f"*{g['suffix']}")) if "suffix" in g else [d / n for n in g["names"]]
+    return out
+
+
+# --------------------------------------------------------------------------- IMU windows
+
+def imu_windows(seq: Sequence, pcfg) -> tuple[np.ndarray, np.ndarray]:
+    """(N-1, gamma, 6) float32 IMU windows of every pair and the (N-1,) validity.
+
+    The stream is SG-filtered segment by segment (a hole left in the stream cuts it),
+    then each valid pair is resampled to ``gamma`` rows on ``[t_i, t_{i+1}]``
+    (:func:`~transfusionodom.preprocess.imu_image.resample_imu`). Invalid pairs get zeros.
+    """
+    from transfusionodom.preprocess.imu_image import resample_imu, savgol_filter_stream
+
+    n_pairs, gamma = len(seq) - 1, int(pcfg.imu_gamma)
+    out = np.zeros((n_pairs, gamma, 6), np.float32)
+    if seq.imu is None:
+        return out, np.zeros(n_pairs, bool)
+    valid = seq.imu_valid.copy()
+    imu = seq.imu
+    cuts = [0, *[int(np.searchsorted(imu[:, 0], b)) for _, b in seq.info.get("imu_holes", [])], len(imu)]
+    filt = np.concatenate([savgol_filter_stream(imu[a:b], pcfg.savgol_window, pcfg.savgol_order)
+                           for a, b in zip(cuts[:-1], cuts[1:]) if b > a])
+    times = seq.times
+    # a stream may stop within one sample period of the first / last scan: hold its end values
+    if filt[0, 0] > times[0]:
+        filt = np.vstack([np.r_[times[0], filt[0, 1:]], filt])
+    if filt[-1, 0] < times[-1]:
+        filt = np.vstack([filt, np.r_[times[-1], filt[-1, 1:]]])
+    t = filt[:, 0]
+    lo = np.maximum(np.searchsorted(t, times[:-1], side="right") - 1, 0)   # last sample <= t_i
+    hi = np.searchsorted(t, times[1:], side="left") + 1                   # one past first >= t_i+1
+    for i in np.nonzero(valid)[0]:
+        seg = filt[lo[i]:hi[i]]
+        out[i] = resample_imu(seg[:, 0], seg[:, 1:], times[i], times[i + 1], gamma)
+    return out, valid
+
+
+def imu_stats(imu: np.ndarray, valid: np.ndarray) -> dict:
+    x = imu[valid].reshape(-1, 6).astype(np.float64)
+    return {"count": int(len(x)), "sum": x.sum(0).tolist(), "sumsq": (x * x).sum(0).tolist()}
+
+
+# --------------------------------------------------------------------------- image resize
+
+def image_size(pcfg) -> tuple[int, int]:
+    return (int(pcfg.image_height) or int(pcfg.height), int(pcfg.image_width) or int(pcfg.width))
+
+
+def resize_rgb(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 -> (3, h, w) uint8, bilinear (antialiased when shrinking)."""
+    from PIL import Image
+
+    if img.shape[:2] != hw:
+        img = np.asarray(Image.fromarray(img).resize((hw[1], hw[0]), Image.BILINEAR))
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+
+def resize_depth(d: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 m -> (h, w) float16 m, nearest (no mixing across depth edges)."""
+    from PIL import Image
+
+    if d.shape != hw:
+        d = np.asarray(Image.fromarray(d.astype(np.float32), mode="F").resize((hw[1], hw[0]), Image.NEAREST))
+    return d.astype(np.float16)
+
+
+# --------------------------------------------------------------------------- per-frame work
+
+@dataclass
+class _Task:
+    source: str
+    root: str
+    seq: str
+    opts: dict
+    out: str
+    start: int
+    stop: int
+    pcfg: dict
+    images: list[str] = field(default_factory=list)
+
+
+_SEQ_CACHE: dict[tuple, Sequence] = {}
+
+
+def _open_light(task: _Task) -> Sequence:
+    """The sequence without IMU and GT (workers need scans and images only); kept per process."""
+    key = (task.source, task.root, task.seq)
+    if key not in _SEQ_CACHE:
+        opts = dict(task.opts, gt=False)
+        if task.source == "kitti":
+            opts["imu_source"] = "none"
+        elif task.source == "gazebo":
+            opts["imu"] = False
+        _SEQ_CACHE.clear()
+        _SEQ_CACHE[key] = open_sequence(task.source, task.root, task.seq, **opts)
+    return _SEQ_CACHE[key]
+
+
+def _run_task(task: _Task) -> tuple[str, int, list[int]]:
+    """Project frames [start, stop) of one sequence into the open memmaps; returns empty-scan indices."""
+    from transfusionodom.preprocess.normals import normals
+    from transfusionodom.preprocess.projection import ProjectionParams, project_params
+
+    seq = _open_light(task)
+    params = ProjectionParams.from_config(_Obj(task.pcfg))
+    d = Path(task.out)
+    vertex = np.load(d / "vertex.npy", mmap_mode="r+")
+    normal = np.load(d / "normal.npy", mmap_mode="r+")
+    mask = np.load(d / "mask.npy", mmap_mode="r+")
+    rgb = np.load(d / "rgb.npy", mmap_mode="r+") if "rgb" in task.images else None
+    depth = np.load(d / "depth.npy", mmap_mode="r+") if "depth" in task.images else None
+    hw = image_size(_Obj(task.pcfg))
+    empty = []
+    for i in range(task.start, task.stop):
+        pts = seq.scan(i)
+        ri = project_params(pts, params)
+        if not ri.mask.any():
+            finite = np.isfinite(pts[:, :3]).all(axis=1).any() if len(pts) else False
+            why = "no point within range" if finite else ("empty scan" if not len(pts) else "all-NaN scan")
+            warn(f"{seq.scan_files[i]}: {why}; its vertex and normal maps are empty")
+            empty.append(i)
+        n = normals(ri.vertex, ri.range, ri.mask)
+        vertex[i] = ri.vertex.transpose(2, 0, 1)
+        normal[i] = n.transpose(2, 0, 1)
+        mask[i] = ri.mask
+        if rgb is not None:
+            rgb[i] = resize_rgb(seq.image(i, "rgb"), hw)
+        if depth is not None:
+            depth[i] = resize_depth(seq.image(i, "depth"), hw)
+    for a in (vertex, normal, mask, rgb, depth):
+        if a is not None:
+            a.flush()
+    return task.seq, task.stop - task.start, empty
+
+
+class _Obj:
+    def __init__(self, d: dict):
+        self.__dict__.update(d)
+
+
+# --------------------------------------------------------------------------- preprocess
+
+def _open_for_cache(cfg, root: Path, seq: str) -> Sequence | None:
+    from transfusionodom.io.kitti import NoImuError
+
+    try:
+        return open_sequence(cfg.data.source, root, seq, **source_options(cfg))
+    except NoImuError as exc:
+        warn(f"sequence {seq} skipped: {exc}")
+        return None
+
+
+def _alloc(path: Path, dtype, shape) -> None:
+    a = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+    del a
+
+
+def _reusable(out: Path, cfg, vertex_dtype: str) -> dict[str, dict]:
+    """Sequences of an existing cache at ``out`` that are fresh for ``cfg`` (same config, unchanged inputs)."""
+    if not (out / MANIFEST).is_file():
+        return {}
+    try:
+        m = read_manifest(out)
+        if m.get("vertex_dtype") != vertex_dtype:
+            return {}
+        check_manifest(m, cfg, out, [], check_sources=False)
+    except UserError:
+        return {}
+    root = Path(cfg.data.root)
+    if Path(m["data_root"]).resolve() != root.resolve():
+        return {}
+    keep = {}
+    for name, info in m["sequences"].items():
+        if fingerprint(expand_groups(info["inputs"], root), root)["sha1"] == info["fingerprint"]["sha1"]:
+            keep[name] = info
+    return keep
+
+
+def _link_tree(src: Path, dst: Path) -> None:
+    import shutil
+
+    dst.mkdir()
+    for f in src.iterdir():
+        try:
+            os.link(f, dst / f.name)
+        except OSError:
+            shutil.copy2(f, dst / f.name)
+
+
+@dataclass
+class PreprocessReport:
+    out: Path
+    built: list[str]
+    reused: list[str]
+    skipped: list[str]
+    frames: int               # frames pre-processed now
+    seconds: float
+
+    @property
+    def up_to_date(self) -> bool:
+        return not self.built
+
+
+def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int = 1,
+               vertex_dtype: str = "float16", progress: bool = True, force: bool = False) -> PreprocessReport:
+    """Pre-process the sequences of ``cfg.data.root`` into the cache folder ``out``.
+
+    ``seqs`` defaults to every sequence found. Sequences of an existing cache at
+    ``out`` that are still fresh are kept (hard links) unless ``force``; sequences
+    without IMU when one is needed (KITTI 03) are skipped with a warning. Written
+    atomically: on any error ``out`` is left as it was.
+    """
+    from tqdm import tqdm
+
+    from transfusionodom import __version__
+    from transfusionodom.fsutil import atomic_dir, write_text
+
+    t_start = time.perf_counter()
+    if vertex_dtype not in VERTEX_DTYPES:
+        raise UserError(f"vertex dtype {vertex_dtype!r} is not one of {', '.join(VERTEX_DTYPES)}")
+    root = Path(cfg.data.root)
+    out = Path(out)
+    if out.exists() and not (out / MANIFEST).is_file() and (not out.is_dir() or any(out.iterdir())):
+        raise UserError("exists and is not a tfodom cache (no manifest.json); refusing to replace it", out)
+    names = list(dict.fromkeys(seqs)) if seqs else list_sequences(cfg.data.source, root)
+    if not names:
+        raise UserError("no sequences found", root)
+    pcfg = cache_config(cfg.preprocess)
+    H, W = int(pcfg["height"]), int(pcfg["width"])
+    old = {} if force else _reusable(out, cfg, vertex_dtype)
+
+    # open and check everything before writing anything
+    opened: dict[str, Sequence] = {}
+    skipped = []
+    for name in names:
+        if name in old:
+            continue
+        s = _open_for_cache(cfg, root, name)
+        if s is None:
+            skipped.append(name)
+            continue
+        if len(s) < 2:
+            raise UserError(f"sequence {name} has {len(s)} frame(s), at least 2 are needed", root)
+        opened[name] = s
+    if not opened and not old:
+        raise UserError("no sequence left to pre-process (every one was skipped)", root)
+    old_manifest = read_manifest(out) if old else {}
+    if not opened and set(old) == set(old_manifest.get("sequences", {})):
+        return PreprocessReport(out, [], sorted(old), skipped, 0, time.perf_counter() - t_start)
+
+    manifest = {
+        "version": CACHE_VERSION, "package": __version__, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "source": cfg.data.source, "imu_source": cfg.data.imu_source,
+        "data_root": str(root.resolve()), "options": source_options(cfg), "preprocess": pcfg,
+        "vertex_dtype": vertex_dtype, "layout": "channels_first",
+        "sequences": {k: old[k] for k in sorted(old)}, "skipped": skipped,
+    }
+    hw = image_size(cfg.preprocess)
+    tasks: list[_Task] = []
+    with atomic_dir(out, overwrite=True) as tmp:
+        for name in old:
+            _link_tree(out / name, tmp / name)
+        for name, s in opened.items():
+            d = tmp / name
+            d.mkdir()
+            n = len(s)
+            imu, valid = imu_windows(s, cfg.preprocess)
+            np.save(d / "imu.npy", imu)
+            np.save(d / "imu_valid.npy", valid)
+            np.save(d / "times.npy", s.times)
+            if s.poses is not None:
+                np.save(d / "poses.npy", s.poses)
+            _alloc(d / "vertex.npy", vertex_dtype, (n, 3, H, W))
+            _alloc(d / "normal.npy", np.float16, (n, 3, H, W))
+            _alloc(d / "mask.npy", np.bool_, (n, H, W))
+            kinds = s.image_kinds
+            if "rgb" in kinds:
+                _alloc(d / "rgb.npy", np.uint8, (n, 3, *hw))
+            if "depth" in kinds:
+                _alloc(d / "depth.npy", np.float16, (n, *hw))
+            manifest["sequences"][name] = {
+                "frames": n, "pairs_valid": int(valid.sum()), "has_poses": s.poses is not None,
+                "has_imu": s.imu is not None, "images": kinds,
+                "fingerprint": fingerprint(s.files, root), "inputs": file_groups(s.files, root),
+                "imu_stats": imu_stats(imu, valid), "imu_holes": s.info.get("imu_holes", []),
+                "imu_filled": s.info.get("imu_filled", 0), "empty_scans": [],
+            }
+            for a in range(0, n, CHUNK):
+                tasks.append(_Task(cfg.data.source, str(root), name, source_options(cfg), str(d),
+                                   a, min(a + CHUNK, n), pcfg, kinds))
+        manifest["sequences"] = dict(sorted(manifest["sequences"].items()))
+        total = sum(t.stop - t.start for t in tasks)
+        bar = tqdm(total=total, unit="scan", desc="preprocess", disable=not progress, file=sys.stderr)
+        workers = max(1, min(int(workers), len(tasks)))
+        if workers == 1:
+            _collect((_run_task(t) for t in tasks), manifest, bar)
+        else:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+                _collect(pool.imap_unordered(_run_task, tasks), manifest, bar)
+        bar.close()
+        write_text(tmp / MANIFEST, json.dumps(manifest, indent=1))
+    return PreprocessReport(out, sorted(opened), sorted(old), skipped, total, time.perf_counter() - t_start)
+
+
+def _collect(results, manifest: dict, bar) -> None:
+    for name, count, empty in results:
+        manifest["sequences"][name]["empty_scans"] = sorted(manifest["sequences"][name]["empty_scans"] + empty)
+        bar.update(count)
+
+
+def _worker_init() -> None:
+    import warnings
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    warnings.formatwarning = _format_warning
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    return f"tfodom: warning: {message}\n"
+
+
+# --------------------------------------------------------------------------- load
+
+@dataclass
+class CachedSequence:
+    """One sequence of a cache: memory-mapped arrays (see the module docstring for shapes)."""
+
+    name: str
+    times: np.ndarray
+    vertex: np.ndarray
+    normal: np.ndarray
+    mask: np.ndarray
+    imu: np.ndarray
+    imu_valid: np.ndarray
+    poses: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.times) - 1
+
+
+def read_manifest(cache_dir: str | Path) -> dict:
+    cache_dir = Path(cache_dir)
+    path = cache_dir / MANIFEST
+    if not path.is_file():
+        raise UserError("no pre-processed cache here (no manifest.json); run `tfodom preprocess "
+                        "--data DATA --out CACHE` first", cache_dir)
+    try:
+        m = json.loads(path.read_text())
+    except ValueError as exc:
+        raise UserError(f"manifest is not valid JSON ({exc}); re-run `tfodom preprocess`", path) from None
+    if m.get("version") != CACHE_VERSION:
+        raise UserError(f"cache version {m.get('version')} but this tfodom reads version {CACHE_VERSION}; "
+                        "re-run `tfodom preprocess`", path)
+    return m
+
+
+def check_manifest(m: dict, cfg, cache_dir: Path, seqs=None, check_sources: bool = True) -> None:
+    """Refuse a cache made with another config or from input files that changed since."""
+    rerun = "; re-run `tfodom preprocess` (the cache is stale)"
+    path = cache_dir / MANIFEST
+    want = cache_config(cfg.preprocess)
+    diff = [f"preprocess.{k}: cache {m['preprocess'].get(k)!r}, config {v!r}"
+            for k, v in want.items() if m["preprocess"].get(k) != v]
+    if diff:
+        raise UserError(f"made with another pre-processing config ({'; '.join(diff)}){rerun}", path)
+    if m["source"] != cfg.data.source:
+        raise UserError(f"made from source {m['source']!r}, config says {cfg.data.source!r}{rerun}", path)
+    if cfg.data.source == "kitti" and m["imu_source"] != cfg.data.imu_source:
+        raise UserError(f"made with imu_source {m['imu_source']!r}, config says {cfg.data.imu_source!r}{rerun}", path)
+    missing = [s for s in (seqs or []) if s not in m["sequences"]]
+    if missing:
+        raise UserError(f"sequences {missing} are not in the cache (it has {sorted(m['sequences'])}){rerun}", path)
+    root = Path(m["data_root"])
+    if not check_sources:
+        return
+    if not root.is_dir():
+        warn(f"{path}: the data it was made from ({root}) is not here; its freshness is not checked")
+        return
+    for name in (seqs or m["sequences"]):
+        info = m["sequences"][name]
+        now = fingerprint(expand_groups(info["inputs"], root), root)
+        if now["sha1"] != info["fingerprint"]["sha1"]:
+            raise UserError(f"the input files of sequence {name} under {root} changed since the cache "
+                            f"was made ({info['fingerprint']['files']} files then, {now['files']} now){rerun}", path)
+
+
+def load_cache(cache_dir: str | Path, cfg=None, seqs=None, check_sources: bool = True) -> dict[str, CachedSequence]:
+    """Memory-map the arrays of a cache: ``{name: CachedSequence}`` for ``seqs`` (default: all).
+
+    With ``cfg`` the cache is checked against it (pre-processing config, source,
+    freshness of the input files) and refused with a :class:`UserError` when stale.
+    """
+    cache_dir = Path(cache_dir)
+    m = read_manifest(cache_dir)
+    names = list(seqs) if seqs is not None else sorted(m["sequences"])
+    if cfg is not None:
+        check_manifest(m, cfg, cache_dir, names, check_sources)
+    out = {}
+    for name in names:
+        if name not in m["sequences"]:
+            raise UserError(f"sequence {name} is not in the cache (it has {sorted(m['sequences'])})", cache_dir)
+        d = cache_dir / name
+
+        def arr(key, required=True):
+            p = d / f"{key}.npy"
+            if not p.is_file():
+                if required:
+                    raise UserError(f"cache is incomplete ({key}.npy missing); re-run `tfodom preprocess`", d)
+                return None
+            return np.load(p, mmap_mode="c")   # copy-on-write: torch can wrap it, the file never changes
+
+        out[name] = CachedSequence(
+            name=name, times=np.asarray(arr("times")), vertex=arr("vertex"), normal=arr("normal"),
+            mask=arr("mask"), imu=arr("imu"), imu_valid=np.asarray(arr("imu_valid")),
+            poses=None if (a := arr("poses", False)) is None else np.asarray(a),
+            rgb=arr("rgb", False), depth=arr("depth", False))
+    return out
+
+
+def is_fresh(cache_dir: str | Path, cfg, seqs=None) -> bool:
+    """True when ``cache_dir`` holds a cache that :func:`load_cache` would accept for ``cfg``."""
+    try:
+        m = read_manifest(cache_dir)
+        check_manifest(m, cfg, Path(cache_dir), seqs)
+    except UserError:
+        return False
+    return True
+
+
+# --------------------------------------------------------------------------- command
+
+def add_arguments(p) -> None:
+    p.add_argument("--data", required=True, help="dataset root (KITTI odometry layout, or Gazebo layout with --source gazebo)")
+    p.add_argument("--out", default=None, help="cache folder (default: data.cache, else DATA/cache/<config key>)")
+    p.add_argument("--config", default=None, help="YAML config (its preprocess and data sections are used)")
+    p.add_argument("--seqs", nargs="+", default=None, help="sequences to pre-process (default: all found)")
+    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
+    p.add_argument("--source", choices=("kitti", "gazebo"), default=None, help="override data.source")
+    p.add_argument("--imu-source", choices=("oxts", "mat", "none"), default=None, help="override data.imu_source")
+    p.add_argument("--imu-root", default=None, help="override data.imu_root (OXTS drives or NN.mat files)")
+    p.add_argument("--vertex-dtype", choices=VERTEX_DTYPES, default="float16",
+                   help="storage of the vertex map (float16: <= 3.1 cm error at 64-120 m; see docs/data.md)")
+    p.add_argument("--force", action="store_true", help="rebuild every sequence, even those still up to date")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value (e.g. preprocess.height=60)")
+
+
+def run(args) -> int:
+    import warnings
+
+    from transfusionodom.config import load_config
+
+    warnings.formatwarning = _format_warning
+    overrides = list(args.overrides) + [f"data.root={args.data}"]
+    if args.source:
+        overrides.append(f"data.source={args.source}")
+    if args.imu_source:
+        overrides.append(f"data.imu_source={args.imu_source}")
+    if args.imu_root:
+        overrides.append(f"data.imu_root={args.imu_root}")
+    cfg = load_config(args.config, overrides)
+    if not Path(args.data).is_dir():
+        raise UserError("data folder not found", args.data)
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    out = Path(args.out) if args.out else cache_dir_for(cfg)
+    rep = preprocess(cfg, out, args.seqs, args.workers, args.vertex_dtype,
+                     progress=not args.no_progress, force=args.force)
+    if rep.up_to_date:
+        print(f"{out}: up to date ({', '.join(rep.reused)}); --force rebuilds it")
+        return 0
+    msg = f"{out}: built {', '.join(rep.built)} ({rep.frames} frames, {rep.seconds:.1f} s, " \
+          f"{rep.frames / max(rep.seconds, 1e-9):.1f} frames/s)"
+    if rep.reused:
+        msg += f"; kept {', '.join(rep.reused)}"
+    if rep.skipped:
+        msg += f"; skipped {', '.join(rep.skipped)} (no IMU)"
+    print(msg)
+    return 0
