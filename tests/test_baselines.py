@@ -11,37 +11,44 @@ from scipy.spatial.transform import Rotation
 from transfusionodom import baselines as B
 
 
-def _analytic_drive(duration: float = 3.0, rate: float = 100.0, scan_hz: float = 10.0):
-    """A smooth 3-D drive with exact IMU: returns scan times, GT LiDAR poses, IMU (M, 7)."""
-    g = np.array([0.0, 0.0, -B.GRAVITY])
+G = np.array([0.0, 0.0, -B.GRAVITY])
 
-    def pos(t):
-        return np.stack([6 * t + 0.4 * t**2, 2.0 * np.sin(0.8 * t), 0.05 * t], -1)
 
-    def acc(t):
-        return np.stack([0.8 + 0 * t, -1.28 * np.sin(0.8 * t), 0 * t], -1)
+def _pos(t):
+    return np.stack([6 * t + 0.4 * t**2, 2.0 * np.sin(0.8 * t), 0.05 * t], -1)
 
-    def eul(t):     # roll, pitch, yaw
-        return np.stack([0.02 * np.sin(t), 0.01 * t, 0.3 * t + 0.1 * np.sin(2 * t)], -1)
 
-    def rate_body(t, h=1e-5):
-        R0 = Rotation.from_euler("xyz", eul(t - h))
-        R1 = Rotation.from_euler("xyz", eul(t + h))
-        return (R0.inv() * R1).as_rotvec() / (2 * h)
+def _acc(t):
+    return np.stack([0.8 + 0 * t, -1.28 * np.sin(0.8 * t), 0 * t], -1)
 
-    ts = np.arange(0, duration + 1e-9, 1 / rate)
-    R = Rotation.from_euler("xyz", eul(ts))
-    f = R.inv().apply(acc(ts) - g)          # specific force in the body frame
-    w = rate_body(ts)
-    imu = np.column_stack([ts, f, w])
-    times = np.arange(0, duration - 0.05, 1 / scan_hz) + 0.013     # scans off the IMU grid
-    Rs = Rotation.from_euler("xyz", eul(times))
+
+def _eul(t):     # roll, pitch, yaw; level at t = 0
+    return np.stack([0.02 * np.sin(t), 0.01 * t, 0.3 * t + 0.1 * np.sin(2 * t)], -1)
+
+
+def _imu_at(ts, h=1e-5):
+    """Exact specific force and body rate (K, 6) of the drive at times ``ts``."""
+    R = Rotation.from_euler("xyz", _eul(ts))
+    f = R.inv().apply(_acc(ts) - G)
+    w = (Rotation.from_euler("xyz", _eul(ts - h)).inv() * Rotation.from_euler("xyz", _eul(ts + h))).as_rotvec() / (2 * h)
+    return np.column_stack([f, w])
+
+
+def _poses_at(times):
+    """World poses of the drive at ``times`` re-expressed in the frame of the first one."""
     T = np.tile(np.eye(4), (len(times), 1, 1))
-    T[:, :3, :3] = Rs.as_matrix()
-    T[:, :3, 3] = pos(times)
-    T = np.linalg.inv(T[0]) @ T                 # in the frame of frame 0 ...
-    grav0 = Rs[0].inv().apply(g)                # ... where gravity is no longer along -z
-    return times, T, imu, grav0
+    T[:, :3, :3] = Rotation.from_euler("xyz", _eul(times)).as_matrix()
+    T[:, :3, 3] = _pos(times)
+    return np.linalg.inv(T[0]) @ T, Rotation.from_euler("xyz", _eul(times[0]))
+
+
+def _analytic_drive(duration: float = 3.0, rate: float = 100.0, scan_hz: float = 10.0, t0: float = 0.013):
+    """A smooth 3-D drive with exact IMU: scan times, GT LiDAR poses, IMU (M, 7), gravity in frame 0."""
+    ts = np.arange(0, duration + 1e-9, 1 / rate)
+    imu = np.column_stack([ts, _imu_at(ts)])
+    times = np.arange(0, duration - 0.05, 1 / scan_hz) + t0     # scans off the IMU grid
+    T, R0 = _poses_at(times)
+    return times, T, imu, R0.inv().apply(G)                      # gravity no longer along -z
 
 
 def test_imu_strapdown_reproduces_an_analytic_drive_from_exact_imu():
@@ -130,3 +137,78 @@ def test_kiss_icp_tracks_a_synthetic_drive_and_beats_zero():
     err = np.linalg.norm(poses[:, :3, 3] - gt[:, :3, 3], axis=1)
     err_zero = np.linalg.norm(gt[:, :3, 3], axis=1)
     assert err[-1] < 0.25 * err_zero[-1], (err[-1], err_zero[-1])
+
+
+# ----------------------------------------------------------------------------- command, on a hand-made dataset
+def _write_dataset(root, n: int = 14):
+    """KITTI layout: scans of a textured scene along the analytic drive, GT (cam0), calib with
+    KITTI's Tr, times, and the drive's exact IMU as a pre-aligned imu/00.mat (10 rows a pair)."""
+    import scipy.io
+
+    from transfusionodom.geometry import cam_from_velo
+    from transfusionodom.io.formats import write_bin, write_calib, write_poses, write_times
+    from transfusionodom.io.kitti_calib import kitti_tr
+
+    rng = np.random.default_rng(5)
+    times = np.arange(n) * 0.1
+    gt, _ = _poses_at(times)
+    Tr = kitti_tr("00")
+    d = root / "sequences" / "00"
+    for i, T in enumerate(gt):
+        write_bin(d / "velodyne" / f"{i:06d}.bin", _box_world_scan(T, rng))
+    write_times(d / "times.txt", times)
+    write_calib(d / "calib.txt", Tr)
+    write_poses(root / "poses" / "00.txt", cam_from_velo(gt, Tr))
+    rows = np.linspace(0, times[-1], (n - 1) * 10 + 1)
+    (root / "imu").mkdir()
+    scipy.io.savemat(root / "imu" / "00.mat", {"imu_data_interp": _imu_at(rows)})
+    return gt, Tr
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    gt, Tr = _write_dataset(root)
+    return root, gt, Tr
+
+
+@pytest.mark.parametrize("name", ["zero", "constant-velocity", "imu", "kiss-icp"])
+def test_baseline_command_writes_kitti_poses_that_evaluate_reads(dataset, tmp_path, name):
+    from transfusionodom.cli import main
+    from transfusionodom.evaluate import evaluate_dirs
+    from transfusionodom.geometry import velo_from_cam
+    from transfusionodom.io.formats import read_poses
+
+    root, gt, Tr = dataset
+    out = tmp_path / name
+    argv = ["baseline", name, "--data", str(root), "--seqs", "00", "--out", str(out), "--threads", "1"]
+    if name == "imu":
+        argv += ["--imu-source", "mat"]
+    assert main(argv) == 0
+    cam, _ = read_poses(out / "00.txt")
+    assert cam.shape == gt.shape
+    est = velo_from_cam(cam, Tr)
+    secs = np.loadtxt(out / "00_time.txt")
+    assert secs.shape == (len(gt),) and np.all(secs >= 0)
+    summary = json.loads((out / f"baseline_{name}.json").read_text())
+    assert summary["sequences"]["00"]["frames"] == len(gt)
+    err_end = np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3])
+    travelled = np.linalg.norm(gt[-1, :3, 3])
+    if name == "zero":
+        assert np.allclose(est, np.eye(4), atol=1e-6)
+    elif name == "constant-velocity":
+        np.testing.assert_allclose(np.linalg.inv(est[0]) @ est[1], np.linalg.inv(gt[0]) @ gt[1], atol=1e-6)
+    elif name == "imu":
+        # the .mat holds exact IMU at 100 Hz: strapdown is exact up to the resampling
+        assert err_end < 1e-4 * travelled, err_end
+    else:
+        assert err_end < 0.03 * travelled, err_end          # zero motion is off by 100 %
+    res = evaluate_dirs(root / "poses", {name: out}, seqs=["00"], out_dir=tmp_path / "eval", plots=False)
+    assert (tmp_path / "eval" / "metrics.json").is_file() and res
+
+
+def test_baseline_command_refuses_a_missing_dataset(tmp_path):
+    from transfusionodom.cli import main
+
+    assert main(["baseline", "zero", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()

@@ -245,6 +245,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-range", type=float, default=None, help="KISS-ICP max range, m (default per sensor)")
     p.add_argument("--voxel-size", type=float, default=None, help="KISS-ICP voxel size, m (default max_range/100)")
     p.add_argument("--threads", type=int, default=0, help="KISS-ICP registration threads (0: all)")
+    p.add_argument("--imu-source", default="oxts", choices=("oxts", "mat"),
+                   help="where the imu baseline reads the IMU (kitti source): raw OXTS (DIR/raw) or NN.mat (DIR/imu)")
+    p.add_argument("--imu-root", default=None, help="folder of the OXTS drives or NN.mat files (default under DIR)")
+
+
+def source_options(name: str, source: str, imu_source: str = "oxts", imu_root: str | None = None) -> dict:
+    """Options for io.sources.open_sequence: only the imu baseline reads the IMU."""
+    if source == "kitti":
+        opts = {"imu_source": imu_source if name == "imu" else "none"}
+        if imu_root and name == "imu":
+            opts["imu_root"] = imu_root
+        return opts
+    if source == "gazebo":
+        return {"imu": name == "imu"}
+    return {}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -269,7 +284,8 @@ def run(args: argparse.Namespace) -> int:
                                       "gravity 9.81 m/s^2 along -z of the LiDAR frame of frame 0 unless the "
                                       "sequence gives its own")
     # open everything first so that a bad sequence fails before anything is written
-    opened = [open_sequence(args.source, args.data, s) for s in seqs]
+    src_opts = source_options(args.name, args.source, args.imu_source, args.imu_root)
+    opened = [open_sequence(args.source, args.data, s, **src_opts) for s in seqs]
     for s, seq in zip(seqs, opened):
         poses, secs = run_baseline(args.name, seq, opts)
         write_poses(args.out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
