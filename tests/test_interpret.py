@@ -218,3 +218,39 @@ def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
     assert parse_frames(":", 4) == range(0, 4)
     with pytest.raises(UserError):
         parse_frames("8:9", 5)
+
+
+def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path):
+    """A checkpoint in train.py's format (random tiny model) + a 14-frame KITTI-layout dataset."""
+    import json
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_baselines import _write_dataset
+
+    from transfusionodom.cli import main
+    from transfusionodom.config import load_config
+    from transfusionodom.train import OdometryModule
+
+    root = tmp_path / "data"
+    _write_dataset(root)
+    torch.manual_seed(0)
+    module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat"]))
+    ckpt = tmp_path / "model.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    out = tmp_path / "att"
+    assert main(["attention", "--checkpoint", str(ckpt), "--data", str(root), "--seq", "00", "--out", str(out),
+                 "--frames", "2:6", "--query", "max_gyro", "--overlay-stages", "4", "--heads", "4"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == [2, 6] and summary["pairs"] == 4 and summary["heads"] == [4]
+    assert (out / "overlay_T4_max_gyro.png").stat().st_size > 5000
+    assert (out / "smaf.png").is_file() and (out / "attention_matrices.png").is_file()
+    smaf = np.load(out / "smaf.npz")
+    assert smaf["frames"].tolist() == [2, 3, 4, 5]
+    # the drive turns at 17-29 deg/s: every pair is above the 5 deg/s threshold
+    assert np.degrees(np.abs(smaf["yaw_rate"])).min() > 15 and smaf["turning"].all()
+    assert main(["attention", "--checkpoint", str(tmp_path / "missing.ckpt"), "--data", str(root),
+                 "--seq", "00", "--out", str(tmp_path / "x")]) == 2

@@ -101,12 +101,13 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
 
     own, other = ov.modality, "imu" if ov.modality == "lidar" else "lidar"
     names = {"lidar": "LiDAR range image", "imu": "IMU image"}
+    label_of = {"lidar": "LiDAR", "imu": "IMU"}
     wide = {k: images[k].shape[1] / images[k].shape[0] > 3 for k in images}
     fig, axs = plt.subplots(2, 1 if all(wide.values()) else 2,
                             figsize=(11, 6) if all(wide.values()) else (12, 4.5), squeeze=False)
     axs = axs.ravel()
     for ax, kind, values, label in ((axs[0], own, ov.own, f"attention inside own modality (sum {ov.own_sum:.2f})"),
-                                    (axs[1], other, ov.other, f"attention over {other.upper()} "
+                                    (axs[1], other, ov.other, f"attention over the {label_of[other]} tokens "
                                                                 f"(sum {1 - ov.own_sum:.2f})")):
         img = images[kind]
         im = _image_axes(ax, img, kind)
@@ -114,7 +115,7 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
         cb.set_label("range [m]" if kind == "lidar" else "IMU image value", fontsize=8)
         heat = upsample_grid(values, img.shape)
         hm = ax.imshow(heat, cmap="jet", alpha=0.5, aspect="auto", interpolation="nearest",
-                       vmin=0.0, vmax=max(float(values.max()), 1e-12))
+                       vmin=float(values.min()), vmax=max(float(values.max()), float(values.min()) + 1e-12))
         cb2 = fig.colorbar(hm, ax=ax, fraction=0.04, pad=0.01)
         cb2.set_label("attention weight", fontsize=8)
         ax.set_title(f"{names[kind]}: {label}", fontsize=9)
