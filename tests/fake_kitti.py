@@ -82,7 +82,10 @@ def write_oxts(drive_dir: Path, t_seq: np.ndarray, start_frame: int, times: np.n
     raw = t_seq + DAY_OFFSET
     if backwards_at is not None:
         raw[backwards_at] = raw[backwards_at - 2]
-    (drive_dir / "oxts" / "data").mkdir(parents=True, exist_ok=True)
+    import shutil
+
+    shutil.rmtree(drive_dir / "oxts", ignore_errors=True)
+    (drive_dir / "oxts" / "data").mkdir(parents=True)
     (drive_dir / "oxts" / "timestamps.txt").write_text("".join(_stamp(s) + "\n" for s in raw))
     for k, v in enumerate(vals):
         f = np.zeros(30)

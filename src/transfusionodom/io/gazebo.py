@@ -188,8 +188,8 @@ def _match_images(folder: Path, times: np.ndarray) -> list[Path]:
 
 @register_source("gazebo", list_gazebo_sequences)
 def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.ndarray | None = None,
-                max_gap: float = MAX_GAP_S) -> Sequence:
-    """Open sequence folder ``root/seq`` of the Gazebo layout (module docstring)."""
+                max_gap: float = MAX_GAP_S, gt: bool = True) -> Sequence:
+    """Open sequence folder ``root/seq`` of the Gazebo layout (module docstring); ``gt=False`` skips the ground truth."""
     d = Path(root) / str(seq)
     if not d.is_dir():
         raise UserError(f"sequence {seq} not found", d)
