@@ -1,0 +1,224 @@
+"""Training: learning works, resume is exact, checkpoints are safe, DDP keeps ranks identical."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lightning.pytorch.callbacks import Callback
+from torch.utils.data import Dataset
+
+from transfusionodom import geometry
+from transfusionodom.config import load_config, to_dict
+from transfusionodom.errors import UserError
+from transfusionodom.train import (EpochSampler, OdometryModule, WindowData, check_same_config, fit,
+                                   read_checkpoint, trajectory_metrics)
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "configs" / "tiny.yaml"
+
+
+class SyntheticWindows(Dataset):
+    """Windows of random LiDAR/IMU images whose mean encodes the motion (learnable), plus GT poses.
+
+    A sequence of ``n_pairs`` relative motions (forward ~1 m, small yaw); window k starts at pair
+    ``k * stride``. ``window=1`` and ``stride=1`` give the pairs of the sequence (for validation).
+    """
+
+    def __init__(self, cfg, n_pairs=12, window=None, stride=1, seq="00", seed=0, nan_at=None):
+        g = np.random.default_rng(seed)
+        self.W = window or cfg.data.window
+        self.stride = stride
+        self.H, self.Wd = cfg.preprocess.height, cfg.preprocess.width
+        fwd = 1.0 + 0.3 * g.standard_normal(n_pairs)
+        yaw = 0.02 * g.standard_normal(n_pairs)
+        xi = np.zeros((n_pairs, 6))
+        xi[:, 0], xi[:, 5] = fwd, yaw
+        self.rel = geometry.se3_exp(torch.from_numpy(xi)).numpy()
+        self.code = np.stack([fwd, yaw * 20.0], 1).astype(np.float32)
+        self.noise = g.standard_normal((n_pairs, 13, self.H, self.Wd)).astype(np.float32) * 0.1
+        self.seq, self.nan_at = seq, nan_at
+        self.n = (n_pairs - self.W) // stride + 1
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, k):
+        s = k * self.stride
+        sl = slice(s, s + self.W)
+        x = self.noise[sl].copy()
+        x[:, :6] += self.code[sl, 0, None, None, None]
+        x[:, 6:12] += self.code[sl, 1, None, None, None]
+        x[:, 12] += self.code[sl, 1, None, None] - self.code[sl, 0, None, None]
+        f2f = torch.from_numpy(self.rel[sl]).float()
+        if self.nan_at is not None and k == self.nan_at:
+            f2f = f2f * float("nan")
+        return {"inputs": {"vertex": torch.from_numpy(x[:, :6]), "normal": torch.from_numpy(x[:, 6:12]),
+                           "imu": torch.from_numpy(x[:, 12:13])},
+                "f2f": f2f, "f2g": geometry.chain(f2f)[1:], "valid": torch.ones(self.W, dtype=torch.bool),
+                "seq": self.seq, "start": s}
+
+
+class Recorder(Callback):
+    def __init__(self):
+        self.losses: dict[int, float] = {}
+        self.terms: list[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses[trainer.global_step] = float(outputs["loss"])
+        m = trainer.callback_metrics
+        self.terms.append(sum(float(m[f"train/{k}_step"]) for k in ("f2f_t", "f2f_r", "f2g_t", "f2g_r")))
+
+
+def tiny_cfg(*overrides):
+    return load_config(TINY, ["trainer.accelerator=cpu", "trainer.devices=1", *overrides])
+
+
+def data_for(cfg, n_train=12, val=False, **kw):
+    train = SyntheticWindows(cfg, n_pairs=n_train, **kw)
+    pairs = SyntheticWindows(cfg, n_pairs=130, window=1, seq=cfg.data.val_seqs[0], seed=7) if val else None
+    return WindowData(train, None, pairs, batch_size=cfg.optim.batch_size, seed=cfg.seed)
+
+
+def test_epoch_sampler_is_deterministic_sharded_and_resumable():
+    a = EpochSampler(10, True, seed=3)
+    a.set_epoch(2)
+    full = list(a)
+    assert sorted(full) == list(range(10)) and full != list(range(10))
+    a.set_epoch(2)
+    assert list(a) == full
+    a.set_epoch(3)
+    assert list(a) != full
+    shards = [list(EpochSampler(10, True, 3, r, 3)) for r in range(3)]
+    assert all(len(s) == 4 for s in shards) and set(sum(shards, [])) == set(range(10))
+    b = EpochSampler(10, True, seed=3)
+    b.set_epoch(2)
+    b.resume(2, 4)
+    assert list(b) == full[4:]
+    assert list(b) == full  # the skip applies once
+
+
+def test_tiny_model_overfits_tiny_window_set(tmp_path):
+    cfg = tiny_cfg("optim.lr=3e-3", "optim.weight_decay=0", "trainer.max_steps=150", "trainer.max_epochs=1000",
+                   "optim.batch_size=4", "model.dropout=0")
+    rec = Recorder()
+    fit(cfg, tmp_path / "run", data_for(cfg, n_train=5), callbacks=[rec], logger=False,
+        enable_progress_bar=False, limit_val_batches=0)
+    first = float(np.mean(rec.terms[:3]))
+    last = float(np.mean(rec.terms[-5:]))
+    assert len(rec.terms) == 150
+    assert last < first / 10.0, (first, last)
+
+
+def test_resume_mid_epoch_reproduces_uninterrupted_losses(tmp_path):
+    # 12 pairs, window 2, stride 1 -> 11 windows, batch 2 -> 6 batches an epoch; checkpoint at step 4
+    over = ["trainer.max_steps=9", "trainer.checkpoint_every_n_steps=4", "trainer.max_epochs=100"]
+    cfg = tiny_cfg(*over)
+    ref = Recorder()
+    fit(cfg, tmp_path / "a", data_for(cfg), callbacks=[ref], logger=False, enable_progress_bar=False,
+        limit_val_batches=0)
+
+    class Killed(Exception):
+        pass
+
+    class Kill(Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            if trainer.global_step == 5:
+                raise Killed  # like a killed job: steps after the last checkpoint (4) are lost
+
+    first = Recorder()
+    with pytest.raises(Killed):
+        fit(cfg, tmp_path / "b", data_for(cfg), callbacks=[first, Kill()], logger=False,
+            enable_progress_bar=False, limit_val_batches=0)
+    assert (tmp_path / "b" / "checkpoints" / "last.ckpt").is_file()
+    # same seed, same config: identical losses (CPU determinism)
+    assert [first.losses[k] for k in range(1, 6)] == [ref.losses[k] for k in range(1, 6)]
+    again = Recorder()
+    fit(cfg, tmp_path / "b", data_for(cfg), resume=True, callbacks=[again], logger=False,
+        enable_progress_bar=False, limit_val_batches=0)
+    assert sorted(again.losses) == [5, 6, 7, 8, 9]
+    assert [again.losses[k] for k in range(5, 10)] == [ref.losses[k] for k in range(5, 10)]
+
+
+def test_checkpoint_is_weights_only_safe_and_other_config_refused(tmp_path):
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.checkpoint_every_n_steps=2", "trainer.max_epochs=5")
+    # 3 pairs -> 2 windows -> one batch an epoch: validation runs after each of the two steps
+    module, trainer = fit(cfg, tmp_path / "run", data_for(cfg, n_train=3, val=True), norm_stats={"mean": np.zeros(6)},
+                          logger=True, enable_progress_bar=False, check_val_every_n_epoch=1)
+    run = tmp_path / "run"
+    for name in ("config.yaml", "norm_stats.json", "checkpoints/last.ckpt"):
+        assert (run / name).is_file(), name
+    assert any((run / "tensorboard").iterdir())
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)  # no pickled code
+    assert ckpt["hyper_parameters"]["config"]["model"]["widths"] == [8, 16, 16, 32]
+    assert ckpt["hyper_parameters"]["norm_stats"] == {"mean": [0.0] * 6}
+    assert "rng_states" in ckpt and ckpt["loops"]["fit_loop"]["state_dict"]["combined_loader"]
+    assert "val/t_rel" in trainer.callback_metrics and (run / "checkpoints" / "best.ckpt").is_file()
+    other = tiny_cfg("model.heads=2", "loss.distance=l1")
+    with pytest.raises(UserError, match=r"loss\.distance.*model\.heads"):
+        check_same_config(read_checkpoint(run / "checkpoints" / "last.ckpt")["hyper_parameters"]["config"],
+                          to_dict(other), "x")
+    with pytest.raises(UserError, match="model.heads"):
+        fit(other, run, data_for(other), resume=True, logger=False, enable_progress_bar=False)
+    # trainer.* keys may change on resume (more epochs, other devices)
+    check_same_config(ckpt["hyper_parameters"]["config"], to_dict(tiny_cfg("trainer.max_epochs=9")), "x")
+    m = OdometryModule.load_from_checkpoint(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert m.cfg.model.widths == [8, 16, 16, 32]
+
+
+def test_non_finite_loss_stops_with_step_and_batch(tmp_path):
+    cfg = tiny_cfg("trainer.max_steps=4", "optim.batch_size=1")
+    order = EpochSampler(5, True, seed=cfg.seed).indices()  # epoch 0 order of the 5 windows
+    data = WindowData(SyntheticWindows(cfg, n_pairs=6, nan_at=order[2]), None, None, 1, seed=cfg.seed)
+    with pytest.raises(UserError, match="global step 2, batch 2"):
+        fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False, limit_val_batches=0)
+
+
+def test_trajectory_metrics_perfect_and_zero_motion():
+    ds = SyntheticWindows(tiny_cfg(), n_pairs=130, window=1)
+    G = ds.rel
+    idx = np.arange(len(G))
+    seq = np.zeros(len(G), dtype=np.int64)
+    m = trajectory_metrics(np.r_[seq, seq[:3]], np.r_[idx, idx[:3]], np.r_[G, G[:3]], np.r_[G, G[:3]])
+    assert m[0]["t_rel"] < 1e-6
+    zero = np.broadcast_to(np.eye(4), G.shape)
+    assert trajectory_metrics(seq, idx, zero, G)[0]["t_rel"] > 90.0
+
+
+DDP_SCRIPT = textwrap.dedent("""
+    import sys, torch
+    sys.path.insert(0, {tests!r})
+    from test_train import SyntheticWindows, tiny_cfg, data_for
+    from transfusionodom.train import fit
+    if __name__ == "__main__":
+        out = sys.argv[1]
+        cfg = tiny_cfg("trainer.max_steps=2", "trainer.strategy=ddp", "trainer.devices=2", "trainer.max_epochs=5",
+                       "trainer.precision=32-true")
+        module, trainer = fit(cfg, out, data_for(cfg), logger=False, enable_progress_bar=False,
+                              limit_val_batches=0)
+        assert trainer.world_size == 2 and trainer.global_step == 2
+        # parameters (BatchNorm running statistics are per-rank buffers, refreshed from rank 0 at each forward)
+        torch.save({{k: v.detach().clone() for k, v in module.model.named_parameters()}},
+                   f"{{out}}/weights_rank{{trainer.global_rank}}.pt")
+""")
+
+
+def test_ddp_two_processes_gloo_end_with_identical_weights(tmp_path):
+    script = tmp_path / "ddp_job.py"
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).resolve().parent)))
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT / "src"))
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "run")], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    w0 = torch.load(tmp_path / "run" / "weights_rank0.pt", weights_only=True)
+    w1 = torch.load(tmp_path / "run" / "weights_rank1.pt", weights_only=True)
+    init = dict(OdometryModule(tiny_cfg()).model.named_parameters())
+    assert w0.keys() == w1.keys() == init.keys()
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    assert any(not torch.equal(w0[k], init[k]) for k in w0)  # it trained
