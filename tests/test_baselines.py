@@ -212,3 +212,46 @@ def test_baseline_command_refuses_a_missing_dataset(tmp_path):
 
     assert main(["baseline", "zero", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- on the simulator's output
+@pytest.fixture(scope="module")
+def sim_dataset(tmp_path_factory):
+    """20 frames of the town preset, noiseless IMU, 512 LiDAR columns (fast)."""
+    from transfusionodom.sim.simulate import simulate
+
+    root = tmp_path_factory.mktemp("sim") / "data"
+    simulate(root, seqs=("00",), frames=20, seed=3, imu_noise=0.0, columns=512)
+    return root
+
+
+def _run_and_read(name, root, out, *extra):
+    from transfusionodom.cli import main
+    from transfusionodom.geometry import velo_from_cam
+    from transfusionodom.io.formats import read_calib, read_poses
+
+    assert main(["baseline", name, "--data", str(root), "--seqs", "00", "--out", str(out), *extra]) == 0
+    Tr = read_calib(root / "sequences" / "00" / "calib.txt")["Tr"]
+    est = velo_from_cam(read_poses(out / "00.txt")[0], Tr)
+    gt = velo_from_cam(read_poses(root / "poses" / "00.txt")[0], Tr)
+    return est, gt
+
+
+def test_imu_baseline_is_exact_on_the_simulators_noiseless_imu(sim_dataset, tmp_path):
+    est, gt = _run_and_read("imu", sim_dataset, tmp_path / "imu")
+    travelled = np.sum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))
+    err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert travelled > 5.0
+    assert err.max() < 1e-3 * max(travelled, 1.0) + 1e-3, (err.max(), travelled)
+    rot = Rotation.from_matrix(np.linalg.inv(est[:, :3, :3]) @ gt[:, :3, :3]).magnitude()
+    assert rot.max() < 1e-4
+    summary = json.loads((tmp_path / "imu" / "baseline_imu.json").read_text())
+    assert summary["options"]["gravity"]["00"]["from"].startswith("OXTS")
+
+
+def test_kiss_icp_beats_zero_on_a_short_simulated_sequence(sim_dataset, tmp_path):
+    est, gt = _run_and_read("kiss-icp", sim_dataset, tmp_path / "kiss", "--threads", "1")
+    zero, _ = _run_and_read("zero", sim_dataset, tmp_path / "zero")
+    err_kiss = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1).mean()
+    err_zero = np.linalg.norm(zero[:, :3, 3] - gt[:, :3, 3], axis=1).mean()
+    assert err_kiss < 0.5 * err_zero, (err_kiss, err_zero)

@@ -141,6 +141,53 @@ def imu_only(times: np.ndarray, imu: np.ndarray, gt_first: np.ndarray, gravity=(
     return out @ T_il                                             # world-from-LiDAR
 
 
+def gravity_from_attitude(roll: float, pitch: float, g: float = GRAVITY) -> np.ndarray:
+    """Gravity (3,) in a body frame with that roll and pitch (rad) w.r.t. a z-up world: ``R^T (0, 0, -g)``.
+
+    ``R = Ry(pitch) Rx(roll)`` (yaw does not change where gravity points in the body).
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("xyz", [roll, pitch, 0.0])
+    return R.inv().apply([0.0, 0.0, -g])
+
+
+def oxts_attitude_at_first_scan(imu_root: Path, seq: str) -> tuple[float, float] | None:
+    """Roll and pitch (rad) of the OXTS record nearest the sequence's first scan, or None.
+
+    Reads the raw OXTS layout (``IMU_ROOT/drives.json`` or KITTI's table -> drive folder ->
+    ``oxts/timestamps.txt``, ``oxts/data/*.txt`` fields 3 and 4, and
+    ``velodyne_points/timestamps.txt`` for the first scan's time). Both the simulator and
+    KITTI raw write it.
+    """
+    from transfusionodom.io.kitti import _drive_table, _find_drive, read_datetimes
+
+    try:
+        table = _drive_table(imu_root)
+    except UserError:
+        return None
+    if seq not in table:
+        return None
+    drive, start = table[seq]
+    for d in _find_drive(imu_root, drive):
+        ts, vt = d / "oxts" / "timestamps.txt", d / "velodyne_points" / "timestamps.txt"
+        if not (ts.is_file() and vt.is_file()):
+            continue
+        t_oxts, t_scan = read_datetimes(ts), read_datetimes(vt)
+        if len(t_scan) <= start:
+            return None
+        k = int(np.argmin(np.abs(t_oxts - t_scan[start])))
+        files = sorted((d / "oxts" / "data").glob("*.txt"))
+        if k >= len(files):
+            return None
+        vals = files[k].read_text().split()
+        try:
+            return float(vals[3]), float(vals[4])
+        except (IndexError, ValueError):
+            return None
+    return None
+
+
 # ----------------------------------------------------------------------------- KISS-ICP
 @dataclass
 class KissOptions:
@@ -247,6 +294,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="KISS-ICP registration threads (0: all)")
     p.add_argument("--imu-source", default="oxts", choices=("oxts", "mat"),
                    help="where the imu baseline reads the IMU (kitti source): raw OXTS (DIR/raw) or NN.mat (DIR/imu)")
+    p.add_argument("--gravity", default="oxts", choices=("oxts", "z"),
+                   help="imu baseline: gravity direction in the first LiDAR frame from the OXTS roll/pitch at the "
+                        "first scan (when raw OXTS is there), or straight down -z")
     p.add_argument("--imu-root", default=None, help="folder of the OXTS drives or NN.mat files (default under DIR)")
 
 
@@ -281,13 +331,23 @@ def run(args: argparse.Namespace) -> int:
         summary["options"]["rule"] = "ground-truth f2f motion of pair 0 repeated for every pair"
     if args.name == "imu":
         summary["options"]["rule"] = ("strapdown from the GT pose of frame 0 and the velocity fitting GT frame 1; "
-                                      "gravity 9.81 m/s^2 along -z of the LiDAR frame of frame 0 unless the "
-                                      "sequence gives its own")
+                                      "gravity 9.81 m/s^2, direction from the OXTS roll/pitch at the first scan, "
+                                      "else -z of the first LiDAR frame")
     # open everything first so that a bad sequence fails before anything is written
     src_opts = source_options(args.name, args.source, args.imu_source, args.imu_root)
     opened = [open_sequence(args.source, args.data, s, **src_opts) for s in seqs]
     for s, seq in zip(seqs, opened):
-        poses, secs = run_baseline(args.name, seq, opts)
+        gravity = (0.0, 0.0, -GRAVITY)
+        if args.name == "imu":
+            att = None
+            if args.gravity == "oxts" and args.source == "kitti":
+                att = oxts_attitude_at_first_scan(Path(args.imu_root) if args.imu_root else args.data / "raw", s)
+            if att is not None:
+                gravity = tuple(gravity_from_attitude(*att))
+            summary["options"].setdefault("gravity", {})[s] = {
+                "from": "OXTS roll/pitch at the first scan" if att is not None else "-z of the first LiDAR frame",
+                "vector_m_s2": [float(v) for v in gravity]}
+        poses, secs = run_baseline(args.name, seq, opts, gravity)
         write_poses(args.out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
         write_text(args.out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
         summary["sequences"][s] = {"frames": len(seq), "total_s": float(secs.sum()),
