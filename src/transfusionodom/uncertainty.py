@@ -212,7 +212,7 @@ def plot_calibration(cal: dict, title: str):
 
     axes = [a for a in cal["axes"]]
     levels = cal["levels"]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [2, 1]})
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [2, 1]})
     x = np.arange(len(axes))
     w = 0.8 / len(levels)
     colors = ["tab:blue", "tab:green", "tab:purple"]
@@ -225,12 +225,12 @@ def plot_calibration(cal: dict, title: str):
     a1.set_ylim(0, 105)
     a1.set_ylabel("errors inside k·σ [%]")
     a1.set_title(f"coverage (n = {cal['n']} pairs)")
-    a1.legend(fontsize=7, ncol=2, loc="lower right")
+    a1.legend(fontsize=7, ncol=6, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     a1.grid(axis="y", alpha=0.3)
     nll = [cal["nll"][a] for a in axes]
     a2.bar(x, nll, color="tab:red")
     a2.set_xticks(x, axes)
-    a2.set_ylabel("mean Gaussian NLL [nats]")
+    a2.set_ylabel("mean Gaussian NLL [nats] (lower is better)")
     a2.set_title(f"negative log-likelihood (all: {cal['nll']['all']:.2f})")
     a2.grid(axis="y", alpha=0.3)
     fig.suptitle(title)
