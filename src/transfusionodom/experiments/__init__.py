@@ -1,0 +1,114 @@
+"""The paper's experiments as commands: ``tfodom experiment ablation|rotation|modalities``.
+
+    tfodom experiment ablation   [--budget 2m] [--config small] [--data DIR] [--out DIR] [--cases ...]
+    tfodom experiment rotation   ...   (16 rotation combinations x L1/L2 = 32 cases)
+    tfodom experiment modalities ...   (the generalisation table; simulated with the camera on)
+
+Each writes into ``--out`` (default ``runs/experiments/<name>``): ``<name>.md`` (our table beside
+the paper's numbers, the scale it ran at, versions), ``<name>.json`` (every case's record: status,
+exact config and overrides, seed, steps, metrics, loss curves; plus versions and the machine),
+``<name>.html`` (the same with figures inline), the figure(s) ``<name>_*.png``, and per case
+``cases/<case>/run`` (the training run) and ``cases/<case>/pred`` (predicted trajectories).
+
+Modules: :mod:`.common` (one case), :mod:`.ablation`, :mod:`.rotation`, :mod:`.modalities`
+(case lists, paper numbers, tables, figures), :mod:`.summary` (writing the outputs),
+:mod:`.simulate` (the small default dataset), :mod:`.predict_adapter`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+from transfusionodom.errors import UserError
+
+EXPERIMENTS = ("ablation", "rotation", "modalities")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("name", choices=EXPERIMENTS, help="which experiment")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/experiments/NAME)")
+    p.add_argument("--budget", default="2m",
+                   help="training budget per case: 2m (minutes), 90s, 3e (epochs) or 200st (optimiser steps); "
+                        "default 2m")
+    p.add_argument("--config", default="small",
+                   help="base config the cases modify (small, paper, tiny or a YAML path; default small)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="dataset root (KITTI layout, e.g. tfodom simulate output); default: simulate a small "
+                        "one into OUT/data (reused on the next run)")
+    p.add_argument("--cases", nargs="+", default=None, help="run only these cases (names as in the table)")
+    p.add_argument("--train-seqs", nargs="+", default=None, help="training sequences (default: all but the last 3)")
+    p.add_argument("--val-seqs", nargs="*", default=None, help="validation sequences, choose the checkpoint "
+                                                               "(default: the third last)")
+    p.add_argument("--test-seqs", nargs="+", default=None, help="test sequences (default: the last 2)")
+    p.add_argument("--seed", type=int, default=0, help="training seed of every case (default 0)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per simulated training world (default 200; test worlds get 1.5x)")
+    p.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated worlds (default 11)")
+    p.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (default 1024)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value applied to every case")
+
+
+def run(args: argparse.Namespace) -> int:
+    from transfusionodom.experiments import common, summary
+
+    mod = importlib.import_module(f"transfusionodom.experiments.{args.name}")
+    budget = common.parse_budget(args.budget)
+    out = Path(args.out) if args.out else Path("runs") / "experiments" / args.name
+    cases = mod.cases()
+    if args.cases:
+        known = {c.name for c in cases}
+        bad = [c for c in args.cases if c not in known]
+        if bad:
+            raise UserError(f"unknown case(s) {bad}; {args.name} has {sorted(known)}")
+        cases = [c for c in cases if c.name in args.cases]
+    for ov in args.overrides:
+        if "=" not in ov:
+            raise UserError(f"override {ov!r} is not key=value")
+    stages = common.Stages(f"experiment {args.name}")
+    progress = not args.no_progress
+    spec = None
+    if args.data is None:
+        frames = args.frames or 200
+        spec = common.SimSpec(n_train=3, n_val=1, n_test=2, frames_train=frames, frames_test=int(frames * 1.5),
+                              seed=args.sim_seed, columns=args.columns, camera=mod.NEEDS_CAMERA)
+        data, split, reused = stages.run("simulate data", common.simulate_dataset, out / "data", spec, progress)
+        if reused:
+            stages.log(f"reused the simulated dataset in {data} (same spec)")
+    else:
+        data = args.data
+        if not (Path(data) / "poses").is_dir():
+            raise UserError("not a dataset root with poses/ (KITTI layout)", data)
+        split = common.split_from_args(data, args.train_seqs, args.val_seqs, args.test_seqs)
+    prov = common.provenance()
+    stages.log(f"{len(cases)} case(s), budget {budget} each, base config {args.config}; "
+               f"train {split.train} val {split.val} test {split.test}")
+    records = []
+    for k, case in enumerate(cases, 1):
+        stages.log(f"case {k}/{len(cases)}: {case.name} ...")
+        rec = common.run_case(case, args.config, Path(data), split, budget, out / "cases",
+                              eval_train=mod.EVAL_TRAIN, seed=args.seed, extra_overrides=args.overrides,
+                              progress=progress, keep_frames=mod.KEEP_FRAMES)
+        records.append(rec)
+        msg = rec["status"]
+        if rec["status"] == "ok":
+            a = rec["test"]["all"]
+            msg += (f": test t_rel {a['t_rel']:.2f} % r_rel {a['r_rel']:.2f} deg/100m ATE {a['ate_rmse']:.2f} m, "
+                    f"{rec['train']['steps']} steps")
+        else:
+            msg += f": {rec.get('error')}"
+        stages.log(f"case {k}/{len(cases)}: {case.name} {msg} ({rec['seconds']:.0f} s)")
+        # keep what is done so far (a killed experiment still has its finished rows)
+        summary.write_json(out, args.name, records, prov, budget, args.config, data, split, spec, stages)
+    paths = stages.run("write tables and figures", summary.write_all, mod, out, records, prov, budget,
+                       args.config, Path(data), split, spec, stages)
+    failed = [r["case"] for r in records if r["status"] != "ok"]
+    print(f"wrote {', '.join(str(p) for p in paths)}")
+    if failed:
+        print(f"{len(failed)} case(s) failed: {', '.join(failed)} (see {out / (args.name + '.json')})")
+    return 0
+
+
+__all__ = ["EXPERIMENTS", "add_arguments", "run"]

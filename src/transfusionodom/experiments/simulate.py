@@ -1,0 +1,71 @@
+"""The small simulated dataset of the demo and the experiments: training worlds + unseen test worlds.
+
+``transfusionodom.sim.simulate`` writes one dataset of equally long sequences from one seed. The
+demo wants training and validation worlds from one seed and longer test worlds from another, in
+one KITTI-layout root; so each part is simulated into its own folder and the parts are merged
+(sequences/, poses/, raw/ drives and a combined dataset.json that lists every part's seed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from transfusionodom.fsutil import atomic_dir, write_text
+
+TEST_SEED_OFFSET = 1000
+
+
+def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:
+    """Simulate ``split.train + split.val`` (seed ``spec.seed``, ``spec.frames_train`` frames) and
+    ``split.test`` (seed ``spec.seed + 1000``, ``spec.frames_test`` frames) into ``out`` (replaced)."""
+    from transfusionodom.sim import simulate
+
+    out = Path(out)
+    parts = [(list(split.train) + list(split.val), spec.seed, spec.frames_train, "train+val"),
+             (list(split.test), spec.seed + TEST_SEED_OFFSET, spec.frames_test, "test")]
+    workers = max(1, min(2, os.cpu_count() or 1))
+    with atomic_dir(out, overwrite=True) as tmp:
+        metas = []
+        for k, (seqs, seed, frames, role) in enumerate(parts):
+            if not seqs:
+                continue
+            part = tmp / f".part{k}"
+            meta = simulate(part, seqs=seqs, frames=frames, seed=seed, lidar=spec.lidar, camera=spec.camera,
+                            columns=spec.columns, workers=workers, progress=progress)
+            meta["role"] = role
+            meta["seqs"] = seqs
+            metas.append(meta)
+            _merge(part, tmp)
+            shutil.rmtree(part)
+        merged = dict(metas[0])
+        merged["sequences"] = {s: v for m in metas for s, v in m["sequences"].items()}
+        merged["seq_to_drive"] = {s: v for m in metas for s, v in (m.get("seq_to_drive") or {}).items()}
+        merged["parts"] = [{"role": m["role"], "seqs": m["seqs"], "seed": m["seed"], "frames": m["frames"]}
+                           for m in metas]
+        merged.pop("elapsed_s", None)
+        merged["seed"] = spec.seed
+        merged["frames"] = {s: m["frames"] for m in metas for s in m["seqs"]}
+        write_text(tmp / "dataset.json", json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    return merged
+
+
+def _merge(part: Path, root: Path) -> None:
+    """Move one simulated dataset's sequences, poses and raw drives into ``root``."""
+    for sub in ("sequences", "poses"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+        for p in sorted((part / sub).iterdir()):
+            os.replace(p, root / sub / p.name)
+    raw = part / "raw"
+    if raw.is_dir():
+        (root / "raw").mkdir(exist_ok=True)
+        drives_path = root / "raw" / "drives.json"
+        drives = json.loads(drives_path.read_text()) if drives_path.is_file() else {}
+        for p in sorted(raw.iterdir()):
+            if p.name == "drives.json":
+                drives.update(json.loads(p.read_text()))
+            else:
+                os.replace(p, root / "raw" / p.name)
+        write_text(drives_path, json.dumps(drives, indent=2, sort_keys=True) + "\n")
