@@ -305,39 +305,44 @@ def parse_frames(spec: str | None, n_pairs: int) -> range:
 
 
 def load_model(checkpoint: Path):
-    """(model in eval mode, Config, normalisation statistics) from a train.py checkpoint."""
-    from transfusionodom import train
+    """(model in eval mode, Config, IMU normalisation statistics) from a train.py checkpoint (predict.load_module)."""
+    from transfusionodom.predict import load_module
 
-    ckpt = train.read_checkpoint(checkpoint)
-    hp = ckpt["hyper_parameters"]
-    module = train.OdometryModule(hp["config"], hp.get("norm_stats") or {})
-    module.load_state_dict(ckpt["state_dict"])
-    module.eval()
-    return module.model, module.cfg, hp.get("norm_stats") or {}
+    module = load_module(checkpoint)
+    return module.model, module.cfg, dict(module.hparams.get("norm_stats") or {})
 
 
 def open_pairs(cfg, norm_stats: dict, data: Path, seq: str, cache: Path | None = None):
-    """The pair dataset of ``seq`` (data.windows.SequencePairs) over the pre-processed cache.
+    """The pair dataset of ``seq`` (data.windows.SequencePairs) over the pre-processed cache, as predict builds it.
 
     The cache is ``--cache`` or the config's default under DATA; a missing or stale one is
     (re)built for this sequence with ``tfodom preprocess``'s code. IMU normalisation: the
     checkpoint's statistics (the training split's).
     """
+    from transfusionodom import config as config_mod
+    from transfusionodom.data.datamodule import imu_image_size
     from transfusionodom.data.windows import SequencePairs
-    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess
+    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
     from transfusionodom.preprocess.imu_image import ImuNormalizer
 
-    cfg.data.root = str(data)
-    if cache is not None:
-        cfg.data.cache = str(cache)
+    data = Path(data)
+    if not data.is_dir():
+        raise UserError("data folder not found", data)
+    cfg = config_mod.from_dict(config_mod.to_dict(cfg))      # a copy
+    cfg.data.root, cfg.data.cache = str(data), str(cache) if cache else ""
     cdir = cache_dir_for(cfg)
-    if not is_fresh(cdir, cfg, [seq]):
-        preprocess(cfg, cdir, seqs=[seq], progress=False)
+    try:
+        have = set(read_manifest(cdir)["sequences"])
+    except UserError:
+        have = set()
+    if seq not in have or not is_fresh(cdir, cfg, [seq]):
+        preprocess(cfg, cdir, [seq], progress=False)
+    if seq in set(read_manifest(cdir).get("skipped", [])):
+        raise UserError(f"sequence {seq} could not be pre-processed (no IMU?)", data)
     cached = load_cache(cdir, cfg, [seq])[seq]
-    norm = ImuNormalizer.from_dict(norm_stats) if norm_stats and "mean" in norm_stats else None
-    p = cfg.preprocess
-    imu_size = (p.imu_height, p.imu_width) if p.imu_height and p.imu_width else None
-    ds = SequencePairs(cached, cfg.data.modalities, norm, imu_size, p.imu_channels)
+    norm = ImuNormalizer.from_dict(norm_stats) if norm_stats else ImuNormalizer.identity()
+    ds = SequencePairs(cached, modalities=tuple(cfg.data.modalities), normalizer=norm,
+                       imu_size=imu_image_size(cfg), imu_channels=int(cfg.preprocess.imu_channels))
     return ds, cached
 
 
