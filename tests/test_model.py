@@ -318,3 +318,20 @@ def test_paper_parameter_count_follows_the_table():
     smaf = sum(2 * (2 * c * c + c) for c in (64, 128, 256, 512))
     assert sum(v for k, v in blocks.items() if "smaf" in k) == smaf
     assert sum(p.numel() for p in model.parameters()) == 38_287_884
+
+
+def test_bench_model_runs_on_tiny_config():
+    from transfusionodom.bench import bench_model_config, calibrate_batchnorm_
+
+    lines = []
+    res = bench_model_config("tiny.yaml", batches=(2,), train_batch=2, repeats=1, log=lines.append)
+    assert set(res["forward"]) == {"fp32", "fp32_channels_last", "bf16_channels_last"}
+    assert set(res["train"]) == {"fp32", "bf16", "bf16_channels_last"}
+    assert all(v[2]["pairs_per_s"] > 0 for v in res["forward"].values())
+    assert 0 <= res["bf16_relative_error_outputs"] < 0.5
+    assert any("forward b2" in s for s in lines)
+    # BatchNorm calibration sets non-trivial running statistics and leaves eval mode
+    cfg, model = build("paper.yaml")
+    calibrate_batchnorm_(model, example_inputs(cfg, batch=2))
+    bn = model.branches[0].stems["vertex"].bn
+    assert not model.training and not torch.allclose(bn.running_var, torch.ones_like(bn.running_var))

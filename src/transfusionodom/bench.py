@@ -1,0 +1,300 @@
+"""``tfodom bench --what model|preprocess|simulator|loader|evaluate|all``: measured speed.
+
+The model part (this file) times, per config (paper and small by default):
+
+- forward pairs/s at batch 1, 8 and 16 (eval mode; one "pair" = one network input),
+- training pairs/s (forward + backward + AdamW step, train mode),
+- in float32 (NCHW, as built), float32 channels-last with BatchNorm folded, and bfloat16
+  autocast channels-last with BatchNorm folded (training keeps BatchNorm, channels-last),
+  optionally torch.compile (``--compile``; 30-40 s of compilation per graph),
+- the achieved GFLOP/s (FLOPs per pair from torch's flop counter x pairs/s) next to a
+  4096^2 matrix product timed in the same run (fp32 and bf16),
+- the relative error of bf16 outputs against fp32 (target: below 1 %).
+
+The other parts call the functions their modules provide (imported only when asked for).
+Numbers depend on the machine and on whatever else runs on it; every result records the
+thread count and the load average at the start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--what", choices=WHAT, default="model", help="which benchmark (default: model)")
+    parser.add_argument("--configs", nargs="+", default=["paper.yaml", "small.yaml"],
+                        help="model configs to time (default: paper.yaml small.yaml)")
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 16], help="forward batch sizes (pairs)")
+    parser.add_argument("--train-batch", type=int, default=0,
+                        help="pairs per training step (default: 8 for >= 64x720 inputs, else 4 windows x 8)")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile (slow to compile)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repetitions (median reported)")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (default: as set by OMP_NUM_THREADS)")
+    parser.add_argument("--cache", default="", help="pre-processed cache folder for --what loader")
+    parser.add_argument("--out", default="", help="also write the results as JSON to this file")
+
+
+# --------------------------------------------------------------------------- timing helpers
+
+def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    ts.sort()
+    return ts[len(ts) // 2]
+
+
+def matmul_gflops(n: int = 4096, repeats: int = 5) -> dict[str, float]:
+    """GFLOP/s of an n x n matrix product (2 n^3 FLOPs) in float32 and bfloat16."""
+    out = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+        s = _median_s(lambda: a @ b, repeats)
+        out[f"matmul{n}_{name}_gflops"] = round(2 * n**3 / s / 1e9, 1)
+    return out
+
+
+def _modes(compile_too: bool) -> list[dict]:
+    modes = [
+        {"name": "fp32", "channels_last": False, "fold_bn": False, "bf16": False, "compile": False},
+        {"name": "fp32_channels_last", "channels_last": True, "fold_bn": True, "bf16": False, "compile": False},
+        {"name": "bf16_channels_last", "channels_last": True, "fold_bn": True, "bf16": True, "compile": False},
+    ]
+    if compile_too:
+        modes.append({"name": "bf16_channels_last_compiled", "channels_last": True, "fold_bn": True,
+                      "bf16": True, "compile": True})
+    return modes
+
+
+def _autocast(enabled: bool):
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
+
+def _inputs(cfg, batch: int, channels_last: bool) -> dict[str, torch.Tensor]:
+    from transfusionodom.model.info import example_inputs
+
+    return example_inputs(cfg, batch=batch, channels_last=channels_last)
+
+
+def _relative_error(a: dict, b: dict) -> float:
+    keys = ("translation", "rotation", "log_var")
+    x = torch.cat([a[k].flatten().double() for k in keys])
+    y = torch.cat([b[k].flatten().double() for k in keys])
+    return float((x - y).norm() / y.norm().clamp_min(1e-30))
+
+
+def calibrate_batchnorm_(model, x: dict, passes: int = 3) -> None:
+    """Set every BatchNorm's running statistics to the cumulative mean over ``passes``
+    train-mode forwards of ``x`` (no gradients); leaves the model in eval mode. Without it
+    a freshly built model normalises nothing in eval mode and its features grow layer by layer."""
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    model.train()
+    with torch.no_grad():
+        for _ in range(passes):
+            model(x)
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    model.eval()
+
+
+def _head_input(model, x: dict) -> torch.Tensor:
+    """The head's input ([SMAF_l4; IMU_l4] globally pooled, float32), via a forward pre-hook."""
+    seen = {}
+
+    def grab(module, args):   # returns None: the input is not replaced
+        seen["f"] = torch.cat([t.float().mean(dim=(2, 3)) for t in args[0]], 1)
+
+    hook = model.head.register_forward_pre_hook(grab)
+    try:
+        model(x)
+    finally:
+        hook.remove()
+    return seen["f"]
+
+
+def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, compile_too: bool = False,
+                       repeats: int = 5, log: Callable[[str], None] = print) -> dict:
+    """All model timings for one config (see the module docstring)."""
+    from transfusionodom.config import load_config
+    from transfusionodom.model.info import model_info
+    from transfusionodom.model.network import model_from_config, optimize_for_inference
+
+    cfg = load_config(name)
+    gflop = model_info(cfg)["gflops_per_pair"]
+    torch.manual_seed(0)
+    base = model_from_config(cfg)
+    big = cfg.preprocess.height * cfg.preprocess.width >= 64 * 720
+    train_batch = train_batch or (8 if big else 4 * cfg.data.window)
+    res = {"config": name, "gflops_per_pair": gflop, "parameters": sum(p.numel() for p in base.parameters()),
+           "input": [cfg.preprocess.height, cfg.preprocess.width], "forward": {}, "train": {}}
+
+    # accuracy of bf16 against fp32 (same weights, same inputs, eval mode, BatchNorm statistics
+    # of random inputs as a trained model would have its own); the decoders start with tiny
+    # weights, so the features they read are compared too
+    calibrate_batchnorm_(base, _inputs(cfg, 4, channels_last=False))
+    x = _inputs(cfg, 4, channels_last=True)
+    x32 = {k: v.contiguous() for k, v in x.items()}
+    fast = optimize_for_inference(base)
+    with torch.inference_mode():
+        ref, f32 = base(x32), _head_input(base, x32)
+        with _autocast(True):
+            low, f16 = fast(x), _head_input(fast, x)
+    res["bf16_relative_error_outputs"] = _relative_error(low, ref)
+    res["bf16_relative_error_features"] = float((f16 - f32).norm() / f32.norm())
+    log(f"  {name}: bf16 vs fp32 relative error: outputs {res['bf16_relative_error_outputs']:.2e}, "
+        f"pooled features {res['bf16_relative_error_features']:.2e}")
+
+    for mode in _modes(compile_too):
+        model = optimize_for_inference(base, channels_last=mode["channels_last"]) if mode["fold_bn"] else base.eval()
+        if mode["compile"]:
+            model = torch.compile(model)
+        fwd = {}
+        for b in batches:
+            xb = _inputs(cfg, b, mode["channels_last"])
+            with torch.inference_mode(), _autocast(mode["bf16"]):
+                t0 = time.perf_counter()
+                model(xb)                                   # warm-up (and compilation)
+                first = time.perf_counter() - t0
+                reps = repeats if b * gflop < 100 else max(3, repeats // 2)
+                s = _median_s(lambda: model(xb), reps, warmup=0)
+            fwd[b] = {"pairs_per_s": round(b / s, 2), "ms_per_batch": round(s * 1e3, 2),
+                      "gflops_achieved": round(b * gflop / s, 1)}
+            if mode["compile"]:
+                fwd[b]["first_call_s"] = round(first, 1)
+            log(f"  {name} {mode['name']:<28} forward b{b:<3} {b / s:8.2f} pairs/s  "
+                f"{b * gflop / s:7.1f} GFLOP/s")
+        res["forward"][mode["name"]] = fwd
+    train_modes = [{"name": "fp32", "channels_last": False, "bf16": False, "compile": False},
+                   {"name": "bf16", "channels_last": False, "bf16": True, "compile": False},
+                   {"name": "bf16_channels_last", "channels_last": True, "bf16": True, "compile": False}]
+    if compile_too:
+        train_modes.append({"name": "bf16_channels_last_compiled", "channels_last": True, "bf16": True,
+                            "compile": True})
+    for mode in train_modes:
+        res["train"][mode["name"]] = _bench_train(cfg, base, mode, train_batch, max(2, repeats // 2), gflop, log, name)
+    return res
+
+
+def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, gflop: float, log, name: str) -> dict:
+    import copy
+
+    model = copy.deepcopy(base).train()
+    if mode["channels_last"]:
+        model = model.to(memory_format=torch.channels_last)
+    step_model = torch.compile(model) if mode["compile"] else model
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    x = _inputs(cfg, batch, mode["channels_last"])
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        with _autocast(mode["bf16"]):
+            out = step_model(x)
+            loss = (out["translation"].square().mean() + out["rotation"].square().mean()
+                    + out["log_var"].mean())
+        loss.backward()
+        opt.step()
+
+    s = _median_s(step, repeats, warmup=1)
+    # forward + backward is about 3x the forward FLOPs
+    r = {"batch_pairs": batch, "pairs_per_s": round(batch / s, 2), "s_per_step": round(s, 3),
+         "gflops_achieved_approx": round(3 * batch * gflop / s, 1)}
+    log(f"  {name} {mode['name']:<28} train   b{batch:<3} {batch / s:8.2f} pairs/s  ({s:.3f} s/step)")
+    return r
+
+
+def bench_model(configs=("paper.yaml", "small.yaml"), batches=(1, 8, 16), train_batch: int = 0,
+                compile_too: bool = False, repeats: int = 5, log: Callable[[str], None] = print) -> dict:
+    out = {"threads": torch.get_num_threads(), "load_average_at_start": list(os.getloadavg()),
+           "torch": torch.__version__}
+    out.update(matmul_gflops())
+    log(f"  matmul 4096^2: fp32 {out['matmul4096_fp32_gflops']} GFLOP/s, bf16 {out['matmul4096_bf16_gflops']} GFLOP/s")
+    out["configs"] = [bench_model_config(c, batches, train_batch, compile_too, repeats, log) for c in configs]
+    out.update({f"matmul_after_{k}": v for k, v in matmul_gflops().items()})
+    return out
+
+
+# --------------------------------------------------------------------------- other parts
+
+# what -> candidate (module, function) pairs, first importable one wins
+OTHERS: dict[str, tuple[tuple[str, str], ...]] = {
+    "preprocess": (("transfusionodom.preprocess", "bench_preprocess"),
+                   ("transfusionodom.preprocess.projection", "bench_preprocess"),
+                   ("transfusionodom.preprocess.benchmark", "bench_preprocess")),
+    "simulator": (("transfusionodom.sim", "bench_simulator"), ("transfusionodom.sim.bench", "bench_simulator"),
+                  ("transfusionodom.sim.writer", "bench_simulator")),
+    "loader": (("transfusionodom.data.windows", "bench_loader"), ("transfusionodom.data.bench", "bench_loader"),
+               ("transfusionodom.data", "bench_loader")),
+    "evaluate": (("transfusionodom.evaluate", "bench_evaluate"),),
+}
+
+
+def _find(what: str) -> Callable | None:
+    for module, attr in OTHERS[what]:
+        try:
+            fn = getattr(importlib.import_module(module), attr, None)
+        except ImportError:
+            continue
+        if fn is not None:
+            return fn
+    return None
+
+
+def bench_other(what: str, args: argparse.Namespace, log: Callable[[str], None] = print) -> dict:
+    fn = _find(what)
+    if fn is None:
+        where = " or ".join(f"{m}.{a}" for m, a in OTHERS[what])
+        log(f"  {what}: not available ({where} is missing)")
+        return {"skipped": f"{where} not found"}
+    if what == "loader":
+        if not args.cache:
+            log("  loader: skipped (needs --cache DIR, a pre-processed cache)")
+            return {"skipped": "no --cache given"}
+        result = fn(args.cache)
+    else:
+        result = fn()
+    log(f"  {what}: {json.dumps(result, default=str)}")
+    return result if isinstance(result, dict) else {"result": result}
+
+
+def run(args: argparse.Namespace) -> int:
+    from transfusionodom.errors import UserError
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.cache and not Path(args.cache).is_dir():
+        raise UserError("cache folder not found", args.cache)
+    parts = ["model", "preprocess", "simulator", "loader", "evaluate"] if args.what == "all" else [args.what]
+    results: dict = {}
+    for part in parts:
+        print(f"[{part}]", flush=True)
+        log = lambda s: print(s, flush=True)  # noqa: E731
+        if part == "model":
+            results["model"] = bench_model(args.configs, args.batches, args.train_batch, args.compile,
+                                           args.repeats, log)
+        else:
+            results[part] = bench_other(part, args, log)
+    if args.out:
+        from transfusionodom.fsutil import write_text
+
+        write_text(args.out, json.dumps(results, indent=1, default=str))
+        print(f"wrote {args.out}")
+    return 0
