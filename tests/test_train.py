@@ -117,7 +117,7 @@ def test_tiny_model_overfits_tiny_window_set(tmp_path):
 
 
 def test_resume_mid_epoch_reproduces_uninterrupted_losses(tmp_path):
-    # 12 pairs, window 2, stride 1 -> 11 windows, batch 2 -> 6 batches an epoch; checkpoint at step 4
+    # 12 pairs, window 2, stride 1 -> 11 windows, batch 2 -> 5 batches an epoch; checkpoint at step 4
     over = ["trainer.max_steps=9", "trainer.checkpoint_every_n_steps=4", "trainer.max_epochs=100"]
     cfg = tiny_cfg(*over)
     ref = Recorder()

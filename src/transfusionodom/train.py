@@ -376,7 +376,9 @@ class OdometryModule(L.LightningModule):
         if not isinstance(dm, WindowData):
             return max(int(t.estimated_stepping_batches), 1)
         per_rank = math.ceil(len(dm.train) / t.world_size)  # type: ignore[arg-type]
-        per_epoch = math.ceil(per_rank / dm.batch_size) / max(int(t.accumulate_grad_batches), 1)
+        drop_last = len(dm.train) > dm.batch_size * t.world_size  # type: ignore[arg-type]
+        batches = per_rank // dm.batch_size if drop_last else math.ceil(per_rank / dm.batch_size)
+        per_epoch = batches / max(int(t.accumulate_grad_batches), 1)
         steps = [math.ceil(per_epoch * t.max_epochs)] if t.max_epochs and t.max_epochs > 0 else []
         if t.max_steps and t.max_steps > 0:
             steps.append(int(t.max_steps))
@@ -449,8 +451,9 @@ class WindowData(L.LightningDataModule):
 
     def train_dataloader(self):
         rank, world = self._rank()
+        drop_last = len(self.train) > self.batch_size * world  # type: ignore[arg-type]
         return ResumableLoader(self.train, self.batch_size, True, self.seed, rank, world, self.num_workers,
-                               self.collate_fn, drop_last=False)
+                               self.collate_fn, drop_last=drop_last)
 
     def val_dataloader(self):
         rank, world = self._rank()
@@ -464,11 +467,29 @@ class WindowData(L.LightningDataModule):
         return [dl for dl in loaders] if any(isinstance(d, DataLoader) for d in loaders) else []
 
 
-def build_data(cfg: Config) -> tuple[WindowData, dict, dict]:
-    """The project's datasets (cache, windows, pairs) for ``cfg`` -> (data module, norm stats, extra info)."""
-    from transfusionodom.data import datamodule as dm_mod  # noqa: F401  (data issue)
+def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1) -> tuple[WindowData, dict]:
+    """The project's cache and datasets for ``cfg`` -> (:class:`WindowData`, IMU normalisation stats).
 
-    raise NotImplementedError  # filled in once data/ lands
+    Builds (or refreshes) the pre-processing cache of the train + val sequences first
+    (:func:`transfusionodom.data.ensure_cache`). ``norm_stats`` (from a checkpoint) replaces the
+    statistics fitted on the training split.
+    """
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.data.datamodule import TFOdomDataModule, ensure_cache
+    from transfusionodom.data.windows import collate_windows
+
+    cache = ensure_cache(cfg, workers=workers)
+    dm = TFOdomDataModule(cfg, normalization_stats=norm_stats, cache_dir=cache)
+    dm.setup()
+    if dm.train_set is None:
+        raise UserError("no training sequences left (data.train_seqs)", cache)
+    pairs = [dm.pairs_dataset(s) for s in dm.val_seqs]
+    val_pairs = ConcatDataset(pairs) if pairs else None
+    data = WindowData(dm.train_set, dm.val_set, val_pairs, batch_size=int(cfg.optim.batch_size), seed=cfg.seed,
+                      num_workers=int(cfg.data.num_workers), collate_fn=collate_windows,
+                      pair_batch_size=int(cfg.optim.batch_size) * int(cfg.data.window))
+    return data, dm.normalization_stats
 
 
 # --------------------------------------------------------------------------- trainer

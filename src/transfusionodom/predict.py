@@ -1,0 +1,293 @@
+"""Prediction: trajectories (KITTI format) with per-axis sigmas, batched from a dataset or streamed.
+
+``tfodom predict --checkpoint CKPT --data DIR --seqs 09 10 --out PRED_DIR [--batch-size B]``
+pre-processes DIR through the project's cache (with the checkpoint's pre-processing config),
+runs every consecutive pair of each sequence, chains the relative poses from the identity and
+writes
+
+- ``PRED_DIR/NN.txt``: KITTI poses (12 numbers a line, one line per frame); in the cam0 frame
+  for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame;
+- ``PRED_DIR/NN_sigma.txt``: one line per pair i (frames i -> i+1), the six predicted standard
+  deviations ``sigma = exp(s / 2)`` of x, y, z (m) and roll, pitch, yaw (rad) of the relative
+  pose, LiDAR frame, after a ``#`` header naming the columns.
+
+:class:`Predictor` is the streaming API: ``step(scan, imu, time)`` with one scan (N, 4) and the
+IMU samples (K, 7) ``[t, ax, ay, az, wx, wy, wz]`` received since the previous scan returns the
+current pose (4x4, LiDAR frame of the first scan) and its six sigmas.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from transfusionodom import config as config_mod
+from transfusionodom.errors import UserError
+from transfusionodom.loss import AXES
+
+SIGMA_HEADER = ("# predicted standard deviations of each relative pose (pair i: frame i -> i+1), LiDAR frame\n"
+                "# sigma_x[m] sigma_y[m] sigma_z[m] sigma_roll[rad] sigma_pitch[rad] sigma_yaw[rad]\n")
+
+# (batch) -> relative poses (B, 4, 4) float64, log-variances (B, 6)
+PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
+
+
+def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
+    """OdometryModule from a checkpoint (weights_only load), in eval mode on ``device``."""
+    from transfusionodom.train import OdometryModule, read_checkpoint
+
+    ckpt = read_checkpoint(checkpoint)
+    hp = ckpt["hyper_parameters"]
+    module = OdometryModule(hp["config"], hp.get("norm_stats") or None)
+    module.load_state_dict(ckpt["state_dict"])
+    return module.eval().to(device)
+
+
+def model_pair_fn(module, device: str | torch.device = "cpu") -> PairFn:
+    """The network as a :data:`PairFn` (float32, no autograd)."""
+    from transfusionodom.train import flatten_inputs
+
+    @torch.no_grad()
+    def fn(batch: dict):
+        inputs = {k: v.to(device) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
+        T, s = module.predict_pairs(inputs)
+        return T.cpu(), s.cpu()
+
+    return fn
+
+
+def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict",
+                  progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair of a :class:`~transfusionodom.data.windows.SequencePairs` in order.
+
+    Returns relative poses (N-1, 4, 4) float64 and log-variances (N-1, 6).
+    """
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from transfusionodom.data.windows import collate_windows
+
+    loader = DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows)
+    Ts, ss = [], []
+    for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
+        T, s = fn(batch)
+        Ts.append(T.double().numpy())
+        ss.append(s.float().numpy())
+    return np.concatenate(Ts), np.concatenate(ss)
+
+
+def sigma_text(s: np.ndarray) -> str:
+    """Log-variances (M, 6) -> the NN_sigma.txt text (header + one line of six sigmas per pair)."""
+    sig = np.exp(0.5 * np.asarray(s, dtype=np.float64))
+    return SIGMA_HEADER + "".join(" ".join(f"{v:.6e}" for v in row) + "\n" for row in sig)
+
+
+def read_sigmas(path: str | Path) -> np.ndarray:
+    """Read an NN_sigma.txt back: (M, 6) float64."""
+    return np.loadtxt(path, comments="#", ndmin=2)
+
+
+def _calib_tr(data: Path, seq: str) -> Optional[np.ndarray]:
+    from transfusionodom.io.formats import read_calib
+
+    calib = data / "sequences" / seq / "calib.txt"
+    return read_calib(calib)["Tr"] if calib.is_file() else None
+
+
+def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
+                    batch_size: int = 32, cache: str | None = None, workers: int = 1,
+                    progress: bool = True) -> dict[str, Path]:
+    """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt + NN_sigma.txt into ``out``.
+
+    Returns ``{seq: path of NN.txt}``.
+    """
+    from transfusionodom import geometry
+    from transfusionodom.data.datamodule import imu_image_size
+    from transfusionodom.data.windows import SequencePairs
+    from transfusionodom.fsutil import write_text
+    from transfusionodom.io.formats import write_poses
+    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
+    from transfusionodom.preprocess.imu_image import ImuNormalizer
+
+    data, out = Path(data), Path(out)
+    if not data.is_dir():
+        raise UserError("data folder not found", data)
+    cfg = config_mod.from_dict(config_mod.to_dict(cfg))  # a copy
+    cfg.data.root, cfg.data.cache = str(data), cache or ""
+    cfg.data.train_seqs, cfg.data.val_seqs = [], list(seqs)
+    cache_dir = cache_dir_for(cfg)
+    try:
+        have = set(read_manifest(cache_dir)["sequences"])
+    except UserError:
+        have = set()
+    if not set(seqs) <= have or not is_fresh(cache_dir, cfg, list(seqs)):
+        preprocess(cfg, cache_dir, list(seqs), workers=workers, progress=progress)
+    skipped = set(read_manifest(cache_dir).get("skipped", []))
+    if set(seqs) & skipped:
+        raise UserError(f"sequences {sorted(set(seqs) & skipped)} could not be pre-processed (no IMU?)", data)
+    cached = load_cache(cache_dir, cfg, list(seqs))
+    normalizer = ImuNormalizer.from_dict(norm_stats) if norm_stats else ImuNormalizer.identity()
+    written: dict[str, Path] = {}
+    for seq in seqs:
+        pairs = SequencePairs(cached[seq], modalities=tuple(cfg.data.modalities), normalizer=normalizer,
+                              imu_size=imu_image_size(cfg), imu_channels=int(cfg.preprocess.imu_channels),
+                              batched=True)
+        rel, s = predict_pairs(pairs, fn, batch_size, desc=f"predict {seq}", progress=progress)
+        poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
+        Tr = _calib_tr(data, seq)
+        if Tr is not None:
+            poses = geometry.cam_from_velo(poses, Tr)
+        written[seq] = write_poses(out / f"{seq}.txt", poses)
+        write_text(out / f"{seq}_sigma.txt", sigma_text(s))
+    return written
+
+
+# --------------------------------------------------------------------------- streaming
+
+
+@dataclass
+class StreamResult:
+    """One step of :class:`Predictor`."""
+
+    pose: np.ndarray             # (4, 4) pose of the current scan in the LiDAR frame of the first scan
+    relative: np.ndarray         # (4, 4) motion from the previous scan (identity for the first)
+    sigma: Optional[np.ndarray]  # (6,) sigmas of `relative` (x, y, z m; roll, pitch, yaw rad); None first
+    imu_valid: bool              # the IMU covered the interval (else a zero IMU window was used)
+
+
+class Predictor:
+    """Streaming odometry: one scan and the IMU samples since the previous scan at a time.
+
+    The same pre-processing as the cache (spherical projection + normals with the checkpoint's
+    ``preprocess`` config, maps stored at float16 precision like the cache; Savitzky-Golay
+    filtered IMU resampled to gamma rows on [t_prev, t_now], normalised with the checkpoint's
+    statistics). The filter sees only the recent past (``imu_history`` samples), so its end
+    effects differ slightly from the offline cache, which filters the whole stream.
+
+    Example::
+
+        p = Predictor.from_checkpoint("runs/small/checkpoints/best.ckpt")
+        for scan, imu, t in stream:          # (N, 4) float32, (K, 7) [t, ax..wz], seconds
+            r = p.step(scan, imu, t)
+            r.pose, r.sigma
+    """
+
+    def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64):
+        from transfusionodom.preprocess.imu_image import ImuNormalizer
+        from transfusionodom.preprocess.projection import ProjectionParams
+
+        self.module = module.eval().to(device)
+        self.device = device
+        self.cfg = module.cfg
+        stats = module.hparams.get("norm_stats") or None
+        self.normalizer = ImuNormalizer.from_dict(stats) if stats else ImuNormalizer.identity()
+        self.params = ProjectionParams.from_config(self.cfg.preprocess)
+        self.imu_history = int(imu_history)
+        self._fn = model_pair_fn(self.module, device)
+        self.reset()
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str | Path, device: str | torch.device = "cpu", **kw) -> "Predictor":
+        return cls(load_module(checkpoint, device), device, **kw)
+
+    def reset(self) -> None:
+        """Start a new trajectory at the identity."""
+        self._prev: Optional[dict[str, np.ndarray]] = None
+        self._prev_time: Optional[float] = None
+        self._imu = np.zeros((0, 7))
+        self.pose = np.eye(4)
+
+    def _maps(self, scan: np.ndarray) -> dict[str, np.ndarray]:
+        from transfusionodom.preprocess import scan_maps
+
+        m = scan_maps(np.asarray(scan, dtype=np.float32), self.params)
+        # the cache stores (3, H, W) float16 maps
+        return {"vertex": m.vertex.transpose(2, 0, 1).astype(np.float16).astype(np.float32),
+                "normal": m.normal.transpose(2, 0, 1).astype(np.float16).astype(np.float32)}
+
+    def _imu_window(self, t0: float, t1: float) -> tuple[np.ndarray, bool]:
+        from transfusionodom.preprocess.imu_image import resample_imu, savgol_filter_stream
+
+        p = self.cfg.preprocess
+        gamma = int(p.imu_gamma)
+        buf = self._imu
+        if len(buf) < 2 or buf[0, 0] > t0 + 0.02 or buf[-1, 0] < t1 - 0.02:
+            return np.zeros((gamma, 6), np.float32), False
+        filt = savgol_filter_stream(buf, int(p.savgol_window), int(p.savgol_order))
+        if filt[0, 0] > t0:  # hold the end values within one sample period, like the cache
+            filt = np.vstack([np.r_[t0, filt[0, 1:]], filt])
+        if filt[-1, 0] < t1:
+            filt = np.vstack([filt, np.r_[t1, filt[-1, 1:]]])
+        return resample_imu(filt[:, 0], filt[:, 1:], t0, t1, gamma).astype(np.float32), True
+
+    def _inputs(self, cur: dict, imu_win: np.ndarray) -> dict[str, torch.Tensor]:
+        from transfusionodom.data.datamodule import imu_image_size
+        from transfusionodom.preprocess.imu_image import imu_image
+
+        x: dict[str, torch.Tensor] = {}
+        for m in ("vertex", "normal"):
+            if m in self.cfg.data.modalities:
+                x[m] = torch.from_numpy(np.concatenate([self._prev[m], cur[m]], 0))[None, None]  # (1, 1, 6, H, W)
+        if "imu" in self.cfg.data.modalities:
+            img = imu_image(self.normalizer(imu_win[None]), *imu_image_size(self.cfg),
+                            int(self.cfg.preprocess.imu_channels))  # (1, C, Hi, Wi)
+            x["imu"] = torch.from_numpy(img)[None]  # (1, 1, C, Hi, Wi)
+        other = [m for m in self.cfg.data.modalities if m not in x]
+        if other:
+            raise UserError(f"the streaming Predictor handles vertex, normal and imu only, not {other}")
+        return x
+
+    def step(self, scan: np.ndarray, imu: Optional[np.ndarray], time: float) -> StreamResult:
+        """Add one scan (N, 4) at ``time`` (s) and the IMU rows (K, 7) received since the previous scan."""
+        if imu is not None and len(imu):
+            imu = np.asarray(imu, dtype=np.float64).reshape(-1, 7)
+            self._imu = np.vstack([self._imu, imu])[-self.imu_history:]
+        cur = self._maps(scan)
+        time = float(time)
+        if self._prev is None:
+            self._prev, self._prev_time = cur, time
+            return StreamResult(self.pose.copy(), np.eye(4), None, True)
+        if not time > self._prev_time:
+            raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
+        win, ok = self._imu_window(self._prev_time, time)
+        T, s = self._fn({"inputs": self._inputs(cur, win)})
+        rel = T[0].double().numpy()
+        self.pose = self.pose @ rel
+        self._prev, self._prev_time = cur, time
+        # keep the samples that can still reach into the next interval
+        keep = self._imu[:, 0] >= time - 1.0
+        self._imu = self._imu[keep] if keep.any() else self._imu[-1:]
+        return StreamResult(self.pose.copy(), rel, np.exp(0.5 * s[0].double().numpy()), ok)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint of tfodom train (last.ckpt, best.ckpt)")
+    parser.add_argument("--data", required=True, help="dataset folder (KITTI layout or the Gazebo layout)")
+    parser.add_argument("--seqs", nargs="+", required=True, help="sequences to predict, e.g. 09 10")
+    parser.add_argument("--out", required=True, help="folder for NN.txt and NN_sigma.txt")
+    parser.add_argument("--batch-size", type=int, default=32, help="pairs per forward pass (default 32)")
+    parser.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    parser.add_argument("--workers", type=int, default=1, help="processes for pre-processing")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.batch_size < 1:
+        raise UserError("--batch-size must be >= 1", "tfodom predict")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {args.device}: no CUDA device here", "tfodom predict")
+    module = load_module(args.checkpoint, args.device)
+    seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
+    written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
+                              model_pair_fn(module, args.device), args.batch_size, args.cache, args.workers)
+    for seq, path in written.items():
+        print(f"{seq}: {path} and {path.with_name(f'{seq}_sigma.txt')}")
+    return 0

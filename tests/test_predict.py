@@ -1,0 +1,107 @@
+"""Prediction: dataset -> KITTI poses + sigmas -> evaluate round trip, the CLI, and the streaming API."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from transfusionodom import geometry
+from transfusionodom.cli import main
+from transfusionodom.config import load_config
+from transfusionodom.io.formats import read_poses
+from transfusionodom.metrics import evaluate_sequence
+from transfusionodom.predict import (Predictor, model_pair_fn, predict_dataset, read_sigmas)
+from transfusionodom.train import OdometryModule
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "configs" / "tiny.yaml"
+FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory):
+    sim = pytest.importorskip("transfusionodom.sim.simulate", reason="simulator not available")
+    out = tmp_path_factory.mktemp("sim") / "data"
+    sim.simulate(out, seqs=("00",), frames=FRAMES, seed=3, columns=512, workers=1)
+    return out
+
+
+def tiny(*over):
+    return load_config(TINY, list(over))
+
+
+def oracle(batch):
+    """A 'perfect' predictor: the ground-truth relative pose of each pair, sigma = 1."""
+    T = batch["f2f"].flatten(0, 1).double()  # (B, 4, 4)
+    return T, torch.zeros(T.shape[0], 6)
+
+
+def test_predict_evaluate_round_trip_with_perfect_predictor(sim_data, tmp_path):
+    cfg = tiny()
+    written = predict_dataset(cfg, {}, sim_data, ["00"], tmp_path / "pred", oracle, batch_size=5, progress=False)
+    pred, _ = read_poses(written["00"])
+    gt, _ = read_poses(sim_data / "poses" / "00.txt")  # cam0 frame
+    assert pred.shape == gt.shape == (FRAMES, 4, 4)
+    assert np.abs(pred - gt).max() < 1e-4  # float32 GT pairs chained, back in cam0 with Tr
+    m = evaluate_sequence(gt, pred)
+    assert m["ate_rmse"] < 1e-4 and m["rpe_trans_mean"] < 1e-4
+    sig_path = tmp_path / "pred" / "00_sigma.txt"
+    assert sig_path.read_text().startswith("# ")
+    assert "sigma_roll[rad]" in sig_path.read_text()
+    sig = read_sigmas(sig_path)
+    assert sig.shape == (FRAMES - 1, 6) and np.allclose(sig, 1.0)
+
+
+def test_cli_predict_writes_trajectory_and_refuses_bad_checkpoint(sim_data, tmp_path, capsys):
+    module = OdometryModule(tiny())
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    out = tmp_path / "pred"
+    rc = main(["predict", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
+               "--out", str(out), "--batch-size", "4"])
+    assert rc == 0
+    poses, _ = read_poses(out / "00.txt")
+    assert poses.shape == (FRAMES, 4, 4) and np.allclose(poses[0], np.eye(4), atol=1e-9)
+    sig = read_sigmas(out / "00_sigma.txt")
+    assert sig.shape == (FRAMES - 1, 6) and np.isfinite(sig).all() and (sig > 0).all()
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["predict", "--checkpoint", str(bad), "--data", str(sim_data), "--seqs", "00",
+                 "--out", str(tmp_path / "p2")]) == 2
+    assert "cannot read checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "p2").exists()
+
+
+def test_streaming_predictor_matches_batched_prediction(sim_data, tmp_path):
+    from transfusionodom.io.sources import open_sequence
+
+    for mods in (["vertex", "normal"], ["vertex", "normal", "imu"]):
+        cfg = tiny(f"data.modalities=[{','.join(mods)}]")
+        torch.manual_seed(0)
+        module = OdometryModule(cfg).eval()
+        written = predict_dataset(cfg, {}, sim_data, ["00"], tmp_path / "b", model_pair_fn(module), progress=False)
+        seq = open_sequence("kitti", sim_data, "00")
+        p = Predictor(module)
+        rels, sigmas = [], []
+        for i in range(len(seq)):
+            t_prev = seq.times[i - 1] if i else -np.inf
+            imu = seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])]
+            r = p.step(seq.scan(i), imu, seq.times[i])
+            if i == 0:
+                assert r.sigma is None and np.allclose(r.pose, np.eye(4))
+                continue
+            assert r.imu_valid or "imu" not in mods
+            rels.append(r.relative)
+            sigmas.append(r.sigma)
+        batch_sig = read_sigmas(tmp_path / "b" / "00_sigma.txt")
+        stream_poses = geometry.cam_from_velo(geometry.chain(np.stack(rels)), seq.Tr)
+        batch_poses, _ = read_poses(written["00"])
+        if mods == ["vertex", "normal"]:  # same maps -> same numbers
+            assert np.abs(stream_poses - batch_poses).max() < 1e-5
+            assert np.allclose(np.stack(sigmas), batch_sig, rtol=1e-4)
+        else:  # the causal IMU filter differs slightly from the offline one at the window ends
+            assert np.abs(stream_poses - batch_poses).max() < 0.05
+            assert np.allclose(np.stack(sigmas), batch_sig, rtol=0.05)
