@@ -126,3 +126,16 @@ def test_uncertainty_command_refuses_missing_sigma_file(tmp_path):
     assert main(["uncertainty", "--pred", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt"),
                  "--seq", "00", "--out", str(tmp_path / "o")]) == 2
     assert not (tmp_path / "o" / "00_calibration.json").exists()
+
+
+def test_reads_the_sigma_files_predict_writes(tmp_path):
+    from transfusionodom.predict import sigma_text
+
+    s = np.log(np.array([[0.1, 0.2, 0.3, 0.01, 0.02, 0.03]]) ** 2).repeat(4, axis=0)   # log-variances
+    (tmp_path / "00_sigma.txt").write_text(sigma_text(s))
+    sig = U.read_sigmas(tmp_path / "00_sigma.txt", 4)
+    np.testing.assert_allclose(sig[0], [0.1, 0.2, 0.3, 0.01, 0.02, 0.03], rtol=1e-5)
+    from transfusionodom.errors import UserError
+
+    with pytest.raises(UserError):
+        U.read_sigmas(tmp_path / "00_sigma.txt", 5)
