@@ -10,8 +10,8 @@ Two generators:
 
 * :func:`town_trajectory`: Ackermann-like driving (the velocity is along the heading, no side
   slip): a C2 speed profile 0-15 m/s with accelerations and stops, curvature as a function of
-  arc length with smooth (clothoid-like) entries into turns of several radii chosen to keep the
-  lateral acceleration below 2.5 m/s^2, height and attitude from the terrain's slope, plus small
+  arc length with smooth (clothoid-like) entries into turns of radii 8-250 m; the driver slows
+  down ahead of each turn to keep the lateral acceleration near 2.5 m/s^2, height and attitude from the terrain's slope, plus small
   suspension motion (pitch under braking, roll in turns, speed-scaled oscillations).
 * :func:`replay_trajectory`: a real KITTI ground truth (Velodyne frame), lightly smoothed so
   that it has derivatives.
@@ -110,34 +110,39 @@ def _speed_profile(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
 
 
 RADII = (8.0, 12.0, 20.0, 35.0, 60.0, 120.0, 250.0)
+A_LAT_MAX = 2.5   # m/s^2, the lateral acceleration the driver allows
+A_BRAKE = 1.8     # m/s^2, deceleration used to slow down before a turn
 
 
-def _curvature_profile(rng: np.random.Generator, s: np.ndarray, v: np.ndarray, a_lat_max: float = 2.5):
-    """Curvature (1/m) at each arc length in ``s``: straights and turns with smooth entries."""
+def _curvature_profile(rng: np.random.Generator, s: np.ndarray) -> np.ndarray:
+    """Curvature (1/m) on an arc-length grid ``s``: straights and turns of several radii with
+    smooth (clothoid-like) entries and exits."""
     kappa = np.zeros_like(s)
-    pos = rng.uniform(10.0, 50.0)
+    pos = rng.uniform(10.0, 40.0)
     heading = 0.0
     while pos < s[-1]:
-        angle = rng.uniform(np.deg2rad(20.0), np.deg2rad(100.0))
+        angle = rng.uniform(np.deg2rad(25.0), np.deg2rad(100.0))
         sign = 1.0 if rng.random() < 0.5 else -1.0
         if abs(heading + sign * angle) > 1.2 * np.pi:
             sign = -sign
-        feasible = []
-        for R in RADII:
-            L = angle * R
-            seg = (s >= pos) & (s <= pos + L + min(0.35 * L, 12.0))
-            vmax = float(v[seg].max()) if seg.any() else float(v[-1])
-            if vmax ** 2 / R <= a_lat_max:
-                feasible.append(R)
-        R = feasible[int(rng.integers(min(3, len(feasible))))] if feasible else RADII[-1]
+        R = float(RADII[int(rng.integers(len(RADII)))])
         L = angle * R
         ramp = min(0.35 * L, 12.0)
         c = L - ramp  # integral of the smooth window = ramp + c = L -> heading change = angle
         w = _smootherstep((s - pos) / ramp) - _smootherstep((s - pos - ramp - c) / ramp)
         kappa += sign / R * w
         heading += sign * angle
-        pos += 2 * ramp + c + rng.uniform(15.0, 90.0)
+        pos += 2 * ramp + c + rng.uniform(15.0, 80.0)
     return kappa
+
+
+def _speed_limit(s: np.ndarray, kappa: np.ndarray) -> np.ndarray:
+    """Speed (m/s) allowed at each arc length: lateral acceleration in turns, braking ahead of them."""
+    vlim = np.sqrt(A_LAT_MAX / np.maximum(np.abs(kappa), 1e-4))
+    v2 = vlim ** 2
+    for i in range(len(s) - 2, -1, -1):  # look ahead: be able to brake down to the next limit
+        v2[i] = min(v2[i], v2[i + 1] + 2 * A_BRAKE * (s[i + 1] - s[i]))
+    return np.sqrt(v2)
 
 
 def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_height: float,
@@ -147,9 +152,18 @@ def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_h
     Returns the trajectory and the driven path (M, 2) in the world xy plane.
     """
     t = np.arange(-margin, duration + margin + dt / 2, dt)
-    v = _speed_profile(rng, t)
+    v_plan = _speed_profile(rng, t)
+    s_grid = np.arange(0.0, 16.0 * (t[-1] - t[0]) + 50.0, 0.25)
+    k_grid = _curvature_profile(rng, s_grid)
+    vlim = _speed_limit(s_grid, k_grid)
+    v = np.empty_like(t)
+    s_now = 0.0
+    for i in range(len(t)):  # the driver follows the plan but never exceeds the limit ahead
+        v[i] = min(v_plan[i], np.interp(s_now, s_grid, vlim))
+        s_now += v[i] * dt
+    v = np.maximum(gaussian_filter1d(v, 0.35 / dt, mode="nearest"), 0.0)
     s = cumulative_trapezoid(v, t, initial=0.0)
-    kappa = _curvature_profile(rng, s, v)
+    kappa = np.interp(s, s_grid, k_grid)
     yaw = rng.uniform(-np.pi, np.pi) + cumulative_trapezoid(v * kappa, t, initial=0.0)
     x = cumulative_trapezoid(v * np.cos(yaw), t, initial=0.0)
     y = cumulative_trapezoid(v * np.sin(yaw), t, initial=0.0)
@@ -173,8 +187,15 @@ def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_h
 
 def replay_trajectory(poses_velo: np.ndarray, times: np.ndarray, smooth_frames: float = 1.5) -> Trajectory:
     """A smooth trajectory through real poses (N, 4, 4) (Velodyne frame) at ``times`` (N,)."""
-    xyz = gaussian_filter1d(poses_velo[:, :3, 3], smooth_frames, axis=0, mode="nearest")
-    eul = Rotation.from_matrix(poses_velo[:, :3, :3]).as_euler("xyz")
-    eul = np.unwrap(eul, axis=0)
-    eul = gaussian_filter1d(eul, smooth_frames, axis=0, mode="nearest")
-    return Trajectory(times, xyz, eul)
+    xyz = _smooth(poses_velo[:, :3, 3], smooth_frames)
+    eul = np.unwrap(Rotation.from_matrix(poses_velo[:, :3, :3]).as_euler("xyz"), axis=0)
+    return Trajectory(times, xyz, _smooth(eul, smooth_frames))
+
+
+def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 that keeps the ends and linear trends there (odd reflection)."""
+    k = min(int(np.ceil(4 * sigma)), len(x) - 1)
+    if sigma <= 0 or k < 1:
+        return x.copy()
+    pad = np.concatenate([2 * x[:1] - x[k:0:-1], x, 2 * x[-1:] - x[-2:-k - 2:-1]])
+    return gaussian_filter1d(pad, sigma, axis=0, mode="nearest")[k:k + len(x)]
