@@ -239,7 +239,7 @@ def kiss_icp(scans, opts: KissOptions) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------- command
-def _detect_sensor(data: Path) -> str:
+def detect_sensor(data: Path) -> str:
     """``vlp16`` if DIR/dataset.json names a VLP-16, else ``hdl64`` (KITTI's)."""
     meta = data / "dataset.json"
     if meta.is_file():
@@ -250,6 +250,9 @@ def _detect_sensor(data: Path) -> str:
         if "vlp16" in text or "vlp-16" in text or "vlp_16" in text:
             return "vlp16"
     return "hdl64"
+
+
+_detect_sensor = detect_sensor   # old name, kept for callers
 
 
 def run_baseline(name: str, seq, opts: KissOptions | None = None,
@@ -312,46 +315,64 @@ def source_options(name: str, source: str, imu_source: str = "oxts", imu_root: s
     return {}
 
 
-def run(args: argparse.Namespace) -> int:
+def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str | Path, *,
+                   source: str = "kitti", sensor: str = "auto", min_range: float | None = None,
+                   max_range: float | None = None, voxel_size: float | None = None, threads: int = 0,
+                   imu_source: str = "oxts", imu_root: str | None = None, gravity: str = "oxts",
+                   log=print) -> dict:
+    """Run baseline ``name`` on ``seqs`` of ``data`` and write NN.txt (cam0), NN_time.txt and
+    baseline_NAME.json into ``out``; return the summary. What ``tfodom baseline`` does.
+
+    Every sequence is opened before anything is written (a bad one fails the whole call).
+    """
     from transfusionodom.fsutil import write_text
     from transfusionodom.geometry import cam_from_velo
     from transfusionodom.io.formats import write_poses
     from transfusionodom.io.sources import list_sequences, open_sequence
 
-    seqs = args.seqs or list_sequences(args.source, args.data)
+    if name not in BASELINES:
+        raise UserError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
+    data, out = Path(data), Path(out)
+    seqs = list(seqs) if seqs else list_sequences(source, data)
     if not seqs:
-        raise UserError("no sequences found", args.data)
+        raise UserError("no sequences found", data)
     opts = None
-    if args.name == "kiss-icp":
-        sensor = _detect_sensor(args.data) if args.sensor == "auto" else args.sensor
-        opts = kiss_options(sensor, args.min_range, args.max_range, args.voxel_size, args.threads)
-    summary = {"baseline": args.name, "data": str(args.data), "options": asdict(opts) if opts else {},
-               "sequences": {}}
-    if args.name == "constant-velocity":
+    if name == "kiss-icp":
+        opts = kiss_options(detect_sensor(data) if sensor == "auto" else sensor, min_range, max_range,
+                            voxel_size, threads)
+    summary = {"baseline": name, "data": str(data), "options": asdict(opts) if opts else {}, "sequences": {}}
+    if name == "constant-velocity":
         summary["options"]["rule"] = "ground-truth f2f motion of pair 0 repeated for every pair"
-    if args.name == "imu":
+    if name == "imu":
         summary["options"]["rule"] = ("strapdown from the GT pose of frame 0 and the velocity fitting GT frame 1; "
                                       "gravity 9.81 m/s^2, direction from the OXTS roll/pitch at the first scan, "
                                       "else -z of the first LiDAR frame")
-    # open everything first so that a bad sequence fails before anything is written
-    src_opts = source_options(args.name, args.source, args.imu_source, args.imu_root)
-    opened = [open_sequence(args.source, args.data, s, **src_opts) for s in seqs]
+    src_opts = source_options(name, source, imu_source, imu_root)
+    opened = [open_sequence(source, data, s, **src_opts) for s in seqs]
     for s, seq in zip(seqs, opened):
-        gravity = (0.0, 0.0, -GRAVITY)
-        if args.name == "imu":
+        g = (0.0, 0.0, -GRAVITY)
+        if name == "imu":
             att = None
-            if args.gravity == "oxts" and args.source == "kitti":
-                att = oxts_attitude_at_first_scan(Path(args.imu_root) if args.imu_root else args.data / "raw", s)
+            if gravity == "oxts" and source == "kitti" and imu_source == "oxts":
+                att = oxts_attitude_at_first_scan(Path(imu_root) if imu_root else data / "raw", s)
             if att is not None:
-                gravity = tuple(gravity_from_attitude(*att))
+                g = tuple(gravity_from_attitude(*att))
             summary["options"].setdefault("gravity", {})[s] = {
                 "from": "OXTS roll/pitch at the first scan" if att is not None else "-z of the first LiDAR frame",
-                "vector_m_s2": [float(v) for v in gravity]}
-        poses, secs = run_baseline(args.name, seq, opts, gravity)
-        write_poses(args.out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
-        write_text(args.out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
+                "vector_m_s2": [float(v) for v in g]}
+        poses, secs = run_baseline(name, seq, opts, g)
+        write_poses(out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
+        write_text(out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
         summary["sequences"][s] = {"frames": len(seq), "total_s": float(secs.sum()),
                                    "mean_ms": float(1e3 * secs.mean()), "median_ms": float(1e3 * np.median(secs))}
-        print(f"{args.name} {s}: {len(seq)} frames, {1e3 * secs.mean():.2f} ms/frame -> {args.out / (s + '.txt')}")
-    write_text(args.out / f"baseline_{args.name}.json", json.dumps(summary, indent=2) + "\n")
+        if log is not None:
+            log(f"{name} {s}: {len(seq)} frames, {1e3 * secs.mean():.2f} ms/frame -> {out / (s + '.txt')}")
+    write_text(out / f"baseline_{name}.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def run(args: argparse.Namespace) -> int:
+    write_baseline(args.name, args.data, args.seqs, args.out, source=args.source, sensor=args.sensor,
+                   min_range=args.min_range, max_range=args.max_range, voxel_size=args.voxel_size,
+                   threads=args.threads, imu_source=args.imu_source, imu_root=args.imu_root, gravity=args.gravity)
     return 0
