@@ -218,6 +218,8 @@ def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
     assert parse_frames(":", 4) == range(0, 4)
     with pytest.raises(UserError):
         parse_frames("8:9", 5)
+    with pytest.raises(UserError):
+        analyse(model, _pairs(2), show_frame=7)
 
 
 def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path):

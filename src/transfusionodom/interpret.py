@@ -163,6 +163,9 @@ def analyse(model, pairs: Iterable[Pair], show_frame: int | None = None, k: int 
         rec.remove()
     if not res.frames:
         raise UserError("no frame pairs to analyse (check --frames)")
+    if not res.shown:
+        raise UserError(f"--show-frame {show_frame} is not among the analysed pairs "
+                        f"{min(res.frames)}..{max(res.frames)}")
     return res
 
 
