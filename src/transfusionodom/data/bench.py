@@ -7,7 +7,7 @@ from pathlib import Path
 
 from torch.utils.data import DataLoader
 
-from transfusionodom.data.windows import WindowDataset, collate_windows
+from transfusionodom.data.windows import WindowDataset, collate_windows, tune_malloc, worker_init
 from transfusionodom.preprocess.cache import load_cache
 
 
@@ -21,6 +21,7 @@ def bench_loader(cache_dir: str | Path, num_workers: int = 0, batch_size: int = 
     window, so a batch holds ``batch_size * window`` pairs. ``batched=False``
     measures the per-sample path with torch's default collate.
     """
+    tune_malloc()
     seqs = load_cache(cache_dir)
     ds = WindowDataset(seqs, window=window, stride=stride, modalities=modalities, drop_invalid=False,
                        require_poses=False, imu_channels=imu_channels, batched=batched)
@@ -28,7 +29,7 @@ def bench_loader(cache_dir: str | Path, num_workers: int = 0, batch_size: int = 
         raise ValueError(f"{cache_dir}: no window of {window} pairs to time")
     kw = {"collate_fn": collate_windows} if batched else {}
     dl = DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=num_workers,
-                    persistent_workers=num_workers > 0, **kw)
+                    persistent_workers=num_workers > 0, worker_init_fn=worker_init if num_workers else None, **kw)
     pairs, n, t0 = 0, 0, None
     while True:
         for batch in dl:

@@ -20,7 +20,8 @@ from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
 from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
 from transfusionodom.preprocess.imu_image import ImuNormalizer
-from transfusionodom.data.windows import SequencePairs, WindowDataset, collate_windows, fit_normalizer
+from transfusionodom.data.windows import (SequencePairs, WindowDataset, collate_windows, fit_normalizer,
+                                          tune_malloc, worker_init)
 
 
 def ensure_cache(cfg, workers: int = 1, progress: bool = True) -> Path:
@@ -94,6 +95,7 @@ class TFOdomDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.cached:
             return
+        tune_malloc()
         m = read_manifest(self.cache_dir)
         skipped = set(m.get("skipped", []))
         train = self._split(self.cfg.data.train_seqs, skipped)
@@ -138,6 +140,7 @@ class TFOdomDataModule(L.LightningDataModule):
         nw = int(self.cfg.data.num_workers)
         return DataLoader(ds, batch_size=batch_size or int(self.cfg.optim.batch_size), shuffle=shuffle,
                           num_workers=nw, collate_fn=collate_windows, drop_last=drop_last,
+                          worker_init_fn=worker_init if nw else None,
                           persistent_workers=nw > 0, pin_memory=torch.cuda.is_available())
 
     def train_dataloader(self) -> DataLoader:

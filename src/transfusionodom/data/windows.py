@@ -33,6 +33,32 @@ LIDAR = ("vertex", "normal")
 IMAGES = ("rgb", "depth")
 
 
+def tune_malloc() -> bool:
+    """Let glibc keep freed large blocks (batches are ~100 MB each) instead of returning them to the OS.
+
+    Without it every batch pays fresh page faults (measured: ~2.5x the cost of filling
+    reused memory). Process-wide; set ``TFODOM_MALLOPT=0`` to leave malloc alone.
+    Returns whether it was applied.
+    """
+    import ctypes
+    import os
+
+    if os.environ.get("TFODOM_MALLOPT", "1") == "0":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 4 << 30))
+    except (OSError, AttributeError):
+        return False
+
+
+def worker_init(_: int) -> None:
+    """DataLoader ``worker_init_fn``: one thread per worker, malloc tuned."""
+    torch.set_num_threads(1)
+    tune_malloc()
+
+
 def relative_targets(poses: np.ndarray, start: int, window: int) -> tuple[np.ndarray, np.ndarray]:
     """f2f (W, 4, 4) ``inv(T_i) T_{i+1}`` and f2g (W, 4, 4) ``inv(T_s) T_{i+1}`` for i = s .. s+W-1 (float64)."""
     T = np.asarray(poses[start:start + window + 1], dtype=np.float64)        # (W+1, 4, 4)
@@ -186,6 +212,10 @@ class WindowDataset(Dataset):
 
     def get_batch(self, ks: list[int]) -> dict:
         """A whole batch (B, ...) of windows ``ks`` written straight into its tensors (no stacking copy)."""
+        if torch.utils.data.get_worker_info() is not None:
+            # in a worker, torch's collate writes the batch straight into shared memory
+            # (measured faster than filling a shared batch in place)
+            return {**default_collate([self[k] for k in ks]), "_batched": True}
         B, W = len(ks), self.window
         inputs = {m: torch.empty((B, *shape)) for m, shape in self._shapes().items()}
         f2f, f2g = torch.empty(B, W, 4, 4), torch.empty(B, W, 4, 4)

@@ -1,0 +1,223 @@
+"""Windows over the cache: targets compose back to the GT, inputs stack the right frames, splits, loaders."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from fake_kitti import make_kitti
+from transfusionodom.config import load_config
+from transfusionodom.data import SequencePairs, WindowDataset, collate_windows, fit_normalizer, relative_targets
+from transfusionodom.errors import UserError
+from transfusionodom.geometry import chain
+from transfusionodom.io.sources import DataWarning
+from transfusionodom.preprocess.cache import load_cache, preprocess
+from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_image
+
+SMALL = ["preprocess.height=8", "preprocess.width=48", "preprocess.image_height=6", "preprocess.image_width=20"]
+
+
+def _cfg(root, cache, *extra):
+    return load_config(None, [f"data.root={root}", f"data.cache={cache}", *SMALL, "data.train_seqs=[00,01]",
+                              "data.val_seqs=[02]", "data.window=3", "data.stride=2", "optim.batch_size=2", *extra])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("win")
+    root = make_kitti(tmp / "d", seqs=("00", "01", "02"), n=12, images=True, drop=[(0.75, 1.0)])
+    cfg = _cfg(root, tmp / "c")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        preprocess(cfg, tmp / "c", progress=False)
+    return cfg, load_cache(tmp / "c", cfg)
+
+
+def test_window_targets_compose_back_to_the_ground_truth(data):
+    _, c = data
+    ds = WindowDataset(c, window=4, stride=1, drop_invalid=False)
+    for k in (0, 5, len(ds) - 1):
+        item = ds[k]
+        T = c[item["seq"]].poses
+        s = item["start"]
+        f2f, f2g = item["f2f"].double(), item["f2g"].double()
+        # chaining the f2f steps gives the f2g poses ...
+        np.testing.assert_allclose(chain(f2f)[1:].numpy(), f2g.numpy(), atol=1e-5)
+        # ... which are inv(T_s) T_{i+1} of the ground truth
+        for i in range(4):
+            np.testing.assert_allclose(f2g[i].numpy(), np.linalg.inv(T[s]) @ T[s + i + 1], atol=1e-5)
+            np.testing.assert_allclose(f2f[i].numpy(), np.linalg.inv(T[s + i]) @ T[s + i + 1], atol=1e-5)
+        # and the forward drive is +x in the LiDAR frame
+        assert torch.all(f2f[:, 0, 3] > 0.7)
+
+
+def test_relative_targets_first_f2g_is_the_first_f2f():
+    T = np.tile(np.eye(4), (5, 1, 1))
+    T[:, 0, 3] = [0, 1, 3, 6, 10]
+    f2f, f2g = relative_targets(T, 1, 3)
+    np.testing.assert_allclose(f2f[:, 0, 3], [2, 3, 4])
+    np.testing.assert_allclose(f2g[:, 0, 3], [2, 5, 9])
+
+
+def test_inputs_stack_frames_i_and_i_plus_1_channels_first(data):
+    cfg, c = data
+    ds = WindowDataset(c, window=3, stride=1, modalities=("vertex", "normal", "imu", "rgb", "depth"),
+                       drop_invalid=False, imu_size=(5, 7), imu_channels=3)
+    item = ds[4]
+    cs, s = c[item["seq"]], item["start"]
+    v, n = item["inputs"]["vertex"], item["inputs"]["normal"]
+    assert v.shape == (3, 6, 8, 48) and v.dtype == torch.float32 and n.shape == (3, 6, 8, 48)
+    for i in range(3):
+        np.testing.assert_array_equal(v[i, :3].numpy(), cs.vertex[s + i].astype(np.float32))
+        np.testing.assert_array_equal(v[i, 3:].numpy(), cs.vertex[s + i + 1].astype(np.float32))
+        np.testing.assert_array_equal(n[i, 3:].numpy(), cs.normal[s + i + 1].astype(np.float32))
+    rgb, depth = item["inputs"]["rgb"], item["inputs"]["depth"]
+    assert rgb.shape == (3, 6, 6, 20) and depth.shape == (3, 2, 6, 20)
+    np.testing.assert_allclose(rgb[1, 3:].numpy(), cs.rgb[s + 2] / 255.0, atol=1e-7)
+    np.testing.assert_array_equal(depth[2, 0].numpy(), cs.depth[s + 2].astype(np.float32))
+    # IMU image: the normalised window of each pair resized to (5, 7), 3 planes
+    imu = item["inputs"]["imu"]
+    assert imu.shape == (3, 3, 5, 7)
+    want = imu_image(ds.normalizer(cs.imu[s:s + 3]), 5, 7, 3)
+    np.testing.assert_allclose(imu.numpy(), want, atol=1e-6)
+
+
+def test_training_windows_leave_out_pairs_without_imu(data):
+    _, c = data
+    valid = {k: v.imu_valid for k, v in c.items()}
+    assert not valid["00"].all()
+    ds = WindowDataset(c, window=3, stride=1)
+    assert ds.dropped > 0 and len(ds) > 0
+    for name, s in ds.index:
+        assert valid[name][s:s + 3].all()
+    every = WindowDataset(c, window=3, stride=1, drop_invalid=False)
+    assert len(every) == len(ds) + ds.dropped == 3 * (11 - 3 + 1)
+    bad = [k for k, (name, s) in enumerate(every.index) if not valid[name][s:s + 3].all()]
+    assert not every[bad[0]]["valid"].all()
+    # without the IMU modality nothing is dropped
+    assert len(WindowDataset(c, window=3, stride=1, modalities=("vertex",))) == len(every)
+
+
+def test_stride_and_tail(data):
+    _, c = data
+    ds = WindowDataset({"02": c["02"]}, window=4, stride=3, drop_invalid=False)
+    assert [s for _, s in ds.index] == [0, 3, 6]
+    tail = WindowDataset({"02": c["02"]}, window=4, stride=3, drop_invalid=False, tail=True)
+    assert [s for _, s in tail.index] == [0, 3, 6, 7]
+
+
+def test_default_collate_and_the_batched_path_give_the_same_batch(data):
+    _, c = data
+    mods = ("vertex", "normal", "imu", "depth")
+    a = WindowDataset(c, window=3, stride=2, modalities=mods)
+    b = WindowDataset(c, window=3, stride=2, modalities=mods, normalizer=a.normalizer, batched=True)
+    ba = next(iter(DataLoader(a, batch_size=3)))
+    bb = next(iter(DataLoader(b, batch_size=3, collate_fn=collate_windows)))
+    assert set(ba) == set(bb) == {"inputs", "f2f", "f2g", "valid", "seq", "start"}
+    assert ba["inputs"]["vertex"].shape == (3, 3, 6, 8, 48) and ba["start"].dtype == torch.int64
+    assert bb["seq"] == ba["seq"] and isinstance(bb["seq"], list)
+    for k in ("f2f", "f2g", "valid", "start"):
+        assert torch.equal(ba[k], bb[k])
+    for m in mods:
+        assert torch.equal(ba["inputs"][m], bb["inputs"][m])
+
+
+def test_sequence_pairs_cover_every_pair_in_order(data):
+    _, c = data
+    ds = SequencePairs(c["00"], normalizer=ImuNormalizer.identity())
+    assert len(ds) == 11
+    item = ds[7]
+    assert item["inputs"]["vertex"].shape == (1, 6, 8, 48) and item["start"] == 7
+    np.testing.assert_allclose(item["f2f"][0].numpy(), np.linalg.inv(c["00"].poses[7]) @ c["00"].poses[8], atol=1e-5)
+    assert [int(ds[i]["valid"][0]) for i in range(11)] == [int(v) for v in c["00"].imu_valid]
+
+
+def test_missing_modality_and_ground_truth_are_refused(data, tmp_path):
+    _, c = data
+    root = make_kitti(tmp_path / "d", seqs=("00",), n=5)
+    (root / "poses" / "00.txt").unlink()
+    cfg = load_config(None, [f"data.root={root}", *SMALL])
+    preprocess(cfg, tmp_path / "c", progress=False)
+    nogt = load_cache(tmp_path / "c")
+    with pytest.raises(UserError, match="no ground-truth poses"):
+        WindowDataset(nogt, window=2)
+    pairs = SequencePairs(nogt["00"])
+    assert torch.isnan(pairs[0]["f2f"]).all()
+    with pytest.raises(UserError, match="modality 'rgb' asked for but sequence 00 .* has no rgb"):
+        WindowDataset(nogt, window=2, modalities=("rgb",), require_poses=False)
+
+
+def test_normaliser_is_fitted_on_the_training_split_only(data):
+    cfg, c = data
+    from transfusionodom.data import TFOdomDataModule
+
+    dm = TFOdomDataModule(cfg)
+    dm.setup()
+    want = fit_normalizer([c["00"], c["01"]])
+    np.testing.assert_allclose(dm.normalization_stats["mean"], want.mean)
+    np.testing.assert_allclose(dm.normalization_stats["std"], want.std)
+    other = fit_normalizer([c["02"]])
+    assert not np.allclose(other.mean, want.mean)
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["inputs"]["vertex"].shape == (2, 3, 6, 8, 48)
+    assert batch["inputs"]["imu"].shape == (2, 3, 1, 8, 48)
+    assert batch["valid"].all()                                  # invalid windows left out of training
+    assert set(dm.train_seqs) == {"00", "01"} and dm.val_set.stride == 3
+    val = next(iter(dm.val_dataloader()))
+    assert set(val["seq"]) == {"02"}
+    # given stats (from a checkpoint) win over fitting
+    dm2 = TFOdomDataModule(cfg, normalization_stats=other.to_dict())
+    dm2.setup()
+    np.testing.assert_allclose(dm2.normalization_stats["mean"], other.mean)
+    # the stats travel in the data module's state
+    dm3 = TFOdomDataModule(cfg)
+    dm3.load_state_dict(dm2.state_dict())
+    dm3.setup()
+    np.testing.assert_allclose(dm3.normalization_stats["std"], other.std)
+    pl = dm.predict_dataloader()
+    assert len(pl) == 1 and len(pl[0].dataset) == 11
+
+
+def test_data_module_refuses_a_stale_cache(data):
+    cfg, _ = data
+    from transfusionodom.data import TFOdomDataModule
+
+    stale = load_config(None, [f"data.root={cfg.data.root}", f"data.cache={cfg.data.cache}",
+                               "preprocess.height=16", "preprocess.width=48"])
+    with pytest.raises(UserError, match="re-run `tfodom preprocess`"):
+        TFOdomDataModule(stale).setup()
+
+
+def test_ensure_cache_builds_a_missing_cache(tmp_path):
+    from transfusionodom.data import ensure_cache
+
+    root = make_kitti(tmp_path / "d", seqs=("00",), n=5)
+    cfg = load_config(None, [f"data.root={root}", *SMALL, "data.train_seqs=[00]", "data.val_seqs=[]"])
+    out = ensure_cache(cfg, progress=False)
+    assert out == root / "cache" / out.name and (out / "manifest.json").is_file()
+    assert ensure_cache(cfg, progress=False) == out
+    assert load_cache(out, cfg)["00"].vertex.shape == (5, 3, 8, 48)
+
+
+def test_bench_loader_reports_pairs_per_second(data):
+    from transfusionodom.data import bench_loader
+
+    cfg, _ = data
+    rate = bench_loader(cfg.data.cache, window=3, batch_size=2, seconds=0.5, max_batches=5)
+    assert math.isfinite(rate) and rate > 0
+
+
+@pytest.mark.slow
+def test_loader_delivers_1000_pairs_per_second_at_64x720(tmp_path):
+    """The issue's bar, on the default 64 x 720 maps (timings depend on the machine's load)."""
+    from transfusionodom.data import bench_loader
+
+    root = make_kitti(tmp_path / "d", seqs=("00",), n=40)
+    cfg = load_config(None, [f"data.root={root}"])
+    preprocess(cfg, tmp_path / "c", progress=False)
+    assert bench_loader(tmp_path / "c", num_workers=0, seconds=5) >= 1000
