@@ -23,6 +23,16 @@ TINY = [
     "model.widths=[8,16,16,32]", "model.stem_width=8", "model.head_width=64",
     "model.token_grids=[[4,8],[2,4],[2,4],[1,2]]",
 ]
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models gain nothing from a second thread, and on a shared 2-core machine its
+    spin-waits cost seconds per test."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 ALL_CONFIGS = sorted(str(p.relative_to(CONFIG_DIR)) for p in CONFIG_DIR.rglob("*.yaml"))
 
 
@@ -320,6 +330,7 @@ def test_paper_parameter_count_follows_the_table():
     assert sum(p.numel() for p in model.parameters()) == 38_287_884
 
 
+@pytest.mark.slow
 def test_bench_model_runs_on_tiny_config():
     from transfusionodom.bench import bench_model_config, calibrate_batchnorm_
 
