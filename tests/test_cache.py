@@ -269,3 +269,20 @@ def test_cli_refuses_to_overwrite_a_folder_that_is_not_a_cache(tmp_path, capsys)
     assert main(["preprocess", "--data", str(root), "--out", str(tmp_path / "mine"), "--no-progress"]) == 2
     assert "is not a tfodom cache" in capsys.readouterr().err
     assert (tmp_path / "mine" / "thesis.tex").is_file()
+
+
+def test_simulator_output_reads_the_same_through_both_layouts(tmp_path):
+    """`tfodom simulate` in the KITTI layout (+ OXTS) and the Gazebo layout give the same cache content."""
+    from transfusionodom.sim import simulate
+
+    simulate(tmp_path / "k", seqs=("00",), frames=8, camera=True, columns=360)
+    simulate(tmp_path / "g", seqs=("00",), frames=8, camera=True, columns=360, layout="gazebo", lidar="hdl64")
+    ck, cg = _cfg(tmp_path / "k"), _cfg(tmp_path / "g", "data.source=gazebo")
+    preprocess(ck, tmp_path / "ck", progress=False)
+    preprocess(cg, tmp_path / "cg", progress=False)
+    a, b = load_cache(tmp_path / "ck", ck)["00"], load_cache(tmp_path / "cg", cg)["00"]
+    assert a.imu_valid.all() and b.imu_valid.all() and a.rgb.shape == b.rgb.shape == (8, 3, 12, 40)
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-5)
+    np.testing.assert_allclose(a.imu, b.imu, atol=2e-3)                   # text rounding of the two formats
+    np.testing.assert_array_equal(a.mask, b.mask)
+    np.testing.assert_allclose(a.vertex.astype(np.float32), b.vertex.astype(np.float32), atol=1e-2)
