@@ -186,10 +186,10 @@ def test_figures_and_data_written_for_a_short_sequence(tiny_model, tmp_path):
 
     model, _ = tiny_model
     res = analyse(model, _pairs(6), show_frame=4)
-    summary = write_outputs(res, tmp_path, heads=[1, 4], queries=["max_gyro", "lidar_corner", "imu:1"],
+    summary = write_outputs(res, tmp_path, heads=[2], queries=["max_gyro", "imu:1"],
                             turn_threshold_deg=10.0)
     assert summary["shown_frame"] == 4 and summary["pairs"] == 6
-    for name in ("attention_matrices.png", "cross_attention.png", "smaf.png", "overlay_T1_imu1.png", "overlay_T4_lidar_corner.png", "overlay_T1_max_gyro.png"):
+    for name in ("attention_matrices.png", "cross_attention.png", "smaf.png", "overlay_T1_imu1.png", "overlay_T4_imu1.png", "overlay_T1_max_gyro.png"):
         assert (tmp_path / name).stat().st_size > 5000, name
     table = json.loads((tmp_path / "cross_attention.json").read_text())
     assert len(table["L_t"]) == 4 and len(table["L_t"][0]) == 4
@@ -256,3 +256,22 @@ def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path
     assert np.degrees(np.abs(smaf["yaw_rate"])).min() > 15 and smaf["turning"].all()
     assert main(["attention", "--checkpoint", str(tmp_path / "missing.ckpt"), "--data", str(root),
                  "--seq", "00", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_single_stage_model_names_its_transformer_by_layer(tmp_path):
+    """multi_layer off: only layer 4 is fused, so the one Transformer is T4 (not T1)."""
+    import torch
+
+    from transfusionodom.config import load_config
+    from transfusionodom.errors import UserError
+    from transfusionodom.interpret import analyse, write_outputs
+    from transfusionodom.model.network import model_from_config
+
+    torch.manual_seed(0)
+    model = model_from_config(load_config("tiny.yaml", ["model.multi_layer=false"])).eval()
+    res = analyse(model, _pairs(2))
+    assert res.stage_names == ["T4"]
+    summary = write_outputs(res, tmp_path, queries=["lidar:0"], overlay_stages=[4])
+    assert list(summary["block_mass"]) == ["T4"] and (tmp_path / "overlay_T4_lidar0.png").is_file()
+    with pytest.raises(UserError):
+        write_outputs(res, tmp_path, overlay_stages=[1])

@@ -55,12 +55,14 @@ class GridRecorder:
 
     def __init__(self, model):
         self.grids: list[list[tuple[int, int]]] = []
+        self.stage_names: list[str] = []              # "T<l>" of each hooked Transformer (layer l)
         self._handles = []
         self._seen: list = []
         for l in getattr(model, "fused_layers", []):
             t = model.stages[f"l{l + 1}"].main_transformer()
             if t is not None:
                 self._handles.append(t.register_forward_pre_hook(self._hook(t)))
+                self.stage_names.append(f"T{l + 1}")
 
     def _hook(self, t):
         def fn(module, args):
@@ -124,6 +126,7 @@ class Analysis:
     token_counts: list = field(default_factory=list)  # per stage (n_lidar, n_imu)
     grids: list = field(default_factory=list)         # per stage [(h, w) per token set]
     outputs: list = field(default_factory=list)       # per pair translation, rotation, log_var
+    stage_names: list = field(default_factory=list)   # "T1".."T4" of each reported Transformer (by layer)
 
 
 @torch.no_grad()
@@ -136,7 +139,7 @@ def analyse(model, pairs: Iterable[Pair], show_frame: int | None = None, k: int 
     """
     model.eval()
     rec = GridRecorder(model)
-    res = Analysis(cross=stats.CrossAttentionStats(k=k, min_other=min_other))
+    res = Analysis(cross=stats.CrossAttentionStats(k=k, min_other=min_other), stage_names=list(rec.stage_names))
     try:
         for pair in pairs:
             rec.start()
@@ -198,7 +201,8 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     bad = [h + 1 for h in heads if not 0 <= h < n_heads]
     if bad:
         raise UserError(f"--heads {bad}: the model has heads 1..{n_heads}")
-    stage_names = [f"T{s + 1}" for s in range(len(att))]
+    stage_names = (res.stage_names if len(res.stage_names) == len(att)
+                   else [f"T{s + 1}" for s in range(len(att))])
     frame = res.shown["frame"]
 
     # Fig. 10: attention matrices
@@ -231,11 +235,19 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     head = (n_heads - 1) if overlay_head is None else overlay_head - 1
     if not 0 <= head < n_heads:
         raise UserError(f"--overlay-head {overlay_head}: the model has heads 1..{n_heads}")
-    stages_ov = [0, len(att) - 1] if overlay_stages is None else [s - 1 for s in overlay_stages]
-    if any(not 0 <= s < len(att) for s in stages_ov):
-        raise UserError(f"--overlay-stages {overlay_stages}: the model has T1..T{len(att)}")
+    if overlay_stages is None:
+        stages_ov = [0, len(att) - 1]
+    else:
+        missing = [s for s in overlay_stages if f"T{s}" not in stage_names]
+        if missing:
+            raise UserError(f"--overlay-stages {missing}: the model's Transformers are {', '.join(stage_names)}")
+        stages_ov = [stage_names.index(f"T{s}") for s in overlay_stages]
+    skipped_overlays = []
     if len(images) == 2:
         for s in sorted(set(stages_ov)):
+            if len(res.grids[s]) != 2:      # joint mode: vertex, normal and IMU token sets
+                skipped_overlays.append(f"{stage_names[s]}: {len(res.grids[s])} token sets (joint Transformer)")
+                continue
             g_l, g_i = lidar_grid(res.grids[s]), res.grids[s][-1]
             nl, ni = res.token_counts[s]
             for q in queries or list(stats.QUERY_RULES):
@@ -246,17 +258,17 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                 else:
                     mod, idx = kind, val
                     if idx >= (nl if mod == "lidar" else ni):
-                        raise UserError(f"query {q}: {mod} has {nl if mod == 'lidar' else ni} tokens in T{s + 1}")
+                        raise UserError(f"query {q}: {mod} has {nl if mod == 'lidar' else ni} tokens in {stage_names[s]}")
                 ov = stats.overlay(att[s][head], mod, idx, nl, g_l, g_i)
-                name = f"overlay_T{s + 1}_{q.replace(':', '')}"
+                name = f"overlay_{stage_names[s]}_{q.replace(':', '')}"
                 written += plots.save(plots.overlay_figure(
                     ov, images, {"lidar": g_l, "imu": g_i},
-                    f"{title}T{s + 1} head {head + 1}, query {mod} token {idx} ({q}), pair {frame}->{frame + 1}"),
+                    f"{title}{stage_names[s]} head {head + 1}, query {mod} token {idx} ({q}), pair {frame}->{frame + 1}"),
                     out / f"{name}.png", pdf)
-                written.append(_save_npz(out / f"{name}.npz", modality=mod, index=idx, stage=s + 1, head=head + 1,
+                written.append(_save_npz(out / f"{name}.npz", modality=mod, index=idx, stage=stage_names[s], head=head + 1,
                                          other=ov.other, own=ov.own, own_sum=ov.own_sum,
                                          image_lidar=images["lidar"], image_imu=images["imu"]))
-                overlays.append({"stage": f"T{s + 1}", "head": head + 1, "query": q, "modality": mod,
+                overlays.append({"stage": stage_names[s], "head": head + 1, "query": q, "modality": mod,
                                  "index": idx, "own_sum": ov.own_sum})
 
     # Fig. 8a: SMAF masks vs frame
@@ -278,12 +290,13 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
             smaf_info["normal_turning_minus_straight"] = (means[turning, :, 1].mean(0)
                                                           - means[~turning, :, 1].mean(0)).round(5).tolist()
 
-    mass = {f"T{s + 1}": {b: float(np.mean([m[s][b] for m in res.mass])) for b in stats.BLOCKS}
+    mass = {stage_names[s]: {b: float(np.mean([m[s][b] for m in res.mass])) for b in stats.BLOCKS}
             for s in range(len(att))}
     summary = {"frames": [int(min(res.frames)), int(max(res.frames)) + 1], "pairs": len(res.frames),
                "shown_frame": frame, "heads": [h + 1 for h in heads], "token_counts": res.token_counts,
                "token_grids": [[list(g) for g in gs] for gs in res.grids], "block_mass": mass,
                "cross_attention": {"L_t": table["L_t"], "I_t": table["I_t"]}, "overlays": overlays,
+               "overlays_skipped": skipped_overlays,
                "smaf": smaf_info, "turn_threshold_deg": turn_threshold_deg,
                "files": sorted(str(p.name) for p in written)}
     write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
