@@ -24,7 +24,6 @@ import argparse
 import json
 import math
 import shutil
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,9 +58,21 @@ class Plan:
 
 
 def plan_budget(total_s: float, elapsed_s: float, reserve_s: float) -> Plan:
-    """Split what is left after data preparation: fused 55 %, LiDAR-only 30 %, IMU-only 15 % of training time."""
-    left = max(total_s - elapsed_s - reserve_s, 30.0)
-    return Plan(total_s, reserve_s, 0.55 * left, {"lidar_only": 0.30 * left, "imu_only": 0.15 * left})
+    """Split the training time left after data preparation and the reserve.
+
+    The fused model gets 45 %; the uni-modal models train the fused model's number of steps, with
+    caps of 37 % (LiDAR-only, most of the fused model's cost) and 18 % (IMU-only, cheap) as a
+    safety net. When they finish early the demo ends early.
+    """
+    left = max(total_s - elapsed_s - reserve_s, 0.1 * total_s)
+    return Plan(total_s, reserve_s, 0.45 * left, {"lidar_only": 0.37 * left, "imu_only": 0.18 * left})
+
+
+def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
+    """Time kept for what follows training: 3 predictions + KISS-ICP (~0.1 s/scan here) per test
+    frame, attention figures (~0.2 s/pair), evaluation, uncertainty and the report (~40 s);
+    at most 40 % of the whole budget."""
+    return min(0.4 * total_s, 40.0 + 0.15 * test_frames + 0.2 * attention_pairs)
 
 
 # --------------------------------------------------------------------------- stages
@@ -73,28 +84,14 @@ def learned_config(name: str, base: str, split, data: Path, extra=()):
 
 
 def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
-    """Each baseline's trajectories into ``pred_root/<name>/NN.txt`` (cam0); per-frame seconds; summary."""
-    from transfusionodom import baselines as B
-    from transfusionodom.geometry import cam_from_velo
-    from transfusionodom.io.formats import write_poses
-    from transfusionodom.io.sources import open_sequence
+    """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded."""
+    from transfusionodom.baselines import write_baseline
 
-    sensor = B._detect_sensor(Path(data))
-    opts = B.kiss_options(sensor)
     info = {}
     for name in names:
-        src = B.source_options(name, "kitti") if hasattr(B, "source_options") else {}
-        out = pred_root / name
-        per = {}
         try:
-            for s in seqs:
-                seq = open_sequence("kitti", data, s, **src)
-                poses, secs = B.run_baseline(name, seq, opts if name == "kiss-icp" else None)
-                write_poses(out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
-                write_text(out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
-                per[s] = {"frames": len(seq), "mean_ms": float(1e3 * np.mean(secs))}
-            info[name] = {"status": "ok", "sequences": per}
-            log(f"baseline {name}: " + ", ".join(f"{s} {v['mean_ms']:.1f} ms/frame" for s, v in per.items()))
+            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log)
+            info[name] = {"status": "ok", "sequences": summary.get("sequences", {}), "options": summary.get("options")}
         except Exception as exc:  # one baseline failing must not lose the others
             info[name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
             log(f"baseline {name} failed: {info[name]['error']}")
@@ -141,7 +138,7 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
         if t_f is not None and t_b is not None and math.isfinite(t_f) and math.isfinite(t_b):
             parts.append(f"t_rel {'beats' if t_f < t_b else 'does NOT beat'} ({t_f:.2f} vs {t_b:.2f} %)")
         parts.append(f"ATE {'beats' if f_ate < ate else 'does NOT beat'} ({f_ate:.2f} vs {ate:.2f} m)")
-        out.append(f"- vs **{LABELS.get(name, name)}**: " + "; ".join(parts))
+        out.append(f"- fused vs **{LABELS.get(name, name)}**: " + "; ".join(parts))
     return out
 
 
@@ -209,9 +206,10 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                 (adir / "cross_attention.png", "Cross-attention statistics (paper's table)"),
                 (adir / "smaf.png", "SMAF masks against the frame (paper Fig. 8a)")]
         imgs += [(p, f"Attention overlay {p.stem[8:]} (paper Fig. 11)") for p in sorted(adir.glob("overlay_*.png"))[:4]]
-        txt = (f"Over pairs {att['frames'][0]}-{att['frames'][1]} of test world {state['attention_seq']}: "
-               f"L_t {att['cross_attention']['L_t']}, I_t {att['cross_attention']['I_t']} "
-               "(percent of tokens with at least 3 of their top-5 attended tokens in the other modality, per T1..T4).")
+        table = adir / "cross_attention.md"
+        body = table.read_text().split("\n", 1)[1].strip() if table.is_file() else ""
+        txt = (f"Pairs {att['frames'][0]}-{att['frames'][1]} of test world {state['attention_seq']}, by "
+               f"`tfodom attention`. Cross-attention statistics (the paper's table):\n\n{body}")
         sections.append(Section("Attention inside the fusion", txt, imgs))
     # training and scale
     tr = state.get("training", {})
@@ -251,7 +249,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     out = Path(out)
     budget_s = float(minutes) * 60.0
     spec = spec or common.SimSpec(n_train=4, n_val=1, n_test=2, frames_train=300, frames_test=500, seed=7,
-                                  columns=1024)
+                                  columns=512)
+    common.quiet_lightning()
     st = common.Stages("demo")
     prov = common.provenance()
     state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
@@ -270,10 +269,11 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
                           f"({spec.frames_test} frames, seed {spec.seed + 1000}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
+    split = common.usable_split(data, split, log=st.log)
 
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
     st.run("pre-process (cache)", common.ensure_cache, cfg_f, split.all(), progress)
-    reserve = max(45.0, 0.18 * budget_s)
+    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
     plan = plan_budget(budget_s, st.elapsed(), reserve)
     state["plan"] = "Plan: " + plan.describe() + "."
     st.log(state["plan"])
@@ -337,7 +337,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         res = st.run("evaluate", evaluate_dirs, Path(data) / "poses", pred_dirs, split.test, out / "eval")
         state["evaluation"] = res
         for line in comparisons(res):
-            st.log("fused " + line[2:].replace("**", ""))
+            st.log(line.lstrip("- ").replace("**", ""))
     curves = {LABELS[k]: read_scalars(v) for k, v in runs.items()}
     state["curves"] = plot_curves(curves, out / "training_curves.png", "Training curves", extra=("val/t_rel",)) \
         if curves else None
@@ -380,7 +380,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-worlds", type=int, default=4, help="training worlds (default 4; +1 validation)")
     p.add_argument("--frames", type=int, default=300, help="frames per training/validation world (default 300)")
     p.add_argument("--test-frames", type=int, default=500, help="frames per test world (default 500)")
-    p.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (default 1024)")
+    p.add_argument("--columns", type=int, default=512,
+                   help="simulated LiDAR columns per revolution (default 512: 2 points per pixel column of "
+                        "the small config's 256-wide image; KITTI's HDL-64 has ~2000)")
     p.add_argument("--seed", type=int, default=7, help="seed of the training worlds (test worlds: seed + 1000)")
     p.add_argument("--attention-pairs", type=int, default=80, help="pairs analysed for the attention figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")

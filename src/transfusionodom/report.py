@@ -127,7 +127,11 @@ def plot_curves(runs: dict[str, dict[str, list[tuple[int, float]]]], path: str |
     if extra:
         axs[1].set(xlabel="optimiser step", title=", ".join(extra))
         axs[1].grid(alpha=0.3)
-        axs[1].legend(fontsize=7)
+        if axs[1].get_legend_handles_labels()[0]:
+            axs[1].legend(fontsize=7)
+        else:
+            axs[1].text(0.5, 0.5, "not logged (no validation world\nwith a 100 m segment)", ha="center",
+                        va="center", transform=axs[1].transAxes, color="0.4")
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)

@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
+    common.quiet_lightning()
     stages = common.Stages(f"experiment {args.name}")
     progress = not args.no_progress
     spec = None
@@ -82,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         if not (Path(data) / "poses").is_dir():
             raise UserError("not a dataset root with poses/ (KITTI layout)", data)
         split = common.split_from_args(data, args.train_seqs, args.val_seqs, args.test_seqs)
+    split = common.usable_split(Path(data), split, log=stages.log)
     prov = common.provenance()
     stages.log(f"{len(cases)} case(s), budget {budget} each, base config {args.config}; "
                f"train {split.train} val {split.val} test {split.test}")

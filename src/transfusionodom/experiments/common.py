@@ -65,6 +65,20 @@ class Stages:
             self.log(f"stage {self._k}: {title} done in {dt:.1f} s")
 
 
+def quiet_lightning() -> None:
+    """Keep Lightning's info lines (GPU available, tips) and known harmless warnings off the stage log."""
+    import logging
+    import warnings
+
+    import lightning.pytorch  # noqa: F401  (it sets its loggers to INFO on import: import first)
+
+    for name in ("lightning.pytorch", "lightning.fabric", "lightning"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    for pat in (".*smaller than the logging interval.*", ".*LeafSpec.*", ".*Total length of .* across ranks is zero.*",
+                ".*does not have many workers.*"):
+        warnings.filterwarnings("ignore", message=pat)
+
+
 # --------------------------------------------------------------------------- budgets
 
 _BUDGET = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:e[0-9]+)?)\s*(m|min|s|sec|e|ep|epochs?|st|steps?)\s*$", re.I)
@@ -83,8 +97,9 @@ class Budget:
 
     def __str__(self) -> str:
         if self.kind == "seconds":
-            return f"{self.value / 60:g} min" if self.value >= 60 else f"{self.value:g} s"
-        return f"{int(self.value)} {self.kind}"
+            return f"{self.value / 60:.3g} min" if self.value >= 60 else f"{self.value:.3g} s"
+        cap = f", at most {self.cap_s:.0f} s" if self.cap_s else ""
+        return f"{int(self.value)} {self.kind}{cap}"
 
     def trainer_overrides(self) -> dict:
         """Keyword arguments for ``lightning.Trainer`` (through ``train.fit``)."""
@@ -232,6 +247,32 @@ def split_from_args(data: Path, train=None, val=None, test=None) -> Split:
     return sp
 
 
+def path_length(data: Path, seq: str) -> float:
+    """Ground-truth path length (m) of one sequence of a KITTI-layout dataset."""
+    from transfusionodom.io.formats import read_poses
+
+    P = read_poses(Path(data) / "poses" / f"{seq}.txt")[0]
+    return float(np.sum(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)))
+
+
+def usable_split(data: Path, split: Split, min_length: float = 100.0, log=print) -> Split:
+    """``split`` without validation worlds too short for one KITTI segment (> ``min_length`` m).
+
+    Training picks the checkpoint by ``val/t_rel``, which exists only when a validation world
+    holds a 100 m segment; a shorter one would stop training with Lightning's "could not find the
+    monitored key". Such worlds are dropped (then the last checkpoint is used).
+    """
+    keep = []
+    for s in split.val:
+        L = path_length(data, s)
+        if L > min_length:
+            keep.append(s)
+        else:
+            log(f"validation world {s} drives {L:.0f} m, less than one {min_length:g} m KITTI segment: "
+                "not used for checkpoint choice (the last checkpoint is used)")
+    return Split(list(split.train), keep, list(split.test))
+
+
 @dataclass
 class SimSpec:
     """A small simulated dataset: ``n_train`` + ``n_val`` + ``n_test`` worlds (one sequence each).
@@ -330,7 +371,11 @@ def case_config(base: str, case_yaml: str | Path | None, split: Split, data: Pat
 
 
 def cpu_overrides() -> list[str]:
-    """Trainer settings for a machine without a GPU (none when one is there)."""
+    """Trainer settings for a machine without a GPU (none when one is there).
+
+    Full fp32 instead of the configs' bf16 autocast: on this 2-core Xeon (no AMX) a ``small``
+    step took 1.5 s in fp32 and 2.1 s with bf16-mixed (measured under load, 1 thread).
+    """
     try:
         import torch
 
@@ -338,7 +383,7 @@ def cpu_overrides() -> list[str]:
             return []
     except Exception:
         pass
-    return ["trainer.accelerator=cpu", "trainer.devices=1"]
+    return ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.precision=32-true"]
 
 
 # --------------------------------------------------------------------------- cache
@@ -430,10 +475,13 @@ def _build_data(cfg):
 
 
 def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
-    """Predict ``seqs`` of ``data`` with ``checkpoint`` into ``out/NN.txt`` (cam0) + ``out/NN_sigma.txt``."""
-    from transfusionodom.experiments import predict_adapter
+    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity) + ``out/NN_sigma.txt``."""
+    from transfusionodom import predict
 
-    return predict_adapter.predict(checkpoint, data, seqs, out, progress=progress)
+    module = predict.load_module(checkpoint)
+    predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
+                            predict.model_pair_fn(module), progress=progress)
+    return Path(out)
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -512,6 +560,7 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
     t0 = time.perf_counter()
     case_dir = Path(out) / case.name
     try:
+        split = usable_split(data, split, log=lambda m: None)
         cfg, ovs = case_config(base, case.yaml, split, data, [*cpu_overrides(), *extra_overrides, *case.overrides],
                                seed=seed)
         from transfusionodom import config as config_mod
