@@ -274,4 +274,7 @@ def test_single_stage_model_names_its_transformer_by_layer(tmp_path):
     summary = write_outputs(res, tmp_path, queries=["lidar:0"], overlay_stages=[4])
     assert list(summary["block_mass"]) == ["T4"] and (tmp_path / "overlay_T4_lidar0.png").is_file()
     with pytest.raises(UserError):
-        write_outputs(res, tmp_path, overlay_stages=[1])
+        write_outputs(res, tmp_path / "bad", overlay_stages=[1])
+    with pytest.raises(UserError):
+        write_outputs(res, tmp_path / "bad", queries=["imu:99"])
+    assert not (tmp_path / "bad").exists()          # refused before anything is written

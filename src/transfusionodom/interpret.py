@@ -193,7 +193,6 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                   overlay_stages: list[int] | None = None, overlay_head: int | None = None,
                   turn_threshold_deg: float = 5.0, pdf: bool = False, title: str = "") -> dict:
     """Write every figure with its numbers into ``out``; return the summary dict (also saved)."""
-    out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     att = res.shown["attention"]                      # T x (heads, M, M)
     n_heads = att[0].shape[0]
@@ -204,6 +203,25 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     stage_names = (res.stage_names if len(res.stage_names) == len(att)
                    else [f"T{s + 1}" for s in range(len(att))])
     frame = res.shown["frame"]
+    overlays = []
+    head = (n_heads - 1) if overlay_head is None else overlay_head - 1
+    if not 0 <= head < n_heads:
+        raise UserError(f"--overlay-head {overlay_head}: the model has heads 1..{n_heads}")
+    if overlay_stages is None:
+        stages_ov = [0, len(att) - 1]
+    else:
+        missing = [s for s in overlay_stages if f"T{s}" not in stage_names]
+        if missing:
+            raise UserError(f"--overlay-stages {missing}: the model's Transformers are {', '.join(stage_names)}")
+        stages_ov = [stage_names.index(f"T{s}") for s in overlay_stages]
+    parsed = [(q, parse_query(q)) for q in (queries or list(stats.QUERY_RULES))]   # validate before writing
+    for s in stages_ov:
+        for q, (kind, val) in parsed:
+            if kind != "rule" and val >= res.token_counts[s][0 if kind == "lidar" else 1]:
+                raise UserError(f"query {q}: {kind} has {res.token_counts[s][0 if kind == 'lidar' else 1]} "
+                                f"tokens in {stage_names[s]}")
+
+    out.mkdir(parents=True, exist_ok=True)
 
     # Fig. 10: attention matrices
     written += plots.save(plots.attention_matrices(att, res.token_counts, heads,
@@ -231,17 +249,6 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
         images["lidar"] = range_image(inputs["vertex"])
     if "imu" in inputs:
         images["imu"] = np.asarray(inputs["imu"], dtype=np.float64)[0]
-    overlays = []
-    head = (n_heads - 1) if overlay_head is None else overlay_head - 1
-    if not 0 <= head < n_heads:
-        raise UserError(f"--overlay-head {overlay_head}: the model has heads 1..{n_heads}")
-    if overlay_stages is None:
-        stages_ov = [0, len(att) - 1]
-    else:
-        missing = [s for s in overlay_stages if f"T{s}" not in stage_names]
-        if missing:
-            raise UserError(f"--overlay-stages {missing}: the model's Transformers are {', '.join(stage_names)}")
-        stages_ov = [stage_names.index(f"T{s}") for s in overlay_stages]
     skipped_overlays = []
     if len(images) == 2:
         for s in sorted(set(stages_ov)):
@@ -250,15 +257,12 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                 continue
             g_l, g_i = lidar_grid(res.grids[s]), res.grids[s][-1]
             nl, ni = res.token_counts[s]
-            for q in queries or list(stats.QUERY_RULES):
-                kind, val = parse_query(q)
+            for q, (kind, val) in parsed:
                 if kind == "rule":
                     mod, idx = stats.pick_query(val, g_i if val != "lidar_corner" else g_l,
                                                 imu_image=images["imu"], range_image=images["lidar"])
                 else:
                     mod, idx = kind, val
-                    if idx >= (nl if mod == "lidar" else ni):
-                        raise UserError(f"query {q}: {mod} has {nl if mod == 'lidar' else ni} tokens in {stage_names[s]}")
                 ov = stats.overlay(att[s][head], mod, idx, nl, g_l, g_i)
                 name = f"overlay_{stage_names[s]}_{q.replace(':', '')}"
                 written += plots.save(plots.overlay_figure(
