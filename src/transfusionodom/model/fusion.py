@@ -96,14 +96,16 @@ class Attention(nn.Module):
     (N, heads, M, M); it computes the same numbers as the fused path (tested).
     """
 
-    def __init__(self, dim: int, heads: int, dropout: float):
+    def __init__(self, dim: int, heads: int, dropout: float, attn_dropout: float = 0.0):
         super().__init__()
         if dim % heads:
             raise ValueError(f"token dimension {dim} is not divisible by {heads} heads")
         self.heads = heads
         self.qkv = nn.Linear(dim, 3 * dim)      # M^q, M^k, M^v in one matrix
         self.proj = nn.Linear(dim, dim)
-        self.attn_drop = dropout
+        # dropout on the attention matrix itself is off by default (timm's choice): with it
+        # the CPU falls back from the fused kernel to the explicit path in training
+        self.attn_drop = attn_dropout
         self.proj_drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, return_attention: bool = False):
