@@ -346,3 +346,14 @@ def test_bench_model_runs_on_tiny_config():
     calibrate_batchnorm_(model, example_inputs(cfg, batch=2))
     bn = model.branches[0].stems["vertex"].bn
     assert not model.training and not torch.allclose(bn.running_var, torch.ones_like(bn.running_var))
+
+
+def test_stem_is_conv_bn_relu_maxpool():
+    from transfusionodom.model.backbone import Stem
+
+    stem = Stem(6, 8).train()
+    x = torch.randn(2, 6, 16, 40)
+    stem(x)
+    stem.eval()
+    ref = stem.pool(torch.relu(stem.bn(stem.conv(x))))       # the paper's order
+    assert torch.equal(stem(x), ref) and ref.shape == (2, 8, 4, 10)

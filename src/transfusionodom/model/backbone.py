@@ -27,7 +27,9 @@ class Stem(nn.Module):
         self.pool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.pool(self.relu(self.bn(self.conv(x))))
+        # max-pool and ReLU commute (both monotone), so pooling first gives the same numbers
+        # with the ReLU on a quarter of the elements
+        return self.relu(self.pool(self.bn(self.conv(x))))   # (N, C, H/4, W/4)
 
 
 class BasicBlock(nn.Module):
