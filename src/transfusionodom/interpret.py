@@ -256,7 +256,7 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                 skipped_overlays.append(f"{stage_names[s]}: {len(res.grids[s])} token sets (joint Transformer)")
                 continue
             g_l, g_i = lidar_grid(res.grids[s]), res.grids[s][-1]
-            nl, ni = res.token_counts[s]
+            nl = res.token_counts[s][0]
             for q, (kind, val) in parsed:
                 if kind == "rule":
                     mod, idx = stats.pick_query(val, g_i if val != "lidar_corner" else g_l,
