@@ -299,11 +299,11 @@ class OdometryModule(L.LightningModule):
         check_finite(terms, self.global_step, batch_idx)
         B = batch["f2f"].shape[0]
         on_step = stage == "train"
-        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, on_step=on_step, on_epoch=True,
-                 batch_size=B, sync_dist=not on_step)
+        kw = dict(on_step=on_step, on_epoch=True, batch_size=B, sync_dist=not on_step, add_dataloader_idx=False)
+        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, **kw)
         for k, v in terms.items():
             if k != "loss":
-                self.log(f"{stage}/{k}", v, on_step=on_step, on_epoch=True, batch_size=B, sync_dist=not on_step)
+                self.log(f"{stage}/{k}", v, **kw)
         return terms["loss"]
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -332,7 +332,7 @@ class OdometryModule(L.LightningModule):
         if metrics:
             t_rel = float(np.mean([m["t_rel"] for m in metrics.values()]))
             r_rel = float(np.mean([m["r_rel"] for m in metrics.values()]))
-            self.log("val/t_rel", t_rel, sync_dist=False)
+            self.log("val/t_rel", t_rel, sync_dist=False, prog_bar=True)
             self.log("val/r_rel", r_rel, sync_dist=False)
             for sid, m in metrics.items():
                 name = self.cfg.data.val_seqs[sid]
@@ -405,10 +405,13 @@ def trajectory_metrics(seq: np.ndarray, idx: np.ndarray, T: np.ndarray, G: np.nd
     """Chain predicted (T) and ground-truth (G) f2f poses per sequence; KITTI metrics per sequence.
 
     ``seq`` (M,) sequence ids, ``idx`` (M,) pair indices (duplicates from DDP padding are dropped),
-    ``T``, ``G`` (M, 4, 4). Sequences with no KITTI segment (shorter than 100 m) are left out.
+    ``T``, ``G`` (M, 4, 4). A sequence too short for KITTI's 100-800 m segments is scored on
+    segments of 10-80 m instead (``short_segments`` is then True in its entry); for one shorter
+    than that, ``t_rel`` is the end-point drift (100 * |error of the last position| / path length)
+    and ``r_rel`` the end rotation error per 100 m.
     """
     from transfusionodom import geometry
-    from transfusionodom.metrics import evaluate_sequence
+    from transfusionodom.metrics import KITTI_LENGTHS, evaluate_sequence
 
     out: dict[int, dict] = {}
     for sid in np.unique(seq):
@@ -419,8 +422,19 @@ def trajectory_metrics(seq: np.ndarray, idx: np.ndarray, T: np.ndarray, G: np.nd
         pred = geometry.chain(T[order])
         gt = geometry.chain(G[order])
         m = evaluate_sequence(gt, pred)
-        if m.get("segments", 0) and np.isfinite(m["t_rel"]):
-            out[int(sid)] = m
+        m["short_segments"] = False
+        if not m.get("segments", 0):
+            m = evaluate_sequence(gt, pred, lengths=tuple(L / 10.0 for L in KITTI_LENGTHS))
+            m["short_segments"] = True
+        if not m.get("segments", 0) or not np.isfinite(m["t_rel"]):
+            length = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+            if length <= 0:
+                continue
+            E = np.linalg.solve(pred[-1], gt[-1])
+            angle = float(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1)))
+            m = {"t_rel": 100.0 * float(np.linalg.norm(E[:3, 3])) / length,
+                 "r_rel": np.degrees(angle) / length * 100.0, "segments": 0, "short_segments": True}
+        out[int(sid)] = m
     return out
 
 
@@ -504,7 +518,7 @@ def resolve_precision(precision: str, accelerator: str) -> str:
 
 
 def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback] = (), logger: bool = True,
-                  **overrides) -> L.Trainer:
+                  validate_trajectory: bool = True, **overrides) -> L.Trainer:
     """The Lightning Trainer for ``cfg.trainer``, writing into ``run_dir``.
 
     ``run_dir/checkpoints/last.ckpt`` every ``trainer.checkpoint_every_n_steps`` optimiser steps,
@@ -517,8 +531,9 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
                            every_n_train_steps=max(int(t.checkpoint_every_n_steps), 1),
                            auto_insert_metric_name=False)
     best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val/t_rel", mode="min", save_top_k=1,
-                           auto_insert_metric_name=False, enable_version_counter=False)
-    cbs: list[Callback] = [LoaderPosition(), last, best, *callbacks]
+                           auto_insert_metric_name=False, enable_version_counter=False,
+                           save_on_train_epoch_end=False)  # after each validation
+    cbs: list[Callback] = [LoaderPosition(), last, *([best] if validate_trajectory else []), *callbacks]
     tb = False
     if logger:
         from lightning.pytorch.loggers import TensorBoardLogger
@@ -554,7 +569,8 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         ckpt_path = str(last)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = OdometryModule(cfg, norm_stats)
-    trainer = build_trainer(cfg, run_dir, callbacks, logger, **trainer_overrides)
+    has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
+    trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
     if trainer.is_global_zero:
         config_mod.save_config(module.cfg, run_dir / "config.yaml")
         write_text(run_dir / "norm_stats.json", json.dumps(module.hparams["norm_stats"], indent=1) + "\n")
