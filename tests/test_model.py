@@ -357,3 +357,10 @@ def test_stem_is_conv_bn_relu_maxpool():
     stem.eval()
     ref = stem.pool(torch.relu(stem.bn(stem.conv(x))))       # the paper's order
     assert torch.equal(stem(x), ref) and ref.shape == (2, 8, 4, 10)
+
+
+def test_unbuildable_model_config_is_a_user_error():
+    from transfusionodom.errors import UserError
+
+    with pytest.raises(UserError, match="divisible"):
+        model_from_config(tiny("paper.yaml", "model.heads=3"))

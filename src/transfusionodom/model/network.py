@@ -201,8 +201,16 @@ def in_channels_from_config(cfg) -> dict[str, int]:
 
 
 def model_from_config(cfg) -> TransFusionOdom:
-    """build_model for a full Config (model section, data.modalities, IMU channels)."""
-    return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
+    """build_model for a full Config (model section, data.modalities, IMU channels).
+
+    A model section that cannot be built (e.g. widths not divisible by the heads) raises
+    :class:`UserError`."""
+    from transfusionodom.errors import UserError
+
+    try:
+        return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
+    except ValueError as exc:
+        raise UserError(f"model config cannot be built: {exc}", "model") from None
 
 
 def optimize_for_inference(model: TransFusionOdom, channels_last: bool = True) -> TransFusionOdom:
