@@ -81,15 +81,15 @@ class Lidar:
     def scan(self, world, T_world_sensor: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(N, 4) float32 points x, y, z, reflectance in the sensor frame."""
         m = self.model
-        R = T_world_sensor[:3, :3]
-        hit = cast_rays(world, T_world_sensor[:3, 3], self.dirs @ R.T, m.max_range)
+        dirs_world = self.dirs @ T_world_sensor[:3, :3].T
+        hit = cast_rays(world, T_world_sensor[:3, 3], dirs_world, m.max_range)
         n = len(self.dirs)
         # the same number of draws every scan keeps the random stream aligned
         u = rng.random(n)
         e_r = rng.standard_normal(n)
         e_i = rng.standard_normal(n)
         t = hit["t"]
-        cosi = np.abs(np.einsum("ij,ij->i", hit["normal"], self.dirs @ R.T))
+        cosi = np.abs(np.einsum("ij,ij->i", hit["normal"], dirs_world))
         alb = hit["albedo"]
         p_drop = m.dropout + m.grazing_dropout * (1 - cosi) ** 6 + m.dark_dropout * (alb < 0.08)
         keep = np.isfinite(t) & (t > m.min_range) & (u >= p_drop)

@@ -312,17 +312,22 @@ def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
         if workers == 1:
             return [run_sequence(j, progress=bar.update) for j in jobs]
         import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, wait
 
+        # spawn, not fork: the parent may already run numba threads. A worker that dies
+        # breaks the pool and raises here instead of hanging.
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         threads = max(1, (os.cpu_count() or 1) // workers)
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(queue, threads)) as pool:
-            res = pool.map_async(_worker, jobs, chunksize=1)
-            while not res.ready():
-                res.wait(0.1)
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(queue, threads)) as pool:
+            futures = [pool.submit(_worker, j) for j in jobs]
+            pending = set(futures)
+            while pending:
+                _, pending = wait(pending, timeout=0.2)
                 while not queue.empty():
                     bar.update(queue.get())
-            return res.get()
+            return [f.result() for f in futures]
     finally:
         bar.close()
 
