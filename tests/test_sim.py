@@ -86,8 +86,8 @@ def test_noiseless_imu_integrates_to_the_ground_truth_relative_pose():
         rel = np.linalg.inv(T[i]) @ T[i + 1]
         rot_err.append(np.linalg.norm(Rotation.from_matrix(R.T @ rel[:3, :3]).as_rotvec()))
         trans_err.append(np.linalg.norm(p - rel[:3, 3]))
-    assert max(rot_err) < 1e-3
-    assert max(trans_err) < 5e-3
+    assert max(rot_err) < 1e-4     # the requirement is 1e-3 rad; measured ~5e-6
+    assert max(trans_err) < 1e-3   # m; measured ~3e-6
 
 
 def test_imu_clock_puts_10_to_13_samples_between_scans_and_noise_has_the_set_level():
@@ -301,3 +301,11 @@ def test_kitti_replay_follows_the_real_trajectory_and_real_imu(tmp_path):
 def test_bench_simulator_reports_scans_per_second():
     r = bench_simulator(scans=2, lidar="vlp16")
     assert r["scans_per_s"] > 0 and r["points_per_scan"] > 1000
+
+
+@pytest.mark.slow
+def test_output_does_not_depend_on_the_number_of_workers(tmp_path):
+    a, b = tmp_path / "w1", tmp_path / "w2"
+    simulate(a, seqs=["00", "01"], frames=3, columns=256, workers=1)
+    simulate(b, seqs=["00", "01"], frames=3, columns=256, workers=2)
+    assert _tree_bytes(a) == _tree_bytes(b)
