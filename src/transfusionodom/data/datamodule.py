@@ -109,8 +109,11 @@ class TFOdomDataModule(L.LightningDataModule):
             self.normalizer = fit_normalizer(self.cached[s] for s in train)
         else:
             self.normalizer = ImuNormalizer.identity()
+        # whole batches in place in the main process; per-sample + torch's collate in workers
+        # (measured faster there: the collate writes straight into shared memory)
+        self.batched = int(self.cfg.data.num_workers) == 0
         common = dict(modalities=mods, normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
-                      imu_channels=int(self.cfg.preprocess.imu_channels), batched=True)
+                      imu_channels=int(self.cfg.preprocess.imu_channels), batched=self.batched)
         W = int(self.cfg.data.window)
         if train:
             self.train_set = WindowDataset({s: self.cached[s] for s in train}, W, int(self.cfg.data.stride), **common)
@@ -160,7 +163,8 @@ class TFOdomDataModule(L.LightningDataModule):
             self.cached.update(load_cache(self.cache_dir, self.cfg, [seq], self.check_sources))
         return SequencePairs(self.cached[seq], modalities=tuple(self.cfg.data.modalities),
                              normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
-                             imu_channels=int(self.cfg.preprocess.imu_channels), batched=True)
+                             imu_channels=int(self.cfg.preprocess.imu_channels),
+                             batched=int(self.cfg.data.num_workers) == 0)
 
     def predict_dataloader(self) -> list[DataLoader]:
         """One in-order loader of every pair per validation sequence (``self.val_seqs``)."""
