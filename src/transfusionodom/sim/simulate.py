@@ -349,8 +349,10 @@ def _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results
                 "rate_hz": 100, "frame": ("OXTS body (x forward, y left, z up)" if real_imu else
                                            "body = LiDAR (Velodyne) frame: the simulator's IMU sits at the LiDAR"),
                 "gravity_world": [0.0, 0.0, -9.81], "specific_force": "R^T (a - g), m/s^2 (az = +9.81 at rest)",
-                "noise": noise.to_dict() if noise is not None else None, "clock": "100 Hz, +-1.5 ms jitter, "
-                "4% extra samples between ticks; 10-13 samples between two scans"},
+                "noise": None if real_imu or noise is None else noise.to_dict(),
+                "clock": ("the .mat rows: 10 evenly spaced samples per scan interval (11 with the shared end)"
+                          if real_imu else "100 Hz, +-1.5 ms jitter, 4% extra samples between ticks; "
+                          "10-13 samples between two scans")},
         "scan_period_s": SCAN_PERIOD, "sensor_height_m": SENSOR_HEIGHT,
         "frames_convention": {"poses": "poses/NN.txt: cam0, T_cam = Tr @ T_velo @ inv(Tr)",
                               "world": "x east, y north, z up; OXTS lat/lon by KITTI's Mercator"},
