@@ -601,6 +601,8 @@ def run(args) -> int:
         raise UserError("data folder not found", args.data)
     if args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
+    if args.seqs and any("=" in v for v in args.seqs):
+        raise UserError(f"--seqs {' '.join(args.seqs)}: put key=value overrides before --seqs")
     out = Path(args.out) if args.out else cache_dir_for(cfg)
     rep = preprocess(cfg, out, args.seqs, args.workers, args.vertex_dtype,
                      progress=not args.no_progress, force=args.force)
