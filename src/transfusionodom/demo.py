@@ -115,7 +115,8 @@ def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: 
     model, cfg, norm = interpret.load_model(checkpoint)
     it = interpret.sequence_pairs(cfg, norm, Path(data), seq, f"0:{pairs}")
     res = interpret.analyse(model, it)
-    return interpret.write_outputs(res, out, title=f"seq {seq}: ")
+    # two query rules at T1 and T4 (of the four): the report shows four overlays
+    return interpret.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
 
 
 # --------------------------------------------------------------------------- report
@@ -244,14 +245,16 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
 
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: common.SimSpec | None = None,
-         progress: bool = True, attention_pairs: int = 80, extra_overrides=()) -> dict:
+         progress: bool = True, attention_pairs: int = 80, extra_overrides=(), threads: int | None = None) -> dict:
     """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
     spec = spec or common.SimSpec(n_train=4, n_val=1, n_test=2, frames_train=300, frames_test=500, seed=7,
                                   columns=512)
     common.quiet_lightning()
+    n_threads = common.set_threads(threads)
     st = common.Stages("demo")
+    st.log(f"torch uses {n_threads} thread(s)")
     prov = common.provenance()
     state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
     if fresh:
@@ -264,8 +267,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     meta = json.loads((Path(data) / "dataset.json").read_text())
     lengths = {s: meta["sequences"][s].get("path_length_m") for s in split.all() if s in meta["sequences"]}
     state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
-                          f"100 Hz IMU; train {', '.join(split.train)} and validation {', '.join(split.val)} "
-                          f"({spec.frames_train} frames, seed {spec.seed}); unseen test {', '.join(split.test)} "
+                          f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
+                          f"validation {', '.join(split.val)} ({spec.frames_test} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
                           f"({spec.frames_test} frames, seed {spec.seed + 1000}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
@@ -385,6 +388,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the small config's 256-wide image; KITTI's HDL-64 has ~2000)")
     p.add_argument("--seed", type=int, default=7, help="seed of the training worlds (test worlds: seed + 1000)")
     p.add_argument("--attention-pairs", type=int, default=80, help="pairs analysed for the attention figures")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (default 0: all cores on an idle machine, 1 when another process keeps a "
+                        "core busy)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value for the learned models")
 
@@ -400,5 +406,5 @@ def run(args: argparse.Namespace) -> int:
     spec = common.SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                           frames_test=args.test_frames, seed=args.seed, columns=args.columns)
     state = demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
-                 args.attention_pairs, args.overrides)
+                 args.attention_pairs, args.overrides, args.threads)
     return 0 if "fused" in state.get("training", {}) and state["training"]["fused"]["status"] == "ok" else 1

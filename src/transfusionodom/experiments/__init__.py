@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames per simulated training world (default 200; test worlds get 1.5x)")
     p.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated worlds (default 11)")
     p.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (default 1024)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (default 0: all cores on an idle machine, 1 when another process keeps a "
+                        "core busy)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", help="config overrides key=value applied to every case")
 
@@ -68,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
     common.quiet_lightning()
+    threads = common.set_threads(args.threads)
     stages = common.Stages(f"experiment {args.name}")
+    stages.log(f"torch uses {threads} thread(s)")
     progress = not args.no_progress
     spec = None
     if args.data is None:

@@ -255,22 +255,40 @@ def path_length(data: Path, seq: str) -> float:
     return float(np.sum(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)))
 
 
-def usable_split(data: Path, split: Split, min_length: float = 100.0, log=print) -> Split:
-    """``split`` without validation worlds too short for one KITTI segment (> ``min_length`` m).
+def usable_split(data: Path, split: Split, min_length: float = 1.0, log=print) -> Split:
+    """``split`` without validation worlds that drive less than ``min_length`` m.
 
-    Training picks the checkpoint by ``val/t_rel``, which exists only when a validation world
-    holds a 100 m segment; a shorter one would stop training with Lightning's "could not find the
-    monitored key". Such worlds are dropped (then the last checkpoint is used).
+    Training picks the checkpoint by ``val/t_rel``, which a world standing still cannot give
+    (Lightning would stop with "could not find the monitored key"); such worlds are dropped
+    (then the last checkpoint is used). Shorter-than-100 m worlds are scored by train.py on
+    shorter segments.
     """
     keep = []
     for s in split.val:
         L = path_length(data, s)
-        if L > min_length:
+        if L >= min_length:
             keep.append(s)
         else:
-            log(f"validation world {s} drives {L:.0f} m, less than one {min_length:g} m KITTI segment: "
-                "not used for checkpoint choice (the last checkpoint is used)")
+            log(f"validation world {s} drives {L:.1f} m: not used for checkpoint choice (the last "
+                "checkpoint is used)")
     return Split(list(split.train), keep, list(split.test))
+
+
+def set_threads(threads: int | None = None) -> int:
+    """torch intra-op threads: ``threads``, or (None / 0) all cores when the machine is idle and one
+    when something else already keeps a core busy (load average >= 1): on this 2-core machine a
+    2-thread step under others' load took 6.4 s against 1.5 s with one thread."""
+    import torch
+
+    cores = os.cpu_count() or 1
+    if not threads:
+        try:
+            busy = os.getloadavg()[0] >= 1.0
+        except OSError:
+            busy = False
+        threads = 1 if busy else cores
+    torch.set_num_threads(int(threads))
+    return int(threads)
 
 
 @dataclass
@@ -278,7 +296,8 @@ class SimSpec:
     """A small simulated dataset: ``n_train`` + ``n_val`` + ``n_test`` worlds (one sequence each).
 
     The test worlds are simulated with another seed (``seed + 1000``) than the training and
-    validation worlds, so they are unseen places.
+    validation worlds, so they are unseen places. Validation and test worlds have
+    ``frames_test`` frames, training worlds ``frames_train``.
     """
 
     n_train: int = 4

@@ -1,0 +1,86 @@
+"""The demo end to end at a tiny budget on a tiny simulated dataset, the budget plan, and the
+computed (not hand-written) statements of where the fused model does or does not beat a baseline."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import pytest
+
+from transfusionodom import demo
+from transfusionodom.experiments import common
+from transfusionodom.report import is_png
+
+from test_experiments import TINY_SPEC, tiny_dataset  # the session's one tiny simulation
+
+
+@pytest.fixture(scope="session")
+def sim(tmp_path_factory):
+    return tiny_dataset(tmp_path_factory)
+
+
+def _result(fused_t, fused_ate, other_t, other_ate):
+    def method(t, ate):
+        return {"all": {"t_rel": t}, "sequences": {"05": {"ate_rmse": ate}, "06": {"ate_rmse": ate}}}
+
+    return {"sequences": ["05", "06"], "methods": {"fused": method(fused_t, fused_ate),
+                                                   "zero": method(other_t, other_ate)}}
+
+
+def test_comparisons_are_computed_both_ways():
+    worse = demo.comparisons(_result(5.0, 9.0, 3.0, 4.0))
+    assert "t_rel does NOT beat (5.00 vs 3.00 %)" in worse[0] and "ATE does NOT beat" in worse[0]
+    better = demo.comparisons(_result(1.0, 2.0, 3.0, 4.0))
+    assert "t_rel beats (1.00 vs 3.00 %)" in better[0] and "ATE beats (2.00 vs 4.00 m)" in better[0]
+    nan = demo.comparisons(_result(float("nan"), 2.0, 3.0, 4.0))
+    assert "t_rel" not in nan[0] and "ATE beats" in nan[0]        # no segments: only ATE compared
+    assert "no prediction" in demo.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
+
+
+def test_budget_plan_fits_the_minutes():
+    plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(1000, 80, 900.0))
+    assert plan.reserve_s < 300
+    train = plan.fused_s + sum(plan.unimodal_cap_s.values())
+    assert abs(150.0 + plan.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
+    assert plan.fused_s > plan.unimodal_cap_s["lidar_only"] > plan.unimodal_cap_s["imu_only"]
+
+
+def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
+    data, split = sim
+    again, split2, reused = common.simulate_dataset(data, TINY_SPEC, progress=False)
+    assert reused and again == data and split2 == split
+    meta = json.loads((data / "dataset.json").read_text())
+    seeds = {p["role"]: p["seed"] for p in meta["parts"]}
+    assert seeds["test"] != seeds["train"] == seeds["val"]         # test worlds: another seed
+    assert sorted(meta["sequences"]) == split.all()
+
+
+def test_demo_end_to_end_tiny(sim, tmp_path):
+    data, split = sim
+    out = tmp_path / "demo"
+    shutil.copytree(data, out / "data", ignore=shutil.ignore_patterns("cache"))  # simulated once per session
+    state = demo.demo(out, minutes=0.3, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2)
+    assert state["training"]["fused"]["status"] == "ok", state["failures"]
+    assert not state["failures"], state["failures"]
+    res = state["evaluation"]
+    assert set(res["methods"]) == {"fused", "lidar_only", "imu_only", "kiss-icp", "imu", "zero", "constant-velocity"}
+    for name, m in res["methods"].items():
+        for s in split.test:
+            assert math.isfinite(m["sequences"][s]["ate_rmse"]), name
+    md = (out / "report.md").read_text()
+    for label in demo.LABELS.values():
+        assert f"| {label} |" in md                                 # a metrics row per method
+    assert md.count("fused vs **") == 6                             # one computed statement per baseline
+    for section in ("Trajectories", "Training curves", "Uncertainty of the fused model",
+                    "Attention inside the fusion", "Scale, training and timings"):
+        assert f"## {section}" in md
+    imgs = [out / line.split("](", 1)[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
+    assert len(imgs) >= 8 and all(is_png(p) for p in imgs)
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == len(imgs)
+    doc = json.loads((out / "demo.json").read_text())
+    assert doc["stages"]["simulate worlds"] < 5.0                    # reused, not simulated again
+    assert doc["training"]["lidar_only"]["steps"] <= doc["training"]["fused"]["steps"]
+    assert "machine" in doc["provenance"] and doc["split"]["test"] == split.test
