@@ -144,7 +144,7 @@ def read_times(path: str | Path) -> np.ndarray:
 
 
 def write_times(path: str | Path, times: np.ndarray) -> Path:
-    return write_text(path, "".join(f"{t:.6e}\n" for t in np.asarray(times, dtype=np.float64)))
+    return write_text(path, "".join(f"{t:.9e}\n" for t in np.asarray(times, dtype=np.float64)))
 
 
 def read_bin(path: str | Path) -> np.ndarray:
