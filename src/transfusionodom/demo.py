@@ -69,18 +69,22 @@ def plan_budget(total_s: float, elapsed_s: float, reserve_s: float) -> Plan:
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
-    """Time kept for what follows training: 3 predictions + KISS-ICP (~0.1 s/scan here) per test
-    frame, attention figures (~0.2 s/pair), evaluation, uncertainty and the report (~40 s);
-    at most 40 % of the whole budget."""
-    return min(0.4 * total_s, 40.0 + 0.15 * test_frames + 0.2 * attention_pairs)
+    """Time kept for what follows training, from a run on this machine under load: 3 predictions
+    (~0.19 s per test frame together) + KISS-ICP (~0.12 s/scan), attention figures (~0.65 s/pair),
+    evaluation, uncertainty and the report (~40 s); at most 40 % of the whole budget."""
+    return min(0.4 * total_s, 40.0 + 0.3 * test_frames + 0.65 * attention_pairs)
 
 
 # --------------------------------------------------------------------------- stages
 
 
+# logging cadence only (the configs log every 10 steps; a demo run has a few hundred)
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2",)
+
+
 def learned_config(name: str, base: str, split, data: Path, extra=()):
     yaml = UNIMODAL_YAML.get(name)
-    return common.case_config(base, yaml, split, data, [*common.cpu_overrides(), *extra])
+    return common.case_config(base, yaml, split, data, [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra])
 
 
 def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
@@ -245,11 +249,11 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
 
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: common.SimSpec | None = None,
-         progress: bool = True, attention_pairs: int = 80, extra_overrides=(), threads: int | None = None) -> dict:
+         progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None) -> dict:
     """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
-    spec = spec or common.SimSpec(n_train=4, n_val=1, n_test=2, frames_train=300, frames_test=500, seed=7,
+    spec = spec or common.SimSpec(n_train=4, n_val=1, n_test=2, frames_train=300, frames_test=400, seed=7,
                                   columns=512)
     common.quiet_lightning()
     n_threads = common.set_threads(threads)
@@ -382,12 +386,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="small", help="config of the fused model (default small)")
     p.add_argument("--train-worlds", type=int, default=4, help="training worlds (default 4; +1 validation)")
     p.add_argument("--frames", type=int, default=300, help="frames per training/validation world (default 300)")
-    p.add_argument("--test-frames", type=int, default=500, help="frames per test world (default 500)")
+    p.add_argument("--test-frames", type=int, default=400,
+                   help="frames per test and validation world (default 400, about 250-350 m)")
     p.add_argument("--columns", type=int, default=512,
                    help="simulated LiDAR columns per revolution (default 512: 2 points per pixel column of "
                         "the small config's 256-wide image; KITTI's HDL-64 has ~2000)")
     p.add_argument("--seed", type=int, default=7, help="seed of the training worlds (test worlds: seed + 1000)")
-    p.add_argument("--attention-pairs", type=int, default=80, help="pairs analysed for the attention figures")
+    p.add_argument("--attention-pairs", type=int, default=40, help="pairs analysed for the attention figures")
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads (default 0: all cores on an idle machine, 1 when another process keeps a "
                         "core busy)")

@@ -130,7 +130,7 @@ def plot_curves(runs: dict[str, dict[str, list[tuple[int, float]]]], path: str |
         if axs[1].get_legend_handles_labels()[0]:
             axs[1].legend(fontsize=7)
         else:
-            axs[1].text(0.5, 0.5, "not logged (no validation world\nwith a 100 m segment)", ha="center",
+            axs[1].text(0.5, 0.5, "not logged", ha="center",
                         va="center", transform=axs[1].transAxes, color="0.4")
     path = Path(path)
     with atomic_path(path) as tmp:

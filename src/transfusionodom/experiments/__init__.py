@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None,
                    help="frames per simulated training world (default 200; test worlds get 1.5x)")
     p.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated worlds (default 11)")
-    p.add_argument("--columns", type=int, default=1024, help="simulated LiDAR columns per revolution (default 1024)")
+    p.add_argument("--columns", type=int, default=512, help="simulated LiDAR columns per revolution (default 512)")
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads (default 0: all cores on an idle machine, 1 when another process keeps a "
                         "core busy)")

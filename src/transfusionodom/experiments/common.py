@@ -580,7 +580,8 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
     case_dir = Path(out) / case.name
     try:
         split = usable_split(data, split, log=lambda m: None)
-        cfg, ovs = case_config(base, case.yaml, split, data, [*cpu_overrides(), *extra_overrides, *case.overrides],
+        cfg, ovs = case_config(base, case.yaml, split, data,
+                               [*cpu_overrides(), "trainer.log_every_n_steps=2", *extra_overrides, *case.overrides],
                                seed=seed)
         from transfusionodom import config as config_mod
 
