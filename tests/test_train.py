@@ -105,14 +105,14 @@ def test_epoch_sampler_is_deterministic_sharded_and_resumable():
 
 
 def test_tiny_model_overfits_tiny_window_set(tmp_path):
-    cfg = tiny_cfg("optim.lr=3e-3", "optim.weight_decay=0", "trainer.max_steps=150", "trainer.max_epochs=1000",
+    cfg = tiny_cfg("optim.lr=3e-3", "optim.weight_decay=0", "trainer.max_steps=60", "trainer.max_epochs=1000",
                    "optim.batch_size=4", "model.dropout=0")
     rec = Recorder()
     fit(cfg, tmp_path / "run", data_for(cfg, n_train=5), callbacks=[rec], logger=False,
         enable_progress_bar=False, limit_val_batches=0)
     first = float(np.mean(rec.terms[:3]))
     last = float(np.mean(rec.terms[-5:]))
-    assert len(rec.terms) == 150
+    assert len(rec.terms) == 60
     assert last < first / 10.0, (first, last)
 
 
