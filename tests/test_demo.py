@@ -62,7 +62,8 @@ def test_demo_end_to_end_tiny(sim, tmp_path):
     data, split = sim
     out = tmp_path / "demo"
     shutil.copytree(data, out / "data", ignore=shutil.ignore_patterns("cache"))  # simulated once per session
-    state = demo.demo(out, minutes=0.3, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2)
+    state = demo.demo(out, minutes=0.4, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2,
+                      extra_overrides=["trainer.log_every_n_steps=1"])
     assert state["training"]["fused"]["status"] == "ok", state["failures"]
     assert not state["failures"], state["failures"]
     res = state["evaluation"]

@@ -60,7 +60,8 @@ class Plan:
 def plan_budget(total_s: float, elapsed_s: float, reserve_s: float) -> Plan:
     """Split the training time left after data preparation and the reserve.
 
-    The fused model gets 45 %; the uni-modal models train the fused model's number of steps, with
+    The fused model gets 45 % (converted to a step count by a 4-step probe, so the cosine schedule
+    spans the run); the uni-modal models train the fused model's number of steps, with
     caps of 37 % (LiDAR-only, most of the fused model's cost) and 18 % (IMU-only, cheap) as a
     safety net. When they finish early the demo ends early.
     """
@@ -78,8 +79,11 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
 # --------------------------------------------------------------------------- stages
 
 
-# logging cadence only (the configs log every 10 steps; a demo run has a few hundred)
-DEMO_OVERRIDES = ("trainer.log_every_n_steps=2",)
+# The demo trains a few hundred steps, not 250 epochs: log every 2 steps (the configs: 10) and a
+# short-run learning rate. lr 1e-3 (warm-up 20 steps) was chosen over the configs' 1e-4 on the
+# *validation* world (72 steps of `small` each, same seed): f2f_t 0.097 vs 0.130, f2g_t 2.44 vs
+# 3.22, f2g_r 0.013 vs 0.025, val r_rel 272 vs 317 deg/100 m, val t_rel 80 vs 79 %.
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20")
 
 
 def learned_config(name: str, base: str, split, data: Path, extra=()):
@@ -218,21 +222,21 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
         sections.append(Section("Attention inside the fusion", txt, imgs))
     # training and scale
     tr = state.get("training", {})
-    rows = [[LABELS[k], v.get("status", "?"), str(v.get("steps", "")), str(v.get("epochs", "")),
-             fmt(v.get("seconds"), "{:.0f}"), fmt(v.get("step_seconds"), "{:.3f}"), v.get("checkpoint_kind", "")]
-            for k, v in tr.items()]
+    rows = [[LABELS[k], v.get("status", "?"), str(v.get("steps", "")), v.get("budget_run", ""),
+             str(v.get("epochs", "")), fmt(v.get("seconds"), "{:.0f}"), fmt(v.get("step_seconds"), "{:.3f}"),
+             v.get("checkpoint_kind", "")] for k, v in tr.items()]
     scale = [f"- Data: {state['data_text']}",
              f"- Configs: fused `{state['base']}`; LiDAR-only / IMU-only: `{state['base']}` with "
              "`data.modalities` of configs/lidar_only.yaml / imu_only.yaml (same widths, images, window, batch, "
              "optimiser, seed). The uni-modal models train for the same number of optimiser steps as the fused "
              "model (the fairest equal budget); a cap on their time may stop them earlier (see steps).",
-             f"- {state['config_text']}",
+             f"- {state['config_text']} Demo overrides: `{' '.join(state.get('overrides', []))}`.",
              f"- Machine: {common.machine_line(prov)}. Timings are wall-clock on a shared machine.",
              "- The paper trained 250 epochs on KITTI with a GV100; this is a CPU-minutes demo on simulated worlds: "
              "the numbers show the pipeline and the relative standing of the methods, not the paper's accuracy."]
     sections.append(Section("Scale, training and timings", "\n".join(scale) + "\n\n"
-                            + markdown_table(["model", "status", "steps", "epochs", "train s", "s/step", "checkpoint"],
-                                             rows)
+                            + markdown_table(["model", "status", "steps", "step budget", "epochs", "train s", "s/step",
+                                              "checkpoint"], rows)
                             + "\n" + markdown_table(["stage", "seconds"],
                                                     [[k, f"{v:.1f}"] for k, v in state["stages"].items()])
                             + f"\nTotal wall time: {state['total_s']:.0f} s (budget {state['budget_s']:.0f} s). "
@@ -278,7 +282,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     st.log(state["data_text"])
     split = common.usable_split(data, split, log=st.log)
 
-    cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
+    cfg_f, ovs_f = learned_config("fused", base, split, data, extra_overrides)
+    state["overrides"] = [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
     st.run("pre-process (cache)", common.ensure_cache, cfg_f, split.all(), progress)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
     plan = plan_budget(budget_s, st.elapsed(), reserve)
@@ -311,9 +316,9 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             state["training"][name] = {"status": "ok", "steps": tr.steps, "epochs": tr.epochs,
                                        "seconds": tr.seconds, "step_seconds": tr.step_seconds,
                                        "checkpoint": str(tr.checkpoint), "checkpoint_kind": tr.checkpoint.stem,
-                                       "overrides": ovs}
-            st.log(f"{name}: {tr.steps} steps in {tr.seconds:.0f} s ({tr.step_seconds:.3f} s/step), "
-                   f"checkpoint {tr.checkpoint.name}")
+                                       "budget_run": tr.budget, "stopped_by": tr.stopped_by, "overrides": ovs}
+            st.log(f"{name}: {tr.steps} steps ({tr.budget}; stopped by {tr.stopped_by}) in {tr.seconds:.0f} s "
+                   f"({tr.step_seconds:.3f} s/step), checkpoint {tr.checkpoint.name}")
         except Exception as exc:
             state["training"][name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
             state["failures"].append(f"training {name}: {state['training'][name]['error']}")

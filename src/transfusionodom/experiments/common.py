@@ -452,23 +452,52 @@ class TrainResult:
     seconds: float
     step_seconds: float                 # median wall time of an optimiser step
     stopped_by: str
+    budget: str = ""                    # the step budget actually run (time budgets are converted)
+
+
+def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4) -> tuple[Budget, float]:
+    """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
+
+    The cosine schedule of train.py needs the run's step count; a bare Lightning ``max_time``
+    leaves it none (the rate would fall to 0 after the first step). The probe trains into
+    ``run_dir/probe`` (removed afterwards) and is paid from the budget. Returns the step budget
+    (capped at the remaining seconds) and the measured seconds per step.
+    """
+    import shutil
+
+    from transfusionodom import train
+
+    t0 = time.perf_counter()
+    timer = StepTimer()
+    data, norm_stats = _build_data(cfg)
+    probe = Path(run_dir) / "probe"
+    train.fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
+              max_time=None, enable_progress_bar=False)
+    shutil.rmtree(probe, ignore_errors=True)
+    step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
+    left = float(seconds) - (time.perf_counter() - t0)
+    # 10 s for Lightning's set-up and the final checkpoint, 15 % for validation epochs
+    steps = max(1, int((left - 10.0) / (1.15 * step_s)))
+    return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 
 
 def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> TrainResult:
     """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
 
-    The checkpoint is ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was
-    written, else ``last.ckpt``. The cosine schedule spans the run only for step/epoch budgets;
-    a time budget leaves Lightning no step count to plan for (the rate stays near its start).
+    A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
+    schedule spans the run. The checkpoint is ``best.ckpt`` (lowest ``val/t_rel`` on the
+    validation worlds) when one was written, else ``last.ckpt``.
     """
     from transfusionodom import train
 
     run_dir = Path(run_dir)
+    t0 = time.perf_counter()
+    if budget.kind == "seconds":
+        budget, _ = time_to_steps(cfg, run_dir, budget.value)
     timer = StepTimer()
     data, norm_stats = _build_data(cfg)
     kw = budget.trainer_overrides()
     kw["enable_progress_bar"] = progress
-    t0 = time.perf_counter()
     module, trainer = train.fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
     secs = time.perf_counter() - t0
     ckdir = run_dir / "checkpoints"
@@ -477,9 +506,12 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> Tra
         trainer.save_checkpoint(str(last))
     ckpt = best if best.is_file() else last
     steps = int(trainer.global_step)
-    stopped = "time" if budget.kind == "seconds" or (budget.cap_s and secs >= budget.cap_s * 0.98) else budget.kind
+    if budget.kind == "steps":
+        stopped = "steps" if steps >= budget.value else "time cap"
+    else:
+        stopped = budget.kind
     return TrainResult(run_dir, ckpt, steps, int(trainer.current_epoch), secs,
-                       float(np.median(timer.times)) if timer.times else float("nan"), stopped)
+                       float(np.median(timer.times)) if timer.times else float("nan"), stopped, str(budget))
 
 
 def _build_data(cfg):
@@ -595,7 +627,8 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
         ensure_cache(cfg, split.all(), progress=progress)
         tr = train_case(cfg, run_dir, budget, progress=progress)
         rec["train"] = {"steps": tr.steps, "epochs": tr.epochs, "seconds": round(tr.seconds, 2),
-                        "step_seconds": tr.step_seconds, "checkpoint": str(tr.checkpoint), "stopped_by": tr.stopped_by}
+                        "step_seconds": tr.step_seconds, "checkpoint": str(tr.checkpoint), "stopped_by": tr.stopped_by,
+                        "budget_run": tr.budget}
         pred_dir = case_dir / "pred"
         seqs = list(split.test) + (list(split.train) if eval_train else [])
         predict_case(tr.checkpoint, data, seqs, pred_dir, progress=progress)
