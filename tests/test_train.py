@@ -200,11 +200,12 @@ DDP_SCRIPT = textwrap.dedent("""
         out = sys.argv[1]
         cfg = tiny_cfg("trainer.max_steps=2", "trainer.strategy=ddp", "trainer.devices=2", "trainer.max_epochs=5",
                        "trainer.precision=32-true")
-        module, trainer = fit(cfg, out, data_for(cfg), logger=False, enable_progress_bar=False,
-                              limit_val_batches=0)
+        # 5 pairs -> 4 windows -> 2 a rank -> one step an epoch; validation (pairs gathered) after each
+        module, trainer = fit(cfg, out, data_for(cfg, n_train=5, val=True), logger=False, enable_progress_bar=False)
         assert trainer.world_size == 2 and trainer.global_step == 2
+        t_rel = float(trainer.callback_metrics["val/t_rel"])
         # parameters (BatchNorm running statistics are per-rank buffers, refreshed from rank 0 at each forward)
-        torch.save({{k: v.detach().clone() for k, v in module.model.named_parameters()}},
+        torch.save({{"val/t_rel": t_rel, **{{k: v.detach().clone() for k, v in module.model.named_parameters()}}}},
                    f"{{out}}/weights_rank{{trainer.global_rank}}.pt")
 """)
 
@@ -218,6 +219,8 @@ def test_ddp_two_processes_gloo_end_with_identical_weights(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     w0 = torch.load(tmp_path / "run" / "weights_rank0.pt", weights_only=True)
     w1 = torch.load(tmp_path / "run" / "weights_rank1.pt", weights_only=True)
+    # both ranks scored the same whole validation trajectory (each predicted half, then all_gather)
+    assert w0.pop("val/t_rel") == w1.pop("val/t_rel")
     init = dict(OdometryModule(tiny_cfg()).model.named_parameters())
     assert w0.keys() == w1.keys() == init.keys()
     assert all(torch.equal(w0[k], w1[k]) for k in w0)

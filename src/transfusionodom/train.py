@@ -575,7 +575,7 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         config_mod.save_config(module.cfg, run_dir / "config.yaml")
         write_text(run_dir / "norm_stats.json", json.dumps(module.hparams["norm_stats"], indent=1) + "\n")
     try:
-        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=False)
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
     except NonFiniteLossError as exc:
         raise UserError(str(exc), run_dir) from None
     return module, trainer
@@ -606,7 +606,10 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.out) if args.out else Path("runs") / Path(cfg_path).stem
     if not args.resume and (run_dir / "checkpoints" / "last.ckpt").exists():
         raise UserError("run directory already holds checkpoints; use --resume or another --out", run_dir)
-    data, norm_stats = build_data(cfg)
+    stats = None
+    if args.resume:  # normalise the data exactly as the interrupted run did
+        stats = read_checkpoint(run_dir / "checkpoints" / "last.ckpt")["hyper_parameters"].get("norm_stats") or None
+    data, norm_stats = build_data(cfg, norm_stats=stats)
     module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume)
     best = trainer.checkpoint_callbacks[-1].best_model_path if trainer.checkpoint_callbacks else ""
     print(f"run directory: {run_dir}")
