@@ -476,8 +476,8 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4) -> t
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
-    # 10 s for Lightning's set-up and the final checkpoint, 15 % for validation epochs
-    steps = max(1, int((left - 10.0) / (1.15 * step_s)))
+    # up to 10 s for Lightning's set-up and the final checkpoint, 15 % for validation epochs
+    steps = max(1, int((left - min(10.0, 0.25 * left)) / (1.15 * step_s)))
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 
 
