@@ -282,7 +282,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     st.log(state["data_text"])
     split = common.usable_split(data, split, log=st.log)
 
-    cfg_f, ovs_f = learned_config("fused", base, split, data, extra_overrides)
+    cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
     state["overrides"] = [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
     st.run("pre-process (cache)", common.ensure_cache, cfg_f, split.all(), progress)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
