@@ -26,7 +26,12 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import torch
+# On a machine shared with other jobs, OpenMP's default spin-waiting turns every parallel
+# region into a wait for a descheduled thread: a paper-config forward took 3.9 s with 2 threads
+# instead of 0.18 s. Passive waiting avoids that (set before torch loads OpenMP).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
 
 WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all")
 
@@ -166,22 +171,14 @@ def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, comp
     for mode in _modes(compile_too):
         model = optimize_for_inference(base, channels_last=mode["channels_last"]) if mode["fold_bn"] else base.eval()
         if mode["compile"]:
-            model = torch.compile(model)
-        fwd = {}
-        for b in batches:
-            xb = _inputs(cfg, b, mode["channels_last"])
-            with torch.inference_mode(), _autocast(mode["bf16"]):
-                t0 = time.perf_counter()
-                model(xb)                                   # warm-up (and compilation)
-                first = time.perf_counter() - t0
-                reps = repeats if b * gflop < 100 else max(3, repeats // 2)
-                s = _median_s(lambda: model(xb), reps, warmup=0)
-            fwd[b] = {"pairs_per_s": round(b / s, 2), "ms_per_batch": round(s * 1e3, 2),
-                      "gflops_achieved": round(b * gflop / s, 1)}
-            if mode["compile"]:
-                fwd[b]["first_call_s"] = round(first, 1)
-            log(f"  {name} {mode['name']:<28} forward b{b:<3} {b / s:8.2f} pairs/s  "
-                f"{b * gflop / s:7.1f} GFLOP/s")
+            model = torch.compile(model, dynamic=False)   # one graph per batch size
+        try:
+            fwd = _bench_forward(model, cfg, mode, batches, repeats, gflop, log, name)
+        except Exception as exc:  # torch.compile failures must not lose the other numbers
+            if not mode["compile"]:
+                raise
+            fwd = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+            log(f"  {name} {mode['name']}: failed ({type(exc).__name__})")
         res["forward"][mode["name"]] = fwd
     train_modes = [{"name": "fp32", "channels_last": False, "bf16": False, "compile": False},
                    {"name": "bf16", "channels_last": False, "bf16": True, "compile": False},
@@ -190,8 +187,33 @@ def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, comp
         train_modes.append({"name": "bf16_channels_last_compiled", "channels_last": True, "bf16": True,
                             "compile": True})
     for mode in train_modes:
-        res["train"][mode["name"]] = _bench_train(cfg, base, mode, train_batch, max(2, repeats // 2), gflop, log, name)
+        try:
+            res["train"][mode["name"]] = _bench_train(cfg, base, mode, train_batch, max(2, repeats // 2),
+                                                      gflop, log, name)
+        except Exception as exc:  # torch.compile failures must not lose the other numbers
+            if not mode["compile"]:
+                raise
+            res["train"][mode["name"]] = {"failed": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
+            log(f"  {name} {mode['name']}: failed ({type(exc).__name__})")
     return res
+
+
+def _bench_forward(model, cfg, mode: dict, batches, repeats: int, gflop: float, log, name: str) -> dict:
+    fwd = {}
+    for b in batches:
+        xb = _inputs(cfg, b, mode["channels_last"])
+        with torch.inference_mode(), _autocast(mode["bf16"]):
+            t0 = time.perf_counter()
+            model(xb)                                   # warm-up (and compilation)
+            first = time.perf_counter() - t0
+            reps = repeats if b * gflop < 100 else max(3, repeats // 2)
+            s = _median_s(lambda: model(xb), reps, warmup=0)
+        fwd[b] = {"pairs_per_s": round(b / s, 2), "ms_per_batch": round(s * 1e3, 2),
+                  "gflops_achieved": round(b * gflop / s, 1)}
+        if mode["compile"]:
+            fwd[b]["first_call_s"] = round(first, 1)
+        log(f"  {name} {mode['name']:<28} forward b{b:<3} {b / s:8.2f} pairs/s  {b * gflop / s:7.1f} GFLOP/s")
+    return fwd
 
 
 def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, gflop: float, log, name: str) -> dict:
@@ -200,7 +222,7 @@ def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, gflop: float, 
     model = copy.deepcopy(base).train()
     if mode["channels_last"]:
         model = model.to(memory_format=torch.channels_last)
-    step_model = torch.compile(model) if mode["compile"] else model
+    step_model = torch.compile(model, dynamic=False) if mode["compile"] else model
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     x = _inputs(cfg, batch, mode["channels_last"])
 

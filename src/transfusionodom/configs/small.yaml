@@ -12,3 +12,7 @@ model:
   head_width: 256                 # 128 + 128
 optim:
   batch_size: 4
+trainer:
+  # measured on this CPU: a 32-pair training step takes 0.59 s in float32 but 13.5 s under
+  # bf16 autocast (oneDNN's bf16 convolution backward is slow at these small widths)
+  precision: 32-true
