@@ -330,7 +330,6 @@ def test_paper_parameter_count_follows_the_table():
     assert sum(p.numel() for p in model.parameters()) == 38_287_884
 
 
-@pytest.mark.slow
 def test_bench_model_runs_on_tiny_config():
     from transfusionodom.bench import bench_model_config, calibrate_batchnorm_
 
