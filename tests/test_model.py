@@ -122,8 +122,9 @@ def test_attention_row_stochastic_with_four_blocks():
     cfg, model = build("paper.yaml")
     model.eval()
     out = model(example_inputs(cfg, batch=2), return_attention=True)
-    # tiny sizes: features 4x16, 2x8, 1x4, 1x2; grids (4,8), (2,4), (2,4)->(1,4), (1,2)
-    assert out["token_counts"] == [(32, 32), (8, 8), (4, 4), (2, 2)]
+    # tiny sizes: features 4x16, 2x8, 1x4, 1x2; grids (4,8), (2,4), (2,4), (1,2) as configured:
+    # like the paper's AdaptiveAvgPool2d, a grid taller than the layer-3 map (1 row) repeats it
+    assert out["token_counts"] == [(32, 32), (8, 8), (8, 8), (2, 2)]
     for attn, (n_l, n_i) in zip(out["attention"], out["token_counts"]):
         assert torch.allclose(attn.sum(-1), torch.ones(()), atol=1e-5)
         assert (attn >= 0).all()
@@ -134,6 +135,14 @@ def test_attention_row_stochastic_with_four_blocks():
         row_mass = blocks["lidar_self"].sum(-1) + blocks["lidar_to_imu"].sum(-1)
         assert torch.allclose(row_mass, torch.ones(()), atol=1e-5)
         assert blocks["lidar_to_imu"].sum() > 0 and blocks["imu_to_lidar"].sum() > 0
+
+
+def test_clamped_token_grid_never_exceeds_the_feature_map():
+    cfg, model = build("paper.yaml", "model.clamp_token_grid=true")
+    model.eval()
+    out = model(example_inputs(cfg, batch=1), return_attention=True)
+    assert out["token_counts"] == [(32, 32), (8, 8), (4, 4), (2, 2)]       # (2,4) -> (1,4) at layer 3
+    assert [a.shape[-1] for a in out["attention"]] == [64, 16, 8, 4]
 
 
 def test_attention_capture_changes_nothing_and_matches_fused_path():
@@ -244,11 +253,19 @@ def test_smaf_masks_are_probabilities_of_layer_size():
 
 
 def test_token_grid_larger_than_feature_map_is_clamped():
-    t = TransformerFusion(8, 2, (15, 18), TransformerSpec(heads=2, dropout=0.0))
+    t = TransformerFusion(8, 2, (15, 18), TransformerSpec(heads=2, dropout=0.0, clamp_grid=True))
     xs = [torch.randn(2, 8, 3, 5), torch.randn(2, 8, 6, 40)]
     outs, attn = t(xs, return_attention=True)
     assert [o.shape for o in outs] == [x.shape for x in xs]
     assert attn.shape == (2, 2, 15 + 6 * 18, 15 + 6 * 18)
+
+
+def test_token_grid_larger_than_feature_map_is_pooled_up_as_in_the_paper():
+    t = TransformerFusion(8, 2, (15, 18), TransformerSpec(heads=2, dropout=0.0))
+    xs = [torch.randn(2, 8, 3, 5), torch.randn(2, 8, 6, 40)]
+    outs, attn = t(xs, return_attention=True)
+    assert [o.shape for o in outs] == [x.shape for x in xs]
+    assert attn.shape == (2, 2, 2 * 15 * 18, 2 * 15 * 18)
 
 
 def test_folded_batchnorm_and_channels_last_give_the_same_outputs():
@@ -305,7 +322,7 @@ def test_model_info_tiny_and_cli(capsys):
     assert info["parameters"] == sum(info["parameters_per_block"].values())
     assert info["flops_per_pair"] > 0
     assert abs(sum(info["gflops_per_block"].values()) - info["gflops_per_pair"]) < 1e-3 + 1e-3 * info["gflops_per_pair"]
-    assert info["token_counts"] == [[32, 32], [8, 8], [4, 4], [2, 2]]
+    assert info["token_counts"] == [[32, 32], [8, 8], [8, 8], [2, 2]]
     assert info["plain_resnet_parameters"]["resnet34"] == 21797672   # torchvision's resnet34
     assert info["plain_resnet_parameters"]["resnet18"] == 11689512   # torchvision's resnet18
     assert main(["model-info", "--config", "tiny.yaml", "--no-flops"]) == 0

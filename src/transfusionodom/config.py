@@ -74,6 +74,7 @@ class ModelConfig:
     multi_task: bool = True            # four decoders incl. log-variances (False: pose only)
     token_grids: list[list[int]] = field(default_factory=lambda: [[15, 18], [12, 15], [10, 12], [6, 10]])
     fixed_token_grid: bool = False     # case (7): every layer uses the layer-4 grid
+    clamp_token_grid: bool = False     # False: pool to the grid even where it is larger than the map (paper)
     heads: int = 4
     depth: int = 1                     # Transformer encoder layers per stage
     mlp_ratio: float = 4.0

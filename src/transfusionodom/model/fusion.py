@@ -40,6 +40,7 @@ class TransformerSpec:
     depth: int = 1
     mlp_ratio: float = 4.0
     dropout: float = 0.1
+    clamp_grid: bool = False    # True: never more tokens than feature cells (min(grid, size))
 
 
 def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -147,9 +148,11 @@ class EncoderBlock(nn.Module):
 class TransformerFusion(nn.Module):
     """T_l: fuse ``n_sets`` feature maps of C channels through one Transformer encoder.
 
-    Each map (N, C, H_i, W_i) is average-pooled to the token grid (clamped to its own
-    feature size, so small images work), gets a learnable positional embedding (one per
-    set, stored at the configured grid and resized bilinearly when clamped) and a
+    Each map (N, C, H_i, W_i) is adaptive-average-pooled to the token grid, as the paper's
+    table does (``AdaptiveAvgPool2d((12,15))`` of an 8 x 90 layer-2 map: a grid taller than
+    the map repeats rows; with ``clamp_grid`` the grid is cut to the feature size instead),
+    gets a learnable positional embedding (one per set, stored at the configured grid and
+    resized bilinearly when clamped) and a
     learnable modality-type embedding; all tokens are concatenated (LiDAR first), encoded,
     split back, reshaped, resized bilinearly to (H_i, W_i) and added to the map:
     ``out_i = x_i + up(T(x)_i)`` (S_l = SMAF_l + SMAF_T, IMU_l = I_l + I_T).
@@ -158,6 +161,7 @@ class TransformerFusion(nn.Module):
     def __init__(self, channels: int, n_sets: int, grid: tuple[int, int], spec: TransformerSpec):
         super().__init__()
         self.grid = (int(grid[0]), int(grid[1]))
+        self.clamp_grid = bool(spec.clamp_grid)
         self.pos_embed = nn.ParameterList(
             nn.Parameter(torch.zeros(1, channels, *self.grid)) for _ in range(n_sets))
         self.type_embed = nn.Parameter(torch.zeros(n_sets, channels))   # one row per modality
@@ -169,7 +173,9 @@ class TransformerFusion(nn.Module):
         nn.init.trunc_normal_(self.type_embed, std=0.02)
 
     def token_grid(self, feature_size: tuple[int, int]) -> tuple[int, int]:
-        """The grid actually used for a feature map of ``feature_size``: min(grid, size)."""
+        """The grid used for a feature map of ``feature_size``: the configured one, or min(grid, size) when clamped."""
+        if not self.clamp_grid:
+            return self.grid
         return min(self.grid[0], int(feature_size[0])), min(self.grid[1], int(feature_size[1]))
 
     def forward(self, xs: list[torch.Tensor], return_attention: bool = False):

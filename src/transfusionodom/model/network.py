@@ -133,7 +133,8 @@ class TransFusionOdom(nn.Module):
             Branch(members, channels, cfg.stem_width, widths, blocks[name], shared=cfg.share_lidar_backbone)
             for name, members in self.groups
         )
-        spec = TransformerSpec(heads=cfg.heads, depth=cfg.depth, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout)
+        spec = TransformerSpec(heads=cfg.heads, depth=cfg.depth, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout,
+                               clamp_grid=cfg.clamp_token_grid)
         grids = [tuple(cfg.token_grids[3])] * 4 if cfg.fixed_token_grid else [tuple(g) for g in cfg.token_grids]
         self.fused_layers = [0, 1, 2, 3] if cfg.multi_layer else [3]
         self.stages = nn.ModuleDict({
