@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help). Order is the order of the data flow.
@@ -43,6 +44,10 @@ def _top_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # OpenMP threads that spin while waiting make a 2-thread forward pass ~20x slower on a
+    # machine with any other load (measured: 3.9 s against 0.18 s); let them sleep instead.
+    # Must be set before torch starts its thread pool; a value the user set wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from transfusionodom.errors import UserError
 
     argv = list(sys.argv[1:] if argv is None else argv)
