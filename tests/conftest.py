@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see cli.main
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
