@@ -276,8 +276,9 @@ def usable_split(data: Path, split: Split, min_length: float = 1.0, log=print) -
 
 def set_threads(threads: int | None = None) -> int:
     """torch intra-op threads: ``threads``, or (None / 0) all cores when the machine is idle and one
-    when something else already keeps a core busy (load average >= 1): on this 2-core machine a
-    2-thread step under others' load took 6.4 s against 1.5 s with one thread."""
+    when something else already keeps a core busy (load average >= 1). On this 2-core machine a
+    ``small`` step under others' heavy load took 6.4 s with 2 threads against 1.5 s with one
+    (spinning OpenMP waits), and at load 1.2 with passive waits 0.48 s against 0.43 s."""
     import torch
 
     cores = os.cpu_count() or 1
