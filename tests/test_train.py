@@ -225,3 +225,12 @@ def test_ddp_two_processes_gloo_end_with_identical_weights(tmp_path):
     assert w0.keys() == w1.keys() == init.keys()
     assert all(torch.equal(w0[k], w1[k]) for k in w0)
     assert any(not torch.equal(w0[k], init[k]) for k in w0)  # it trained
+
+
+def test_config_key_added_after_checkpoint_is_accepted_at_its_default():
+    new = to_dict(tiny_cfg())
+    old = to_dict(tiny_cfg())
+    del old["model"]["heads"]  # a checkpoint written before 'model.heads' existed
+    check_same_config(old, new, "x")  # the current value is the default (4): same model
+    with pytest.raises(UserError, match="model.heads"):
+        check_same_config(old, to_dict(tiny_cfg("model.heads=2")), "x")

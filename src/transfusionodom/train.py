@@ -61,11 +61,23 @@ def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
 
 
 def config_differences(a: dict, b: dict, ignore: Iterable[str] = RUNTIME_KEYS) -> list[str]:
-    """Keys (dotted) whose values differ between two config dicts, runtime keys ignored."""
+    """Keys (dotted) whose values differ between two config dicts, runtime keys ignored.
+
+    A key present in only one of them (a config key added to tfodom after a checkpoint was
+    written) counts as equal when the other side holds that key's default value.
+    """
     fa, fb = flatten(a), flatten(b)
+    defaults = flatten(config_mod.to_dict(Config()))
     ignore = tuple(ignore)
     keys = sorted(set(fa) | set(fb))
-    return [k for k in keys if not k.startswith(ignore) and fa.get(k, "<missing>") != fb.get(k, "<missing>")]
+    out = []
+    for k in keys:
+        if k.startswith(ignore):
+            continue
+        va, vb = fa.get(k, defaults.get(k, "<missing>")), fb.get(k, defaults.get(k, "<missing>"))
+        if va != vb:
+            out.append(k)
+    return out
 
 
 def check_same_config(ckpt_cfg: dict, cfg: dict, path: object) -> None:
