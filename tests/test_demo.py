@@ -39,6 +39,12 @@ def test_comparisons_are_computed_both_ways():
     assert "no prediction" in demo.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
+def test_calibration_words_follow_the_coverage():
+    assert "too large" in demo.calibration_word(0.99)
+    assert "too small" in demo.calibration_word(0.2)
+    assert "calibrated" in demo.calibration_word(0.7)
+
+
 def test_budget_plan_fits_the_minutes():
     assert demo.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
     plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(800, 40, 900.0))

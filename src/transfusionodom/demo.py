@@ -151,6 +151,15 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
     return out
 
 
+def calibration_word(inside_1sigma: float) -> str:
+    """Plain words for the share of errors inside the predicted 1 sigma (Gaussian: 68 %)."""
+    if inside_1sigma > 0.85:
+        return "the predicted sigmas are too large (over-conservative)"
+    if inside_1sigma < 0.5:
+        return "the predicted sigmas are too small (over-confident)"
+    return "roughly calibrated at 1 sigma"
+
+
 def metrics_tables(result: dict) -> str:
     seqs = result["sequences"]
     names = list(result["methods"])
@@ -202,7 +211,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
     if unc:
         lines = [f"- {s}: {v['n']} pairs, errors inside 1/2/3 sigma: {100 * v['inside']['1']:.0f} / "
                  f"{100 * v['inside']['2']:.0f} / {100 * v['inside']['3']:.0f} % (Gaussian 68 / 95 / 99.7), "
-                 f"NLL {v['nll']:.2f}" for s, v in unc.items()]
+                 f"NLL {v['nll']:.2f}; {calibration_word(v['inside']['1'])}" for s, v in unc.items()]
         imgs = []
         for s in unc:
             imgs += [(out / "uncertainty" / f"{s}_uncertainty.png", f"Sequence {s}: f2f error and predicted ±1σ"),
