@@ -234,3 +234,14 @@ def test_config_key_added_after_checkpoint_is_accepted_at_its_default():
     check_same_config(old, new, "x")  # the current value is the default (4): same model
     with pytest.raises(UserError, match="model.heads"):
         check_same_config(old, to_dict(tiny_cfg("model.heads=2")), "x")
+
+
+def test_lr_schedule_warms_up_decays_and_stays_constant_without_a_step_bound():
+    from transfusionodom.train import lr_factor
+
+    assert lr_factor(0, 10, 100) == pytest.approx(0.1) and lr_factor(9, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(10, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(55, 10, 100) == pytest.approx(0.5)
+    assert lr_factor(100, 10, 100) == pytest.approx(0.0, abs=1e-12)
+    # a pure time budget (max_epochs = max_steps = -1) used to give total 1: lr 0 after one step
+    assert [lr_factor(s, 0, 0) for s in (0, 1, 500)] == [1.0, 1.0, 1.0]

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities import rank_zero_warn
 
 from transfusionodom import config as config_mod
 from transfusionodom.config import Config
@@ -268,6 +269,17 @@ def flatten_inputs(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.flatten(0, 1) for k, v in inputs.items()}
 
 
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Learning-rate multiplier: linear warm-up, then cosine to 0 at step ``total``;
+    constant after warm-up when ``total`` is 0 (a run bounded only by time)."""
+    if step < warmup:
+        return (step + 1) / warmup
+    if total <= 0:
+        return 1.0
+    p = min(1.0, (step - warmup) / max(total - warmup, 1))
+    return 0.5 * (1.0 + math.cos(math.pi * p))
+
+
 class OdometryModule(L.LightningModule):
     """TransFusionOdom + multi-task loss + AdamW/cosine, trained on window batches.
 
@@ -365,18 +377,15 @@ class OdometryModule(L.LightningModule):
             return opt
         total = self._total_steps()
         warm = int(o.warmup_steps)
-
-        def factor(step: int) -> float:  # linear warm-up, then cosine to 0 at the last step
-            if step < warm:
-                return (step + 1) / warm
-            p = min(1.0, (step - warm) / max(total - warm, 1))
-            return 0.5 * (1.0 + math.cos(math.pi * p))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        if total <= 0:
+            rank_zero_warn("no step or epoch bound (a pure trainer.max_time budget): the cosine schedule "
+                 "has no end to decay towards, so the learning rate stays at optim.lr after warm-up")
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: lr_factor(step, warm, total))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     def _total_steps(self) -> int:
-        """Optimiser steps of the whole run, for the cosine schedule.
+        """Optimiser steps of the whole run, for the cosine schedule; 0 when the run has no
+        step or epoch bound (only ``trainer.max_time``).
 
         Computed from the data module's dataset length rather than with
         ``trainer.estimated_stepping_batches``: that property builds and pre-fetches the train
@@ -385,6 +394,9 @@ class OdometryModule(L.LightningModule):
         """
         t = self.trainer
         dm = getattr(t, "datamodule", None)
+        unbounded = not (t.max_epochs and t.max_epochs > 0) and not (t.max_steps and t.max_steps > 0)
+        if unbounded:
+            return 0
         if not isinstance(dm, WindowData):
             return max(int(t.estimated_stepping_batches), 1)
         per_rank = math.ceil(len(dm.train) / t.world_size)  # type: ignore[arg-type]
@@ -394,7 +406,7 @@ class OdometryModule(L.LightningModule):
         steps = [math.ceil(per_epoch * t.max_epochs)] if t.max_epochs and t.max_epochs > 0 else []
         if t.max_steps and t.max_steps > 0:
             steps.append(int(t.max_steps))
-        return max(min(steps) if steps else 1, 1)
+        return max(min(steps), 1)
 
     # ---- resume: RNG and config checks
 
