@@ -160,3 +160,46 @@ def test_non_finite_loss_raises_with_step_and_batch():
     with pytest.raises(NonFiniteLossError, match="global step 17, batch 3"):
         check_finite({"loss": torch.tensor(float("nan")), "f2f_t": torch.tensor(1.0)}, step=17, batch_idx=3)
     check_finite({"loss": torch.tensor(1.0)}, step=0, batch_idx=0)
+
+
+@pytest.mark.parametrize("rep", ["euler", "axis_angle", "quaternion", "se3"])
+def test_prior_is_the_mean_motion_and_the_optimal_log_variance(rep):
+    from transfusionodom.loss import unbound_log_var
+
+    torch.manual_seed(0)
+    cfg = LossConfig(f2f_rotation=rep)
+    loss = OdometryLoss(cfg)
+    f2f = random_rel(6, 4, scale=0.3)
+    f2f[..., 0, 3] += 1.0                                          # driving forward ~1 m a pair
+    prior = loss.prior(f2f)
+    t_gt, r_gt = geometry.pose_to_representation(f2f.double(), rep)
+    assert torch.allclose(prior["translation"].double(), t_gt.reshape(-1, 3).mean(0), atol=1e-6)
+    s = bound_log_var(prior["log_var"], cfg.log_var_min, cfg.log_var_max)
+    assert torch.allclose(unbound_log_var(s, cfg.log_var_min, cfg.log_var_max), prior["log_var"], atol=1e-4)
+    # the loss of the constant-prior prediction is minimal in s there: nudging s either way costs
+    n = f2f.shape[0] * f2f.shape[1]
+    rot = prior["rotation"].expand(n, -1)
+    def total(ds):
+        out = {"translation": prior["translation"].expand(n, 3), "rotation": rot,
+               "log_var": unbound_log_var((s + ds).expand(n, 6), cfg.log_var_min, cfg.log_var_max)}
+        return float(loss(out, *targets(f2f))["loss"])
+    assert total(0.0) < total(0.3) and total(0.0) < total(-0.3)
+    # rotations are small: their optimal log-variances sit far below the translations'
+    assert s[3:].max() < s[:3].min()
+
+
+def test_prior_start_lowers_the_initial_loss_of_a_model():
+    from transfusionodom.model.heads import PoseHead
+
+    torch.manual_seed(0)
+    cfg = LossConfig()
+    loss = OdometryLoss(cfg)
+    f2f = random_rel(4, 8, scale=0.05)
+    f2f[..., 0, 3] += 1.0
+    head = PoseHead(16, 16)
+    maps = [torch.randn(32, 16, 2, 2)]
+    before = float(loss(head(maps), *targets(f2f))["loss"])
+    p = loss.prior(f2f)
+    head.set_prior(p["translation"], p["rotation"], p["log_var"])
+    after = float(loss(head(maps), *targets(f2f))["loss"])
+    assert after < before - 1.0

@@ -68,6 +68,14 @@ def bound_log_var(s: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     return mid + half * torch.tanh((s - mid) / half)
 
 
+def unbound_log_var(s: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """The inverse of :func:`bound_log_var` (``s`` strictly inside ``(lo, hi)``)."""
+    if lo < 0.0 < hi:
+        return torch.where(s >= 0, hi * torch.atanh(s / hi), lo * torch.atanh(s / lo))
+    mid, half = 0.5 * (hi + lo), 0.5 * (hi - lo)
+    return mid + half * torch.atanh((s - mid) / half)
+
+
 def compose_window(rel: torch.Tensor) -> torch.Tensor:
     """f2g poses from f2f poses: (..., W, 4, 4) -> (..., W, 4, 4), entry i = rel_0 @ ... @ rel_i."""
     return geometry.chain(rel)[..., 1:, :, :]
@@ -124,6 +132,38 @@ class OdometryLoss(nn.Module):
     def log_var(self, out: dict) -> torch.Tensor:
         """Bounded log-variances (N, 6) from the model output."""
         return bound_log_var(out["log_var"].float(), self.cfg.log_var_min, self.cfg.log_var_max)
+
+    @torch.no_grad()
+    def prior(self, f2f: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Where the pose head should start, from training targets ``f2f`` (M, W, 4, 4).
+
+        The mean motion in the f2f representation (``translation`` (3,), ``rotation`` (3|4,)),
+        and the raw ``log_var`` (6,) whose bounded value is the per-axis optimum
+        ``s = log(d_f2f + f2g_weight * d_f2g)`` of eq. 19-20 for a model that predicts that mean
+        motion for every pair. Starting there instead of at zero motion and sigma = 1 matters:
+        relative rotations are ~1e-2 rad, so with s = 0 their squared errors (~1e-4) weigh
+        nothing against the translation's, and s itself moves only ~lr per optimiser step.
+        """
+        cfg = self.cfg
+        f2f = f2f.double()
+        t_gt, r_gt = geometry.pose_to_representation(f2f, cfg.f2f_rotation)
+        t0 = t_gt.reshape(-1, t_gt.shape[-1]).mean(0)
+        r0 = r_gt.reshape(-1, r_gt.shape[-1]).mean(0)
+        if cfg.f2f_rotation == "quaternion":
+            r0 = r0 / torch.linalg.vector_norm(r0).clamp_min(1e-12)
+        t = t0.expand_as(t_gt)
+        r = r0.expand_as(r_gt)
+        d_f2f = pose_distances(t, r, f2f, cfg.f2f_rotation, cfg.distance)
+        G = compose_window(geometry.pose_from_representation(t, r, cfg.f2f_rotation))
+        f2g = compose_window(f2f)
+        tg, rg = geometry.pose_to_representation(G, cfg.f2g_rotation)
+        d_f2g = pose_distances(tg, rg, f2g, cfg.f2g_rotation, cfg.distance)
+        d = (d_f2f + cfg.f2g_weight * d_f2g).reshape(-1, 6).mean(0)
+        lo, hi = cfg.log_var_min, cfg.log_var_max
+        margin = 0.05 * (hi - lo)
+        s = torch.log(d.clamp_min(1e-30)).clamp(lo + margin, hi - margin)
+        return {"translation": t0.float(), "rotation": r0.float(),
+                "log_var": unbound_log_var(s, lo, hi).float()}
 
     def forward(self, out: dict, f2f: torch.Tensor, f2g: torch.Tensor,
                 valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

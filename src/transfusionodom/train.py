@@ -577,6 +577,21 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
     return L.Trainer(**kwargs)
 
 
+def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> bool:
+    """Start the pose head at the training split's mean motion and matching log-variances
+    (:meth:`OdometryLoss.prior`); a no-op for datasets that are not window datasets."""
+    from transfusionodom.data.windows import relative_targets
+
+    seqs, index = getattr(train, "seqs", None), getattr(train, "index", None)
+    window = getattr(train, "window", None)
+    if not seqs or not index or not window:
+        return False
+    f2f = np.stack([relative_targets(seqs[name].poses, st, window)[0] for name, st in index])  # (M, W, 4, 4)
+    prior = module.criterion.prior(torch.from_numpy(f2f))
+    module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"])
+    return True
+
+
 def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
         resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
         **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
@@ -593,6 +608,8 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         ckpt_path = str(last)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = OdometryModule(cfg, norm_stats)
+    if not resume:
+        start_head_at_prior(module, getattr(data, "train", None))
     has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
     trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
     if trainer.is_global_zero:

@@ -39,6 +39,17 @@ class PoseHead(nn.Module):
             nn.init.normal_(dec.weight, std=1e-3)
             nn.init.zeros_(dec.bias)
 
+    @torch.no_grad()
+    def set_prior(self, translation: torch.Tensor, rotation: torch.Tensor,
+                  log_var: torch.Tensor | None = None) -> None:
+        """Start the decoders at a prior: their biases become the given outputs (the
+        weights stay small, so a new model predicts about this for every pair)."""
+        self.translation.bias.copy_(translation)
+        self.rotation.bias.copy_(rotation)
+        if self.multi_task and log_var is not None:
+            self.log_var_translation.bias.copy_(log_var[:3])
+            self.log_var_rotation.bias.copy_(log_var[3:])
+
     def forward(self, maps: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """maps: one layer-4 map (N, C_g, H_g, W_g) per group -> the pose dict."""
         pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
