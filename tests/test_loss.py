@@ -203,3 +203,17 @@ def test_prior_start_lowers_the_initial_loss_of_a_model():
     head.set_prior(p["translation"], p["rotation"], p["log_var"])
     after = float(loss(head(maps), *targets(f2f))["loss"])
     assert after < before - 1.0
+
+
+def test_relative_poses_in_float64_chain_into_rigid_trajectories():
+    # a model predicting (nearly) the same motion every pair: float32 rotations drift off
+    # SO(3) coherently (the demo's LiDAR-only model wrote a non-rigid pose at pair 288)
+    loss = OdometryLoss(LossConfig())
+    n = 2000
+    out = {"translation": torch.tensor([[0.62, 0.01, 0.0]]).expand(n, 3),
+           "rotation": torch.tensor([[1e-4, -2e-4, 1.2e-3]]).expand(n, 3)}
+    def drift(dtype):
+        R = geometry.chain(loss.relative_poses(out, dtype).double())[..., :3, :3]
+        return float((R.transpose(-1, -2) @ R - torch.eye(3, dtype=R.dtype)).abs().max())
+    assert drift(torch.float64) < 1e-10
+    assert drift(torch.float32) > 1e-6      # what the float64 path avoids

@@ -124,9 +124,13 @@ class OdometryLoss(nn.Module):
             self.s_x = nn.Parameter(torch.tensor(0.0))
             self.s_q = nn.Parameter(torch.tensor(-3.0))
 
-    def relative_poses(self, out: dict) -> torch.Tensor:
-        """Predicted f2f poses (N, 4, 4) from the model output (N = B*W)."""
-        return geometry.pose_from_representation(out["translation"].float(), out["rotation"].float(),
+    def relative_poses(self, out: dict, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Predicted f2f poses (N, 4, 4) from the model output (N = B*W), built in ``dtype``.
+
+        Trajectories chained from hundreds of poses need float64 here: a float32 rotation
+        is orthonormal to ~3e-7 only, and for a near-constant motion that error adds up
+        coherently (1e-4 after ~400 pairs, beyond what a KITTI pose file may hold)."""
+        return geometry.pose_from_representation(out["translation"].to(dtype), out["rotation"].to(dtype),
                                                  self.cfg.f2f_rotation)
 
     def log_var(self, out: dict) -> torch.Tensor:

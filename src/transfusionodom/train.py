@@ -312,7 +312,7 @@ class OdometryModule(L.LightningModule):
     def predict_pairs(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """inputs {modality: (N, C, H, W)} -> relative poses (N, 4, 4) float64 and bounded s (N, 6)."""
         out = self.model(inputs)
-        T = self.criterion.relative_poses(out).double()
+        T = self.criterion.relative_poses(out, torch.float64)
         s = bound_log_var(out["log_var"].float(), self.cfg.loss.log_var_min, self.cfg.loss.log_var_max)
         return T, s
 
