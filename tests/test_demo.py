@@ -48,7 +48,7 @@ def test_calibration_words_follow_the_coverage():
 def test_budget_plan_fits_the_minutes():
     assert demo.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
     plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(800, 40, 900.0))
-    assert 200 < plan.reserve_s < 360
+    assert 100 < plan.reserve_s < 200
     train = plan.fused_s + sum(plan.unimodal_cap_s.values())
     assert abs(150.0 + plan.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
     assert plan.fused_s > plan.unimodal_cap_s["lidar_only"] > plan.unimodal_cap_s["imu_only"]

@@ -60,20 +60,23 @@ class Plan:
 def plan_budget(total_s: float, elapsed_s: float, reserve_s: float) -> Plan:
     """Split the training time left after data preparation and the reserve.
 
-    The fused model gets 45 % (converted to a step count by a 4-step probe, so the cosine schedule
+    The fused model gets 48 % (converted to a step count by a 4-step probe, so the cosine schedule
     spans the run); the uni-modal models train the fused model's number of steps, with
-    caps of 37 % (LiDAR-only, most of the fused model's cost) and 18 % (IMU-only, cheap) as a
+    caps of 36 % (LiDAR-only, ~0.7 of the fused model's step cost) and 16 % (IMU-only, ~0.33) as a
     safety net. When they finish early the demo ends early.
     """
     left = max(total_s - elapsed_s - reserve_s, 0.1 * total_s)
-    return Plan(total_s, reserve_s, 0.45 * left, {"lidar_only": 0.37 * left, "imu_only": 0.18 * left})
+    return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left})
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
-    """Time kept for what follows training, from a run on this machine under load: 3 predictions
-    (~0.19 s per test frame together) + KISS-ICP (~0.12 s/scan), attention figures (~0.65 s/pair),
-    evaluation, uncertainty and the report (~40 s); at most 40 % of the whole budget."""
-    return min(0.4 * total_s, 40.0 + 0.3 * test_frames + 0.65 * attention_pairs)
+    """Time kept for what follows training: 3 predictions + KISS-ICP (together 0.09 s per test frame
+    measured on this 2-core machine alone: 11 s + 64 s for 800 frames), attention figures
+    (0.17 s/pair), evaluation, uncertainty and the report (~10 s), with ~60 % margin for a
+    loaded machine: 30 s + 0.12 s per test frame + 0.25 s per attention pair, at most 40 % of
+    the whole budget. (The earlier 40 + 0.3 / frame + 0.65 / pair, measured under heavy load,
+    kept 306 s for 80 s of work and ended the demo 5 minutes early.)"""
+    return min(0.4 * total_s, 30.0 + 0.12 * test_frames + 0.25 * attention_pairs)
 
 
 # --------------------------------------------------------------------------- stages
