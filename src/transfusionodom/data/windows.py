@@ -53,55 +53,11 @@ class single_thread:
         return False
 
 
-class BufferPool:
-    """Batch-sized output tensors handed out again once nobody holds them any more.
-
-    A fresh ~100 MB tensor per batch costs page faults worth ~2.5x the copy that fills
-    it; this pool reuses a buffer only when no other Python reference to it and no view
-    of its storage exists (the consumer dropped the batch), else it allocates a new one.
-    Falls back to plain allocation where torch does not expose storage use counts.
-    """
-
-    def __init__(self, size: int = 4):
-        self.size = size
-        self.slots: dict[tuple, list[torch.Tensor]] = {}
-        self.reused = 0
-        self._base: tuple[int, int] | None = None
-
-    @staticmethod
-    def _counts(t: torch.Tensor) -> tuple[int, int]:
-        import sys
-
-        return sys.getrefcount(t), torch._C._storage_Use_Count(t.untyped_storage()._cdata)
-
-    def get(self, shape, dtype=torch.float32) -> torch.Tensor:
-        key = (tuple(int(v) for v in shape), dtype)
-        lst = self.slots.setdefault(key, [])
-        try:
-            if self._base is None:                       # counts of a buffer only the pool holds,
-                for t in [torch.empty(1)]:               # taken the same way as in the loop below
-                    self._base = self._counts(t)
-                del t
-            for t in lst:
-                if self._counts(t) == self._base:
-                    self.reused += 1
-                    return t
-        except (AttributeError, RuntimeError):          # no storage use count in this torch
-            return torch.empty(key[0], dtype=dtype)
-        t = torch.empty(key[0], dtype=dtype)
-        if len(lst) < self.size:
-            lst.append(t)
-        return t
-
-    def __getstate__(self):                              # workers start with an empty pool
-        return {"size": self.size, "slots": {}, "reused": 0, "_base": None}
-
-
 def tune_malloc() -> bool:
     """Let glibc keep freed large blocks (batches are ~100 MB each) instead of returning them to the OS.
 
-    Without it every batch pays fresh page faults (measured: ~2.5x the cost of filling
-    reused memory). Process-wide; set ``TFODOM_MALLOPT=0`` to leave malloc alone.
+    Without it every fresh batch tensor pays new page faults (measured: ~2.5x the cost of
+    filling memory malloc kept). Process-wide; set ``TFODOM_MALLOPT=0`` to leave malloc alone.
     Returns whether it was applied.
     """
     import ctypes
@@ -160,15 +116,13 @@ class WindowDataset(Dataset):
             stride does not land there (so every pair is covered at least once).
         batched: answer ``__getitems__`` with a pre-batched dict (use with
             :func:`collate_windows`; torch's default collate wants per-sample dicts).
-        reuse_buffers: in the batched path, write into batch tensors of a
-            :class:`BufferPool` (reused once the consumer dropped them).
     """
 
     def __init__(self, seqs, window: int = 8, stride: int = 4,
                  modalities: Iterable[str] = ("vertex", "normal", "imu"),
                  normalizer: ImuNormalizer | None = None, imu_size: tuple[int, int] | None = None,
                  imu_channels: int = 1, drop_invalid: bool = True, require_poses: bool = True,
-                 tail: bool = False, batched: bool = False, reuse_buffers: bool = True):
+                 tail: bool = False, batched: bool = False):
         self.seqs: dict[str, CachedSequence] = dict(seqs) if isinstance(seqs, dict) else {s.name: s for s in seqs}
         if window < 1 or stride < 1:
             raise UserError(f"window ({window}) and stride ({stride}) must be >= 1")
@@ -204,7 +158,6 @@ class WindowDataset(Dataset):
                     self.dropped += 1
                     continue
                 self.index.append((name, st))
-        self.pool = BufferPool() if reuse_buffers else None
         if batched:
             self.__getitems__ = self.get_batch   # the DataLoader fetcher looks this name up
 
@@ -285,8 +238,7 @@ class WindowDataset(Dataset):
             # (measured faster than filling a shared batch in place)
             return {**default_collate([self[k] for k in ks]), "_batched": True}
         B, W = len(ks), self.window
-        new = self.pool.get if self.pool is not None else (lambda shape, dtype=torch.float32: torch.empty(shape, dtype=dtype))
-        inputs = {m: new((B, *shape)) for m, shape in self._shapes().items()}
+        inputs = {m: torch.empty((B, *shape)) for m, shape in self._shapes().items()}
         f2f, f2g = torch.empty(B, W, 4, 4), torch.empty(B, W, 4, 4)   # small: always fresh
         valid = torch.empty(B, W, dtype=torch.bool)
         names, starts = [], []
