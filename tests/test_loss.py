@@ -217,3 +217,31 @@ def test_relative_poses_in_float64_chain_into_rigid_trajectories():
         return float((R.transpose(-1, -2) @ R - torch.eye(3, dtype=R.dtype)).abs().max())
     assert drift(torch.float64) < 1e-10
     assert drift(torch.float32) > 1e-6      # what the float64 path avoids
+
+
+def test_head_predicts_standardised_motion_and_loads_older_checkpoints():
+    from transfusionodom.model.heads import PoseHead
+
+    torch.manual_seed(0)
+    f2f = random_rel(6, 4, scale=0.05)
+    f2f[..., 0, 3] += 1.0
+    p = OdometryLoss(LossConfig()).prior(f2f)
+    t_gt, r_gt = geometry.pose_to_representation(f2f.double(), "euler")
+    # the scales are the per-axis spread of the targets (floored for axes that barely move)
+    assert torch.allclose(p["translation_scale"].double(), t_gt.reshape(-1, 3).std(0).clamp_min(1e-2), rtol=1e-5)
+    assert torch.allclose(p["rotation_scale"].double(), r_gt.reshape(-1, 3).std(0).clamp_min(1e-3), rtol=1e-5)
+    head = PoseHead(16, 16)
+    head.set_prior(p["translation"], p["rotation"], p["log_var"], p["translation_scale"], p["rotation_scale"])
+    maps = [torch.randn(5, 16, 2, 2)]
+    h = maps[0].mean(dim=(2, 3))
+    out = head(maps)
+    assert torch.allclose(out["translation"], p["translation"] + p["translation_scale"] * head.translation(h), atol=1e-6)
+    assert torch.allclose(out["rotation"], p["rotation"] + p["rotation_scale"] * head.rotation(h), atol=1e-7)
+    # the standardisation travels with the weights ...
+    fresh = PoseHead(16, 16)
+    fresh.load_state_dict(head.state_dict())
+    assert torch.equal(fresh(maps)["translation"], out["translation"])
+    # ... and a state dict written before it existed loads as the identity it was trained with
+    old = {k: v for k, v in head.state_dict().items() if not k.endswith(("_mean", "_scale"))}
+    fresh.load_state_dict(old)
+    assert torch.equal(fresh.t_scale, torch.ones(3)) and torch.equal(fresh.r_mean, torch.zeros(3))

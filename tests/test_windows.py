@@ -234,3 +234,37 @@ def test_loader_delivers_1000_pairs_per_second_at_64x720(tmp_path):
     cfg = load_config(None, [f"data.root={root}"])
     preprocess(cfg, tmp_path / "c", progress=False)
     assert bench_loader(tmp_path / "c", num_workers=0, seconds=5) >= 1000
+
+
+def test_reversed_windows_play_the_forward_window_backwards(data):
+    _, c = data
+    fwd = WindowDataset(c, window=3, stride=2, drop_invalid=False)
+    both = WindowDataset(c, window=3, stride=2, drop_invalid=False, reverse=True)
+    n = len(fwd)
+    assert len(both) == 2 * n and both.reversed == [False] * n + [True] * n
+    for k in (0, n - 1):
+        a, b = both[k], both[k + n]
+        assert (a["seq"], a["start"]) == (b["seq"], b["start"])
+        cs, s = c[a["seq"]], a["start"]
+        for j in range(3):
+            # pair j of the backward window stacks frames s+3-j and s+2-j ...
+            np.testing.assert_array_equal(b["inputs"]["vertex"][j, :3].numpy(), cs.vertex[s + 3 - j].astype(np.float32))
+            np.testing.assert_array_equal(b["inputs"]["normal"][j, 3:].numpy(), cs.normal[s + 2 - j].astype(np.float32))
+            # ... and its motion is the inverse of the forward pair 2-j
+            np.testing.assert_allclose(b["f2f"][j].double().numpy(), np.linalg.inv(a["f2f"][2 - j].double().numpy()),
+                                       atol=1e-5)
+        np.testing.assert_allclose(chain(b["f2f"].double())[1:].numpy(), b["f2g"].double().numpy(), atol=1e-5)
+        # backwards, the last f2g pose leads from frame s+3 to frame s: the inverse of the forward one
+        np.testing.assert_allclose(b["f2g"][-1].double().numpy(), np.linalg.inv(a["f2g"][-1].double().numpy()),
+                                   atol=1e-5)
+        # IMU: time reversed, gyro negated, accelerometer kept
+        raw = np.asarray(cs.imu[s:s + 3])[::-1, ::-1] * np.array([1, 1, 1, -1, -1, -1.0])
+        want = imu_image(both.normalizer(raw), *both.imu_size, both.imu_channels)
+        np.testing.assert_allclose(b["inputs"]["imu"].numpy(), want, atol=1e-6)
+        np.testing.assert_array_equal(b["valid"].numpy(), a["valid"].numpy()[::-1])
+    # the targets the head prior is fitted on are the samples' targets, reversed ones included
+    targets = both.f2f_targets()
+    np.testing.assert_allclose(targets[n], both[n]["f2f"].double().numpy(), atol=1e-6)
+    assert targets.shape == (2 * n, 3, 4, 4)
+    # backwards driving is -x
+    assert np.all(targets[n:, :, 0, 3] < -0.7) and np.all(targets[:n, :, 0, 3] > 0.7)

@@ -9,7 +9,9 @@ The model part (this file) times, per config (paper and small by default):
   optionally torch.compile (``--compile``; 30-40 s of compilation per graph),
 - the achieved GFLOP/s (FLOPs per pair from torch's flop counter x pairs/s) next to a
   4096^2 matrix product timed in the same run (fp32 and bf16),
-- the relative error of bf16 outputs against fp32 (target: below 1 %).
+- the relative error of bf16 outputs against fp32 (target: below 1 %), on freshly built
+  weights and, with ``--checkpoint CKPT --data DIR --seqs ...``, on a trained model's
+  predictions of real pairs (:func:`bf16_accuracy`).
 
 The other parts call the functions their modules provide (imported only when asked for).
 Numbers depend on the machine and on whatever else runs on it; every result records the
@@ -47,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed repetitions (median reported)")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (default: as set by OMP_NUM_THREADS)")
     parser.add_argument("--cache", default="", help="pre-processed cache folder for --what loader")
+    parser.add_argument("--checkpoint", default="", help="a trained checkpoint: also measure bf16 against fp32 "
+                        "on its predictions of --data / --seqs")
+    parser.add_argument("--data", default="", help="dataset root for --checkpoint")
+    parser.add_argument("--seqs", nargs="+", default=[], help="sequences for --checkpoint")
+    parser.add_argument("--pairs", type=int, default=256, help="pairs per sequence for --checkpoint (default 256)")
     parser.add_argument("--out", default="", help="also write the results as JSON to this file")
 
 
@@ -280,6 +287,57 @@ def _find(what: str) -> Callable | None:
     return None
 
 
+def bf16_accuracy(checkpoint: str, data: str, seqs: list[str], pairs: int = 256,
+                  log: Callable[[str], None] = print) -> dict:
+    """bf16 (BatchNorm folded, channels-last, autocast) against fp32 on a trained model's predictions.
+
+    For the first ``pairs`` pairs of each sequence: the relative error of the predicted motion,
+    ``sum |t_bf16 - t_fp32| / sum |t_fp32|`` for translation and ``sum angle(R_bf16^T R_fp32) /
+    sum angle(R_fp32)`` for rotation, and, for scale, the fp32 model's own error against ground
+    truth measured the same way.
+    """
+    from transfusionodom import geometry, predict
+    from transfusionodom.data.windows import collate_windows
+    from transfusionodom.model.network import optimize_for_inference
+    from transfusionodom.train import flatten_inputs
+
+    module = predict.load_module(checkpoint)
+    fast = optimize_for_inference(module.model)
+    sets = predict.sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs),
+                                  progress=False)
+    acc = {k: 0.0 for k in ("dt", "t", "dr", "r", "gt_dt", "gt_dr")}
+    n = 0
+    for seq in seqs:
+        ds = sets[seq]
+        for start in range(0, min(pairs, len(ds)), 16):
+            batch = collate_windows(ds.__getitems__(list(range(start, min(start + 16, pairs, len(ds))))))
+            x = flatten_inputs(batch["inputs"])
+            with torch.inference_mode():
+                T32, _ = module.predict_pairs(x)
+                xl = {k: v.contiguous(memory_format=torch.channels_last) for k, v in x.items()}
+                with _autocast(True):
+                    out = fast(xl)
+                T16 = module.criterion.relative_poses(out, torch.float64)
+            gt = batch["f2f"].reshape(-1, 4, 4).double()
+            ok = torch.isfinite(gt).all(dim=(1, 2))
+            acc["dt"] += float((T16[:, :3, 3] - T32[:, :3, 3]).norm(dim=1).sum())
+            acc["t"] += float(T32[:, :3, 3].norm(dim=1).sum())
+            acc["dr"] += float(geometry.so3_log(T16[:, :3, :3].transpose(1, 2) @ T32[:, :3, :3]).norm(dim=1).sum())
+            acc["r"] += float(geometry.so3_log(T32[:, :3, :3]).norm(dim=1).sum())
+            acc["gt_dt"] += float((T32[ok, :3, 3] - gt[ok, :3, 3]).norm(dim=1).sum())
+            acc["gt_dr"] += float(geometry.so3_log(T32[ok, :3, :3].transpose(1, 2) @ gt[ok, :3, :3]).norm(dim=1).sum())
+            n += T32.shape[0]
+    res = {"checkpoint": str(checkpoint), "pairs": n, "seqs": list(seqs),
+           "translation_relative_error": acc["dt"] / max(acc["t"], 1e-30),
+           "rotation_relative_error": acc["dr"] / max(acc["r"], 1e-30),
+           "fp32_translation_error_vs_gt": acc["gt_dt"] / max(acc["t"], 1e-30),
+           "fp32_rotation_error_vs_gt": acc["gt_dr"] / max(acc["r"], 1e-30)}
+    log(f"  {checkpoint}: bf16 vs fp32 on {n} pairs: translation {res['translation_relative_error']:.2%}, "
+        f"rotation {res['rotation_relative_error']:.2%} (the fp32 model's own error vs ground truth: "
+        f"{res['fp32_translation_error_vs_gt']:.1%} / {res['fp32_rotation_error_vs_gt']:.1%})")
+    return res
+
+
 def bench_other(what: str, args: argparse.Namespace, log: Callable[[str], None] = print) -> dict:
     fn = _find(what)
     if fn is None:
@@ -304,6 +362,11 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.cache and not Path(args.cache).is_dir():
         raise UserError("cache folder not found", args.cache)
+    if args.checkpoint:
+        if not Path(args.checkpoint).is_file():
+            raise UserError("checkpoint not found", args.checkpoint)
+        if not args.data or not args.seqs:
+            raise UserError("--checkpoint needs --data DIR and --seqs NN ...", args.checkpoint)
     parts = ["model", "preprocess", "simulator", "loader", "evaluate"] if args.what == "all" else [args.what]
     results: dict = {}
     for part in parts:
@@ -311,7 +374,10 @@ def run(args: argparse.Namespace) -> int:
         log = lambda s: print(s, flush=True)  # noqa: E731
         if part == "model":
             results["model"] = bench_model(args.configs, args.batches, args.train_batch, args.compile,
-                                           args.repeats, log)
+                                           args.repeats, log) if args.configs else {}
+            if args.checkpoint:
+                results["model"]["bf16_trained"] = bf16_accuracy(args.checkpoint, args.data, args.seqs,
+                                                                 args.pairs, log)
         else:
             results[part] = bench_other(part, args, log)
     if args.out:

@@ -34,6 +34,9 @@ class DataConfig:
     window: int = 8                    # W consecutive pairs per sample (paper: 8)
     stride: int = 4                    # windows start every `stride` pairs in training
     modalities: list[str] = field(default_factory=lambda: ["vertex", "normal", "imu"])
+    # training augmentation: also every window played backwards in time (not in the paper;
+    # see data/windows.py); doubles the training windows
+    augment_reverse: bool = False
     num_workers: int = 0
 
 
@@ -93,6 +96,7 @@ class LossConfig:
     f2g_weight: float = 1.0
     log_var_min: float = -12.0         # soft bounds on s = log sigma^2
     log_var_max: float = 8.0
+    nll_beta: float = 0.0              # beta-NLL (Seitzer et al. 2022): 0 = eq. 19-21 as written
 
 
 @dataclass

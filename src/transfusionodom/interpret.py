@@ -339,31 +339,10 @@ def open_pairs(cfg, norm_stats: dict, data: Path, seq: str, cache: Path | None =
     (re)built for this sequence with ``tfodom preprocess``'s code. IMU normalisation: the
     checkpoint's statistics (the training split's).
     """
-    from transfusionodom import config as config_mod
-    from transfusionodom.data.datamodule import imu_image_size
-    from transfusionodom.data.windows import SequencePairs
-    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
-    from transfusionodom.preprocess.imu_image import ImuNormalizer
+    from transfusionodom import predict
 
-    data = Path(data)
-    if not data.is_dir():
-        raise UserError("data folder not found", data)
-    cfg = config_mod.from_dict(config_mod.to_dict(cfg))      # a copy
-    cfg.data.root, cfg.data.cache = str(data), str(cache) if cache else ""
-    cdir = cache_dir_for(cfg)
-    try:
-        have = set(read_manifest(cdir)["sequences"])
-    except UserError:
-        have = set()
-    if seq not in have or not is_fresh(cdir, cfg, [seq]):
-        preprocess(cfg, cdir, [seq], progress=False)
-    if seq in set(read_manifest(cdir).get("skipped", [])):
-        raise UserError(f"sequence {seq} could not be pre-processed (no IMU?)", data)
-    cached = load_cache(cdir, cfg, [seq])[seq]
-    norm = ImuNormalizer.from_dict(norm_stats) if norm_stats else ImuNormalizer.identity()
-    ds = SequencePairs(cached, modalities=tuple(cfg.data.modalities), normalizer=norm,
-                       imu_size=imu_image_size(cfg), imu_channels=int(cfg.preprocess.imu_channels))
-    return ds, cached
+    ds = predict.sequence_pairs(cfg, norm_stats, data, [seq], str(cache) if cache else None, progress=False)[seq]
+    return ds, ds.seqs[seq]
 
 
 def sequence_pairs(cfg, norm_stats: dict, data: Path, seq: str, frames: str | None,

@@ -142,7 +142,8 @@ class OdometryLoss(nn.Module):
         """Where the pose head should start, from training targets ``f2f`` (M, W, 4, 4).
 
         The mean motion in the f2f representation (``translation`` (3,), ``rotation`` (3|4,)),
-        and the raw ``log_var`` (6,) whose bounded value is the per-axis optimum
+        its per-axis standard deviation (``translation_scale``, ``rotation_scale``: the
+        head's output standardisation), and the raw ``log_var`` (6,) whose bounded value is the per-axis optimum
         ``s = log(d_f2f + f2g_weight * d_f2g)`` of eq. 19-20 for a model that predicts that mean
         motion for every pair. Starting there instead of at zero motion and sigma = 1 matters:
         relative rotations are ~1e-2 rad, so with s = 0 their squared errors (~1e-4) weigh
@@ -166,8 +167,13 @@ class OdometryLoss(nn.Module):
         lo, hi = cfg.log_var_min, cfg.log_var_max
         margin = 0.05 * (hi - lo)
         s = torch.log(d.clamp_min(1e-30)).clamp(lo + margin, hi - margin)
+        # per-axis spread of the motion, floored so that an axis that never moves in the
+        # training split (or the quaternion's w) still has a usable output scale
+        t_std = t_gt.reshape(-1, t_gt.shape[-1]).std(0).clamp_min(1e-2)
+        r_std = r_gt.reshape(-1, r_gt.shape[-1]).std(0).clamp_min(1e-3)
         return {"translation": t0.float(), "rotation": r0.float(),
-                "log_var": unbound_log_var(s, lo, hi).float()}
+                "log_var": unbound_log_var(s, lo, hi).float(),
+                "translation_scale": t_std.float(), "rotation_scale": r_std.float()}
 
     def forward(self, out: dict, f2f: torch.Tensor, f2g: torch.Tensor,
                 valid: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -218,7 +224,10 @@ class OdometryLoss(nn.Module):
                     raise ValueError("loss.weighting=uncertainty needs the model's log_var head "
                                      "(model.multi_task=true)")
                 s = self.log_var(out).reshape(B, W, 6)
-                per_pair = (0.5 * torch.exp(-s) * d + 0.5 * s).sum(-1)  # (B, W)
+                nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
+                if cfg.nll_beta:
+                    nll = nll * torch.exp(cfg.nll_beta * s.detach())
+                per_pair = nll.sum(-1)  # (B, W)
                 loss = mean(per_pair)
                 sig = torch.exp(0.5 * s.detach())
                 for k, name in enumerate(AXES):

@@ -99,22 +99,16 @@ def _calib_tr(data: Path, seq: str) -> Optional[np.ndarray]:
     return read_calib(calib)["Tr"] if calib.is_file() else None
 
 
-def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
-                    batch_size: int = 32, cache: str | None = None, workers: int = 1,
-                    progress: bool = True) -> dict[str, Path]:
-    """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt + NN_sigma.txt into ``out``.
-
-    Returns ``{seq: path of NN.txt}``.
-    """
-    from transfusionodom import geometry
+def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cache: str | None = None,
+                   workers: int = 1, progress: bool = True) -> dict:
+    """Pre-process ``data`` with ``cfg`` where its cache is missing or stale, and return
+    ``{seq: SequencePairs}`` (every consecutive pair, IMU normalised with ``norm_stats``)."""
     from transfusionodom.data.datamodule import imu_image_size
     from transfusionodom.data.windows import SequencePairs
-    from transfusionodom.fsutil import write_text
-    from transfusionodom.io.formats import write_poses
     from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
     from transfusionodom.preprocess.imu_image import ImuNormalizer
 
-    data, out = Path(data), Path(out)
+    data = Path(data)
     if not data.is_dir():
         raise UserError("data folder not found", data)
     cfg = config_mod.from_dict(config_mod.to_dict(cfg))  # a copy
@@ -132,12 +126,28 @@ def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], ou
         raise UserError(f"sequences {sorted(set(seqs) & skipped)} could not be pre-processed (no IMU?)", data)
     cached = load_cache(cache_dir, cfg, list(seqs))
     normalizer = ImuNormalizer.from_dict(norm_stats) if norm_stats else ImuNormalizer.identity()
+    return {seq: SequencePairs(cached[seq], modalities=tuple(cfg.data.modalities), normalizer=normalizer,
+                               imu_size=imu_image_size(cfg), imu_channels=int(cfg.preprocess.imu_channels),
+                               batched=True)
+            for seq in seqs}
+
+
+def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
+                    batch_size: int = 32, cache: str | None = None, workers: int = 1,
+                    progress: bool = True) -> dict[str, Path]:
+    """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt + NN_sigma.txt into ``out``.
+
+    Returns ``{seq: path of NN.txt}``.
+    """
+    from transfusionodom import geometry
+    from transfusionodom.fsutil import write_text
+    from transfusionodom.io.formats import write_poses
+
+    data, out = Path(data), Path(out)
+    all_pairs = sequence_pairs(cfg, norm_stats, data, seqs, cache, workers, progress)
     written: dict[str, Path] = {}
     for seq in seqs:
-        pairs = SequencePairs(cached[seq], modalities=tuple(cfg.data.modalities), normalizer=normalizer,
-                              imu_size=imu_image_size(cfg), imu_channels=int(cfg.preprocess.imu_channels),
-                              batched=True)
-        rel, s = predict_pairs(pairs, fn, batch_size, desc=f"predict {seq}", progress=progress)
+        rel, s = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress)
         poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
         Tr = _calib_tr(data, seq)
         if Tr is not None:

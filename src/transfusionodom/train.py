@@ -578,17 +578,14 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
 
 
 def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> bool:
-    """Start the pose head at the training split's mean motion and matching log-variances
-    (:meth:`OdometryLoss.prior`); a no-op for datasets that are not window datasets."""
-    from transfusionodom.data.windows import relative_targets
-
-    seqs, index = getattr(train, "seqs", None), getattr(train, "index", None)
-    window = getattr(train, "window", None)
-    if not seqs or not index or not window:
+    """Start the pose head at the training split's mean motion, per-axis spread and matching
+    log-variances (:meth:`OdometryLoss.prior`); a no-op for datasets that are not window datasets."""
+    targets = getattr(train, "f2f_targets", None)
+    if targets is None or not len(train):
         return False
-    f2f = np.stack([relative_targets(seqs[name].poses, st, window)[0] for name, st in index])  # (M, W, 4, 4)
-    prior = module.criterion.prior(torch.from_numpy(f2f))
-    module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"])
+    prior = module.criterion.prior(torch.from_numpy(targets()))
+    module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"],
+                                prior["translation_scale"], prior["rotation_scale"])
     return True
 
 

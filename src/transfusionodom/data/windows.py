@@ -116,13 +116,23 @@ class WindowDataset(Dataset):
             stride does not land there (so every pair is covered at least once).
         batched: answer ``__getitems__`` with a pre-batched dict (use with
             :func:`collate_windows`; torch's default collate wants per-sample dicts).
+        reverse: also add every window played backwards in time (training augmentation,
+            ``data.augment_reverse``): frames s+W .. s, so pair j stacks [frame_{s+W-j};
+            frame_{s+W-j-1}], its target is the inverse motion, and its IMU window is the
+            original one with time reversed and the gyro negated (under t -> -t angular
+            velocity changes sign while acceleration, hence specific force, does not).
+            Exact for snapshot scans (the simulator); real scans carry motion distortion
+            that does not reverse.
+
+    ``index`` holds ``(sequence, start)``; ``reversed`` (same length) says which entries
+    are played backwards.
     """
 
     def __init__(self, seqs, window: int = 8, stride: int = 4,
                  modalities: Iterable[str] = ("vertex", "normal", "imu"),
                  normalizer: ImuNormalizer | None = None, imu_size: tuple[int, int] | None = None,
                  imu_channels: int = 1, drop_invalid: bool = True, require_poses: bool = True,
-                 tail: bool = False, batched: bool = False):
+                 tail: bool = False, batched: bool = False, reverse: bool = False):
         self.seqs: dict[str, CachedSequence] = dict(seqs) if isinstance(seqs, dict) else {s.name: s for s in seqs}
         if window < 1 or stride < 1:
             raise UserError(f"window ({window}) and stride ({stride}) must be >= 1")
@@ -158,6 +168,10 @@ class WindowDataset(Dataset):
                     self.dropped += 1
                     continue
                 self.index.append((name, st))
+        self.reversed: list[bool] = [False] * len(self.index)
+        if reverse:
+            self.index += list(self.index)
+            self.reversed += [True] * (len(self.index) // 2)
         if batched:
             self.__getitems__ = self.get_batch   # the DataLoader fetcher looks this name up
 
@@ -185,24 +199,39 @@ class WindowDataset(Dataset):
     def _fill(self, k: int, sample_out: dict[str, torch.Tensor], f2f: torch.Tensor, f2g: torch.Tensor,
               valid: torch.Tensor) -> tuple[str, int]:
         name, s0 = self.index[k]
+        back = self.reversed[k]
         s, W = self.seqs[name], self.window
         frames = slice(s0, s0 + W + 1)
         for m in self.modalities:
             if m == "imu":
-                win = self.normalizer(np.asarray(s.imu[s0:s0 + W]))                # (W, gamma, 6)
+                raw = np.asarray(s.imu[s0:s0 + W])                                  # (W, gamma, 6)
+                if back:
+                    raw = raw[::-1, ::-1] * np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+                win = self.normalizer(raw)
                 img = imu_image(win, *self.imu_size, self.imu_channels)           # (W, C, Hi, Wi)
                 sample_out[m].copy_(torch.from_numpy(img))
             else:
-                self._stack_pairs(getattr(s, m)[frames], sample_out[m], 1.0 / 255.0 if m == "rgb" else None)
+                x = getattr(s, m)[frames]
+                self._stack_pairs(x[::-1] if back else x, sample_out[m], 1.0 / 255.0 if m == "rgb" else None)
         if s.poses is not None:
-            a, b = relative_targets(s.poses, s0, W)
+            poses = np.asarray(s.poses[frames])
+            a, b = relative_targets(poses[::-1] if back else poses, 0, W)
             f2f.copy_(torch.from_numpy(a))
             f2g.copy_(torch.from_numpy(b))
         else:
             f2f.fill_(float("nan"))
             f2g.fill_(float("nan"))
-        valid.copy_(torch.from_numpy(np.asarray(s.imu_valid[s0:s0 + W])))
+        ok = np.asarray(s.imu_valid[s0:s0 + W])
+        valid.copy_(torch.from_numpy(np.ascontiguousarray(ok[::-1] if back else ok)))
         return name, s0
+
+    def f2f_targets(self) -> np.ndarray:
+        """The f2f targets (M, W, 4, 4) of every window, as the samples hold them (float64)."""
+        out = []
+        for (name, s0), back in zip(self.index, self.reversed):
+            poses = np.asarray(self.seqs[name].poses[s0:s0 + self.window + 1])
+            out.append(relative_targets(poses[::-1] if back else poses, 0, self.window)[0])
+        return np.stack(out) if out else np.zeros((0, self.window, 4, 4))
 
     def _shapes(self) -> dict[str, tuple[int, ...]]:
         s = next(iter(self.seqs.values()))

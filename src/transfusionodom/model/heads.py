@@ -6,6 +6,16 @@ translation (3), rotation (3, or 4 for quaternions), and the log-variances
 s = log sigma^2 of translation (x, y, z) and of rotation (roll, pitch, yaw).
 When the pooled width differs from ``head_width`` (uni-modal models, three groups,
 small configs) a Linear + ReLU maps it to ``head_width`` first.
+
+Output standardisation (not in the paper; an engineering choice documented in
+docs/model.md): the translation and rotation decoders predict standardised motion,
+``translation = t_mean + t_scale * decoder(h)``, where ``t_mean`` / ``t_scale`` (and the
+rotation's) are buffers set from the training split's per-axis mean and standard
+deviation (:meth:`PoseHead.set_prior`, saved in every checkpoint). Without it one Adam
+step moves a decoder output by about ``lr * fan_in`` in metres or radians whatever the
+target's scale, which is a ~1 m translation but a ~0.01 rad rotation per pair: the
+rotation output then jumps by many times its own size every step, and uni-modal models
+were seen to collapse to a constant prediction.
 """
 
 from __future__ import annotations
@@ -38,23 +48,46 @@ class PoseHead(nn.Module):
         for dec in decoders:   # start near zero motion and sigma = 1, whatever the feature scale
             nn.init.normal_(dec.weight, std=1e-3)
             nn.init.zeros_(dec.bias)
+        # standardisation of the motion outputs (identity until set_prior)
+        self.register_buffer("t_mean", torch.zeros(3))
+        self.register_buffer("t_scale", torch.ones(3))
+        self.register_buffer("r_mean", torch.zeros(rotation_dim))
+        self.register_buffer("r_scale", torch.ones(rotation_dim))
 
     @torch.no_grad()
     def set_prior(self, translation: torch.Tensor, rotation: torch.Tensor,
-                  log_var: torch.Tensor | None = None) -> None:
-        """Start the decoders at a prior: their biases become the given outputs (the
-        weights stay small, so a new model predicts about this for every pair)."""
-        self.translation.bias.copy_(translation)
-        self.rotation.bias.copy_(rotation)
+                  log_var: torch.Tensor | None = None, translation_scale: torch.Tensor | None = None,
+                  rotation_scale: torch.Tensor | None = None) -> None:
+        """Start the head at a prior: the given motion becomes the output offset (the
+        decoder weights stay small, so a new model predicts about this for every pair),
+        the scales (per-axis std of the training motion) the output standardisation, and
+        the log-variance decoders' biases the given ``log_var``."""
+        self.t_mean.copy_(translation)
+        self.r_mean.copy_(rotation)
+        self.translation.bias.zero_()
+        self.rotation.bias.zero_()
+        if translation_scale is not None:
+            self.t_scale.copy_(translation_scale)
+        if rotation_scale is not None:
+            self.r_scale.copy_(rotation_scale)
         if self.multi_task and log_var is not None:
             self.log_var_translation.bias.copy_(log_var[:3])
             self.log_var_rotation.bias.copy_(log_var[3:])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints written before the output standardisation existed hold no scales:
+        # they load as the identity standardisation they were trained with
+        for name in ("t_mean", "t_scale", "r_mean", "r_scale"):
+            state_dict.setdefault(prefix + name, getattr(self, name).new_full(
+                getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, maps: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """maps: one layer-4 map (N, C_g, H_g, W_g) per group -> the pose dict."""
         pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
         h = self.proj(pooled)                                            # (N, head_width)
-        out = {"translation": self.translation(h).float(), "rotation": self.rotation(h).float()}
+        out = {"translation": self.t_mean + self.t_scale * self.translation(h).float(),
+               "rotation": self.r_mean + self.r_scale * self.rotation(h).float()}
         if self.multi_task:
             out["log_var"] = torch.cat([self.log_var_translation(h), self.log_var_rotation(h)], dim=1).float()
         else:
