@@ -96,7 +96,6 @@ class LossConfig:
     f2g_weight: float = 1.0
     log_var_min: float = -12.0         # soft bounds on s = log sigma^2
     log_var_max: float = 8.0
-    nll_beta: float = 0.0              # beta-NLL (Seitzer et al. 2022): 0 = eq. 19-21 as written
 
 
 @dataclass
@@ -123,6 +122,7 @@ class TrainerConfig:
     max_time: Optional[str] = None     # "DD:HH:MM:SS"
     log_every_n_steps: int = 10
     check_val_every_n_epoch: int = 1
+    val_check_interval: Optional[int] = None  # validate every N optimiser steps (across epochs) instead
     checkpoint_every_n_steps: int = 200
     deterministic: bool = False
 

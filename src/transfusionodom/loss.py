@@ -224,10 +224,7 @@ class OdometryLoss(nn.Module):
                     raise ValueError("loss.weighting=uncertainty needs the model's log_var head "
                                      "(model.multi_task=true)")
                 s = self.log_var(out).reshape(B, W, 6)
-                nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
-                if cfg.nll_beta:
-                    nll = nll * torch.exp(cfg.nll_beta * s.detach())
-                per_pair = nll.sum(-1)  # (B, W)
+                per_pair = (0.5 * torch.exp(-s) * d + 0.5 * s).sum(-1)  # (B, W)
                 loss = mean(per_pair)
                 sig = torch.exp(0.5 * s.detach())
                 for k, name in enumerate(AXES):

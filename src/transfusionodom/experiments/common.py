@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import re
@@ -482,12 +483,17 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4) -> t
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 
 
+VALIDATIONS = 8
+
+
 def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> TrainResult:
     """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
 
     A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
-    schedule spans the run. The checkpoint is ``best.ckpt`` (lowest ``val/t_rel`` on the
-    validation worlds) when one was written, else ``last.ckpt``.
+    schedule spans the run. A step budget validates :data:`VALIDATIONS` times, evenly spread
+    (an epoch over many worlds can be longer than the whole run). The checkpoint is
+    ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was written, else
+    ``last.ckpt``.
     """
     from transfusionodom import train
 
@@ -499,6 +505,8 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> Tra
     data, norm_stats = _build_data(cfg)
     kw = budget.trainer_overrides()
     kw["enable_progress_bar"] = progress
+    if budget.kind == "steps":
+        kw.update(val_check_interval=max(1, math.ceil(budget.value / VALIDATIONS)), check_val_every_n_epoch=None)
     module, trainer = train.fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
     secs = time.perf_counter() - t0
     ckdir = run_dir / "checkpoints"
