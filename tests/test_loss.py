@@ -245,3 +245,36 @@ def test_head_predicts_standardised_motion_and_loads_older_checkpoints():
     old = {k: v for k, v in head.state_dict().items() if not k.endswith(("_mean", "_scale"))}
     fresh.load_state_dict(old)
     assert torch.equal(fresh.t_scale, torch.ones(3)) and torch.equal(fresh.r_mean, torch.zeros(3))
+
+
+def test_beta_nll_at_one_fits_the_mean_like_standardised_l2_and_keeps_the_optimal_s():
+    torch.manual_seed(0)
+    f2f = random_rel(2, 3, scale=0.2).float()
+    n = 6
+    t_gt, r_gt = geometry.pose_to_representation(f2f.reshape(n, 4, 4).double(), "euler")
+    scale = torch.tensor([0.5, 0.02, 0.02, 1e-3, 1e-3, 5e-3])
+    t = (t_gt.float() + 0.1 * torch.randn(n, 3)).requires_grad_(True)
+    r = (r_gt.float() + 0.01 * torch.randn(n, 3)).requires_grad_(True)
+    s = torch.randn(n, 6, requires_grad=True)
+    out = {"translation": t, "rotation": r, "log_var": s, "axis_scale": scale}
+    cfg = LossConfig(nll_beta=1.0, f2g_weight=0.0, log_var_min=-30.0, log_var_max=30.0)
+    OdometryLoss(cfg)(out, *targets(f2f))["loss"].backward()
+    # d loss / d t = e / scale^2 / n: the prediction's sigma no longer scales its gradient
+    e_t = (t - t_gt.float()).detach()
+    assert torch.allclose(t.grad, e_t / scale[:3] ** 2 / n, rtol=2e-3, atol=1e-6)
+    # the gradient on s still vanishes where exp(s) is the squared error
+    d = torch.cat([e_t, (r - r_gt.float()).detach()], 1) ** 2
+    from transfusionodom.loss import unbound_log_var
+
+    def s_grad(shift):
+        s2 = unbound_log_var(torch.log(d) + shift, -30.0, 30.0).clone().requires_grad_(True)
+        OdometryLoss(cfg)({"translation": t.detach(), "rotation": r.detach(), "log_var": s2, "axis_scale": scale},
+                          *targets(f2f))["loss"].backward()
+        return s2.grad.abs()
+    assert (s_grad(0.0) < 0.01 * s_grad(0.5)).all()
+    # beta = 0 is eq. 19-21 as written: sigma divides the gradient
+    t.grad = None
+    out["log_var"] = s.detach()
+    OdometryLoss(LossConfig(f2g_weight=0.0, log_var_min=-30.0, log_var_max=30.0))(out, *targets(f2f))["loss"].backward()
+    sb = bound_log_var(s.detach(), -30.0, 30.0)
+    assert torch.allclose(t.grad, e_t * torch.exp(-sb[:, :3]) / n, rtol=2e-3, atol=1e-6)

@@ -105,3 +105,27 @@ def test_streaming_predictor_matches_batched_prediction(sim_data, tmp_path):
         else:  # the causal IMU filter differs slightly from the offline one at the window ends
             assert np.abs(stream_poses - batch_poses).max() < 0.05
             assert np.allclose(np.stack(sigmas), batch_sig, rtol=0.05)
+
+
+def test_bench_checkpoint_measures_bf16_against_fp32_on_real_pairs(sim_data, tmp_path, capsys):
+    from transfusionodom.bench import bf16_accuracy
+
+    torch.manual_seed(0)
+    module = OdometryModule(tiny())
+    # a head with a real motion scale, as a trained model has: ~1 m forward, ~0.01 rad yaw
+    module.model.head.set_prior(torch.tensor([0.8, 0.0, 0.0]), torch.tensor([0.0, 0.0, 0.01]),
+                                None, torch.tensor([0.3, 0.01, 0.01]), torch.tensor([1e-3, 1e-3, 5e-3]))
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    lines = []
+    res = bf16_accuracy(str(ckpt), str(sim_data), ["00"], pairs=7, log=lines.append)
+    assert res["pairs"] == 7
+    # bf16 rounds (relative error > 0) but stays far below the motion itself
+    assert 0 < res["translation_relative_error"] < 0.05
+    assert 0 <= res["rotation_relative_error"] < 0.5
+    # the untrained model is far from the ground truth, and the report says so for scale
+    assert res["fp32_translation_error_vs_gt"] > res["translation_relative_error"]
+    assert "bf16 vs fp32 on 7 pairs" in lines[0]
+    # the CLI refuses a checkpoint without data, one line, exit 2
+    assert main(["bench", "--what", "model", "--checkpoint", str(ckpt)]) == 2
+    assert "--checkpoint needs --data" in capsys.readouterr().err

@@ -245,3 +245,21 @@ def test_lr_schedule_warms_up_decays_and_stays_constant_without_a_step_bound():
     assert lr_factor(100, 10, 100) == pytest.approx(0.0, abs=1e-12)
     # a pure time budget (max_epochs = max_steps = -1) used to give total 1: lr 0 after one step
     assert [lr_factor(s, 0, 0) for s in (0, 1, 500)] == [1.0, 1.0, 1.0]
+
+
+def test_ema_checkpoints_hold_the_averaged_weights(tmp_path):
+    cfg = tiny_cfg("optim.ema_decay=0.5", "trainer.max_steps=6", "trainer.max_epochs=100",
+                   "trainer.checkpoint_every_n_steps=6", "optim.lr=3e-3")
+    module, trainer = fit(cfg, tmp_path / "run", data_for(cfg), logger=False, enable_progress_bar=False,
+                          limit_val_batches=0)
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)
+    avg, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    key = next(k for k in avg if k.endswith("head.translation.weight"))
+    # the checkpoint's weights are the EMA, not the last step's weights ...
+    assert not torch.equal(avg[key], raw[key])
+    assert torch.isfinite(avg[key]).all()
+    # ... and they are what prediction loads
+    from transfusionodom.predict import load_module
+
+    loaded = load_module(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    assert torch.equal(loaded.state_dict()[key], avg[key])

@@ -40,8 +40,8 @@ WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--what", choices=WHAT, default="model", help="which benchmark (default: model)")
-    parser.add_argument("--configs", nargs="+", default=["paper.yaml", "small.yaml"],
-                        help="model configs to time (default: paper.yaml small.yaml)")
+    parser.add_argument("--configs", nargs="+", default=None,
+                        help="model configs to time (default: paper.yaml small.yaml; none with --checkpoint)")
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 16], help="forward batch sizes (pairs)")
     parser.add_argument("--train-batch", type=int, default=0,
                         help="pairs per training step (default: 8 for >= 64x720 inputs, else 4 windows x 8)")
@@ -373,8 +373,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{part}]", flush=True)
         log = lambda s: print(s, flush=True)  # noqa: E731
         if part == "model":
-            results["model"] = bench_model(args.configs, args.batches, args.train_batch, args.compile,
-                                           args.repeats, log) if args.configs else {}
+            configs = args.configs if args.configs is not None else \
+                ([] if args.checkpoint else ["paper.yaml", "small.yaml"])
+            results["model"] = bench_model(configs, args.batches, args.train_batch, args.compile,
+                                           args.repeats, log) if configs else {}
             if args.checkpoint:
                 results["model"]["bf16_trained"] = bf16_accuracy(args.checkpoint, args.data, args.seqs,
                                                                  args.pairs, log)

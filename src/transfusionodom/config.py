@@ -96,6 +96,10 @@ class LossConfig:
     f2g_weight: float = 1.0
     log_var_min: float = -12.0         # soft bounds on s = log sigma^2
     log_var_max: float = 8.0
+    # beta-NLL (Seitzer et al., ICLR 2022), not in the paper: each axis' term of eq. 19-21 is
+    # weighted by stopgrad(sigma^2 / scale^2)^beta (scale: the head's output standardisation).
+    # 0 = eq. 19-21 as written; 1 = the mean is fitted as by a standardised L2 loss.
+    nll_beta: float = 0.0
 
 
 @dataclass
@@ -107,6 +111,7 @@ class OptimConfig:
     warmup_steps: int = 0
     batch_size: int = 16               # windows per batch (paper: 16)
     grad_clip: float = 1.0
+    ema_decay: float = 0.0             # > 0: validate, checkpoint and predict with an EMA of the weights
 
 
 @dataclass

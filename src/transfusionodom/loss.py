@@ -76,6 +76,20 @@ def unbound_log_var(s: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     return mid + half * torch.atanh((s - mid) / half)
 
 
+def beta_weight(s: torch.Tensor, axis_scale: torch.Tensor | None, beta: float) -> torch.Tensor:
+    """The beta-NLL weight ``stopgrad(exp(s) / scale^2) ** beta`` per axis (..., 6).
+
+    With per-sample log-variances the plain NLL (beta = 0) divides each pair's gradient on the
+    mean by its predicted variance, so pairs the model finds hard (sharp turns) can be given a
+    large sigma instead of being fitted (Seitzer et al., "On the pitfalls of heteroscedastic
+    uncertainty estimation", ICLR 2022). The weight undoes that by a power ``beta`` of the
+    variance; dividing by the output scale keeps the six axes comparable (at beta = 1 the mean
+    sees a standardised L2 loss). The optimum of s is unchanged.
+    """
+    scale2 = (axis_scale.to(s.dtype) ** 2) if axis_scale is not None else torch.ones(6, dtype=s.dtype, device=s.device)
+    return torch.exp(beta * (s.detach() - torch.log(scale2)))
+
+
 def compose_window(rel: torch.Tensor) -> torch.Tensor:
     """f2g poses from f2f poses: (..., W, 4, 4) -> (..., W, 4, 4), entry i = rel_0 @ ... @ rel_i."""
     return geometry.chain(rel)[..., 1:, :, :]
@@ -224,7 +238,10 @@ class OdometryLoss(nn.Module):
                     raise ValueError("loss.weighting=uncertainty needs the model's log_var head "
                                      "(model.multi_task=true)")
                 s = self.log_var(out).reshape(B, W, 6)
-                per_pair = (0.5 * torch.exp(-s) * d + 0.5 * s).sum(-1)  # (B, W)
+                nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
+                if cfg.nll_beta:
+                    nll = nll * beta_weight(s, out.get("axis_scale"), cfg.nll_beta)
+                per_pair = nll.sum(-1)  # (B, W)
                 loss = mean(per_pair)
                 sig = torch.exp(0.5 * s.detach())
                 for k, name in enumerate(AXES):

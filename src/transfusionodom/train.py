@@ -558,6 +558,12 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
                            auto_insert_metric_name=False, enable_version_counter=False,
                            save_on_train_epoch_end=False)  # after each validation
     cbs: list[Callback] = [LoaderPosition(), last, *([best] if validate_trajectory else []), *callbacks]
+    if cfg.optim.ema_decay > 0:
+        # Lightning's EMA: validation runs on the averaged weights and every checkpoint's
+        # state_dict holds them (the raw weights go to current_model_state for --resume)
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        cbs.append(EMAWeightAveraging(decay=float(cfg.optim.ema_decay)))
     tb = False
     if logger:
         from lightning.pytorch.loggers import TensorBoardLogger

@@ -88,6 +88,8 @@ class PoseHead(nn.Module):
         h = self.proj(pooled)                                            # (N, head_width)
         out = {"translation": self.t_mean + self.t_scale * self.translation(h).float(),
                "rotation": self.r_mean + self.r_scale * self.rotation(h).float()}
+        # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss
+        out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:
             out["log_var"] = torch.cat([self.log_var_translation(h), self.log_var_rotation(h)], dim=1).float()
         else:
