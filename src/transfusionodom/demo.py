@@ -86,7 +86,13 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
 # short-run learning rate. lr 1e-3 (warm-up 20 steps) was chosen over the configs' 1e-4 on the
 # *validation* world (72 steps of `small` each, same seed): f2f_t 0.097 vs 0.130, f2g_t 2.44 vs
 # 3.22, f2g_r 0.013 vs 0.025, val r_rel 272 vs 317 deg/100 m, val t_rel 80 vs 79 %.
-DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20")
+# loss.nll_beta=1 (beta-NLL, see loss.beta_weight) instead of eq. 19-21 as written: chosen on
+# four separately simulated development worlds (`tfodom simulate --seed 4242`, not the demo's
+# test worlds) after 602 steps on the demo's 16 training worlds: pooled t_rel 23.4 % / r_rel
+# 5.7 deg/100 m (beta 1), 26.3 / 7.5 (beta 0.5), 33.5 / 17.6 (beta 0: the model gave the sharp
+# turns a large sigma instead of fitting them). An EMA of the weights (optim.ema_decay 0.99)
+# did not help there (36-40 %).
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0")
 
 
 def learned_config(name: str, base: str, split, data: Path, extra=()):
