@@ -181,7 +181,6 @@ def _check_outputs(out: Path, name: str, n_cases: int, figure: str) -> dict:
     return doc
 
 
-@pytest.mark.slow
 def test_ablation_end_to_end_tiny(sim, tmp_path):
     data, split = sim
     out = tmp_path / "abl"
@@ -212,7 +211,6 @@ def test_rotation_end_to_end_tiny(sim, tmp_path):
     assert {r["config"]["loss"]["distance"] for r in doc["cases"]} == {"l1", "l2"}
 
 
-@pytest.mark.slow
 def test_modalities_end_to_end_tiny_with_camera(sim, tmp_path):
     data, split = sim
     out = tmp_path / "mod"

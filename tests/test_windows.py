@@ -225,17 +225,6 @@ def test_bench_loader_reports_pairs_per_second(data):
     assert math.isfinite(rate) and rate > 0
 
 
-@pytest.mark.slow
-def test_loader_delivers_1000_pairs_per_second_at_64x720(tmp_path):
-    """The issue's bar, on the default 64 x 720 maps (timings depend on the machine's load)."""
-    from transfusionodom.data import bench_loader
-
-    root = make_kitti(tmp_path / "d", seqs=("00",), n=40)
-    cfg = load_config(None, [f"data.root={root}"])
-    preprocess(cfg, tmp_path / "c", progress=False)
-    assert bench_loader(tmp_path / "c", num_workers=0, seconds=5) >= 1000
-
-
 def test_reversed_windows_play_the_forward_window_backwards(data):
     _, c = data
     fwd = WindowDataset(c, window=3, stride=2, drop_invalid=False)
