@@ -129,3 +129,21 @@ def test_bench_checkpoint_measures_bf16_against_fp32_on_real_pairs(sim_data, tmp
     # the CLI refuses a checkpoint without data, one line, exit 2
     assert main(["bench", "--what", "model", "--checkpoint", str(ckpt)]) == 2
     assert "--checkpoint needs --data" in capsys.readouterr().err
+
+
+def test_bf16_fast_path_predicts_the_fp32_trajectory(sim_data, tmp_path):
+    torch.manual_seed(0)
+    module = OdometryModule(tiny())
+    module.model.head.set_prior(torch.tensor([0.8, 0.0, 0.0]), torch.tensor([0.0, 0.0, 0.01]),
+                                None, torch.tensor([0.3, 0.01, 0.01]), torch.tensor([1e-3, 1e-3, 5e-3]))
+    module.eval()
+    a = predict_dataset(module.cfg, {}, sim_data, ["00"], tmp_path / "a", model_pair_fn(module), progress=False)
+    b = predict_dataset(module.cfg, {}, sim_data, ["00"], tmp_path / "b", model_pair_fn(module, precision="bf16"),
+                        progress=False)
+    pa, _ = read_poses(a["00"])
+    pb, _ = read_poses(b["00"])
+    # ~9 m travelled; bf16 rounding moves the end by millimetres, not by the motion itself
+    assert np.abs(pa[-1, :3, 3]).max() > 1.0
+    assert 0 < np.abs(pa - pb).max() < 0.02 * np.linalg.norm(pa[-1, :3, 3])
+    with pytest.raises(Exception, match="fp32 or bf16"):
+        model_pair_fn(module, precision="fp16")

@@ -298,11 +298,9 @@ def bf16_accuracy(checkpoint: str, data: str, seqs: list[str], pairs: int = 256,
     """
     from transfusionodom import geometry, predict
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.model.network import optimize_for_inference
-    from transfusionodom.train import flatten_inputs
 
     module = predict.load_module(checkpoint)
-    fast = optimize_for_inference(module.model)
+    fp32, bf16 = predict.model_pair_fn(module), predict.model_pair_fn(module, precision="bf16")
     sets = predict.sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs),
                                   progress=False)
     acc = {k: 0.0 for k in ("dt", "t", "dr", "r", "gt_dt", "gt_dr")}
@@ -311,13 +309,7 @@ def bf16_accuracy(checkpoint: str, data: str, seqs: list[str], pairs: int = 256,
         ds = sets[seq]
         for start in range(0, min(pairs, len(ds)), 16):
             batch = collate_windows(ds.__getitems__(list(range(start, min(start + 16, pairs, len(ds))))))
-            x = flatten_inputs(batch["inputs"])
-            with torch.inference_mode():
-                T32, _ = module.predict_pairs(x)
-                xl = {k: v.contiguous(memory_format=torch.channels_last) for k, v in x.items()}
-                with _autocast(True):
-                    out = fast(xl)
-                T16 = module.criterion.relative_poses(out, torch.float64)
+            T32, T16 = fp32(batch)[0], bf16(batch)[0]
             gt = batch["f2f"].reshape(-1, 4, 4).double()
             ok = torch.isfinite(gt).all(dim=(1, 2))
             acc["dt"] += float((T16[:, :3, 3] - T32[:, :3, 3]).norm(dim=1).sum())

@@ -48,14 +48,39 @@ def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     return module.eval().to(device)
 
 
-def model_pair_fn(module, device: str | torch.device = "cpu") -> PairFn:
-    """The network as a :data:`PairFn` (float32, no autograd)."""
+def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "fp32",
+                  compile: bool = False) -> PairFn:
+    """The network as a :data:`PairFn` (no autograd).
+
+    ``precision="fp32"``: the model as trained. ``"bf16"``: the fast inference path measured by
+    ``tfodom bench`` (BatchNorm folded into the convolutions, channels-last, bfloat16 autocast;
+    relative poses still built in float64). ``compile`` wraps that network in ``torch.compile``
+    (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
+    """
+    from transfusionodom.loss import bound_log_var
+    from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.train import flatten_inputs
+
+    if precision not in ("fp32", "bf16"):
+        raise UserError(f"precision {precision!r}: fp32 or bf16", "tfodom predict")
+    dev = torch.device(device)
+    net = module.model if precision == "fp32" else optimize_for_inference(module.model)
+    if compile:
+        net = torch.compile(net, dynamic=False)
+    lo, hi = module.cfg.loss.log_var_min, module.cfg.loss.log_var_max
 
     @torch.no_grad()
     def fn(batch: dict):
-        inputs = {k: v.to(device) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
-        T, s = module.predict_pairs(inputs)
+        inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
+        if precision == "fp32" and not compile:
+            T, s = module.predict_pairs(inputs)
+        else:
+            if precision == "bf16":
+                inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
+            with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                out = net(inputs)
+            T = module.criterion.relative_poses(out, torch.float64)
+            s = bound_log_var(out["log_var"].float(), lo, hi)
         return T.cpu(), s.cpu()
 
     return fn
@@ -287,6 +312,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     parser.add_argument("--workers", type=int, default=1, help="processes for pre-processing")
+    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                        help="fp32 (as trained) or bf16 (BatchNorm folded, channels-last, autocast: the fast path)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the network (slow first batch)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -297,7 +325,8 @@ def run(args: argparse.Namespace) -> int:
     module = load_module(args.checkpoint, args.device)
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
-                              model_pair_fn(module, args.device), args.batch_size, args.cache, args.workers)
+                              model_pair_fn(module, args.device, args.precision, args.compile), args.batch_size,
+                              args.cache, args.workers)
     for seq, path in written.items():
         print(f"{seq}: {path} and {path.with_name(f'{seq}_sigma.txt')}")
     return 0
