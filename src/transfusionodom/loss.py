@@ -166,8 +166,8 @@ class OdometryLoss(nn.Module):
         cfg = self.cfg
         f2f = f2f.double()
         t_gt, r_gt = geometry.pose_to_representation(f2f, cfg.f2f_rotation)
-        t0 = t_gt.reshape(-1, t_gt.shape[-1]).mean(0)
-        r0 = r_gt.reshape(-1, r_gt.shape[-1]).mean(0)
+        t_all, r_all = t_gt.reshape(-1, t_gt.shape[-1]), r_gt.reshape(-1, r_gt.shape[-1])
+        t0, r0 = t_all.mean(0), r_all.mean(0)
         if cfg.f2f_rotation == "quaternion":
             r0 = r0 / torch.linalg.vector_norm(r0).clamp_min(1e-12)
         t = t0.expand_as(t_gt)
@@ -183,8 +183,8 @@ class OdometryLoss(nn.Module):
         s = torch.log(d.clamp_min(1e-30)).clamp(lo + margin, hi - margin)
         # per-axis spread of the motion, floored so that an axis that never moves in the
         # training split (or the quaternion's w) still has a usable output scale
-        t_std = t_gt.reshape(-1, t_gt.shape[-1]).std(0).clamp_min(1e-2)
-        r_std = r_gt.reshape(-1, r_gt.shape[-1]).std(0).clamp_min(1e-3)
+        t_std = t_all.std(0).clamp_min(1e-2)
+        r_std = r_all.std(0).clamp_min(1e-3)
         return {"translation": t0.float(), "rotation": r0.float(),
                 "log_var": unbound_log_var(s, lo, hi).float(),
                 "translation_scale": t_std.float(), "rotation_scale": r_std.float()}

@@ -57,30 +57,25 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     relative poses still built in float64). ``compile`` wraps that network in ``torch.compile``
     (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
     """
-    from transfusionodom.loss import bound_log_var
     from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.train import flatten_inputs
 
     if precision not in ("fp32", "bf16"):
         raise UserError(f"precision {precision!r}: fp32 or bf16", "tfodom predict")
     dev = torch.device(device)
-    net = module.model if precision == "fp32" else optimize_for_inference(module.model)
+    bf16 = precision == "bf16"
+    net = optimize_for_inference(module.model) if bf16 else module.model
     if compile:
         net = torch.compile(net, dynamic=False)
-    lo, hi = module.cfg.loss.log_var_min, module.cfg.loss.log_var_max
 
     @torch.no_grad()
     def fn(batch: dict):
         inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
-        if precision == "fp32" and not compile:
-            T, s = module.predict_pairs(inputs)
-        else:
-            if precision == "bf16":
-                inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
-            with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                out = net(inputs)
-            T = module.criterion.relative_poses(out, torch.float64)
-            s = bound_log_var(out["log_var"].float(), lo, hi)
+        if bf16:
+            inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=bf16):
+            out = net(inputs)
+        T, s = module.pairs_from_output(out)
         return T.cpu(), s.cpu()
 
     return fn

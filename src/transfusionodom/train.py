@@ -39,7 +39,7 @@ from transfusionodom import config as config_mod
 from transfusionodom.config import Config
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_path, write_text
-from transfusionodom.loss import AXES, NonFiniteLossError, OdometryLoss, bound_log_var, check_finite
+from transfusionodom.loss import AXES, NonFiniteLossError, OdometryLoss, check_finite
 
 # Config keys that may differ between a checkpoint and the config that loads it: where and how
 # the run executes, not what is learned.
@@ -311,10 +311,11 @@ class OdometryModule(L.LightningModule):
 
     def predict_pairs(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """inputs {modality: (N, C, H, W)} -> relative poses (N, 4, 4) float64 and bounded s (N, 6)."""
-        out = self.model(inputs)
-        T = self.criterion.relative_poses(out, torch.float64)
-        s = bound_log_var(out["log_var"].float(), self.cfg.loss.log_var_min, self.cfg.loss.log_var_max)
-        return T, s
+        return self.pairs_from_output(self.model(inputs))
+
+    def pairs_from_output(self, out: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """A model output -> relative poses (N, 4, 4) float64 and bounded s (N, 6)."""
+        return self.criterion.relative_poses(out, torch.float64), self.criterion.log_var(out)
 
     def shared_step(self, batch: dict, batch_idx: int, stage: str) -> torch.Tensor:
         """One window batch -> loss; logs every term under ``stage/``."""

@@ -214,8 +214,7 @@ class WindowDataset(Dataset):
                 x = getattr(s, m)[frames]
                 self._stack_pairs(x[::-1] if back else x, sample_out[m], 1.0 / 255.0 if m == "rgb" else None)
         if s.poses is not None:
-            poses = np.asarray(s.poses[frames])
-            a, b = relative_targets(poses[::-1] if back else poses, 0, W)
+            a, b = relative_targets(self._window_poses(k), 0, W)
             f2f.copy_(torch.from_numpy(a))
             f2g.copy_(torch.from_numpy(b))
         else:
@@ -225,12 +224,15 @@ class WindowDataset(Dataset):
         valid.copy_(torch.from_numpy(np.ascontiguousarray(ok[::-1] if back else ok)))
         return name, s0
 
+    def _window_poses(self, k: int) -> np.ndarray:
+        """Ground-truth poses (W+1, 4, 4) of window ``k``'s frames in the order it plays them."""
+        name, s0 = self.index[k]
+        poses = np.asarray(self.seqs[name].poses[s0:s0 + self.window + 1])
+        return poses[::-1] if self.reversed[k] else poses
+
     def f2f_targets(self) -> np.ndarray:
         """The f2f targets (M, W, 4, 4) of every window, as the samples hold them (float64)."""
-        out = []
-        for (name, s0), back in zip(self.index, self.reversed):
-            poses = np.asarray(self.seqs[name].poses[s0:s0 + self.window + 1])
-            out.append(relative_targets(poses[::-1] if back else poses, 0, self.window)[0])
+        out = [relative_targets(self._window_poses(k), 0, self.window)[0] for k in range(len(self.index))]
         return np.stack(out) if out else np.zeros((0, self.window, 4, 4))
 
     def _shapes(self) -> dict[str, tuple[int, ...]]:

@@ -457,13 +457,15 @@ class TrainResult:
     budget: str = ""                    # the step budget actually run (time budgets are converted)
 
 
-def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4) -> tuple[Budget, float]:
+def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
+                  data=None, norm_stats: Optional[dict] = None) -> tuple[Budget, float]:
     """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
 
     The cosine schedule of train.py needs the run's step count; a bare Lightning ``max_time``
     leaves it none (the rate would fall to 0 after the first step). The probe trains into
     ``run_dir/probe`` (removed afterwards) and is paid from the budget. Returns the step budget
-    (capped at the remaining seconds) and the measured seconds per step.
+    (capped at the remaining seconds) and the measured seconds per step. ``data`` /
+    ``norm_stats``: the data module to probe with (built from ``cfg`` when not given).
     """
     import shutil
 
@@ -471,7 +473,8 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4) -> t
 
     t0 = time.perf_counter()
     timer = StepTimer()
-    data, norm_stats = _build_data(cfg)
+    if data is None:
+        data, norm_stats = _build_data(cfg)
     probe = Path(run_dir) / "probe"
     train.fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
               max_time=None, enable_progress_bar=False)
@@ -499,10 +502,10 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> Tra
 
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
-    if budget.kind == "seconds":
-        budget, _ = time_to_steps(cfg, run_dir, budget.value)
-    timer = StepTimer()
     data, norm_stats = _build_data(cfg)
+    if budget.kind == "seconds":
+        budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats)
+    timer = StepTimer()
     kw = budget.trainer_overrides()
     kw["enable_progress_bar"] = progress
     if budget.kind == "steps":
