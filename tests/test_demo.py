@@ -52,6 +52,13 @@ def test_budget_plan_fits_the_minutes():
     train = plan.fused_s + sum(plan.unimodal_cap_s.values())
     assert abs(150.0 + plan.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
     assert plan.fused_s > plan.unimodal_cap_s["lidar_only"] > plan.unimodal_cap_s["imu_only"]
+    two = demo.plan_budget(900.0, 150.0, plan.reserve_s, lanes=2)
+    left = 900.0 - 150.0 - two.reserve_s
+    lane2 = sum(two.unimodal_cap_s.values())
+    assert two.lanes == 2 and max(two.fused_s, lane2) <= left + 1e-6   # both lanes end inside the budget
+    assert two.fused_s > 1.9 * plan.fused_s                            # side by side: ~2x the fused time
+    assert "at the same time" in two.describe() and "after it" in plan.describe()
+    assert demo.lane_threads(2) == (1, 1) and demo.lane_threads(5) == (2, 3) and demo.lane_threads(1) == (1, 1)
 
 
 def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
@@ -64,13 +71,17 @@ def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
     assert sorted(meta["sequences"]) == split.all()
 
 
-def test_demo_end_to_end_tiny(sim, tmp_path):
+@pytest.mark.parametrize("lanes", [2, 1])
+def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     data, split = sim
     out = tmp_path / "demo"
     shutil.copytree(data, out / "data", ignore=shutil.ignore_patterns("cache"))  # simulated once per session
     state = demo.demo(out, minutes=0.4, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2,
-                      extra_overrides=["trainer.log_every_n_steps=1"])
+                      extra_overrides=["trainer.log_every_n_steps=1"], threads=2, lanes=lanes)
     assert state["training"]["fused"]["status"] == "ok", state["failures"]
+    assert state["plan"].count("at the same time" if lanes == 2 else "after it") == 1
+    for name in demo.LEARNED:                                       # the demo predicts with the last checkpoint
+        assert state["training"][name]["checkpoint_kind"] == "last", name
     assert not state["failures"], state["failures"]
     res = state["evaluation"]
     assert set(res["methods"]) == {"fused", "lidar_only", "imu_only", "kiss-icp", "imu", "zero", "constant-velocity"}
@@ -91,4 +102,8 @@ def test_demo_end_to_end_tiny(sim, tmp_path):
     doc = json.loads((out / "demo.json").read_text())
     assert doc["stages"]["simulate worlds"] < 5.0                    # reused, not simulated again
     assert doc["training"]["lidar_only"]["steps"] <= doc["training"]["fused"]["steps"]
+    if lanes == 2:   # the second lane was given the fused model's step budget (time caps may stop it earlier)
+        planned = {k: int(v["budget_run"].split()[0]) for k, v in doc["training"].items()}
+        assert planned["lidar_only"] == planned["imu_only"] == planned["fused"] > 0, planned
+        assert all(v["steps"] > 0 for v in doc["training"].values())
     assert "machine" in doc["provenance"] and doc["split"]["test"] == split.test

@@ -14,8 +14,9 @@ Time: the whole demo (simulation included) is planned to finish inside ``--minut
 is timed and the plan is printed. A second run reuses the simulated data (``OUT/data/spec.json``
 equal) and the cache (manifest fresh) unless ``--fresh``; training always runs again.
 
-Nothing is chosen on the test worlds: the checkpoint is picked on the validation world (lowest
-``val/t_rel``), the configs are fixed before the run.
+Nothing is chosen on the test worlds: the configs are fixed before the run and each model predicts with
+its last checkpoint (:data:`CHECKPOINT`). With two or more threads the uni-modal models train in a
+second process beside the fused model (:func:`train_two_lanes`).
 """
 
 from __future__ import annotations
@@ -43,30 +44,52 @@ LABELS = {"fused": "TransFusionOdom (fused)", "lidar_only": "LiDAR-only (learned
 
 @dataclass
 class Plan:
-    """Seconds given to the fused model's training and the cap of each uni-modal run."""
+    """Seconds given to the fused model's training and the cap of each uni-modal run.
+
+    ``lanes`` = 2: the fused model trains in this process while a second process trains the
+    uni-modal models one after the other (each lane with half the cores); 1: all in turn.
+    """
 
     total_s: float
     reserve_s: float
     fused_s: float
     unimodal_cap_s: dict
+    lanes: int = 1
 
     def describe(self) -> str:
         caps = ", ".join(f"{k} <= {v:.0f} s" for k, v in self.unimodal_cap_s.items())
+        how = ("in a second process at the same time" if self.lanes == 2 else "after it")
         return (f"budget {self.total_s:.0f} s; fused model trains {self.fused_s:.0f} s, uni-modal runs the same "
-                f"number of steps ({caps}); {self.reserve_s:.0f} s kept for prediction, baselines, evaluation, "
-                "figures and the report")
+                f"number of steps {how} ({caps}); {self.reserve_s:.0f} s kept for prediction, baselines, "
+                "evaluation, figures and the report")
 
 
-def plan_budget(total_s: float, elapsed_s: float, reserve_s: float) -> Plan:
+def plan_budget(total_s: float, elapsed_s: float, reserve_s: float, lanes: int = 1) -> Plan:
     """Split the training time left after data preparation and the reserve.
 
-    The fused model gets 48 % (converted to a step count by a 4-step probe, so the cosine schedule
-    spans the run); the uni-modal models train the fused model's number of steps, with
-    caps of 36 % (LiDAR-only, ~0.7 of the fused model's step cost) and 16 % (IMU-only, ~0.33) as a
-    safety net. When they finish early the demo ends early.
+    The fused model's seconds are converted to a step count by a 4-step probe (so the cosine
+    schedule spans the run); the uni-modal models train that number of steps, LiDAR-only costing
+    ~0.7 of a fused step and IMU-only ~0.33, with time caps as a safety net.
+
+    - ``lanes=1`` (one after another): the fused model gets 48 % of what is left, the caps are
+      36 % and 16 %.
+    - ``lanes=2`` (the uni-modal models in a second process beside the fused one): the fused model
+      gets 92 % of the time left (the uni-modal chain costs ~1.03 fused runs), the caps are 66 %
+      and 34 %, so the second lane also ends inside the budget. On this 2-core machine one
+      thread trains ``small`` as fast as two (0.426 vs 0.558 s a 32-pair step, ``tfodom bench
+      --threads 1`` / ``2``) and two 1-thread runs side by side keep that speed (0.43 s a step
+      each), so two lanes give the fused model 1.9x the steps of one.
     """
     left = max(total_s - elapsed_s - reserve_s, 0.1 * total_s)
-    return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left})
+    if lanes == 2:
+        return Plan(total_s, reserve_s, 0.92 * left, {"lidar_only": 0.66 * left, "imu_only": 0.34 * left}, 2)
+    return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left}, 1)
+
+
+def lane_threads(total: int) -> tuple[int, int]:
+    """torch threads of the two lanes (fused, uni-modal) out of ``total``."""
+    first = max(1, total // 2)
+    return first, max(1, total - first)
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
@@ -134,6 +157,115 @@ def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: 
     res = interpret.analyse(model, it)
     # two query rules at T1 and T4 (of the four): the report shows four overlays
     return interpret.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
+
+
+CHECKPOINT = "last"
+"""The demo predicts with each model's last checkpoint (the end of its cosine schedule), not the
+lowest validation t_rel: the single validation world is short and has no sharp corner, and its
+t_rel jumps between validations (18.6-45.9 % in one run). Measured on four development worlds
+(``tfodom simulate --seed 4242``, not the demo's test worlds), the fused model of a 616-step demo
+run: last 20.9 % t_rel / 6.1 deg/100 m, best-on-validation (step 320) 23.4 / 10.3."""
+
+
+def train_learned(job: dict, name: str, budget, st, progress: bool, data=None, norm_stats=None) -> dict:
+    """Train one learned model of the demo into ``OUT/runs/<name>``; its ``demo.json`` training entry.
+
+    A failure is recorded in the entry (``status: failed``) instead of raised: one model failing
+    must not lose the others.
+    """
+    cfg, ovs = learned_config(name, job["base"], job["split"], Path(job["data"]), job["extra"])
+    run_dir = Path(job["out"]) / "runs" / name
+    shutil.rmtree(run_dir, ignore_errors=True)
+    try:
+        tr = st.run(f"train {name} ({budget})", common.train_case, cfg, run_dir, budget, progress, CHECKPOINT,
+                    data, norm_stats)
+    except Exception as exc:
+        st.log(f"training {name} FAILED: {exc.__class__.__name__}: {exc}")
+        return {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
+    st.log(f"{name}: {tr.steps} steps ({tr.budget}; stopped by {tr.stopped_by}) in {tr.seconds:.0f} s "
+           f"({tr.step_seconds:.3f} s/step), checkpoint {tr.checkpoint.name}")
+    return {"status": "ok", "steps": tr.steps, "epochs": tr.epochs, "seconds": tr.seconds,
+            "step_seconds": tr.step_seconds, "checkpoint": str(tr.checkpoint), "checkpoint_kind": tr.checkpoint.stem,
+            "budget_run": tr.budget, "stopped_by": tr.stopped_by, "overrides": ovs}
+
+
+def _unimodal_lane(job: dict, conn) -> None:
+    """The second training lane (a spawned process): the uni-modal models one after the other,
+    ``job["steps"]`` steps each under their time caps; sends ``{name: training entry}``."""
+    import torch
+
+    torch.set_num_threads(int(job["threads"]))
+    common.quiet_lightning()
+    st = common.Stages("demo lane 2")
+    st.t0 = job["t0"]                                   # perf_counter is system-wide on Linux / macOS
+    entries = {}
+    for name in ("lidar_only", "imu_only"):
+        cap = job["caps"][name]
+        budget = (common.Budget("steps", job["steps"], cap_s=cap) if job["steps"]
+                  else common.Budget("seconds", cap))
+        entries[name] = train_learned(job, name, budget, st, progress=False)
+    conn.send(entries)
+    conn.close()
+
+
+def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -> dict:
+    """The fused model here and the uni-modal models in a second process, at the same time.
+
+    The fused model's step count comes from a probe before the second lane starts (both lanes
+    then run that many steps). Returns ``{name: training entry}``.
+    """
+    import multiprocessing
+    import time
+
+    import torch
+
+    t_fused, t_lane = lane_threads(n_threads)
+    torch.set_num_threads(t_fused)
+    st.log(f"two training lanes: fused with {t_fused} thread(s); LiDAR-only then IMU-only beside it with "
+           f"{t_lane} thread(s)")
+    entries: dict = {}
+    cfg_f, _ = learned_config("fused", job["base"], job["split"], Path(job["data"]), job["extra"])
+    run_f = Path(job["out"]) / "runs" / "fused"
+    shutil.rmtree(run_f, ignore_errors=True)
+    steps, data, norm = None, None, None
+    try:
+        data, norm = common._build_data(cfg_f)
+        budget_f, step_s = st.run("probe the fused step time", common.time_to_steps, cfg_f, run_f, plan.fused_s,
+                                  data=data, norm_stats=norm)
+        steps = int(budget_f.value)
+        st.log(f"fused step {step_s:.3f} s -> {steps} steps for every model")
+    except Exception as exc:   # the uni-modal lane still runs, on its time caps
+        entries["fused"] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
+        st.log(f"training fused FAILED: {entries['fused']['error']}")
+    ctx = multiprocessing.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    lane = dict(job, threads=t_lane, steps=steps, caps=plan.unimodal_cap_s, t0=st.t0)
+    proc = ctx.Process(target=_unimodal_lane, args=(lane, send), name="demo-lane-2", daemon=True)
+    proc.start()
+    send.close()
+    if steps:
+        entries["fused"] = train_learned(job, "fused", common.Budget("steps", steps, cap_s=plan.fused_s * 1.1),
+                                         st, progress, data, norm)
+    deadline = time.perf_counter() + sum(plan.unimodal_cap_s.values()) + 120.0
+    got: dict = {}
+    t = time.perf_counter()
+    while proc.is_alive() or recv.poll():
+        if recv.poll(min(5.0, max(deadline - time.perf_counter(), 0.0))):
+            try:
+                got = recv.recv()
+            except EOFError:
+                pass
+            break
+        if time.perf_counter() > deadline:
+            proc.terminate()
+            break
+    proc.join(timeout=30)
+    st.durations["wait for lane 2"] = time.perf_counter() - t
+    torch.set_num_threads(n_threads)
+    for name in ("lidar_only", "imu_only"):
+        entries[name] = got.get(name) or {"status": "failed",
+                                          "error": f"lane 2 ended without a result (exit code {proc.exitcode})"}
+    return entries
 
 
 # --------------------------------------------------------------------------- report
@@ -214,7 +346,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
         sections.append(Section("Trajectories", "", traj))
     if state.get("curves"):
         sections.append(Section("Training curves", "Loss per optimiser step (train, smoothed) and per epoch "
-                                "(validation world); right: validation t_rel (checkpoint choice).",
+                                "(validation world); right: validation t_rel (watched; every model predicts with its last checkpoint).",
                                 [(state["curves"], "Training and validation curves")]))
     unc = state.get("uncertainty") or {}
     if unc:
@@ -271,7 +403,8 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
 
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: common.SimSpec | None = None,
-         progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None) -> dict:
+         progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
+         lanes: int | None = None) -> dict:
     """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
@@ -279,8 +412,12 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
                                   columns=512)
     common.quiet_lightning()
     n_threads = common.set_threads(threads)
+    if lanes is None:   # two lanes need a core each
+        lanes = 2 if n_threads >= 2 else 1
+    if lanes not in (1, 2):
+        raise UserError(f"--lanes {lanes}: 1 (models in turn) or 2 (uni-modal models beside the fused one)")
     st = common.Stages("demo")
-    st.log(f"torch uses {n_threads} thread(s)")
+    st.log(f"torch uses {n_threads} thread(s); {lanes} training lane(s)")
     prov = common.provenance()
     state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
     if fresh:
@@ -304,7 +441,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     state["overrides"] = [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
     st.run("pre-process (cache)", common.ensure_cache, cfg_f, split.all(), progress)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
-    plan = plan_budget(budget_s, st.elapsed(), reserve)
+    plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
     state["plan"] = "Plan: " + plan.describe() + "."
     st.log(state["plan"])
     p, m = cfg_f.preprocess, cfg_f.model
@@ -315,32 +452,27 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     # learned models
     ckpts: dict[str, Path] = {}
     runs: dict[str, Path] = {}
-    fused_steps = None
-    for name in LEARNED:
-        cfg, ovs = learned_config(name, base, split, data, extra_overrides)
-        run_dir = out / "runs" / name
-        shutil.rmtree(run_dir, ignore_errors=True)
-        if name == "fused":
-            budget = common.Budget("seconds", plan.fused_s)
-        elif fused_steps:
-            budget = common.Budget("steps", fused_steps, cap_s=plan.unimodal_cap_s[name])
-        else:
-            budget = common.Budget("seconds", plan.unimodal_cap_s[name])
-        try:
-            tr = st.run(f"train {name} ({budget})", common.train_case, cfg, run_dir, budget, progress)
-            ckpts[name], runs[name] = tr.checkpoint, run_dir
+    job = {"base": base, "split": split, "data": str(data), "extra": list(extra_overrides), "out": str(out)}
+    if plan.lanes == 2:
+        entries = train_two_lanes(job, plan, n_threads, st, progress)
+    else:
+        entries, fused_steps = {}, None
+        for name in LEARNED:
             if name == "fused":
-                fused_steps = tr.steps
-            state["training"][name] = {"status": "ok", "steps": tr.steps, "epochs": tr.epochs,
-                                       "seconds": tr.seconds, "step_seconds": tr.step_seconds,
-                                       "checkpoint": str(tr.checkpoint), "checkpoint_kind": tr.checkpoint.stem,
-                                       "budget_run": tr.budget, "stopped_by": tr.stopped_by, "overrides": ovs}
-            st.log(f"{name}: {tr.steps} steps ({tr.budget}; stopped by {tr.stopped_by}) in {tr.seconds:.0f} s "
-                   f"({tr.step_seconds:.3f} s/step), checkpoint {tr.checkpoint.name}")
-        except Exception as exc:
-            state["training"][name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
-            state["failures"].append(f"training {name}: {state['training'][name]['error']}")
-            st.log(f"training {name} FAILED: {state['training'][name]['error']}")
+                budget = common.Budget("seconds", plan.fused_s)
+            elif fused_steps:
+                budget = common.Budget("steps", fused_steps, cap_s=plan.unimodal_cap_s[name])
+            else:
+                budget = common.Budget("seconds", plan.unimodal_cap_s[name])
+            entries[name] = train_learned(job, name, budget, st, progress)
+            fused_steps = entries["fused"].get("steps") if name == "fused" else fused_steps
+    for name in LEARNED:
+        entry = entries.get(name) or {"status": "failed", "error": "not trained (its lane ended without a result)"}
+        state["training"][name] = entry
+        if entry["status"] == "ok":
+            ckpts[name], runs[name] = Path(entry["checkpoint"]), out / "runs" / name
+        else:
+            state["failures"].append(f"training {name}: {entry['error']}")
 
     # predictions
     pred_root = out / "pred"
@@ -419,6 +551,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0,
                    help="torch threads (default 0: all cores on an idle machine, 1 when another process keeps a "
                         "core busy)")
+    p.add_argument("--lanes", type=int, choices=(1, 2), default=None,
+                   help="2: train the uni-modal baselines in a second process beside the fused model, half the "
+                        "threads each (default when there are >= 2 threads); 1: one model after another")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
     p.add_argument("overrides", nargs="*", help="config overrides key=value for the learned models")
 
@@ -434,5 +569,5 @@ def run(args: argparse.Namespace) -> int:
     spec = common.SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                           frames_test=args.test_frames, seed=args.seed, columns=args.columns)
     state = demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
-                 args.attention_pairs, args.overrides, args.threads)
+                 args.attention_pairs, args.overrides, args.threads, args.lanes)
     return 0 if "fused" in state.get("training", {}) and state["training"]["fused"]["status"] == "ok" else 1

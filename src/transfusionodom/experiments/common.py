@@ -489,20 +489,25 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
 VALIDATIONS = 8
 
 
-def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> TrainResult:
+def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkpoint: str = "best",
+               data=None, norm_stats: Optional[dict] = None) -> TrainResult:
     """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
 
     A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
     schedule spans the run. A step budget validates :data:`VALIDATIONS` times, evenly spread
-    (an epoch over many worlds can be longer than the whole run). The checkpoint is
+    (an epoch over many worlds can be longer than the whole run). ``checkpoint="best"``:
     ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was written, else
-    ``last.ckpt``.
+    ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
+    ``norm_stats``: an already built data module to train with (built from ``cfg`` when not given).
     """
     from transfusionodom import train
 
+    if checkpoint not in ("best", "last"):
+        raise ValueError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
-    data, norm_stats = _build_data(cfg)
+    if data is None:
+        data, norm_stats = _build_data(cfg)
     if budget.kind == "seconds":
         budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats)
     timer = StepTimer()
@@ -516,7 +521,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True) -> Tra
     best, last = ckdir / "best.ckpt", ckdir / "last.ckpt"
     if not last.is_file():   # the last checkpoint is written every N steps; make sure one exists at the end
         trainer.save_checkpoint(str(last))
-    ckpt = best if best.is_file() else last
+    ckpt = best if checkpoint == "best" and best.is_file() else last
     steps = int(trainer.global_step)
     if budget.kind == "steps":
         stopped = "steps" if steps >= budget.value else "time cap"
