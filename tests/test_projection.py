@@ -315,3 +315,19 @@ def test_scan_cli_refuses_bad_parameters(tmp_path, capsys):
     scan = write_bin(tmp_path / "s.bin", synthetic_scan(n_rings=4, n_azimuth=50))
     assert main(["scan", str(scan), "--out", str(tmp_path / "o"), "--fov-up", "-30"]) == 2
     assert "fov_up" in capsys.readouterr().err
+
+
+def test_mirroring_the_scan_flips_the_columns_and_negates_y():
+    """What data.augment_mirror assumes: the maps of the scan reflected in the x-z plane (y -> -y)
+    are the original maps with the columns reversed and the y channel of vertex and normal negated."""
+    pts = real_scan()
+    a = scan_maps(pts)
+    b = scan_maps(pts * np.array([1.0, -1.0, 1.0, 1.0], dtype=pts.dtype))
+    flip = np.array([1.0, -1.0, 1.0], dtype=np.float32)
+    va, na, ma = a.vertex[:, ::-1] * flip, a.normal[:, ::-1] * flip, a.mask[:, ::-1]
+    assert (ma == b.mask).mean() > 0.999                       # measured: every pixel
+    both = ma & b.mask
+    # a point sitting on a column border (float32 atan2) may win another pixel: measured 0.014 %
+    assert np.all(va[both] == b.vertex[both], axis=1).mean() > 0.999
+    close = np.linalg.norm(na[both] - b.normal[both], axis=1) < 1e-6
+    assert close.mean() > 0.998, close.mean()                  # and their neighbours' normals (0.07 %)

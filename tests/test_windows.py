@@ -257,3 +257,41 @@ def test_reversed_windows_play_the_forward_window_backwards(data):
     assert targets.shape == (2 * n, 3, 4, 4)
     # backwards driving is -x
     assert np.all(targets[n:, :, 0, 3] < -0.7) and np.all(targets[:n, :, 0, 3] > 0.7)
+
+
+def test_mirrored_windows_reflect_inputs_imu_and_targets(data):
+    from transfusionodom.data.windows import MIRROR
+
+    _, c = data
+    fwd = WindowDataset(c, window=3, stride=2, drop_invalid=False)
+    both = WindowDataset(c, window=3, stride=2, drop_invalid=False, mirror=True)
+    n = len(fwd)
+    assert len(both) == 2 * n and both.mirrored == [False] * n + [True] * n and not any(both.reversed)
+    flip_y = torch.tensor([1.0, -1.0, 1.0, 1.0, -1.0, 1.0]).view(1, 6, 1, 1)
+    for k in (0, n - 1):
+        a, b = both[k], both[k + n]
+        assert (a["seq"], a["start"]) == (b["seq"], b["start"])
+        for m in ("vertex", "normal"):
+            torch.testing.assert_close(b["inputs"][m], a["inputs"][m].flip(-1) * flip_y, rtol=0, atol=0)
+        cs, s = c[a["seq"]], a["start"]
+        raw = np.asarray(cs.imu[s:s + 3]) * np.array([1, -1, 1, -1, 1, -1.0])   # ay, wx, wz change sign
+        want = imu_image(both.normalizer(raw), *both.imu_size, both.imu_channels)
+        np.testing.assert_allclose(b["inputs"]["imu"].numpy(), want, atol=1e-6)
+        for key in ("f2f", "f2g"):
+            np.testing.assert_allclose(b[key].double().numpy(), MIRROR @ a[key].double().numpy() @ MIRROR, atol=1e-6)
+        np.testing.assert_allclose(chain(b["f2f"].double())[1:].numpy(), b["f2g"].double().numpy(), atol=1e-5)
+    t = both.f2f_targets()
+    # a mirrored turn turns the other way and drifts to the other side; speed and height are kept
+    np.testing.assert_allclose(t[n:, :, 1, 3], -t[:n, :, 1, 3], atol=1e-9)
+    np.testing.assert_allclose(t[n:, :, 0, 3], t[:n, :, 0, 3], atol=1e-9)
+    np.testing.assert_allclose(t[n:, :, 1, 0], -t[:n, :, 1, 0], atol=1e-9)    # yaw: R[1, 0] changes sign
+    # with reverse as well: every window forwards / backwards, plain / mirrored
+    four = WindowDataset(c, window=3, stride=2, drop_invalid=False, reverse=True, mirror=True)
+    assert len(four) == 4 * n and sum(four.reversed) == sum(four.mirrored) == 2 * n
+    assert sum(r and m for r, m in zip(four.reversed, four.mirrored)) == n
+
+
+def test_mirror_refuses_camera_modalities(data):
+    _, c = data
+    with pytest.raises(UserError, match="augment_mirror"):
+        WindowDataset(c, window=3, stride=2, drop_invalid=False, modalities=("vertex", "rgb"), mirror=True)

@@ -37,6 +37,7 @@ class DataConfig:
     # training augmentation: also every window played backwards in time (not in the paper;
     # see data/windows.py); doubles the training windows
     augment_reverse: bool = False
+    augment_mirror: bool = False       # training windows also mirrored left-right (y -> -y); see data.md
     num_workers: int = 0
 
 

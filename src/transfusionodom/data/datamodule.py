@@ -117,7 +117,8 @@ class TFOdomDataModule(L.LightningDataModule):
         W = int(self.cfg.data.window)
         if train:
             self.train_set = WindowDataset({s: self.cached[s] for s in train}, W, int(self.cfg.data.stride),
-                                           reverse=bool(self.cfg.data.augment_reverse), **common)
+                                           reverse=bool(self.cfg.data.augment_reverse),
+                                           mirror=bool(self.cfg.data.augment_mirror), **common)
             if len(self.train_set) == 0:
                 raise UserError(f"no training window of {W} pairs in sequences {train}", self.cache_dir)
         if val:

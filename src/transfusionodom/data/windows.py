@@ -31,6 +31,8 @@ from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_image
 
 LIDAR = ("vertex", "normal")
 IMAGES = ("rgb", "depth")
+MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])                  # y -> -y, as a 4x4 (MIRROR @ T @ MIRROR)
+MIRROR_IMU = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # [ax, ay, az, wx, wy, wz] under y -> -y
 
 
 class single_thread:
@@ -123,16 +125,24 @@ class WindowDataset(Dataset):
             velocity changes sign while acceleration, hence specific force, does not).
             Exact for snapshot scans (the simulator); real scans carry motion distortion
             that does not reverse.
+        mirror: also add every window mirrored left-right (training augmentation,
+            ``data.augment_mirror``): the world reflected in the LiDAR's x-z plane (y -> -y).
+            Image columns flip (the projection's column of azimuth -phi is W-1-u), the y
+            channel of vertex and normal maps changes sign, the IMU's ay, wx and wz change
+            sign (a reflection maps a vector v to S v and an angular velocity w to -S w,
+            S = diag(1, -1, 1)), and every pose T becomes S T S. A mirrored town is a
+            town a car could drive; exact when the IMU axes are the LiDAR's (the simulator).
+            LiDAR and IMU modalities only.
 
-    ``index`` holds ``(sequence, start)``; ``reversed`` (same length) says which entries
-    are played backwards.
+    ``index`` holds ``(sequence, start)``; ``reversed`` and ``mirrored`` (same length) say
+    which entries are played backwards and which are mirrored.
     """
 
     def __init__(self, seqs, window: int = 8, stride: int = 4,
                  modalities: Iterable[str] = ("vertex", "normal", "imu"),
                  normalizer: ImuNormalizer | None = None, imu_size: tuple[int, int] | None = None,
                  imu_channels: int = 1, drop_invalid: bool = True, require_poses: bool = True,
-                 tail: bool = False, batched: bool = False, reverse: bool = False):
+                 tail: bool = False, batched: bool = False, reverse: bool = False, mirror: bool = False):
         self.seqs: dict[str, CachedSequence] = dict(seqs) if isinstance(seqs, dict) else {s.name: s for s in seqs}
         if window < 1 or stride < 1:
             raise UserError(f"window ({window}) and stride ({stride}) must be >= 1")
@@ -172,6 +182,16 @@ class WindowDataset(Dataset):
         if reverse:
             self.index += list(self.index)
             self.reversed += [True] * (len(self.index) // 2)
+        self.mirrored: list[bool] = [False] * len(self.index)
+        if mirror:
+            images = [m for m in self.modalities if m in IMAGES]
+            if images:
+                raise UserError(f"data.augment_mirror is for LiDAR and IMU inputs; {images} cannot be mirrored "
+                                "exactly (turn one of them off)")
+            n = len(self.index)
+            self.index += list(self.index)
+            self.reversed += list(self.reversed)
+            self.mirrored += [True] * n
         if batched:
             self.__getitems__ = self.get_batch   # the DataLoader fetcher looks this name up
 
@@ -199,7 +219,7 @@ class WindowDataset(Dataset):
     def _fill(self, k: int, sample_out: dict[str, torch.Tensor], f2f: torch.Tensor, f2g: torch.Tensor,
               valid: torch.Tensor) -> tuple[str, int]:
         name, s0 = self.index[k]
-        back = self.reversed[k]
+        back, flip = self.reversed[k], self.mirrored[k]
         s, W = self.seqs[name], self.window
         frames = slice(s0, s0 + W + 1)
         for m in self.modalities:
@@ -207,12 +227,18 @@ class WindowDataset(Dataset):
                 raw = np.asarray(s.imu[s0:s0 + W])                                  # (W, gamma, 6)
                 if back:
                     raw = raw[::-1, ::-1] * np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+                if flip:
+                    raw = raw * MIRROR_IMU
                 win = self.normalizer(raw)
                 img = imu_image(win, *self.imu_size, self.imu_channels)           # (W, C, Hi, Wi)
                 sample_out[m].copy_(torch.from_numpy(img))
             else:
                 x = getattr(s, m)[frames]
                 self._stack_pairs(x[::-1] if back else x, sample_out[m], 1.0 / 255.0 if m == "rgb" else None)
+                if flip:                                   # vertex / normal: (W, 6, H, W), y at channels 1, 4
+                    out = sample_out[m]
+                    out.copy_(out.flip(-1))
+                    out[:, 1::3].neg_()
         if s.poses is not None:
             a, b = relative_targets(self._window_poses(k), 0, W)
             f2f.copy_(torch.from_numpy(a))
@@ -228,6 +254,8 @@ class WindowDataset(Dataset):
         """Ground-truth poses (W+1, 4, 4) of window ``k``'s frames in the order it plays them."""
         name, s0 = self.index[k]
         poses = np.asarray(self.seqs[name].poses[s0:s0 + self.window + 1])
+        if self.mirrored[k]:
+            poses = MIRROR @ poses @ MIRROR
         return poses[::-1] if self.reversed[k] else poses
 
     def f2f_targets(self) -> np.ndarray:
