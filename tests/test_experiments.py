@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -240,3 +241,25 @@ def test_experiment_refuses_unknown_case_and_bad_budget(sim, tmp_path, capsys):
     assert main(["experiment", "ablation", "--data", str(data), "--budget", "soon", "--out", str(tmp_path)]) == 2
     assert not (tmp_path / "ablation.json").exists()
     assert PNG_MAGIC.startswith(b"\x89PNG")
+
+
+def test_busy_cores_sees_a_spinning_process():
+    import multiprocessing
+    import os
+
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    p = ctx.Process(target=_spin, args=(stop,), daemon=True)
+    p.start()
+    try:
+        time.sleep(1.0)                                    # let it start spinning
+        busy = common.busy_cores(0.5)
+    finally:
+        stop.set()
+        p.join(10)
+    assert 0.7 <= busy <= (os.cpu_count() or 1) + 0.05, busy
+
+
+def _spin(stop):
+    while not stop.is_set():
+        pass

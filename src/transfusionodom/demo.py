@@ -357,7 +357,10 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
         for s in unc:
             imgs += [(out / "uncertainty" / f"{s}_uncertainty.png", f"Sequence {s}: f2f error and predicted ±1σ"),
                      (out / "uncertainty" / f"{s}_calibration.png", f"Sequence {s}: calibration")]
-        sections.append(Section("Uncertainty of the fused model", "\n".join(lines), imgs))
+        why = ("\n\nThe errors are the f2f errors; the network's one log-variance per axis weighs the pair's f2f "
+               "error and its window-accumulated f2g error together (paper eq. 19-21), so exp(s) estimates their "
+               "sum and is expected to be wider than the f2f error alone.")
+        sections.append(Section("Uncertainty of the fused model", "\n".join(lines) + why, imgs))
     att = state.get("attention")
     if att:
         adir = out / "attention"

@@ -275,20 +275,40 @@ def usable_split(data: Path, split: Split, min_length: float = 1.0, log=print) -
     return Split(list(split.train), keep, list(split.test))
 
 
+def busy_cores(interval: float = 0.5) -> float:
+    """Cores kept busy by other processes right now: the machine's CPU time over ``interval``
+    seconds (``/proc/stat``; this process is idle meanwhile), or the 1-minute load average where
+    there is no ``/proc/stat``. The load average lags by about a minute (a finished job or
+    ``pip install`` still counts), so it is only the fallback."""
+
+    def sample():
+        with open("/proc/stat") as f:
+            v = [float(x) for x in f.readline().split()[1:]]
+        idle = v[3] + (v[4] if len(v) > 4 else 0.0)          # idle + iowait
+        return sum(v[:8]) - idle, sum(v[:8])
+
+    try:
+        b0, t0 = sample()
+        time.sleep(interval)
+        b1, t1 = sample()
+        return (os.cpu_count() or 1) * (b1 - b0) / max(t1 - t0, 1e-9)
+    except (OSError, ValueError, IndexError):
+        try:
+            return float(os.getloadavg()[0])
+        except OSError:
+            return 0.0
+
+
 def set_threads(threads: int | None = None) -> int:
-    """torch intra-op threads: ``threads``, or (None / 0) all cores when the machine is idle and one
-    when something else already keeps a core busy (load average >= 1). On this 2-core machine a
-    ``small`` step under others' heavy load took 6.4 s with 2 threads against 1.5 s with one
-    (spinning OpenMP waits), and at load 1.2 with passive waits 0.48 s against 0.43 s."""
+    """torch intra-op threads: ``threads``, or (None / 0) the cores other processes leave free
+    (:func:`busy_cores`, at least one). On this 2-core machine a ``small`` step under others'
+    heavy load took 6.4 s with 2 threads against 1.5 s with one (spinning OpenMP waits), and at
+    load 1.2 with passive waits 0.48 s against 0.43 s."""
     import torch
 
     cores = os.cpu_count() or 1
     if not threads:
-        try:
-            busy = os.getloadavg()[0] >= 1.0
-        except OSError:
-            busy = False
-        threads = 1 if busy else cores
+        threads = max(1, cores - int(round(busy_cores())))
     torch.set_num_threads(int(threads))
     return int(threads)
 
