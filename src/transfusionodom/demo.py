@@ -189,6 +189,14 @@ def train_learned(job: dict, name: str, budget, st, progress: bool, data=None, n
             "budget_run": tr.budget, "stopped_by": tr.stopped_by, "overrides": ovs}
 
 
+def unimodal_budget(fused_steps: int | None, cap_s: float):
+    """A uni-modal model's budget: the fused model's step count under its time cap, or the cap
+    alone when the fused model has no step count (its training failed)."""
+    if fused_steps:
+        return common.Budget("steps", fused_steps, cap_s=cap_s)
+    return common.Budget("seconds", cap_s)
+
+
 def _unimodal_lane(job: dict, conn) -> None:
     """The second training lane (a spawned process): the uni-modal models one after the other,
     ``job["steps"]`` steps each under their time caps; sends ``{name: training entry}``."""
@@ -200,10 +208,7 @@ def _unimodal_lane(job: dict, conn) -> None:
     st.t0 = job["t0"]                                   # perf_counter is system-wide on Linux / macOS
     entries = {}
     for name in ("lidar_only", "imu_only"):
-        cap = job["caps"][name]
-        budget = (common.Budget("steps", job["steps"], cap_s=cap) if job["steps"]
-                  else common.Budget("seconds", cap))
-        entries[name] = train_learned(job, name, budget, st, progress=False)
+        entries[name] = train_learned(job, name, unimodal_budget(job["steps"], job["caps"][name]), st, progress=False)
     conn.send(entries)
     conn.close()
 
@@ -246,19 +251,15 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     if steps:
         entries["fused"] = train_learned(job, "fused", common.Budget("steps", steps, cap_s=plan.fused_s * 1.1),
                                          st, progress, data, norm)
-    deadline = time.perf_counter() + sum(plan.unimodal_cap_s.values()) + 120.0
-    got: dict = {}
     t = time.perf_counter()
-    while proc.is_alive() or recv.poll():
-        if recv.poll(min(5.0, max(deadline - time.perf_counter(), 0.0))):
-            try:
-                got = recv.recv()
-            except EOFError:
-                pass
-            break
-        if time.perf_counter() > deadline:
-            proc.terminate()
-            break
+    got: dict = {}
+    try:   # the pipe also wakes the poll when lane 2 dies without sending (EOF)
+        if recv.poll(sum(plan.unimodal_cap_s.values()) + 120.0):
+            got = recv.recv()
+    except EOFError:
+        pass
+    if not got:
+        proc.terminate()
     proc.join(timeout=30)
     st.durations["wait for lane 2"] = time.perf_counter() - t
     torch.set_num_threads(n_threads)
@@ -461,12 +462,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     else:
         entries, fused_steps = {}, None
         for name in LEARNED:
-            if name == "fused":
-                budget = common.Budget("seconds", plan.fused_s)
-            elif fused_steps:
-                budget = common.Budget("steps", fused_steps, cap_s=plan.unimodal_cap_s[name])
-            else:
-                budget = common.Budget("seconds", plan.unimodal_cap_s[name])
+            budget = (common.Budget("seconds", plan.fused_s) if name == "fused"
+                      else unimodal_budget(fused_steps, plan.unimodal_cap_s[name]))
             entries[name] = train_learned(job, name, budget, st, progress)
             fused_steps = entries["fused"].get("steps") if name == "fused" else fused_steps
     for name in LEARNED:

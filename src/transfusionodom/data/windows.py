@@ -33,6 +33,7 @@ LIDAR = ("vertex", "normal")
 IMAGES = ("rgb", "depth")
 MIRROR = np.diag([1.0, -1.0, 1.0, 1.0])                  # y -> -y, as a 4x4 (MIRROR @ T @ MIRROR)
 MIRROR_IMU = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])  # [ax, ay, az, wx, wy, wz] under y -> -y
+REVERSE_IMU = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])  # under t -> -t: the gyro changes sign
 
 
 class single_thread:
@@ -226,7 +227,7 @@ class WindowDataset(Dataset):
             if m == "imu":
                 raw = np.asarray(s.imu[s0:s0 + W])                                  # (W, gamma, 6)
                 if back:
-                    raw = raw[::-1, ::-1] * np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0])
+                    raw = raw[::-1, ::-1] * REVERSE_IMU
                 if flip:
                     raw = raw * MIRROR_IMU
                 win = self.normalizer(raw)
