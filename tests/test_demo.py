@@ -93,8 +93,13 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
         assert f"| {label} |" in md                                 # a metrics row per method
     assert md.count("fused vs **") == 6                             # one computed statement per baseline
     for section in ("Trajectories", "Training curves", "Uncertainty of the fused model",
-                    "Attention inside the fusion", "Scale, training and timings"):
+                    "Attention inside the fusion", "Which input the fused model follows",
+                    "Scale, training and timings"):
         assert f"## {section}" in md
+    rel = json.loads((out / "reliance" / "reliance.json").read_text())
+    assert list(rel["variants"]) == ["as recorded", "LiDAR still", "IMU at mean"]
+    assert rel["pairs"] == sum(TINY_SPEC.frames_test - 1 for _ in split.test)
+    assert "| LiDAR still |" in md and "the forward motion slope goes from" in md
     imgs = [out / line.split("](", 1)[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
     assert len(imgs) >= 8 and all(is_png(p) for p in imgs)
     html = (out / "report.html").read_text()

@@ -263,3 +263,28 @@ def test_ema_checkpoints_hold_the_averaged_weights(tmp_path):
 
     loaded = load_module(tmp_path / "run" / "checkpoints" / "last.ckpt")
     assert torch.equal(loaded.state_dict()[key], avg[key])
+
+
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
+def test_imu_dropout_zeroes_whole_pairs_at_its_rate_and_only_in_training():
+    torch.manual_seed(0)
+    module = OdometryModule(tiny_cfg("data.imu_dropout=0.3"))
+    inputs = {"vertex": torch.randn(4000, 6, 2, 3), "imu": torch.randn(4000, 1, 2, 3) + 3.0}
+    out = module.drop_imu(inputs)
+    dropped = (out["imu"] == 0).flatten(1).all(1)
+    assert 0.27 < dropped.float().mean() < 0.33
+    assert torch.equal(out["imu"][~dropped], inputs["imu"][~dropped])      # the rest untouched
+    assert out["vertex"] is inputs["vertex"]
+    assert OdometryModule(tiny_cfg()).drop_imu(inputs) is inputs            # default 0: off
+
+    seen = []
+    forward = module.model.forward
+    module.model.forward = lambda x, **kw: seen.append(x["imu"].clone()) or forward(x, **kw)
+    module.cfg.data.imu_dropout = 1.0      # (a config refuses 1.0: no IMU at all is modalities=[vertex, normal])
+    cfg = module.cfg
+    batch = next(iter(torch.utils.data.DataLoader(SyntheticWindows(cfg, n_pairs=12), batch_size=2)))
+    module.shared_step(batch, 0, "val")
+    module.shared_step(batch, 0, "train")
+    assert seen[0].abs().sum() > 0 and torch.count_nonzero(seen[1]) == 0
+    with pytest.raises(UserError, match="imu_dropout"):
+        tiny_cfg("data.imu_dropout=1.5")

@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "baseline": ("transfusionodom.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
     "evaluate": ("transfusionodom.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),
     "attention": ("transfusionodom.interpret", "attention matrices, cross-attention stats, overlays, SMAF"),
+    "reliance": ("transfusionodom.reliance", "which input each predicted axis follows (LiDAR held still, IMU at its mean)"),
     "uncertainty": ("transfusionodom.uncertainty", "per-axis error vs predicted sigma and calibration"),
     "experiment": ("transfusionodom.experiments", "the paper's experiments: ablation, rotation, modalities"),
     "demo": ("transfusionodom.demo", "the end-to-end demo: simulate, train, predict, evaluate, report"),

@@ -38,6 +38,9 @@ class DataConfig:
     # see data/windows.py); doubles the training windows
     augment_reverse: bool = False
     augment_mirror: bool = False       # training windows also mirrored left-right (y -> -y); see data.md
+    # training only: probability that a pair's IMU image is replaced by zeros (the normalised
+    # training mean), so the LiDAR branch must carry the motion of that pair (not in the paper)
+    imu_dropout: float = 0.0
     num_workers: int = 0
 
 
@@ -227,6 +230,8 @@ def validate(cfg: Config, where: str = "config") -> None:
         raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
     if cfg.data.window < 1:
         raise UserError("data.window must be >= 1", where)
+    if not 0.0 <= cfg.data.imu_dropout < 1.0:
+        raise UserError(f"data.imu_dropout={cfg.data.imu_dropout} must be in [0, 1)", where)
     if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
         raise UserError("model.token_grids must be four [h, w] pairs", where)
     if cfg.model.widths and len(cfg.model.widths) != 4:

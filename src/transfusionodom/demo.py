@@ -94,12 +94,13 @@ def lane_threads(total: int) -> tuple[int, int]:
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
     """Time kept for what follows training: 3 predictions + KISS-ICP (together 0.09 s per test frame
-    measured on this 2-core machine alone: 11 s + 64 s for 800 frames), attention figures
-    (0.17 s/pair), evaluation, uncertainty and the report (~10 s), with ~60 % margin for a
-    loaded machine: 30 s + 0.12 s per test frame + 0.25 s per attention pair, at most 40 % of
-    the whole budget. (The earlier 40 + 0.3 / frame + 0.65 / pair, measured under heavy load,
-    kept 306 s for 80 s of work and ended the demo 5 minutes early.)"""
-    return min(0.4 * total_s, 30.0 + 0.12 * test_frames + 0.25 * attention_pairs)
+    measured on this 2-core machine alone: 11 s + 64 s for 800 frames), the input-reliance table
+    (3 float32 passes of the fused model: 26 s for 798 pairs with one thread beside two trainings),
+    attention figures (0.17 s/pair), evaluation, uncertainty and the report (~10 s), with ~60 %
+    margin for a loaded machine: 30 s + 0.15 s per test frame + 0.25 s per attention pair, at most
+    40 % of the whole budget. (The earlier 40 + 0.3 / frame + 0.65 / pair, measured under heavy
+    load, kept 306 s for 80 s of work and ended the demo 5 minutes early.)"""
+    return min(0.4 * total_s, 30.0 + 0.15 * test_frames + 0.25 * attention_pairs)
 
 
 # --------------------------------------------------------------------------- stages
@@ -157,6 +158,20 @@ def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: 
     res = interpret.analyse(model, it)
     # two query rules at T1 and T4 (of the four): the report shows four overlays
     return interpret.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
+
+
+def reliance_table(checkpoint: Path, data: Path, seqs, out: Path) -> dict:
+    """`tfodom reliance` on the test worlds: which input the model's forward motion and yaw follow."""
+    from transfusionodom import predict, reliance
+
+    module = predict.load_module(checkpoint)
+    pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
+                                   progress=False)
+    res = reliance.analyse(module, pairs)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "reliance.json", json.dumps(res, indent=2) + "\n")
+    write_text(out / "reliance.md", reliance.markdown(res))
+    return res
 
 
 CHECKPOINT = "last"
@@ -374,6 +389,15 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
         txt = (f"Pairs {att['frames'][0]}-{att['frames'][1]} of test world {state['attention_seq']}, by "
                f"`tfodom attention`. Cross-attention statistics (the paper's table):\n\n{body}")
         sections.append(Section("Attention inside the fusion", txt, imgs))
+    rel = state.get("reliance")
+    if rel:
+        from transfusionodom import reliance
+
+        sections.append(Section("Which input the fused model follows", (
+            "Every test pair predicted as recorded, with the LiDAR held still (frame i+1's maps replaced by "
+            "frame i's) and with the IMU at its training mean; slope of each predicted axis on the true one "
+            "(`tfodom reliance`, computed after the fact, nothing chosen on it):\n\n" + reliance.markdown(rel)
+            + "\n" + "\n".join(f"- {line}" for line in reliance.summary_lines(rel)))))
     # training and scale
     tr = state.get("training", {})
     rows = [[LABELS[k], v.get("status", "?"), str(v.get("steps", "")), v.get("budget_run", ""),
@@ -516,6 +540,12 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
                                         out / "attention", attention_pairs)
         except Exception as exc:
             state["failures"].append(f"attention: {exc.__class__.__name__}: {exc}"[:300])
+    if "fused" in ckpts:
+        try:
+            state["reliance"] = st.run("input reliance", reliance_table, ckpts["fused"], data, split.test,
+                                       out / "reliance")
+        except Exception as exc:
+            state["failures"].append(f"reliance: {exc.__class__.__name__}: {exc}"[:300])
     state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
     state["total_s"] = st.elapsed()
     md, html = build_report(out, state)

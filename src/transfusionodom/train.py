@@ -319,7 +319,10 @@ class OdometryModule(L.LightningModule):
 
     def shared_step(self, batch: dict, batch_idx: int, stage: str) -> torch.Tensor:
         """One window batch -> loss; logs every term under ``stage/``."""
-        out = self.model(flatten_inputs(batch["inputs"]))  # (B*W, ...)
+        inputs = flatten_inputs(batch["inputs"])  # (B*W, C, H, W)
+        if stage == "train":
+            inputs = self.drop_imu(inputs)
+        out = self.model(inputs)  # (B*W, ...)
         terms = self.criterion(out, batch["f2f"], batch["f2g"], batch.get("valid"))
         check_finite(terms, self.global_step, batch_idx)
         B = batch["f2f"].shape[0]
@@ -330,6 +333,15 @@ class OdometryModule(L.LightningModule):
             if k != "loss":
                 self.log(f"{stage}/{k}", v, **kw)
         return terms["loss"]
+
+    def drop_imu(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``data.imu_dropout``: each pair's IMU image zeroed with that probability."""
+        p = float(self.cfg.data.imu_dropout)
+        if p <= 0 or "imu" not in inputs:
+            return inputs
+        imu = inputs["imu"]
+        keep = (torch.rand(imu.shape[0], device=imu.device) >= p).to(imu.dtype)
+        return dict(inputs, imu=imu * keep.view(-1, *([1] * (imu.dim() - 1))))
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         return self.shared_step(batch, batch_idx, "train")
