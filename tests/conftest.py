@@ -32,3 +32,26 @@ def _torch_threads():
     except ImportError:  # pragma: no cover
         pass
     yield
+
+
+@pytest.fixture
+def tiny_checkpoint(tmp_path):
+    """(dataset root, checkpoint): a 14-frame KITTI-layout dataset with IMU and a random tiny model
+    saved in train.py's checkpoint format (for the commands that load one)."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_baselines import _write_dataset
+
+    from transfusionodom.config import load_config
+    from transfusionodom.train import OdometryModule
+
+    root = tmp_path / "data"
+    _write_dataset(root)
+    torch.manual_seed(0)
+    module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat"]))
+    ckpt = tmp_path / "model.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    return root, ckpt

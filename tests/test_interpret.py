@@ -222,27 +222,13 @@ def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
         analyse(model, _pairs(2), show_frame=7)
 
 
-def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path):
+def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path, tiny_checkpoint):
     """A checkpoint in train.py's format (random tiny model) + a 14-frame KITTI-layout dataset."""
     import json
-    import sys
-    from pathlib import Path
-
-    import torch
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_baselines import _write_dataset
 
     from transfusionodom.cli import main
-    from transfusionodom.config import load_config
-    from transfusionodom.train import OdometryModule
 
-    root = tmp_path / "data"
-    _write_dataset(root)
-    torch.manual_seed(0)
-    module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat"]))
-    ckpt = tmp_path / "model.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    root, ckpt = tiny_checkpoint
     out = tmp_path / "att"
     assert main(["attention", "--checkpoint", str(ckpt), "--data", str(root), "--seq", "00", "--out", str(out),
                  "--frames", "2:6", "--query", "max_gyro", "--overlay-stages", "4", "--heads", "4"]) == 0

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -90,20 +88,10 @@ def test_analyse_finds_which_input_the_forward_motion_comes_from():
     assert any("IMU at mean: the forward motion slope goes from 1.00 to 0.00" in s for s in lines)
 
 
-def test_reliance_command_on_a_checkpoint(tmp_path):
-    sys.path.insert(0, str(Path(__file__).parent))
-    from test_baselines import _write_dataset
-
+def test_reliance_command_on_a_checkpoint(tmp_path, tiny_checkpoint):
     from transfusionodom.cli import main
-    from transfusionodom.config import load_config
-    from transfusionodom.train import OdometryModule
 
-    root = tmp_path / "data"
-    _write_dataset(root)
-    torch.manual_seed(0)
-    module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat"]))
-    ckpt = tmp_path / "model.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    root, ckpt = tiny_checkpoint
     out = tmp_path / "rel"
     assert main(["reliance", "--checkpoint", str(ckpt), "--data", str(root), "--seqs", "00", "--out", str(out)]) == 0
     res = json.loads((out / "reliance.json").read_text())
