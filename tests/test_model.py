@@ -380,3 +380,25 @@ def test_unbuildable_model_config_is_a_user_error():
 
     with pytest.raises(UserError, match="divisible"):
         model_from_config(tiny("paper.yaml", "model.heads=3"))
+
+
+def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
+    from transfusionodom.model.network import pair_differences
+
+    x = {"vertex": torch.randn(2, 6, 4, 5), "normal": torch.randn(2, 6, 4, 5), "imu": torch.randn(2, 1, 4, 5)}
+    d = pair_differences(x)
+    assert torch.equal(d["vertex"][:, :3], x["vertex"][:, :3])
+    torch.testing.assert_close(d["vertex"][:, 3:], x["vertex"][:, 3:] - x["vertex"][:, :3])
+    assert d["imu"] is x["imu"]
+    cfg = load_config("tiny.yaml", ["model.pair_input=difference"])
+    torch.manual_seed(0)
+    diff = model_from_config(cfg).eval()
+    cfg.model.pair_input = "stack"
+    stack = model_from_config(cfg).eval()
+    stack.load_state_dict(diff.state_dict())
+    inputs = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        a, b = diff(inputs), stack(pair_differences(inputs))
+    torch.testing.assert_close(a["translation"], b["translation"])
+    with pytest.raises(Exception, match="pair_input"):
+        load_config("tiny.yaml", ["model.pair_input=sum"])

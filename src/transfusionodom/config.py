@@ -82,6 +82,9 @@ class ModelConfig:
     token_grids: list[list[int]] = field(default_factory=lambda: [[15, 18], [12, 15], [10, 12], [6, 10]])
     fixed_token_grid: bool = False     # case (7): every layer uses the layer-4 grid
     clamp_token_grid: bool = False     # False: pool to the grid even where it is larger than the map (paper)
+    # how a LiDAR pair enters the stem: "stack" = [frame_i; frame_i+1] (paper), "difference" =
+    # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper)
+    pair_input: str = "stack"
     heads: int = 4
     depth: int = 1                     # Transformer encoder layers per stage
     mlp_ratio: float = 4.0
@@ -206,6 +209,7 @@ _CHOICES = {
     ("model", "homogeneous_fusion"): ("smaf", "concat", "transformer"),
     ("model", "heterogeneous_fusion"): ("transformer", "concat", "smaf"),
     ("model", "transformer_mode"): ("two_stage", "joint"),
+    ("model", "pair_input"): ("stack", "difference"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
 }

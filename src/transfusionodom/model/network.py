@@ -111,6 +111,19 @@ class FusionStage(nn.Module):
         return maps, info
 
 
+def pair_differences(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``model.pair_input=difference``: each LiDAR pair [frame_i; frame_i+1] (N, 2c, H, W) becomes
+    [frame_i; frame_i+1 - frame_i], so a first-layer filter sees the motion without having to learn
+    two weights that cancel on the (much larger) coordinates themselves."""
+    out = dict(inputs)
+    for m in ("vertex", "normal"):
+        if m in out:
+            x = out[m]
+            c = x.shape[1] // 2
+            out[m] = torch.cat([x[:, :c], x[:, c:] - x[:, :c]], dim=1)
+    return out
+
+
 def _count(t: TransformerFusion, x: torch.Tensor) -> int:
     gh, gw = t.token_grid(tuple(x.shape[-2:]))
     return int(gh * gw)
@@ -141,6 +154,7 @@ class TransFusionOdom(nn.Module):
             f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
         })
         self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task)
+        self.pair_difference = getattr(cfg, "pair_input", "stack") == "difference"
         for b in self.branches:
             init_resnet_(b)
 
@@ -148,6 +162,8 @@ class TransFusionOdom(nn.Module):
         missing = [m for m in self.modalities if m not in inputs]
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
+        if self.pair_difference:
+            inputs = pair_differences(inputs)
         feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
         attention, homo_attention, masks, tokens = [], [], [], []
         maps: list[torch.Tensor] = []
