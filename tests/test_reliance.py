@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -44,6 +45,12 @@ class _Pairs(Dataset):
 
     def __init__(self, n=40):
         self.fwd = np.linspace(0.2, 1.4, n)
+        self.seqs = {"00": SimpleNamespace(poses=np.eye(4)[None].repeat(n + 1, 0))}
+
+    def f2f_targets(self):
+        T = np.eye(4)[None].repeat(len(self.fwd), 0)
+        T[:, 0, 3] = self.fwd
+        return T[:, None]
 
     def __len__(self):
         return len(self.fwd)

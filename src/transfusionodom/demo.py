@@ -160,20 +160,6 @@ def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: 
     return interpret.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
 
 
-def reliance_table(checkpoint: Path, data: Path, seqs, out: Path) -> dict:
-    """`tfodom reliance` on the test worlds: which input the model's forward motion and yaw follow."""
-    from transfusionodom import predict, reliance
-
-    module = predict.load_module(checkpoint)
-    pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
-                                   progress=False)
-    res = reliance.analyse(module, pairs)
-    out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "reliance.json", json.dumps(res, indent=2) + "\n")
-    write_text(out / "reliance.md", reliance.markdown(res))
-    return res
-
-
 CHECKPOINT = "last"
 """The demo predicts with each model's last checkpoint (the end of its cosine schedule), not the
 lowest validation t_rel: the single validation world is short and has no sharp corner, and its
@@ -542,7 +528,9 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             state["failures"].append(f"attention: {exc.__class__.__name__}: {exc}"[:300])
     if "fused" in ckpts:
         try:
-            state["reliance"] = st.run("input reliance", reliance_table, ckpts["fused"], data, split.test,
+            from transfusionodom.reliance import reliance_report
+
+            state["reliance"] = st.run("input reliance", reliance_report, ckpts["fused"], data, split.test,
                                        out / "reliance")
         except Exception as exc:
             state["failures"].append(f"reliance: {exc.__class__.__name__}: {exc}"[:300])

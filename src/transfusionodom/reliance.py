@@ -33,7 +33,6 @@ from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-UNITS = ("m", "m", "m", "deg", "deg", "deg")
 IMAGE_MODALITIES = ("vertex", "normal", "rgb", "depth")
 
 
@@ -85,44 +84,41 @@ def fit(pred: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, float]]:
     return out
 
 
-def predict_variant(module, pairs, change: Callable | None, batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """(predicted, ground-truth) relative poses (N, 4, 4) of one SequencePairs with ``change`` applied to the inputs."""
-    from torch.utils.data import DataLoader
+def predict_variant(fn, pairs, change: Callable | None, batch_size: int = 64) -> np.ndarray:
+    """Predicted relative poses (N, 4, 4) of one SequencePairs by ``fn`` (``predict.model_pair_fn``)
+    with ``change`` applied to every batch's inputs."""
+    from transfusionodom.predict import predict_pairs
 
-    from transfusionodom.data.windows import collate_windows
-    from transfusionodom.train import flatten_inputs
+    changed = fn if change is None else (lambda batch: fn(dict(batch, inputs=change(batch["inputs"]))))
+    return predict_pairs(pairs, changed, batch_size=batch_size, progress=False)[0]
 
-    P, G = [], []
-    loader = DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows)
-    with torch.no_grad():
-        for batch in loader:
-            inputs = flatten_inputs(batch["inputs"])
-            if change is not None:
-                inputs = change(inputs)
-            T, _ = module.pairs_from_output(module.model(inputs))
-            P.append(T.double().numpy())
-            G.append(batch["f2f"].flatten(0, 1).double().numpy())
-    return np.concatenate(P), np.concatenate(G)
+
+def ground_truth(pairs) -> np.ndarray | None:
+    """The true f2f (N, 4, 4) of a SequencePairs, None when its sequence has no poses."""
+    if any(s.poses is None for s in pairs.seqs.values()):
+        return None
+    return pairs.f2f_targets()[:, 0]
 
 
 def analyse(module, pairs_by_seq: dict, batch_size: int = 64) -> dict:
-    """{"pairs", "sequences", "variants": {name: {axis: {slope, rmse}}}, "forward": {name: mean predicted x}}."""
-    names = variants(module.cfg.data.modalities)
-    res: dict = {"sequences": list(pairs_by_seq), "variants": {}, "forward_mean": {}}
-    for name, change in names.items():
-        preds, gts = [], []
-        for pairs in pairs_by_seq.values():
-            P, G = predict_variant(module, pairs, change, batch_size)
-            ok = np.isfinite(G).all(axis=(1, 2))
-            preds.append(axis_values(P[ok]))
-            gts.append(axis_values(G[ok]))
-        pred, gt = np.concatenate(preds), np.concatenate(gts)
-        if not len(gt):
-            raise UserError("no pair with ground truth to compare with", ", ".join(pairs_by_seq))
-        res["pairs"] = int(len(gt))
+    """{"pairs", "sequences", "variants": {name: {axis: {slope, rmse}}}, "forward_mean": {name: mean predicted x}}.
+
+    Sequences without ground-truth poses are left out."""
+    from transfusionodom.predict import model_pair_fn
+
+    fn = model_pair_fn(module)
+    truth = {seq: ground_truth(pairs) for seq, pairs in pairs_by_seq.items()}
+    truth = {seq: G for seq, G in truth.items() if G is not None and len(G)}
+    if not truth:
+        raise UserError("no pair with ground truth to compare with", ", ".join(pairs_by_seq))
+    gt = np.concatenate([axis_values(G) for G in truth.values()])
+    res: dict = {"sequences": list(truth), "pairs": int(len(gt)), "variants": {}, "forward_mean": {}}
+    for name, change in variants(module.cfg.data.modalities).items():
+        pred = np.concatenate([axis_values(predict_variant(fn, pairs_by_seq[seq], change, batch_size))
+                               for seq in truth])
         res["variants"][name] = fit(pred, gt)
         res["forward_mean"][name] = float(pred[:, 0].mean())
-        res["forward_mean"]["ground truth"] = float(gt[:, 0].mean())
+    res["forward_mean"]["ground truth"] = float(gt[:, 0].mean())
     return res
 
 
@@ -162,16 +158,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="pre-processed cache (default: the config's)")
 
 
-def run(args: argparse.Namespace) -> int:
+def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path | None = None) -> dict:
+    """Load ``checkpoint``, :func:`analyse` ``seqs`` of ``data`` (cache built where missing or stale),
+    write ``out/reliance.json`` and ``out/reliance.md``; returns the analysis."""
     from transfusionodom import predict
 
-    module = predict.load_module(args.checkpoint)
-    pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), args.data, args.seqs,
-                                   str(args.cache) if args.cache else None, progress=False)
+    module = predict.load_module(checkpoint)
+    pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
+                                   str(cache) if cache else None, progress=False)
     res = analyse(module, pairs)
-    text = markdown(res)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text(args.out / "reliance.json", json.dumps(res, indent=2) + "\n")
-    write_text(args.out / "reliance.md", text)
-    print(text + "\n".join(summary_lines(res)))
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_text(Path(out) / "reliance.json", json.dumps(res, indent=2) + "\n")
+    write_text(Path(out) / "reliance.md", markdown(res))
+    return res
+
+
+def run(args: argparse.Namespace) -> int:
+    res = reliance_report(args.checkpoint, args.data, args.seqs, args.out, args.cache)
+    print(markdown(res) + "\n".join(summary_lines(res)))
     return 0

@@ -154,7 +154,7 @@ class TransFusionOdom(nn.Module):
             f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
         })
         self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task)
-        self.pair_difference = getattr(cfg, "pair_input", "stack") == "difference"
+        self.pair_difference = cfg.pair_input == "difference"
         for b in self.branches:
             init_resnet_(b)
 
