@@ -39,6 +39,38 @@ def test_comparisons_are_computed_both_ways():
     assert "no prediction" in demo.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
+def _per_length(values, segments=5):
+    return {k: {"t_rel": v, "r_rel": 1.0, "segments": segments if v == v else 0} for k, v in values.items()}
+
+
+def test_comparisons_name_the_segment_lengths_a_baseline_wins():
+    res = _result(5.0, 2.0, 6.0, 4.0)
+    res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "200": 5.0, "800": 3.0})
+    res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 2.0, "200": 6.0, "800": 10.0})
+    line = demo.comparisons(res)[0]
+    assert "t_rel beats (5.00 vs 6.00 %)" in line and "does NOT beat it on the 100 m segments" in line
+    res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 8.0, "200": 6.0, "800": 10.0})
+    assert "segments" not in demo.comparisons(res)[0]              # better at every length: nothing to add
+    table = demo.length_table(res)
+    assert "| t_rel % over | 100 m | 200 m | 800 m |" in table and "| zero motion | 8.00 | 6.00 | 10.00 |" in table
+    assert "| segments | 5 | 5 | 5 |" in table
+
+
+def test_missing_segment_lengths_are_named():
+    res = _result(5.0, 2.0, 6.0, 4.0)
+    res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "700": float("nan"),
+                                                                "800": float("nan")})
+    assert demo.missing_lengths(res) == ["700", "800"]
+    res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0})
+    assert demo.missing_lengths(res) == []
+
+
+def test_default_test_worlds_hold_every_devkit_segment_length():
+    spec = demo.default_spec()
+    assert spec.frames_test >= 1100 and spec.val_frames() < spec.frames_test   # KITTI 06/07 have 1101 frames
+    assert common.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
+
+
 def test_calibration_words_follow_the_coverage():
     assert "too large" in demo.calibration_word(0.99)
     assert "too small" in demo.calibration_word(0.2)
@@ -47,8 +79,9 @@ def test_calibration_words_follow_the_coverage():
 
 def test_budget_plan_fits_the_minutes():
     assert demo.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
-    plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(800, 40, 900.0))
-    assert 100 < plan.reserve_s < 200
+    assert demo.reserve_seconds(800, 40, 900.0) < demo.reserve_seconds(2600, 40, 900.0)
+    plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(2600, 40, 900.0))   # the demo's two test worlds
+    assert 150 < plan.reserve_s < 300
     train = plan.fused_s + sum(plan.unimodal_cap_s.values())
     assert abs(150.0 + plan.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
     assert plan.fused_s > plan.unimodal_cap_s["lidar_only"] > plan.unimodal_cap_s["imu_only"]
@@ -68,6 +101,8 @@ def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
     meta = json.loads((data / "dataset.json").read_text())
     seeds = {p["role"]: p["seed"] for p in meta["parts"]}
     assert seeds["test"] != seeds["train"] == seeds["val"]         # test worlds: another seed
+    frames = {p["role"]: p["frames"] for p in meta["parts"]}
+    assert frames == {"train": TINY_SPEC.frames_train, "val": TINY_SPEC.frames_val, "test": TINY_SPEC.frames_test}
     assert sorted(meta["sequences"]) == split.all()
 
 
@@ -92,6 +127,8 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     for label in demo.LABELS.values():
         assert f"| {label} |" in md                                 # a metrics row per method
     assert md.count("fused vs **") == 6                             # one computed statement per baseline
+    assert "| t_rel % over | 100 m |" in md and "| segments |" in md    # the by-length table
+    assert "No test world is long enough for the 100, 200, 300, 400, 500, 600, 700, 800 m segments" in md
     for section in ("Trajectories", "Training curves", "Uncertainty of the fused model",
                     "Attention inside the fusion", "Which input the fused model follows",
                     "Scale, training and timings"):

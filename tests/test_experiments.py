@@ -18,7 +18,7 @@ from transfusionodom.report import PNG_MAGIC, Section, is_png, markdown_table, w
 
 # A tiny dataset: 1 training + 1 validation world, 2 test worlds (other seed), camera on
 # (for the modalities experiment), 256 LiDAR columns.
-TINY_SPEC = common.SimSpec(n_train=1, n_val=1, n_test=2, frames_train=20, frames_test=24, seed=3,
+TINY_SPEC = common.SimSpec(n_train=1, n_val=1, n_test=2, frames_train=20, frames_test=24, frames_val=22, seed=3,
                            columns=256, camera=True)
 
 

@@ -1,7 +1,8 @@
 """The end-to-end demo: ``tfodom demo [--out runs/demo] [--minutes 15] [--fresh]``.
 
 On a machine with nothing but the package: simulate a small multi-sequence dataset (training and
-validation worlds from one seed, two longer unseen test worlds from another), pre-process it into
+validation worlds from one seed, two long unseen test worlds from another: 1300 frames, so that
+every segment length of the KITTI devkit, 100 to 800 m, is in them), pre-process it into
 the cache, train the fused model (``small``) and the learned uni-modal baselines (LiDAR-only,
 IMU-only, the same small scale, the same number of optimiser steps as the fused model), predict
 the test worlds, run the geometric and trivial baselines (KISS-ICP, IMU strapdown, zero motion,
@@ -93,14 +94,13 @@ def lane_threads(total: int) -> tuple[int, int]:
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
-    """Time kept for what follows training: 3 predictions + KISS-ICP (together 0.09 s per test frame
-    measured on this 2-core machine alone: 11 s + 64 s for 800 frames), the input-reliance table
-    (3 float32 passes of the fused model: 26 s for 798 pairs with one thread beside two trainings),
-    attention figures (0.17 s/pair), evaluation, uncertainty and the report (~10 s), with ~60 %
-    margin for a loaded machine: 30 s + 0.15 s per test frame + 0.25 s per attention pair, at most
-    40 % of the whole budget. (The earlier 40 + 0.3 / frame + 0.65 / pair, measured under heavy
-    load, kept 306 s for 80 s of work and ended the demo 5 minutes early.)"""
-    return min(0.4 * total_s, 30.0 + 0.15 * test_frames + 0.25 * attention_pairs)
+    """Time kept for what follows training. Measured on this 2-core machine: KISS-ICP 20-22 ms per
+    test frame (1100-frame worlds), the three predictions 15 ms, the input-reliance table (3 float32
+    passes of the fused model) 12 ms, evaluation 2-3 ms: ~0.05 s per test frame; attention figures
+    0.17 s per pair; uncertainty figures and the report ~10 s. Kept, with ~40 % margin for a loaded
+    machine: 30 s + 0.07 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
+    budget. (0.15 s per frame kept 160 s for 75 s of work in demo run 6 and left 168 s unused.)"""
+    return min(0.4 * total_s, 30.0 + 0.07 * test_frames + 0.25 * attention_pairs)
 
 
 # --------------------------------------------------------------------------- stages
@@ -290,8 +290,37 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
         if t_f is not None and t_b is not None and math.isfinite(t_f) and math.isfinite(t_b):
             parts.append(f"t_rel {'beats' if t_f < t_b else 'does NOT beat'} ({t_f:.2f} vs {t_b:.2f} %)")
         parts.append(f"ATE {'beats' if f_ate < ate else 'does NOT beat'} ({f_ate:.2f} vs {ate:.2f} m)")
+        worse = [k for k, (a, b) in length_pairs(f_all, m["all"]).items() if not a < b]
+        if worse and len(worse) < len(length_pairs(f_all, m["all"])):
+            parts.append(f"does NOT beat it on the {', '.join(worse)} m segments")
         out.append(f"- fused vs **{LABELS.get(name, name)}**: " + "; ".join(parts))
     return out
+
+
+def length_pairs(a: dict, b: dict) -> dict[str, tuple[float, float]]:
+    """{length: (t_rel of a, t_rel of b)} over the segment lengths both have (pooled ``all`` entries)."""
+    out = {}
+    for k, v in (a.get("per_length") or {}).items():
+        w = (b.get("per_length") or {}).get(k)
+        if w and v["segments"] and w["segments"] and math.isfinite(v["t_rel"]) and math.isfinite(w["t_rel"]):
+            out[k] = (v["t_rel"], w["t_rel"])
+    return out
+
+
+def length_table(result: dict) -> str:
+    """Pooled t_rel (%) per devkit segment length, one row per method, and the segment counts."""
+    first = result["methods"][next(iter(result["methods"]))]["all"].get("per_length") or {}
+    keys = list(first)
+    rows = [[LABELS.get(n, n), *[fmt(m["all"]["per_length"][k]["t_rel"], "{:.2f}") if k in m["all"].get("per_length", {})
+                                 else "-" for k in keys]] for n, m in result["methods"].items()]
+    rows.append(["segments", *[str(first[k]["segments"]) for k in keys]])
+    return markdown_table(["t_rel % over", *[f"{k} m" for k in keys]], rows)
+
+
+def missing_lengths(result: dict) -> list[str]:
+    """Devkit segment lengths with no segment in any test world (the worlds are shorter)."""
+    first = result["methods"][next(iter(result["methods"]))]["all"].get("per_length") or {}
+    return [k for k, v in first.items() if not v["segments"]]
 
 
 def calibration_word(inside_1sigma: float) -> str:
@@ -334,11 +363,18 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
     prov = state["provenance"]
     if res:
         seg = {s: res["methods"][next(iter(res["methods"]))]["sequences"][s]["segments"] for s in res["sequences"]}
+        gone = missing_lengths(res)
+        absent = "" if not gone else (f" **No test world is long enough for the {', '.join(gone)} m segments**, so "
+                                      + ("there is no t_rel." if len(gone) == len(res["lengths"])
+                                         else "t_rel averages the shorter ones only."))
         sections.append(Section("Metrics on the unseen test worlds", (
             "t_rel (%) and r_rel (deg/100 m): KITTI devkit over 100-800 m segments (KITTI segments per "
             f"sequence: {', '.join(f'{s}: {n}' for s, n in seg.items())}); ATE: RMSE (m) without alignment; "
             "RPE: frame-to-frame RMSE (m, deg). Computed by `tfodom evaluate` (full tables: "
-            f"`{_rel(out / 'eval' / 'metrics.md', out)}`).\n\n" + metrics_tables(res))))
+            f"`{_rel(out / 'eval' / 'metrics.md', out)}`).{absent}\n\n" + metrics_tables(res)
+            + "\nBy segment length, pooled over the test worlds: a strapdown integration drifts quadratically "
+            "in time, learned frame-to-frame odometry about linearly, so their order can change with the "
+            "length.\n\n" + length_table(res))))
         sections.append(Section("Where the fused model stands",
                                 "Pooled over the test worlds (computed, not written by hand):\n\n"
                                 + "\n".join(comparisons(res))))
@@ -415,6 +451,20 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
 
 # --------------------------------------------------------------------------- main
 
+# The test worlds are as long as a short KITTI sequence (06, 07: 1101 frames) and longer than
+# 800 m: the devkit's t_rel averages segments of 100, 200, ..., 800 m, and a world shorter than
+# 800 m has none of the longer ones (400 frames, 250-350 m, gave only 100-300 m segments). At 1300
+# frames the town worlds drive 790-1310 m (seeds 1, 7, 1007, 4242; 7 worlds each). Validation
+# stays at 400 frames: it is predicted every epoch to watch the training.
+TEST_FRAMES = 1300
+VAL_FRAMES = 400
+
+
+def default_spec() -> common.SimSpec:
+    return common.SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
+                          frames_val=VAL_FRAMES, seed=7, columns=512)
+
+
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: common.SimSpec | None = None,
          progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
@@ -422,8 +472,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
-    spec = spec or common.SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=400, seed=7,
-                                  columns=512)
+    spec = spec or default_spec()
     common.quiet_lightning()
     n_threads = common.set_threads(threads)
     if lanes is None:   # two lanes need a core each
@@ -445,7 +494,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     lengths = {s: meta["sequences"][s].get("path_length_m") for s in split.all() if s in meta["sequences"]}
     state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
                           f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
-                          f"validation {', '.join(split.val)} ({spec.frames_test} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
+                          f"validation {', '.join(split.val)} ({spec.val_frames()} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
                           f"({spec.frames_test} frames, seed {spec.seed + 1000}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
@@ -558,9 +607,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fresh", action="store_true", help="simulate and pre-process again instead of reusing")
     p.add_argument("--config", default="small", help="config of the fused model (default small)")
     p.add_argument("--train-worlds", type=int, default=16, help="training worlds (default 16; +1 validation). More worlds, not more steps, is what lets the small model generalise: 16 worlds gave 19 %% validation t_rel where 4 gave 30-44 %%")
-    p.add_argument("--frames", type=int, default=300, help="frames per training/validation world (default 300)")
-    p.add_argument("--test-frames", type=int, default=400,
-                   help="frames per test and validation world (default 400, about 250-350 m)")
+    p.add_argument("--frames", type=int, default=300, help="frames per training world (default 300)")
+    p.add_argument("--val-frames", type=int, default=VAL_FRAMES,
+                   help=f"frames of the validation world (default {VAL_FRAMES}, about 250-350 m)")
+    p.add_argument("--test-frames", type=int, default=TEST_FRAMES,
+                   help=f"frames per test world (default {TEST_FRAMES}, about 800-1300 m: the KITTI devkit's "
+                        "longest segment is 800 m)")
     p.add_argument("--columns", type=int, default=512,
                    help="simulated LiDAR columns per revolution (default 512: 2 points per pixel column of "
                         "the small config's 256-wide image; KITTI's HDL-64 has ~2000)")
@@ -579,13 +631,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.minutes <= 0:
         raise UserError(f"--minutes {args.minutes} must be positive")
-    if args.train_worlds < 1 or args.frames < 12 or args.test_frames < 12:
-        raise UserError("--train-worlds >= 1, --frames and --test-frames >= 12 are needed")
+    if args.train_worlds < 1 or min(args.frames, args.val_frames, args.test_frames) < 12:
+        raise UserError("--train-worlds >= 1, --frames, --val-frames and --test-frames >= 12 are needed")
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
     spec = common.SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
-                          frames_test=args.test_frames, seed=args.seed, columns=args.columns)
+                          frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
+                          columns=args.columns)
     state = demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
                  args.attention_pairs, args.overrides, args.threads, args.lanes)
     return 0 if "fused" in state.get("training", {}) and state["training"]["fused"]["status"] == "ok" else 1

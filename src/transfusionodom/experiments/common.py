@@ -318,8 +318,8 @@ class SimSpec:
     """A small simulated dataset: ``n_train`` + ``n_val`` + ``n_test`` worlds (one sequence each).
 
     The test worlds are simulated with another seed (``seed + 1000``) than the training and
-    validation worlds, so they are unseen places. Validation and test worlds have
-    ``frames_test`` frames, training worlds ``frames_train``.
+    validation worlds, so they are unseen places. Test worlds have ``frames_test`` frames, training
+    worlds ``frames_train``, validation worlds ``frames_val`` (None: ``frames_test``).
     """
 
     n_train: int = 4
@@ -331,6 +331,10 @@ class SimSpec:
     lidar: str = "hdl64"
     columns: Optional[int] = 1024
     camera: bool = False
+    frames_val: Optional[int] = None
+
+    def val_frames(self) -> int:
+        return self.frames_test if self.frames_val is None else int(self.frames_val)
 
     def split(self) -> Split:
         names = [f"{i:02d}" for i in range(self.n_train + self.n_val + self.n_test)]

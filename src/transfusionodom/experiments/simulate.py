@@ -20,14 +20,14 @@ TEST_SEED_OFFSET = 1000
 
 def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:
     """Simulate into ``out`` (replaced): ``split.train`` (seed ``spec.seed``, ``spec.frames_train``
-    frames), ``split.val`` (same seed, other worlds, ``spec.frames_test`` frames: long enough for a
+    frames), ``split.val`` (same seed, other worlds, ``spec.val_frames()`` frames: long enough for a
     100 m KITTI segment, which validation t_rel needs) and ``split.test`` (seed ``spec.seed + 1000``,
     ``spec.frames_test`` frames)."""
     from transfusionodom.sim import simulate
 
     out = Path(out)
     parts = [(list(split.train), spec.seed, spec.frames_train, "train"),
-             (list(split.val), spec.seed, spec.frames_test, "val"),
+             (list(split.val), spec.seed, spec.val_frames(), "val"),
              (list(split.test), spec.seed + TEST_SEED_OFFSET, spec.frames_test, "test")]
     workers = max(1, min(2, os.cpu_count() or 1))
     with atomic_dir(out, overwrite=True) as tmp:

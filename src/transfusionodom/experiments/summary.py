@@ -46,8 +46,8 @@ def scale_text(records, budget, base, data, split, spec, prov) -> str:
         lines.append(f"- Optimiser steps per case: {min(steps)}-{max(steps)}.")
     if spec is not None:
         lines.append(f"- Data: simulated (`{data}`), {spec.n_train} training worlds of {spec.frames_train} frames, "
-                     f"{spec.n_val} validation and {spec.n_test} unseen test worlds (other seed) of "
-                     f"{spec.frames_test} frames; LiDAR {spec.lidar} with {spec.columns} columns"
+                     f"{spec.n_val} validation world(s) of {spec.val_frames()} frames and {spec.n_test} unseen test "
+                     f"worlds (other seed) of {spec.frames_test} frames; LiDAR {spec.lidar} with {spec.columns} columns"
                      + (", camera on" if spec.camera else "") + ".")
     else:
         lines.append(f"- Data: `{data}`.")
