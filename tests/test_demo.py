@@ -71,6 +71,20 @@ def test_default_test_worlds_hold_every_devkit_segment_length():
     assert common.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
 
 
+def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
+    import numpy as np
+
+    from transfusionodom.experiments.simulate import TEST_SEED_OFFSET
+    from transfusionodom.metrics import KITTI_LENGTHS, path_distances
+    from transfusionodom.sim.simulate import ground_truth
+
+    spec = demo.default_spec()
+    for seq in spec.split().test:   # the trajectories only (no ray casting): ~1.5 s a world
+        sc = ground_truth(seq, spec.frames_test, spec.seed + TEST_SEED_OFFSET, "town")
+        assert path_distances(sc.poses())[-1] > max(KITTI_LENGTHS), seq
+    assert np.isclose(max(KITTI_LENGTHS), 800.0)
+
+
 def test_calibration_words_follow_the_coverage():
     assert "too large" in demo.calibration_word(0.99)
     assert "too small" in demo.calibration_word(0.2)
