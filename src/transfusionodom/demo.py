@@ -33,6 +33,7 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.experiments import common
+from transfusionodom.experiments.simulate import TEST_SEED_OFFSET
 from transfusionodom.fsutil import write_text
 from transfusionodom.report import Section, fmt, markdown_table, plot_curves, read_scalars, write_report
 
@@ -290,8 +291,9 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
         if t_f is not None and t_b is not None and math.isfinite(t_f) and math.isfinite(t_b):
             parts.append(f"t_rel {'beats' if t_f < t_b else 'does NOT beat'} ({t_f:.2f} vs {t_b:.2f} %)")
         parts.append(f"ATE {'beats' if f_ate < ate else 'does NOT beat'} ({f_ate:.2f} vs {ate:.2f} m)")
-        worse = [k for k, (a, b) in length_pairs(f_all, m["all"]).items() if not a < b]
-        if worse and len(worse) < len(length_pairs(f_all, m["all"])):
+        both = length_pairs(f_all, m["all"])
+        worse = [k for k, (a, b) in both.items() if not a < b]
+        if worse and len(worse) < len(both):
             parts.append(f"does NOT beat it on the {', '.join(worse)} m segments")
         out.append(f"- fused vs **{LABELS.get(name, name)}**: " + "; ".join(parts))
     return out
@@ -307,20 +309,28 @@ def length_pairs(a: dict, b: dict) -> dict[str, tuple[float, float]]:
     return out
 
 
+def _per_length(method: dict) -> dict:
+    """A method's pooled per-length entries {"100": {"t_rel", "r_rel", "segments"}, ...}."""
+    return method["all"].get("per_length") or {}
+
+
+def _first_method(result: dict) -> dict:
+    """Every method is scored on the same segments: the first one's counts stand for all."""
+    return result["methods"][next(iter(result["methods"]))]
+
+
 def length_table(result: dict) -> str:
     """Pooled t_rel (%) per devkit segment length, one row per method, and the segment counts."""
-    first = result["methods"][next(iter(result["methods"]))]["all"].get("per_length") or {}
-    keys = list(first)
-    rows = [[LABELS.get(n, n), *[fmt(m["all"]["per_length"][k]["t_rel"], "{:.2f}") if k in m["all"].get("per_length", {})
-                                 else "-" for k in keys]] for n, m in result["methods"].items()]
-    rows.append(["segments", *[str(first[k]["segments"]) for k in keys]])
-    return markdown_table(["t_rel % over", *[f"{k} m" for k in keys]], rows)
+    first = _per_length(_first_method(result))
+    rows = [[LABELS.get(n, n), *[fmt(_per_length(m)[k]["t_rel"], "{:.2f}") if k in _per_length(m) else "-"
+                                 for k in first]] for n, m in result["methods"].items()]
+    rows.append(["segments", *[str(v["segments"]) for v in first.values()]])
+    return markdown_table(["t_rel % over", *[f"{k} m" for k in first]], rows)
 
 
 def missing_lengths(result: dict) -> list[str]:
     """Devkit segment lengths with no segment in any test world (the worlds are shorter)."""
-    first = result["methods"][next(iter(result["methods"]))]["all"].get("per_length") or {}
-    return [k for k, v in first.items() if not v["segments"]]
+    return [k for k, v in _per_length(_first_method(result)).items() if not v["segments"]]
 
 
 def calibration_word(inside_1sigma: float) -> str:
@@ -362,7 +372,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
     res = state.get("evaluation")
     prov = state["provenance"]
     if res:
-        seg = {s: res["methods"][next(iter(res["methods"]))]["sequences"][s]["segments"] for s in res["sequences"]}
+        seg = {s: _first_method(res)["sequences"][s]["segments"] for s in res["sequences"]}
         gone = missing_lengths(res)
         absent = "" if not gone else (f" **No test world is long enough for the {', '.join(gone)} m segments**, so "
                                       + ("there is no t_rel." if len(gone) == len(res["lengths"])
@@ -495,7 +505,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
                           f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
                           f"validation {', '.join(split.val)} ({spec.val_frames()} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
-                          f"({spec.frames_test} frames, seed {spec.seed + 1000}); path lengths "
+                          f"({spec.frames_test} frames, seed {spec.seed + TEST_SEED_OFFSET}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
     split = common.usable_split(data, split, log=st.log)
