@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet "$(TORCH)"
-	$(PIP) install --quiet -e ".[dev]"
+	$(PIP) install --quiet -e ".[dev,onnx]"
 	$(PY) -c "import torch, transfusionodom; print('torch', torch.__version__, '| transfusionodom', transfusionodom.__version__)"
 	touch $(STAMP)
 

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "model-info": ("transfusionodom.model.info", "parameters, FLOPs, shapes and tokens of a config"),
     "train": ("transfusionodom.train", "train a model from a config"),
     "predict": ("transfusionodom.predict", "predict trajectories (KITTI format) with sigmas"),
+    "export": ("transfusionodom.export", "export a checkpoint to ONNX (model.onnx + accuracy/speed vs PyTorch)"),
     "baseline": ("transfusionodom.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
     "evaluate": ("transfusionodom.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),
     "attention": ("transfusionodom.interpret", "attention matrices, cross-attention stats, overlays, SMAF"),

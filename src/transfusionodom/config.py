@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from transfusionodom.errors import UserError
+from transfusionodom.precision import TRAINING_PRECISIONS
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
@@ -128,7 +129,7 @@ class TrainerConfig:
     devices: Any = "auto"
     num_nodes: int = 1
     strategy: str = "auto"
-    precision: str = "bf16-mixed"
+    precision: str = "auto"           # auto: chosen by the hardware (transfusionodom.precision)
     max_epochs: int = 250
     max_steps: int = -1
     max_time: Optional[str] = None     # "DD:HH:MM:SS"
@@ -212,6 +213,7 @@ _CHOICES = {
     ("model", "pair_input"): ("stack", "difference"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
+    ("trainer", "precision"): TRAINING_PRECISIONS,
 }
 MODALITIES = ("vertex", "normal", "imu", "rgb", "depth")
 

@@ -54,26 +54,30 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
 
     ``precision="fp32"``: the model as trained. ``"bf16"``: the fast inference path measured by
     ``tfodom bench`` (BatchNorm folded into the convolutions, channels-last, bfloat16 autocast;
-    relative poses still built in float64). ``compile`` wraps that network in ``torch.compile``
-    (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
+    relative poses still built in float64); ``"fp16"`` the same in float16 (CUDA only).
+    ``"auto"``: bf16 where the device runs it natively, fp16 on older GPUs, else fp32
+    (:func:`transfusionodom.precision.inference_precision`). ``compile`` wraps that network in
+    ``torch.compile`` (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
     """
     from transfusionodom.model.network import optimize_for_inference
+    from transfusionodom.precision import announce, inference_precision
     from transfusionodom.train import flatten_inputs
 
-    if precision not in ("fp32", "bf16"):
-        raise UserError(f"precision {precision!r}: fp32 or bf16", "tfodom predict")
     dev = torch.device(device)
-    bf16 = precision == "bf16"
-    net = optimize_for_inference(module.model) if bf16 else module.model
+    if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
+        raise UserError(f"precision {precision!r} on {dev.type}: auto, fp32 or bf16 (fp16 on CUDA)", "tfodom predict")
+    precision = announce(inference_precision(precision, str(dev)), "inference")
+    low = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)   # None: float32
+    net = optimize_for_inference(module.model) if low else module.model
     if compile:
         net = torch.compile(net, dynamic=False)
 
     @torch.no_grad()
     def fn(batch: dict):
         inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
-        if bf16:
+        if low is not None:
             inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
-        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(device_type=dev.type, dtype=low or torch.bfloat16, enabled=low is not None):
             out = net(inputs)
         T, s = module.pairs_from_output(out)
         return T.cpu(), s.cpu()
@@ -201,29 +205,38 @@ class Predictor:
 
     Example::
 
-        p = Predictor.from_checkpoint("runs/small/checkpoints/best.ckpt")
+        p = Predictor.from_checkpoint("runs/small/checkpoints/best.ckpt")   # or Predictor.from_onnx("model.onnx")
         for scan, imu, t in stream:          # (N, 4) float32, (K, 7) [t, ax..wz], seconds
             r = p.step(scan, imu, t)
             r.pose, r.sigma
     """
 
-    def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64):
+    def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64, precision: str = "auto"):
+        from transfusionodom.export import OnnxModel
         from transfusionodom.preprocess.imu_image import ImuNormalizer
         from transfusionodom.preprocess.projection import ProjectionParams
 
-        self.module = module.eval().to(device)
+        onnx = isinstance(module, OnnxModel)   # runs on the CPU in float32
+        self.module = module if onnx else module.eval().to(device)
         self.device = device
         self.cfg = module.cfg
         stats = module.hparams.get("norm_stats") or None
         self.normalizer = ImuNormalizer.from_dict(stats) if stats else ImuNormalizer.identity()
         self.params = ProjectionParams.from_config(self.cfg.preprocess)
         self.imu_history = int(imu_history)
-        self._fn = model_pair_fn(self.module, device)
+        self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision)
         self.reset()
 
     @classmethod
     def from_checkpoint(cls, checkpoint: str | Path, device: str | torch.device = "cpu", **kw) -> "Predictor":
         return cls(load_module(checkpoint, device), device, **kw)
+
+    @classmethod
+    def from_onnx(cls, path: str | Path, **kw) -> "Predictor":
+        """A model written by ``tfodom export`` (ONNX Runtime, CPU, float32)."""
+        from transfusionodom.export import OnnxModel
+
+        return cls(OnnxModel(path), "cpu", **kw)
 
     def reset(self) -> None:
         """Start a new trajectory at the identity."""
@@ -299,7 +312,9 @@ class Predictor:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint of tfodom train (last.ckpt, best.ckpt)")
+    model = parser.add_mutually_exclusive_group(required=True)
+    model.add_argument("--checkpoint", help="a checkpoint of tfodom train (last.ckpt, best.ckpt)")
+    model.add_argument("--onnx", help="a model.onnx written by tfodom export (ONNX Runtime, CPU, float32)")
     parser.add_argument("--data", required=True, help="dataset folder (KITTI layout or the Gazebo layout)")
     parser.add_argument("--seqs", nargs="+", required=True, help="sequences to predict, e.g. 09 10")
     parser.add_argument("--out", required=True, help="folder for NN.txt and NN_sigma.txt")
@@ -307,8 +322,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     parser.add_argument("--workers", type=int, default=1, help="processes for pre-processing")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
-                        help="fp32 (as trained) or bf16 (BatchNorm folded, channels-last, autocast: the fast path)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                        help="auto (default: bf16 where the CPU/GPU runs it natively, fp16 on older GPUs, else "
+                             "fp32), fp32 (as trained), bf16 / fp16 (BatchNorm folded, channels-last, autocast)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the network (slow first batch)")
 
 
@@ -317,11 +333,19 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--batch-size must be >= 1", "tfodom predict")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {args.device}: no CUDA device here", "tfodom predict")
-    module = load_module(args.checkpoint, args.device)
+    if args.onnx:
+        from transfusionodom.export import OnnxModel
+
+        if args.device != "cpu":
+            raise UserError(f"--device {args.device}: --onnx runs on the CPU", args.onnx)
+        module = OnnxModel(args.onnx)
+        fn = module.pair_fn()
+    else:
+        module = load_module(args.checkpoint, args.device)
+        fn = model_pair_fn(module, args.device, args.precision, args.compile)
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
-                              model_pair_fn(module, args.device, args.precision, args.compile), args.batch_size,
-                              args.cache, args.workers)
+                              fn, args.batch_size, args.cache, args.workers)
     for seq, path in written.items():
         print(f"{seq}: {path} and {path.with_name(f'{seq}_sigma.txt')}")
     return 0

@@ -547,11 +547,11 @@ def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1)
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:
-    """bf16-mixed where bf16 runs (CPU, Ampere+ GPUs); 16-mixed (with loss scaling) on older GPUs."""
-    if precision == "bf16-mixed" and accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available():
-        if not torch.cuda.is_bf16_supported():
-            return "16-mixed"
-    return precision
+    """``trainer.precision`` -> Lightning's precision; ``auto`` is chosen by the hardware and said
+    in one line (:func:`transfusionodom.precision.training_precision`)."""
+    from transfusionodom.precision import announce, training_precision
+
+    return announce(training_precision(precision, accelerator), "training")
 
 
 def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback] = (), logger: bool = True,

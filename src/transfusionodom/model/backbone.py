@@ -112,9 +112,8 @@ class Branch(nn.Module):
     def layer(self, index: int, xs: list[torch.Tensor]) -> list[torch.Tensor]:
         """Run ResNet layer ``index`` (0-3) on each member's features."""
         if self.shared:
-            n = xs[0].shape[0]
             out = self.layers[index](torch.cat(xs, dim=0))     # (k*N, C_l, H_l, W_l)
-            return list(out.split(n, dim=0))                     # k x (N, C_l, H_l, W_l)
+            return list(out.chunk(len(xs), dim=0))               # k x (N, C_l, H_l, W_l); ONNX: N stays dynamic
         return [self.layers[m][index](x) for m, x in zip(self.members, xs)]
 
 
