@@ -5,9 +5,12 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.installed
 TORCH  ?= torch==2.13.0
+# where torch comes from: empty = the default index (the CPU build here); for a GPU machine e.g.
+# make install VENV=.venv-cuda TORCH_INDEX=https://download.pytorch.org/whl/cu128
+TORCH_INDEX ?=
 export MPLBACKEND := Agg
 
-.PHONY: install test test-slow demo bench clean
+.PHONY: install test test-slow demo bench gpu-check clean
 
 install: $(STAMP)
 
@@ -16,7 +19,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
-	$(PIP) install --quiet "$(TORCH)"
+	$(PIP) install --quiet "$(TORCH)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(PIP) install --quiet -e ".[dev,onnx]"
 	$(PY) -c "import torch, transfusionodom; print('torch', torch.__version__, '| transfusionodom', transfusionodom.__version__)"
 	touch $(STAMP)
@@ -32,6 +35,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/tfodom bench --what all
+
+# on a CUDA machine (install the CUDA build of torch first, README): ~3-5 min; elsewhere one line, exit 0
+gpu-check: $(STAMP)
+	$(VENV)/bin/tfodom bench --what gpu --out runs/gpu-check.json
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

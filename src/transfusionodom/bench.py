@@ -7,8 +7,11 @@ The model part (this file) times, per config (paper and small by default):
 - in float32 (NCHW, as built), float32 channels-last with BatchNorm folded, and bfloat16
   autocast channels-last with BatchNorm folded (training keeps BatchNorm, channels-last),
   optionally torch.compile (``--compile``; 30-40 s of compilation per graph),
-- the achieved GFLOP/s (FLOPs per pair from torch's flop counter x pairs/s) next to a
-  4096^2 matrix product timed in the same run (fp32 and bf16),
+- the achieved GFLOP/s (FLOPs per pair from torch's flop counter x pairs/s), also as % of a
+  matrix product of the same number format timed in the same run (fp32: 4096^2; bf16: 4096^2
+  where the CPU has AMX / AVX512-BF16, else 512^2 so that the emulated product takes < 1 s),
+- ``--precision auto`` (default) times the bf16 modes only where the CPU runs bf16 natively and
+  says in one line per mode why it skips the others (``all``: time them anyway, ``fp32``, ``bf16``),
 - the relative error of bf16 outputs against fp32 (target: below 1 %), on freshly built
   weights and, with ``--checkpoint CKPT --data DIR --seqs ...``, on a trained model's
   predictions of real pairs (:func:`bf16_accuracy`).
@@ -35,11 +38,16 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all")
+WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu")
+BENCH_PRECISIONS = ("auto", "all", "fp32", "bf16")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--what", choices=WHAT, default="model", help="which benchmark (default: model)")
+    parser.add_argument("--what", choices=WHAT, default="model",
+                        help="which benchmark (default: model; all = every CPU part; gpu = the CUDA check)")
+    parser.add_argument("--precision", choices=BENCH_PRECISIONS, default="auto",
+                        help="model modes to time: auto (default: fp32, and bf16 where the CPU runs it natively), "
+                             "all (bf16 even where emulated: slow), fp32, bf16")
     parser.add_argument("--configs", nargs="+", default=None,
                         help="model configs to time (default: paper.yaml small.yaml; none with --checkpoint)")
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 16], help="forward batch sizes (pairs)")
@@ -71,14 +79,34 @@ def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
     return ts[len(ts) // 2]
 
 
-def matmul_gflops(n: int = 4096, repeats: int = 5) -> dict[str, float]:
-    """GFLOP/s of an n x n matrix product (2 n^3 FLOPs) in float32 and bfloat16."""
-    out = {}
-    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-        s = _median_s(lambda: a @ b, repeats)
-        out[f"matmul{n}_{name}_gflops"] = round(2 * n**3 / s / 1e9, 1)
-    return out
+def matmul_figures(repeats: int = 5) -> dict[str, dict]:
+    """GFLOP/s of a matrix product in float32 (4096^2) and bfloat16 (4096^2 where the CPU runs it
+    natively, else 512^2 with one repetition: an emulated 4096^2 product takes minutes)."""
+    from transfusionodom.precision import cpu_info, matmul_gflops
+
+    n_bf16, r_bf16 = (4096, repeats) if cpu_info().native_bf16 else (512, 1)
+    return {"gflops": {"fp32": round(matmul_gflops(torch.float32, 4096, repeats), 1),
+                       "bf16": round(matmul_gflops(torch.bfloat16, n_bf16, r_bf16), 1)},
+            "size": {"fp32": 4096, "bf16": n_bf16}}
+
+
+def timed_dtypes(precision: str = "auto") -> tuple[tuple[str, ...], dict[str, str]]:
+    """``--precision`` -> (number formats to time, {format: why it is skipped})."""
+    from transfusionodom.precision import cpu_info
+
+    if precision == "all":
+        return ("fp32", "bf16"), {}
+    if precision in ("fp32", "bf16"):
+        other = "bf16" if precision == "fp32" else "fp32"
+        return (precision,), {other: f"--precision {precision}"}
+    if cpu_info().native_bf16:
+        return ("fp32", "bf16"), {}
+    return ("fp32",), {"bf16": "is emulated on this CPU (no AMX or AVX512-BF16); --precision all times it anyway"}
+
+
+def percent_of(gflops: float, matmul: dict, dtype: str) -> float:
+    """Achieved GFLOP/s as % of the matmul figure of the same number format."""
+    return round(100.0 * gflops / max(matmul["gflops"][dtype], 1e-9), 1)
 
 
 def _modes(compile_too: bool) -> list[dict]:
@@ -144,43 +172,59 @@ def _head_input(model, x: dict) -> torch.Tensor:
 
 
 def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, compile_too: bool = False,
-                       repeats: int = 5, log: Callable[[str], None] = print) -> dict:
-    """All model timings for one config (see the module docstring)."""
+                       repeats: int = 5, log: Callable[[str], None] = print, precision: str = "auto",
+                       matmul: dict | None = None) -> dict:
+    """All model timings for one config (see the module docstring). ``precision``: as ``--precision``;
+    ``matmul``: :func:`matmul_figures` of this run (measured here when not given)."""
     from transfusionodom.config import load_config
     from transfusionodom.model.info import model_info
     from transfusionodom.model.network import model_from_config, optimize_for_inference
 
     cfg = load_config(name)
+    dtypes, skipped = timed_dtypes(precision)
+    matmul = matmul or matmul_figures()
     gflop = model_info(cfg)["gflops_per_pair"]
     torch.manual_seed(0)
     base = model_from_config(cfg)
     big = cfg.preprocess.height * cfg.preprocess.width >= 64 * 720
     train_batch = train_batch or (8 if big else 4 * cfg.data.window)
     res = {"config": name, "gflops_per_pair": gflop, "parameters": sum(p.numel() for p in base.parameters()),
-           "input": [cfg.preprocess.height, cfg.preprocess.width], "forward": {}, "train": {}}
+           "input": [cfg.preprocess.height, cfg.preprocess.width], "forward": {}, "train": {}, "skipped": {}}
+    timing = {"gflop": gflop, "matmul": matmul, "log": log, "name": name}
 
     # accuracy of bf16 against fp32 (same weights, same inputs, eval mode, BatchNorm statistics
     # of random inputs as a trained model would have its own); the decoders start with tiny
     # weights, so the features they read are compared too
     calibrate_batchnorm_(base, _inputs(cfg, 4, channels_last=False))
-    x = _inputs(cfg, 4, channels_last=True)
-    x32 = {k: v.contiguous() for k, v in x.items()}
-    fast = optimize_for_inference(base)
-    with torch.inference_mode():
-        ref, f32 = base(x32), _head_input(base, x32)
-        with _autocast(True):
-            low, f16 = fast(x), _head_input(fast, x)
-    res["bf16_relative_error_outputs"] = _relative_error(low, ref)
-    res["bf16_relative_error_features"] = float((f16 - f32).norm() / f32.norm())
-    log(f"  {name}: bf16 vs fp32 relative error: outputs {res['bf16_relative_error_outputs']:.2e}, "
-        f"pooled features {res['bf16_relative_error_features']:.2e}")
+    if dtypes == ("fp32", "bf16"):
+        x = _inputs(cfg, 4, channels_last=True)
+        x32 = {k: v.contiguous() for k, v in x.items()}
+        fast = optimize_for_inference(base)
+        with torch.inference_mode():
+            ref, f32 = base(x32), _head_input(base, x32)
+            with _autocast(True):
+                low, f16 = fast(x), _head_input(fast, x)
+        res["bf16_relative_error_outputs"] = _relative_error(low, ref)
+        res["bf16_relative_error_features"] = float((f16 - f32).norm() / f32.norm())
+        log(f"  {name}: bf16 vs fp32 relative error: outputs {res['bf16_relative_error_outputs']:.2e}, "
+            f"pooled features {res['bf16_relative_error_features']:.2e}")
+
+    def wanted(mode: dict, kind: str) -> bool:
+        dtype = "bf16" if mode["bf16"] else "fp32"
+        if dtype in dtypes:
+            return True
+        res["skipped"][f"{kind} {mode['name']}"] = skipped[dtype]
+        log(f"  {name} {mode['name']:<28} {kind:<7} skipped: {dtype} {skipped[dtype]}")
+        return False
 
     for mode in _modes(compile_too):
+        if not wanted(mode, "forward"):
+            continue
         model = optimize_for_inference(base, channels_last=mode["channels_last"]) if mode["fold_bn"] else base.eval()
         if mode["compile"]:
             model = torch.compile(model, dynamic=False)   # one graph per batch size
         try:
-            fwd = _bench_forward(model, cfg, mode, batches, repeats, gflop, log, name)
+            fwd = _bench_forward(model, cfg, mode, batches, repeats, timing)
         except Exception as exc:  # torch.compile failures must not lose the other numbers
             if not mode["compile"]:
                 raise
@@ -194,9 +238,10 @@ def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, comp
         train_modes.append({"name": "bf16_channels_last_compiled", "channels_last": True, "bf16": True,
                             "compile": True})
     for mode in train_modes:
+        if not wanted(mode, "train"):
+            continue
         try:
-            res["train"][mode["name"]] = _bench_train(cfg, base, mode, train_batch, max(2, repeats // 2),
-                                                      gflop, log, name)
+            res["train"][mode["name"]] = _bench_train(cfg, base, mode, train_batch, max(2, repeats // 2), timing)
         except Exception as exc:  # torch.compile failures must not lose the other numbers
             if not mode["compile"]:
                 raise
@@ -205,7 +250,9 @@ def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, comp
     return res
 
 
-def _bench_forward(model, cfg, mode: dict, batches, repeats: int, gflop: float, log, name: str) -> dict:
+def _bench_forward(model, cfg, mode: dict, batches, repeats: int, timing: dict) -> dict:
+    gflop, log, name = timing["gflop"], timing["log"], timing["name"]
+    dtype = "bf16" if mode["bf16"] else "fp32"
     fwd = {}
     for b in batches:
         xb = _inputs(cfg, b, mode["channels_last"])
@@ -215,17 +262,20 @@ def _bench_forward(model, cfg, mode: dict, batches, repeats: int, gflop: float, 
             first = time.perf_counter() - t0
             reps = repeats if b * gflop < 100 else max(3, repeats // 2)
             s = _median_s(lambda: model(xb), reps, warmup=0)
+        pct = percent_of(b * gflop / s, timing["matmul"], dtype)
         fwd[b] = {"pairs_per_s": round(b / s, 2), "ms_per_batch": round(s * 1e3, 2),
-                  "gflops_achieved": round(b * gflop / s, 1)}
+                  "gflops_achieved": round(b * gflop / s, 1), "percent_of_matmul": pct}
         if mode["compile"]:
             fwd[b]["first_call_s"] = round(first, 1)
-        log(f"  {name} {mode['name']:<28} forward b{b:<3} {b / s:8.2f} pairs/s  {b * gflop / s:7.1f} GFLOP/s")
+        log(f"  {name} {mode['name']:<28} forward b{b:<3} {b / s:8.2f} pairs/s  {b * gflop / s:7.1f} GFLOP/s"
+            f"  {pct:5.1f} % of the {dtype} matmul")
     return fwd
 
 
-def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, gflop: float, log, name: str) -> dict:
+def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, timing: dict) -> dict:
     import copy
 
+    gflop, log, name = timing["gflop"], timing["log"], timing["name"]
     model = copy.deepcopy(base).train()
     if mode["channels_last"]:
         model = model.to(memory_format=torch.channels_last)
@@ -244,20 +294,26 @@ def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, gflop: float, 
 
     s = _median_s(step, repeats, warmup=1)
     # forward + backward is about 3x the forward FLOPs
+    dtype = "bf16" if mode["bf16"] else "fp32"
+    pct = percent_of(3 * batch * gflop / s, timing["matmul"], dtype)
     r = {"batch_pairs": batch, "pairs_per_s": round(batch / s, 2), "s_per_step": round(s, 3),
-         "gflops_achieved_approx": round(3 * batch * gflop / s, 1)}
-    log(f"  {name} {mode['name']:<28} train   b{batch:<3} {batch / s:8.2f} pairs/s  ({s:.3f} s/step)")
+         "gflops_achieved_approx": round(3 * batch * gflop / s, 1), "percent_of_matmul": pct}
+    log(f"  {name} {mode['name']:<28} train   b{batch:<3} {batch / s:8.2f} pairs/s  ({s:.3f} s/step)"
+        f"  ~{pct:5.1f} % of the {dtype} matmul")
     return r
 
 
 def bench_model(configs=("paper.yaml", "small.yaml"), batches=(1, 8, 16), train_batch: int = 0,
-                compile_too: bool = False, repeats: int = 5, log: Callable[[str], None] = print) -> dict:
+                compile_too: bool = False, repeats: int = 5, log: Callable[[str], None] = print,
+                precision: str = "auto") -> dict:
     out = {"threads": torch.get_num_threads(), "load_average_at_start": list(os.getloadavg()),
-           "torch": torch.__version__}
-    out.update(matmul_gflops())
-    log(f"  matmul 4096^2: fp32 {out['matmul4096_fp32_gflops']} GFLOP/s, bf16 {out['matmul4096_bf16_gflops']} GFLOP/s")
-    out["configs"] = [bench_model_config(c, batches, train_batch, compile_too, repeats, log) for c in configs]
-    out.update({f"matmul_after_{k}": v for k, v in matmul_gflops().items()})
+           "torch": torch.__version__, "matmul": matmul_figures()}
+    m = out["matmul"]
+    log(f"  matmul: fp32 {m['gflops']['fp32']} GFLOP/s ({m['size']['fp32']}^2), bf16 {m['gflops']['bf16']} GFLOP/s "
+        f"({m['size']['bf16']}^2): bf16 is {m['gflops']['bf16'] / max(m['gflops']['fp32'], 1e-9):.3g}x fp32")
+    out["configs"] = [bench_model_config(c, batches, train_batch, compile_too, repeats, log, precision, m)
+                      for c in configs]
+    out["matmul_after"] = matmul_figures()
     return out
 
 
@@ -359,8 +415,17 @@ def run(args: argparse.Namespace) -> int:
             raise UserError("checkpoint not found", args.checkpoint)
         if not args.data or not args.seqs:
             raise UserError("--checkpoint needs --data DIR and --seqs NN ...", args.checkpoint)
+    if args.what == "gpu":
+        from transfusionodom.gpucheck import gpu_check
+
+        return gpu_check(out=args.out or None)
+    from transfusionodom.precision import cpu_info
+
+    cpu = cpu_info()
+    print(f"CPU: {cpu.describe()}; {torch.get_num_threads()} threads; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     parts = ["model", "preprocess", "simulator", "loader", "evaluate"] if args.what == "all" else [args.what]
-    results: dict = {}
+    results: dict = {"cpu": {"model": cpu.model, "flags": cpu.flags}}
     for part in parts:
         print(f"[{part}]", flush=True)
         log = lambda s: print(s, flush=True)  # noqa: E731
@@ -368,8 +433,13 @@ def run(args: argparse.Namespace) -> int:
             configs = args.configs if args.configs is not None else \
                 ([] if args.checkpoint else ["paper.yaml", "small.yaml"])
             results["model"] = bench_model(configs, args.batches, args.train_batch, args.compile,
-                                           args.repeats, log) if configs else {}
-            if args.checkpoint:
+                                           args.repeats, log, args.precision) if configs else {}
+            dtypes, skipped = timed_dtypes(args.precision)
+            if args.checkpoint and dtypes != ("fp32", "bf16"):
+                why = skipped.get("bf16") or skipped.get("fp32")
+                log(f"  {args.checkpoint}: bf16 vs fp32 on real pairs skipped: {why}")
+                results["model"]["bf16_trained"] = {"skipped": why}
+            elif args.checkpoint:
                 results["model"]["bf16_trained"] = bf16_accuracy(args.checkpoint, args.data, args.seqs,
                                                                  args.pairs, log)
         else:

@@ -13,6 +13,8 @@ model:
 optim:
   batch_size: 4
 trainer:
-  # measured on this CPU: a 32-pair training step takes 0.59 s in float32 but 13.5 s under
-  # bf16 autocast (oneDNN's bf16 convolution backward is slow at these small widths)
+  # fp32 on purpose, not `auto`: even on an Intel CPU with AMX (where bf16 matmuls run ~5x
+  # faster than fp32) a 32-pair training step took 0.59 s in float32 but 13.5 s under bf16
+  # autocast (oneDNN's bf16 convolution backward is slow at these small widths); on an AVX2-only
+  # CPU bf16 is emulated. On a GPU set trainer.precision=auto (bf16-mixed / 16-mixed).
   precision: 32-true

@@ -418,8 +418,8 @@ def case_config(base: str, case_yaml: str | Path | None, split: Split, data: Pat
 def cpu_overrides() -> list[str]:
     """Trainer settings for a machine without a GPU (none when one is there).
 
-    Full fp32 instead of the configs' bf16 autocast: on this 2-core Xeon (no AMX) a ``small``
-    step took 1.5 s in fp32 and 2.1 s with bf16-mixed (measured under load, 1 thread).
+    The precision is left to the base config: ``small.yaml`` trains in fp32 (bf16 was slower at
+    its widths even on a CPU with AMX), ``paper.yaml`` says ``auto`` (transfusionodom.precision).
     """
     try:
         import torch
@@ -428,7 +428,7 @@ def cpu_overrides() -> list[str]:
             return []
     except Exception:
         pass
-    return ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.precision=32-true"]
+    return ["trainer.accelerator=cpu", "trainer.devices=1"]
 
 
 # --------------------------------------------------------------------------- cache
