@@ -351,7 +351,7 @@ def test_bench_model_runs_on_tiny_config():
     from transfusionodom.bench import bench_model_config, calibrate_batchnorm_
 
     lines = []
-    res = bench_model_config("tiny.yaml", batches=(2,), train_batch=2, repeats=1, log=lines.append)
+    res = bench_model_config("tiny.yaml", batches=(2,), train_batch=2, repeats=1, log=lines.append, precision="all")
     assert set(res["forward"]) == {"fp32", "fp32_channels_last", "bf16_channels_last"}
     assert set(res["train"]) == {"fp32", "bf16", "bf16_channels_last"}
     assert all(v[2]["pairs_per_s"] > 0 for v in res["forward"].values())

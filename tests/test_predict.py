@@ -84,7 +84,7 @@ def test_streaming_predictor_matches_batched_prediction(sim_data, tmp_path):
         module = OdometryModule(cfg).eval()
         written = predict_dataset(cfg, {}, sim_data, ["00"], tmp_path / "b", model_pair_fn(module), progress=False)
         seq = open_sequence("kitti", sim_data, "00")
-        p = Predictor(module)
+        p = Predictor(module, precision="fp32")   # as model_pair_fn's default, on every CPU
         rels, sigmas = [], []
         for i in range(len(seq)):
             t_prev = seq.times[i - 1] if i else -np.inf

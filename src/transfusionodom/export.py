@@ -223,6 +223,8 @@ def _check_out_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise UserError("--out exists and is not a folder", out)
     probe = out if out.exists() else next((p for p in out.parents if p.exists()), Path("."))
+    if not probe.is_dir():
+        raise UserError(f"cannot create --out {out}: this is a file, not a folder", probe)
     if not os.access(probe, os.W_OK | os.X_OK):
         raise UserError("cannot write there (permission denied)", probe)
 
