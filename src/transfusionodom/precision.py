@@ -145,7 +145,7 @@ def warn_emulated_bf16(what: str) -> None:
     _warned.add("bf16")
     cpu = cpu_info()
     warnings.warn(f"{what}: bf16 was asked for, but this CPU ({cpu.describe()}) has no AMX or AVX512-BF16 "
-                  f"and emulates it: a bf16 matmul ran {bf16_slowdown():.0f}x slower than fp32 here. "
+                  f"and emulates it: a 256^2 bf16 matmul ran {bf16_slowdown():.0f}x slower than fp32 here. "
                   f"Use precision auto (or fp32 / 32-true) for speed.", EmulatedPrecisionWarning, stacklevel=3)
 
 
