@@ -195,3 +195,23 @@ def test_cpu_info_reads_flags(monkeypatch):
     assert set(info.flags) == set(P.ISA_FLAGS) and info.model
     assert ("no " in info.describe()) == (not all(info.flags.values()))
     assert np.isfinite(P.matmul_gflops(torch.float32, 64, 1))
+
+
+def test_bench_command_names_the_cpu_and_its_instruction_sets(machine, monkeypatch, tmp_path, capsys):
+    import json
+
+    from transfusionodom import bench
+
+    matmul = {"gflops": {"fp32": 180.0, "bf16": 0.9}, "size": {"fp32": 4096, "bf16": 512}}
+    monkeypatch.setattr(bench, "matmul_figures", lambda repeats=5: matmul)
+    machine(AVX2)
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--configs", "tiny.yaml", "--batches", "2", "--repeats", "1", "--train-batch", "2",
+                 "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("CPU: AMD EPYC (mocked) (avx2; no avx512f, avx512_bf16, amx)")
+    assert any("matmul: fp32 180.0 GFLOP/s (4096^2), bf16 0.9 GFLOP/s (512^2)" in s for s in lines)
+    assert sum("skipped: bf16 is emulated" in s for s in lines) == 3
+    res = json.loads(out.read_text())
+    assert res["cpu"]["flags"] == AVX2.flags
+    assert res["model"]["configs"][0]["train"]["fp32"]["percent_of_matmul"] > 0

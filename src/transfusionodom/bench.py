@@ -67,7 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 # --------------------------------------------------------------------------- timing helpers
 
-def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1, budget_s: float = 15.0) -> float:
+    """Median seconds of ``repeats`` calls after ``warmup``; stops repeating once the timed calls
+    took ``budget_s`` (so that a slow mode on a slow machine cannot take minutes)."""
     for _ in range(warmup):
         fn()
     ts = []
@@ -75,6 +77,8 @@ def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+        if sum(ts) >= budget_s:
+            break
     ts.sort()
     return ts[len(ts) // 2]
 
@@ -313,7 +317,9 @@ def bench_model(configs=("paper.yaml", "small.yaml"), batches=(1, 8, 16), train_
         f"({m['size']['bf16']}^2): bf16 is {m['gflops']['bf16'] / max(m['gflops']['fp32'], 1e-9):.3g}x fp32")
     out["configs"] = [bench_model_config(c, batches, train_batch, compile_too, repeats, log, precision, m)
                       for c in configs]
-    out["matmul_after"] = matmul_figures()
+    out["matmul_after"] = a = matmul_figures()
+    log(f"  matmul at the end: fp32 {a['gflops']['fp32']} GFLOP/s, bf16 {a['gflops']['bf16']} GFLOP/s "
+        f"(the % above use the figures at the start; other load moves both)")
     return out
 
 
