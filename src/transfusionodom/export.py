@@ -12,7 +12,8 @@ writes
 - ``DIR/export.json``: the largest absolute difference between ONNX Runtime and PyTorch on each
   output, over real pairs (the first ``--pairs`` of sequence ``--seq`` of ``--data``; without
   ``--data`` a short sequence is simulated in a temporary folder and removed again), and the
-  speed of both (pairs/s, same batches, same thread count).
+  speed of both (pairs/s, same batches, same thread count), also as % of a 4096^2 fp32 matmul
+  timed in the same run (FLOPs per pair from ``model-info``).
 
 Both files are written only once the comparison has run (atomically, temp file + rename).
 """
@@ -194,6 +195,18 @@ def compare(module, onnx_model: OnnxModel, batches: list[dict[str, torch.Tensor]
             "pairs_per_s": {k: round(timed / max(s, 1e-9), 2) for k, s in seconds.items()}}
 
 
+def speed_in_matmul_terms(cfg, pairs_per_s: dict[str, float]) -> dict:
+    """GFLOP per pair of ``cfg`` (``model-info``'s count), a 4096^2 fp32 matmul timed now, and
+    each speed as % of it (what ``tfodom bench`` reports for its own timings)."""
+    from transfusionodom.model.info import model_info
+    from transfusionodom.precision import matmul_gflops
+
+    gflop = float(model_info(cfg)["gflops_per_pair"])
+    matmul = matmul_gflops(torch.float32, 4096, 3)
+    return {"gflops_per_pair": gflop, "matmul4096_fp32_gflops": round(matmul, 1),
+            "percent_of_fp32_matmul": {k: round(100 * v * gflop / matmul, 1) for k, v in pairs_per_s.items()}}
+
+
 def _pair_batches(pairs, n_pairs: int, batch_size: int) -> list[dict[str, torch.Tensor]]:
     from transfusionodom.data.windows import collate_windows
     from transfusionodom.train import flatten_inputs
@@ -254,6 +267,7 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
               "batch_size": batch_size, "threads": torch.get_num_threads(), "tolerance": TOLERANCE}
     result.update(compare(module, OnnxModel(blob), batches))
     result["within_tolerance"] = all(v <= TOLERANCE for v in result["max_abs_diff"].values())
+    result.update(speed_in_matmul_terms(module.cfg, result["pairs_per_s"]))
     with atomic_path(out / "model.onnx") as tmp:
         tmp.write_bytes(blob)
     write_text(out / "export.json", json.dumps(result, indent=1) + "\n")
