@@ -278,3 +278,23 @@ def test_beta_nll_at_one_fits_the_mean_like_standardised_l2_and_keeps_the_optima
     OdometryLoss(LossConfig(f2g_weight=0.0, log_var_min=-30.0, log_var_max=30.0))(out, *targets(f2f))["loss"].backward()
     sb = bound_log_var(s.detach(), -30.0, 30.0)
     assert torch.allclose(t.grad, e_t * torch.exp(-sb[:, :3]) / n, rtol=2e-3, atol=1e-6)
+
+
+def test_nll_term_is_eq_19_21_unweighted_and_falls_as_sigma_shrinks_while_beta_nll_loss_rises():
+    """``nll`` is the eq. 19-21 value whatever nll_beta is; the beta-weighted objective is not
+    comparable across steps (why the demo's loss curve used to rise while every error fell)."""
+    f2f = random_rel(2, 3, scale=0.2).float()
+    scale = torch.tensor([0.5, 0.05, 0.05, 1e-3, 1e-3, 5e-3])
+    cfg = dict(f2g_weight=0.0, log_var_min=-30.0, log_var_max=30.0)
+    plain, beta = OdometryLoss(LossConfig(**cfg)), OdometryLoss(LossConfig(nll_beta=1.0, **cfg))
+    out = dict(perfect_output(f2f, "euler"), axis_scale=scale)
+    out["translation"] = out["translation"] + 0.01    # a 1 cm error on every axis
+    vals = {}
+    for name, sigma in (("loose", 0.1), ("tight", 0.02)):
+        o = dict(out, log_var=torch.full((6, 6), 2 * math.log(sigma)))
+        t_plain, t_beta = plain(o, *targets(f2f)), beta(o, *targets(f2f))
+        assert float(t_plain["nll"]) == pytest.approx(float(t_plain["loss"]), rel=1e-6)
+        assert float(t_beta["nll"]) == pytest.approx(float(t_plain["nll"]), rel=1e-6)
+        vals[name] = (float(t_beta["nll"]), float(t_beta["loss"]))
+    assert vals["tight"][0] < vals["loose"][0]      # the NLL falls as sigma approaches the error
+    assert vals["tight"][1] > vals["loose"][1]      # the beta-weighted objective's value rises

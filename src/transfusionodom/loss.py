@@ -203,7 +203,8 @@ class OdometryLoss(nn.Module):
         Returns:
             ``loss`` (the scalar to minimise) and detached terms for logging: ``f2f_t``,
             ``f2f_r``, ``f2g_t``, ``f2g_r`` (mean per-pair distance summed over 3 axes) and,
-            for ``uncertainty``, ``sigma_<axis>`` (mean exp(s/2)); for ``learned_scalar``
+            for ``uncertainty``, ``nll`` (eq. 19-21 without the beta-NLL weights; equal to
+            ``loss`` when ``nll_beta`` is 0) and ``sigma_<axis>`` (mean exp(s/2)); for ``learned_scalar``
             ``s_x``, ``s_q``.
         """
         cfg = self.cfg
@@ -239,6 +240,10 @@ class OdometryLoss(nn.Module):
                                      "(model.multi_task=true)")
                 s = self.log_var(out).reshape(B, W, 6)
                 nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
+                # eq. 19-21's value, logged whatever nll_beta is: beta-NLL multiplies each term by
+                # stopgrad(exp(s) / scale^2) ** beta, a weight that shrinks with sigma, so the
+                # weighted objective's value rises towards 0 while every error and the NLL fall
+                terms["nll"] = mean(nll.sum(-1))
                 if cfg.nll_beta:
                     nll = nll * beta_weight(s, out.get("axis_scale"), cfg.nll_beta)
                 per_pair = nll.sum(-1)  # (B, W)
