@@ -263,3 +263,44 @@ def test_busy_cores_sees_a_spinning_process():
 def _spin(stop):
     while not stop.is_set():
         pass
+
+
+# --------------------------------------------------------------------------- learning curve
+
+
+LC_SPEC = common.SimSpec(n_train=1, n_val=1, n_test=0, frames_train=20, frames_test=24, frames_val=22, seed=3,
+                         columns=256)
+
+
+def test_learning_curve_scores_development_worlds_at_evenly_spread_steps(tmp_path, monkeypatch):
+    from transfusionodom import demo
+
+    monkeypatch.setattr(demo, "default_spec", lambda: common.SimSpec(**LC_SPEC.to_dict()))
+    out = tmp_path / "lc"
+    rc = main(["experiment", "learning-curve", "--config", "tiny", "--steps", "4", "--points", "2",
+               "--modalities", "lidar", "fused", "--dev-worlds", "1", "--dev-frames", "24", "--dev-seed", "77",
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    doc = json.loads((out / "learning_curve.json").read_text())
+    meta = json.loads((out / "data" / "dataset.json").read_text())
+    assert [p["seed"] for p in meta["parts"] if p["role"] == "test"] == [77]       # the development seed
+    assert doc["dev_worlds"] == ["02"] and doc["train_worlds"] == ["00"]
+    assert [r["model"] for r in doc["runs"]] == ["lidar_only", "fused"]
+    for r in doc["runs"]:
+        assert [p["step"] for p in r["points"]] == [2, 4] and r["steps"] == 4
+        assert r["points"][0]["train_s"] <= r["points"][1]["train_s"]
+        for p in r["points"]:
+            assert math.isfinite(p["t_rel"]) and math.isfinite(p["r_rel"])
+            assert "LiDAR still" in p["reliance"] and "x" in p["reliance"]["as recorded"]
+    assert "IMU at mean" in doc["runs"][1]["points"][0]["reliance"]
+    assert "IMU at mean" not in doc["runs"][0]["points"][0]["reliance"]
+    assert is_png(out / "learning_curve.png")
+
+
+def test_learning_curve_refuses_the_demos_test_seed(tmp_path, monkeypatch):
+    from transfusionodom import demo
+
+    monkeypatch.setattr(demo, "default_spec", lambda: common.SimSpec(**LC_SPEC.to_dict()))
+    rc = main(["experiment", "learning-curve", "--dev-seed", str(LC_SPEC.seed + 1000), "--out", str(tmp_path / "x")])
+    assert rc == 2
+    assert not (tmp_path / "x").exists()

@@ -1,4 +1,5 @@
-"""The paper's experiments as commands: ``tfodom experiment ablation|rotation|modalities``.
+"""The paper's experiments as commands: ``tfodom experiment ablation|rotation|modalities``, and
+``tfodom experiment learning-curve`` (:mod:`.learning_curve`, not in the paper).
 
     tfodom experiment ablation   [--budget 2m] [--config small] [--data DIR] [--out DIR] [--cases ...]
     tfodom experiment rotation   ...   (16 rotation combinations x L1/L2 = 32 cases)
@@ -23,11 +24,21 @@ from pathlib import Path
 
 from transfusionodom.errors import UserError
 
-EXPERIMENTS = ("ablation", "rotation", "modalities")
+EXPERIMENTS = ("ablation", "rotation", "modalities")     # the paper's tables
+LEARNING_CURVE = "learning-curve"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("name", choices=EXPERIMENTS, help="which experiment")
+    sub = p.add_subparsers(dest="name", required=True, metavar="NAME",
+                           help=f"which experiment: {', '.join(EXPERIMENTS + (LEARNING_CURVE,))}")
+    for name in EXPERIMENTS:
+        add_table_arguments(sub.add_parser(name, help=f"the paper's {name} table"))
+    add_learning_curve_arguments(sub.add_parser(LEARNING_CURVE, help="how fast each sensor's motion is learned "
+                                                "(development-world scores against training minutes)"))
+
+
+def add_table_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of the table experiments (ablation, rotation, modalities)."""
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/experiments/NAME)")
     p.add_argument("--budget", default="2m",
                    help="training budget per case: 2m (minutes), 90s, 3e (epochs) or 200st (optimiser steps); "
@@ -54,7 +65,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", help="config overrides key=value applied to every case")
 
 
+def add_learning_curve_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``tfodom experiment learning-curve`` (:mod:`.learning_curve`)."""
+    p.add_argument("--modalities", nargs="+", choices=["lidar", "imu", "fused"], default=["lidar", "imu", "fused"],
+                   help="which models to train (default all three)")
+    p.add_argument("--minutes", type=float, default=10.0, help="training minutes per run (default 10)")
+    p.add_argument("--points", type=int, default=5, help="development scores per run, evenly spread (default 5)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="training seeds, one run each (default 0)")
+    p.add_argument("--dev-seed", type=int, default=5151,
+                   help="seed of the development worlds (default 5151; the demo's training and test seeds are "
+                        "refused)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="optimiser steps per run instead of --minutes (repeatable step counts)")
+    p.add_argument("--dev-worlds", type=int, default=4, help="development worlds (default 4)")
+    p.add_argument("--dev-frames", type=int, default=500, help="frames per development world (default 500)")
+    p.add_argument("--config", default="small", help="base config (default small)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="where the training + development worlds are simulated (default OUT/data; reused when "
+                        "an earlier run simulated the same)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/experiments/learning-curve)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (default: the cores other processes leave)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value for every run")
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.name == LEARNING_CURVE:
+        from transfusionodom.experiments import learning_curve
+
+        return learning_curve.run(args)
     from transfusionodom.experiments import common, summary
 
     mod = importlib.import_module(f"transfusionodom.experiments.{args.name}")
@@ -118,4 +157,4 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["EXPERIMENTS", "add_arguments", "run"]
+__all__ = ["EXPERIMENTS", "LEARNING_CURVE", "add_arguments", "run"]

@@ -332,6 +332,7 @@ class SimSpec:
     columns: Optional[int] = 1024
     camera: bool = False
     frames_val: Optional[int] = None
+    test_seed: Optional[int] = None     # None: seed + TEST_SEED_OFFSET (the demo's unseen worlds)
 
     def val_frames(self) -> int:
         return self.frames_test if self.frames_val is None else int(self.frames_val)

@@ -18,17 +18,22 @@ from transfusionodom.fsutil import atomic_dir, write_text
 TEST_SEED_OFFSET = 1000
 
 
+def test_seed(spec) -> int:
+    """The seed of ``spec``'s test worlds: ``spec.test_seed``, else ``spec.seed + TEST_SEED_OFFSET``."""
+    return int(spec.seed + TEST_SEED_OFFSET if getattr(spec, "test_seed", None) is None else spec.test_seed)
+
+
 def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:
     """Simulate into ``out`` (replaced): ``split.train`` (seed ``spec.seed``, ``spec.frames_train``
     frames), ``split.val`` (same seed, other worlds, ``spec.val_frames()`` frames: long enough for a
-    100 m KITTI segment, which validation t_rel needs) and ``split.test`` (seed ``spec.seed + 1000``,
+    100 m KITTI segment, which validation t_rel needs) and ``split.test`` (:func:`test_seed`,
     ``spec.frames_test`` frames)."""
     from transfusionodom.sim import simulate
 
     out = Path(out)
     parts = [(list(split.train), spec.seed, spec.frames_train, "train"),
              (list(split.val), spec.seed, spec.val_frames(), "val"),
-             (list(split.test), spec.seed + TEST_SEED_OFFSET, spec.frames_test, "test")]
+             (list(split.test), test_seed(spec), spec.frames_test, "test")]
     workers = max(1, min(2, os.cpu_count() or 1))
     with atomic_dir(out, overwrite=True) as tmp:
         metas = []
