@@ -287,8 +287,8 @@ def test_learning_curve_scores_development_worlds_at_evenly_spread_steps(tmp_pat
     assert doc["dev_worlds"] == ["02"] and doc["train_worlds"] == ["00"]
     assert [r["model"] for r in doc["runs"]] == ["lidar_only", "fused"]
     for r in doc["runs"]:
-        assert [p["step"] for p in r["points"]] == [2, 4] and r["steps"] == 4
-        assert r["points"][0]["train_s"] <= r["points"][1]["train_s"]
+        assert [p["step"] for p in r["points"]] == [0, 2, 4] and r["steps"] == 4
+        assert r["points"][0]["train_s"] == 0 <= r["points"][1]["train_s"] <= r["points"][2]["train_s"]
         for p in r["points"]:
             assert math.isfinite(p["t_rel"]) and math.isfinite(p["r_rel"])
             assert "LiDAR still" in p["reliance"] and "x" in p["reliance"]["as recorded"]

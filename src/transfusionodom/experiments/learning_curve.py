@@ -61,7 +61,7 @@ class DevCurve(L.Callback):
     """At the given optimiser steps, score the model on development pairs.
 
     ``pairs`` maps a world to its :class:`~transfusionodom.data.windows.SequencePairs`; ``points``
-    are optimiser steps. Each record: step, training seconds so far (evaluations excluded), t_rel,
+    are optimiser steps (step 0, before training, is always scored). Each record: step, training seconds so far (evaluations excluded), t_rel,
     r_rel and the reliance slopes/RMSE of x and yaw per input variant.
     """
 
@@ -73,11 +73,14 @@ class DevCurve(L.Callback):
 
     def on_train_start(self, trainer, pl_module) -> None:
         self._t0 = time.perf_counter()
+        self._score(0, pl_module)        # the untrained model: the head's prior (mean motion)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         step = int(trainer.global_step)
-        if step not in self.points or any(r["step"] == step for r in self.records):
-            return
+        if step in self.points and not any(r["step"] == step for r in self.records):
+            self._score(step, pl_module)
+
+    def _score(self, step: int, pl_module) -> None:
         t_eval = time.perf_counter()
         rec = {"step": step, "train_s": round(t_eval - self._t0 - self._paused, 2)}
         was_training = pl_module.training
