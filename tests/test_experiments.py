@@ -304,3 +304,16 @@ def test_learning_curve_refuses_the_demos_test_seed(tmp_path, monkeypatch):
     rc = main(["experiment", "learning-curve", "--dev-seed", str(LC_SPEC.seed + 1000), "--out", str(tmp_path / "x")])
     assert rc == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_learning_curve_overfit_check_trains_and_scores_one_training_world(tmp_path, monkeypatch):
+    from transfusionodom import demo
+
+    monkeypatch.setattr(demo, "default_spec", lambda: common.SimSpec(**LC_SPEC.to_dict()))
+    out = tmp_path / "of"
+    rc = main(["experiment", "learning-curve", "--config", "tiny", "--steps", "2", "--points", "1", "--overfit",
+               "--modalities", "lidar", "--dev-worlds", "1", "--dev-frames", "24", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    doc = json.loads((out / "learning_curve.json").read_text())
+    assert doc["overfit"] and doc["train_worlds"] == doc["dev_worlds"] == ["00"]
+    assert list(doc["runs"][0]["points"][-1]["worlds"]) == ["00"]

@@ -78,6 +78,8 @@ def add_learning_curve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None,
                    help="optimiser steps per run instead of --minutes (repeatable step counts)")
     p.add_argument("--dev-worlds", type=int, default=4, help="development worlds (default 4)")
+    p.add_argument("--overfit", action="store_true",
+                   help="train on the first training world alone and score that world (the overfit check)")
     p.add_argument("--dev-frames", type=int, default=500, help="frames per development world (default 500)")
     p.add_argument("--config", default="small", help="base config (default small)")
     p.add_argument("--data", type=Path, default=None,

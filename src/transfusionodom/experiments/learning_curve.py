@@ -124,12 +124,13 @@ def fmt_slopes(rec: dict, axis: str) -> str:
 
 def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: float, points: int, out: Path,
             overrides: Sequence[str], progress: bool, steps: int | None = None, log=print) -> dict:
-    """Train one model for ``minutes`` (or ``steps``) with ``points`` development scores along the way."""
+    """Train one model on ``split.train`` for ``minutes`` (or ``steps``), scoring ``split.test`` at
+    ``points`` moments along the way."""
     from transfusionodom import demo, train
     from transfusionodom.experiments import common
 
     name = MODALITIES[modality]
-    val_split = common.Split(split.train, list(split.test), [])     # the dev worlds as validation pairs
+    val_split = common.Split(split.train, list(split.test), [])     # the scored worlds as validation pairs
     cfg, ovs = demo.learned_config(name, base, val_split, data, [f"seed={int(seed)}", *overrides])
     common.ensure_cache(cfg, split.all(), progress=progress)
     dm, norm = train.build_data(cfg)
@@ -173,8 +174,9 @@ def plot(result: dict, path: Path) -> Path:
             ys = [p["reliance"].get(variant, {}).get("x", {}).get("slope") for p in pts]
             if all(y is not None for y in ys):
                 ax_s.plot(mins, ys, style, color=c, label=f"{run['model']} s{run['seed']}: {variant}")
-    ax_t.set(xlabel="training minutes", ylabel="development t_rel %", yscale="log",
-             title=f"Development worlds (seed {result['dev_seed']})")
+    scored = (f"training world {result['train_worlds'][0]} (overfit check)" if result.get("overfit")
+              else f"development worlds (seed {result['dev_seed']})")
+    ax_t.set(xlabel="training minutes", ylabel="t_rel %", yscale="log", title=scored.capitalize())
     ax_s.set(xlabel="training minutes", ylabel="slope of predicted x on true x",
              title="Forward motion: which input carries it")
     ax_s.axhline(1.0, color="0.6", lw=0.8)
@@ -205,8 +207,10 @@ def run(args) -> int:
     stages.log(f"torch uses {threads} thread(s)")
     data, split = stages.run("simulate data", dataset, Path(args.data or out / "data"), args.dev_seed,
                              args.dev_worlds, args.dev_frames, progress)
-    result = {"experiment": NAME, "dev_seed": args.dev_seed, "steps": args.steps, "dev_worlds": list(split.test),
-              "train_worlds": list(split.train), "minutes": args.minutes, "points": args.points,
+    if args.overfit:   # can the model fit one world, and from the motion or from the place?
+        split = common.Split(split.train[:1], [], split.train[:1])
+    result = {"experiment": NAME, "dev_seed": args.dev_seed, "steps": args.steps, "overfit": args.overfit,
+              "dev_worlds": list(split.test), "train_worlds": list(split.train), "minutes": args.minutes, "points": args.points,
               "config": args.config, "overrides": list(args.overrides), "provenance": common.provenance(),
               "runs": []}
     for modality in args.modalities:
