@@ -10,7 +10,7 @@ import shutil
 import pytest
 
 from transfusionodom import demo
-from transfusionodom.experiments import common
+from transfusionodom.experiments import simulate
 from transfusionodom.report import is_png
 
 from test_experiments import TINY_SPEC, tiny_dataset  # the session's one tiny simulation
@@ -68,7 +68,7 @@ def test_missing_segment_lengths_are_named():
 def test_default_test_worlds_hold_every_devkit_segment_length():
     spec = demo.default_spec()
     assert spec.frames_test >= 1100 and spec.val_frames() < spec.frames_test   # KITTI 06/07 have 1101 frames
-    assert common.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
+    assert simulate.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
 
 
 def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
@@ -110,7 +110,7 @@ def test_budget_plan_fits_the_minutes():
 
 def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
     data, split = sim
-    again, split2, reused = common.simulate_dataset(data, TINY_SPEC, progress=False)
+    again, split2, reused = simulate.simulate_dataset(data, TINY_SPEC, progress=False)
     assert reused and again == data and split2 == split
     meta = json.loads((data / "dataset.json").read_text())
     seeds = {p["role"]: p["seed"] for p in meta["parts"]}

@@ -13,19 +13,19 @@ import pytest
 
 from transfusionodom.cli import main
 from transfusionodom.errors import UserError
-from transfusionodom.experiments import ablation, common, modalities, rotation
+from transfusionodom.experiments import ablation, cases, modalities, rotation, run_context, simulate, splits
 from transfusionodom.report import PNG_MAGIC, Section, is_png, markdown_table, write_report
 
 # A tiny dataset: 1 training + 1 validation world, 2 test worlds (other seed), camera on
 # (for the modalities experiment), 256 LiDAR columns.
-TINY_SPEC = common.SimSpec(n_train=1, n_val=1, n_test=2, frames_train=20, frames_test=24, frames_val=22, seed=3,
+TINY_SPEC = simulate.SimSpec(n_train=1, n_val=1, n_test=2, frames_train=20, frames_test=24, frames_val=22, seed=3,
                            columns=256, camera=True)
 
 
-def tiny_dataset(tmp_path_factory) -> tuple[Path, common.Split]:
+def tiny_dataset(tmp_path_factory) -> tuple[Path, splits.Split]:
     """Simulated once per test session (a second call finds spec.json and reuses it)."""
     root = tmp_path_factory.getbasetemp() / "tfodom_tiny_sim"
-    data, split, _ = common.simulate_dataset(root, TINY_SPEC, progress=False)
+    data, split, _ = simulate.simulate_dataset(root, TINY_SPEC, progress=False)
     return data, split
 
 
@@ -38,29 +38,29 @@ def sim(tmp_path_factory):
 
 
 def test_parse_budget_units_and_trainer_limits():
-    b = common.parse_budget("2m")
+    b = run_context.parse_budget("2m")
     assert (b.kind, b.value) == ("seconds", 120.0)
     assert b.trainer_overrides()["max_time"].total_seconds() == 120.0
-    assert common.parse_budget("90s").value == 90.0
-    e = common.parse_budget("3e")
+    assert run_context.parse_budget("90s").value == 90.0
+    e = run_context.parse_budget("3e")
     assert (e.kind, e.value) == ("epochs", 3) and e.trainer_overrides()["max_epochs"] == 3
-    s = common.Budget("steps", 7, cap_s=30)
+    s = run_context.Budget("steps", 7, cap_s=30)
     kw = s.trainer_overrides()
     assert kw["max_steps"] == 7 and kw["max_time"].total_seconds() == 30
     for bad in ("", "2", "x3m", "-1m", "0e"):
         with pytest.raises(UserError):
-            common.parse_budget(bad)
+            run_context.parse_budget(bad)
 
 
 def test_case_config_applies_only_the_keys_the_case_sets_on_the_small_base(tmp_path):
-    split = common.Split(["00"], [], ["01"])
-    cfg, ovs = common.case_config("small", "ablation/case7.yaml", split, tmp_path)
+    split = splits.Split(["00"], [], ["01"])
+    cfg, ovs = cases.case_config("small", "ablation/case7.yaml", split, tmp_path)
     assert cfg.model.fixed_token_grid is True                      # from case7.yaml
     assert cfg.model.widths == [16, 32, 64, 128]                   # small's, not the paper's 64..512
     assert cfg.preprocess.height == 32 and cfg.data.train_seqs == ["00"]
-    cfg1, _ = common.case_config("small", "ablation/case1.yaml", split, tmp_path)
+    cfg1, _ = cases.case_config("small", "ablation/case1.yaml", split, tmp_path)
     assert (cfg1.model.homogeneous_fusion, cfg1.model.heterogeneous_fusion) == ("concat", "concat")
-    cfg_m, _ = common.case_config("small", "modalities/rgb_depth_imu.yaml", split, tmp_path)
+    cfg_m, _ = cases.case_config("small", "modalities/rgb_depth_imu.yaml", split, tmp_path)
     assert cfg_m.data.modalities == ["rgb", "depth", "imu"]
 
 
@@ -75,19 +75,19 @@ def test_rotation_has_the_papers_16_combinations_times_l1_l2():
 
 
 def test_every_case_yaml_exists_and_loads_on_the_tiny_base(tmp_path):
-    split = common.Split(["00"], [], ["01"])
+    split = splits.Split(["00"], [], ["01"])
     for mod in (ablation, modalities):
         for case in mod.cases():
-            cfg, _ = common.case_config("tiny", case.yaml, split, tmp_path)
+            cfg, _ = cases.case_config("tiny", case.yaml, split, tmp_path)
             assert cfg.data.window == 2, case.name
     assert {c.paper["case"] for c in ablation.cases()} == set(range(1, 8))
 
 
 def test_default_split_keeps_test_worlds_out_of_training():
-    sp = common.default_split(["03", "00", "01", "02", "04", "05"])
+    sp = splits.default_split(["03", "00", "01", "02", "04", "05"])
     assert sp.test == ["04", "05"] and sp.val == ["03"] and sp.train == ["00", "01", "02"]
     with pytest.raises(UserError):
-        common.default_split(["00"])
+        splits.default_split(["00"])
 
 
 def test_report_html_inlines_pngs_as_base64(tmp_path):
@@ -106,8 +106,8 @@ def test_report_html_inlines_pngs_as_base64(tmp_path):
 
 def test_a_failing_case_is_recorded_and_does_not_raise(sim, tmp_path):
     data, split = sim
-    bad = common.Case("broken", None, overrides=["model.homogeneous_fusion=nonsense"])
-    rec = common.run_case(bad, "tiny", data, split, common.Budget("steps", 1), tmp_path)
+    bad = cases.Case("broken", None, overrides=["model.homogeneous_fusion=nonsense"])
+    rec = cases.run_case(bad, "tiny", data, split, run_context.Budget("steps", 1), tmp_path)
     assert rec["status"] == "failed" and "homogeneous_fusion" in rec["error"]
 
 
@@ -253,7 +253,7 @@ def test_busy_cores_sees_a_spinning_process():
     p.start()
     try:
         time.sleep(1.0)                                    # let it start spinning
-        busy = common.busy_cores(0.5)
+        busy = run_context.busy_cores(0.5)
     finally:
         stop.set()
         p.join(10)

@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
-from transfusionodom.experiments import common
-from transfusionodom.experiments.simulate import TEST_SEED_OFFSET
+from transfusionodom.experiments import cases, run_context
+from transfusionodom.experiments.simulate import TEST_SEED_OFFSET, SimSpec, simulate_dataset
+from transfusionodom.experiments.splits import usable_split
 from transfusionodom.fsutil import write_text
 from transfusionodom.report import Section, fmt, markdown_table, plot_curves, read_scalars, write_report
 
@@ -122,7 +123,7 @@ DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_
 
 def learned_config(name: str, base: str, split, data: Path, extra=()):
     yaml = UNIMODAL_YAML.get(name)
-    return common.case_config(base, yaml, split, data, [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra])
+    return cases.case_config(base, yaml, split, data, [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra])
 
 
 def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
@@ -179,7 +180,7 @@ def train_learned(job: dict, name: str, budget, st, progress: bool, data=None, n
     run_dir = Path(job["out"]) / "runs" / name
     shutil.rmtree(run_dir, ignore_errors=True)
     try:
-        tr = st.run(f"train {name} ({budget})", common.train_case, cfg, run_dir, budget, progress, CHECKPOINT,
+        tr = st.run(f"train {name} ({budget})", cases.train_case, cfg, run_dir, budget, progress, CHECKPOINT,
                     data, norm_stats)
     except Exception as exc:
         st.log(f"training {name} FAILED: {exc.__class__.__name__}: {exc}")
@@ -195,8 +196,8 @@ def unimodal_budget(fused_steps: int | None, cap_s: float):
     """A uni-modal model's budget: the fused model's step count under its time cap, or the cap
     alone when the fused model has no step count (its training failed)."""
     if fused_steps:
-        return common.Budget("steps", fused_steps, cap_s=cap_s)
-    return common.Budget("seconds", cap_s)
+        return run_context.Budget("steps", fused_steps, cap_s=cap_s)
+    return run_context.Budget("seconds", cap_s)
 
 
 def _unimodal_lane(job: dict, conn) -> None:
@@ -205,8 +206,8 @@ def _unimodal_lane(job: dict, conn) -> None:
     import torch
 
     torch.set_num_threads(int(job["threads"]))
-    common.quiet_lightning()
-    st = common.Stages("demo lane 2")
+    run_context.quiet_lightning()
+    st = run_context.Stages("demo lane 2")
     st.t0 = job["t0"]                                   # perf_counter is system-wide on Linux / macOS
     entries = {}
     for name in ("lidar_only", "imu_only"):
@@ -236,8 +237,8 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     shutil.rmtree(run_f, ignore_errors=True)
     steps, data, norm = None, None, None
     try:
-        data, norm = common._build_data(cfg_f)
-        budget_f, step_s = st.run("probe the fused step time", common.time_to_steps, cfg_f, run_f, plan.fused_s,
+        data, norm = cases._build_data(cfg_f)
+        budget_f, step_s = st.run("probe the fused step time", cases.time_to_steps, cfg_f, run_f, plan.fused_s,
                                   data=data, norm_stats=norm)
         steps = int(budget_f.value)
         st.log(f"fused step {step_s:.3f} s -> {steps} steps for every model")
@@ -251,7 +252,7 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     proc.start()
     send.close()
     if steps:
-        entries["fused"] = train_learned(job, "fused", common.Budget("steps", steps, cap_s=plan.fused_s * 1.1),
+        entries["fused"] = train_learned(job, "fused", run_context.Budget("steps", steps, cap_s=plan.fused_s * 1.1),
                                          st, progress, data, norm)
     t = time.perf_counter()
     got: dict = {}
@@ -441,7 +442,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
              "optimiser, seed). The uni-modal models train for the same number of optimiser steps as the fused "
              "model (the fairest equal budget); a cap on their time may stop them earlier (see steps).",
              f"- {state['config_text']} Demo overrides: `{' '.join(state.get('overrides', []))}`.",
-             f"- Machine: {common.machine_line(prov)}. Timings are wall-clock on a shared machine.",
+             f"- Machine: {run_context.machine_line(prov)}. Timings are wall-clock on a shared machine.",
              "- The paper trained 250 epochs on KITTI with a GV100; this is a CPU-minutes demo on simulated worlds: "
              "the numbers show the pipeline and the relative standing of the methods, not the paper's accuracy."]
     sections.append(Section("Scale, training and timings", "\n".join(scale) + "\n\n"
@@ -470,34 +471,34 @@ TEST_FRAMES = 1300
 VAL_FRAMES = 400
 
 
-def default_spec() -> common.SimSpec:
-    return common.SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
+def default_spec() -> SimSpec:
+    return SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
                           frames_val=VAL_FRAMES, seed=7, columns=512)
 
 
 
-def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: common.SimSpec | None = None,
+def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: SimSpec | None = None,
          progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
          lanes: int | None = None) -> dict:
     """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
     spec = spec or default_spec()
-    common.quiet_lightning()
-    n_threads = common.set_threads(threads)
+    run_context.quiet_lightning()
+    n_threads = run_context.set_threads(threads)
     if lanes is None:   # two lanes need a core each
         lanes = 2 if n_threads >= 2 else 1
     if lanes not in (1, 2):
         raise UserError(f"--lanes {lanes}: 1 (models in turn) or 2 (uni-modal models beside the fused one)")
-    st = common.Stages("demo")
+    st = run_context.Stages("demo")
     st.log(f"torch uses {n_threads} thread(s); {lanes} training lane(s)")
-    prov = common.provenance()
+    prov = run_context.provenance()
     state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
     if fresh:
         for sub in ("data", "runs", "pred", "eval", "uncertainty", "attention"):
             shutil.rmtree(out / sub, ignore_errors=True)
 
-    data, split, reused = st.run("simulate worlds", common.simulate_dataset, out / "data", spec, progress)
+    data, split, reused = st.run("simulate worlds", simulate_dataset, out / "data", spec, progress)
     if reused:
         st.log(f"reused the simulated dataset in {data} (spec.json matches; --fresh re-simulates)")
     meta = json.loads((Path(data) / "dataset.json").read_text())
@@ -508,11 +509,11 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
                           f"({spec.frames_test} frames, seed {spec.seed + TEST_SEED_OFFSET}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
-    split = common.usable_split(data, split, log=st.log)
+    split = usable_split(data, split, log=st.log)
 
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
-    state["overrides"] = [*common.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
-    st.run("pre-process (cache)", common.ensure_cache, cfg_f, split.all(), progress)
+    state["overrides"] = [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
+    st.run("pre-process (cache)", cases.ensure_cache, cfg_f, split.all(), progress)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
     state["plan"] = "Plan: " + plan.describe() + "."
@@ -531,7 +532,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     else:
         entries, fused_steps = {}, None
         for name in LEARNED:
-            budget = (common.Budget("seconds", plan.fused_s) if name == "fused"
+            budget = (run_context.Budget("seconds", plan.fused_s) if name == "fused"
                       else unimodal_budget(fused_steps, plan.unimodal_cap_s[name]))
             entries[name] = train_learned(job, name, budget, st, progress)
             fused_steps = entries["fused"].get("steps") if name == "fused" else fused_steps
@@ -548,7 +549,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     pred_dirs: dict[str, Path] = {}
     for name, ck in ckpts.items():
         try:
-            st.run(f"predict {name}", common.predict_case, ck, data, split.test, pred_root / name, progress)
+            st.run(f"predict {name}", cases.predict_case, ck, data, split.test, pred_root / name, progress)
             pred_dirs[name] = pred_root / name
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
@@ -646,7 +647,7 @@ def run(args: argparse.Namespace) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
-    spec = common.SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
+    spec = SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                           frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
                           columns=args.columns)
     state = demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,

@@ -10,9 +10,11 @@ exact config and overrides, seed, steps, metrics, loss curves; plus versions and
 ``<name>.html`` (the same with figures inline), the figure(s) ``<name>_*.png``, and per case
 ``cases/<case>/run`` (the training run) and ``cases/<case>/pred`` (predicted trajectories).
 
-Modules: :mod:`.common` (one case), :mod:`.ablation`, :mod:`.rotation`, :mod:`.modalities`
-(case lists, paper numbers, tables, figures), :mod:`.summary` (writing the outputs),
-:mod:`.simulate` (the small default dataset), :mod:`.predict_adapter`.
+Modules: :mod:`.run_context` (stage log, budgets, threads, provenance), :mod:`.splits` (which
+worlds train, validate, test), :mod:`.simulate` (the small default dataset), :mod:`.cases` (one
+case: config, cache, training, prediction), :mod:`.scoring` (metrics of a case), :mod:`.ablation`,
+:mod:`.rotation`, :mod:`.modalities` (case lists, paper numbers, tables, figures), :mod:`.summary`
+(writing the outputs).
 """
 
 from __future__ import annotations
@@ -55,10 +57,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from transfusionodom.experiments import common, summary
+    from transfusionodom.experiments import run_context, summary
+    from transfusionodom.experiments.cases import run_case
+    from transfusionodom.experiments.simulate import SimSpec, simulate_dataset
+    from transfusionodom.experiments.splits import split_from_args, usable_split
 
     mod = importlib.import_module(f"transfusionodom.experiments.{args.name}")
-    budget = common.parse_budget(args.budget)
+    budget = run_context.parse_budget(args.budget)
     out = Path(args.out) if args.out else Path("runs") / "experiments" / args.name
     cases = mod.cases()
     if args.cases:
@@ -70,32 +75,32 @@ def run(args: argparse.Namespace) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
-    common.quiet_lightning()
-    threads = common.set_threads(args.threads)
-    stages = common.Stages(f"experiment {args.name}")
+    run_context.quiet_lightning()
+    threads = run_context.set_threads(args.threads)
+    stages = run_context.Stages(f"experiment {args.name}")
     stages.log(f"torch uses {threads} thread(s)")
     progress = not args.no_progress
     spec = None
     if args.data is None:
         frames = args.frames or 200
-        spec = common.SimSpec(n_train=3, n_val=1, n_test=2, frames_train=frames, frames_test=int(frames * 1.5),
+        spec = SimSpec(n_train=3, n_val=1, n_test=2, frames_train=frames, frames_test=int(frames * 1.5),
                               seed=args.sim_seed, columns=args.columns, camera=mod.NEEDS_CAMERA)
-        data, split, reused = stages.run("simulate data", common.simulate_dataset, out / "data", spec, progress)
+        data, split, reused = stages.run("simulate data", simulate_dataset, out / "data", spec, progress)
         if reused:
             stages.log(f"reused the simulated dataset in {data} (same spec)")
     else:
         data = args.data
         if not (Path(data) / "poses").is_dir():
             raise UserError("not a dataset root with poses/ (KITTI layout)", data)
-        split = common.split_from_args(data, args.train_seqs, args.val_seqs, args.test_seqs)
-    split = common.usable_split(Path(data), split, log=stages.log)
-    prov = common.provenance()
+        split = split_from_args(data, args.train_seqs, args.val_seqs, args.test_seqs)
+    split = usable_split(Path(data), split, log=stages.log)
+    prov = run_context.provenance()
     stages.log(f"{len(cases)} case(s), budget {budget} each, base config {args.config}; "
                f"train {split.train} val {split.val} test {split.test}")
     records = []
     for k, case in enumerate(cases, 1):
         stages.log(f"case {k}/{len(cases)}: {case.name} ...")
-        rec = common.run_case(case, args.config, Path(data), split, budget, out / "cases",
+        rec = run_case(case, args.config, Path(data), split, budget, out / "cases",
                               eval_train=mod.EVAL_TRAIN, seed=args.seed, extra_overrides=args.overrides,
                               progress=progress, keep_frames=mod.KEEP_FRAMES)
         records.append(rec)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from transfusionodom.experiments.common import Case
+from transfusionodom.experiments.cases import Case
 from transfusionodom.experiments.summary import cell, markdown_table
 
 NAME = "ablation"

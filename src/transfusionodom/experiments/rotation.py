@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.experiments.common import Case
+from transfusionodom.experiments.cases import Case
 from transfusionodom.experiments.summary import cell, markdown_table
 
 NAME = "rotation"

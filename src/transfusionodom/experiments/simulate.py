@@ -11,11 +11,70 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
+from transfusionodom.experiments.splits import Split
 from transfusionodom.fsutil import atomic_dir, write_text
 
 TEST_SEED_OFFSET = 1000
+
+
+@dataclass
+class SimSpec:
+    """A small simulated dataset: ``n_train`` + ``n_val`` + ``n_test`` worlds (one sequence each).
+
+    The test worlds are simulated with another seed (``seed + 1000``) than the training and
+    validation worlds, so they are unseen places. Test worlds have ``frames_test`` frames, training
+    worlds ``frames_train``, validation worlds ``frames_val`` (None: ``frames_test``).
+    """
+
+    n_train: int = 4
+    n_val: int = 1
+    n_test: int = 2
+    frames_train: int = 300
+    frames_test: int = 400
+    seed: int = 7
+    lidar: str = "hdl64"
+    columns: Optional[int] = 1024
+    camera: bool = False
+    frames_val: Optional[int] = None
+
+    def val_frames(self) -> int:
+        return self.frames_test if self.frames_val is None else int(self.frames_val)
+
+    def split(self) -> Split:
+        names = [f"{i:02d}" for i in range(self.n_train + self.n_val + self.n_test)]
+        a, b = self.n_train, self.n_train + self.n_val
+        return Split(names[:a], names[a:b], names[b:])
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def simulate_dataset(out: Path, spec: SimSpec, progress: bool = True, fresh: bool = False) -> tuple[Path, Split, bool]:
+    """Simulate ``spec`` into ``out`` unless a matching one is there; returns (out, split, reused).
+
+    A dataset is reused when ``out/spec.json`` equals ``spec`` and ``out/dataset.json`` exists
+    (the simulator writes it last); otherwise (or with ``fresh``) it is simulated again.
+    """
+    out = Path(out)
+    split = spec.split()
+    want = spec.to_dict()
+    marker = out / "spec.json"
+    if not fresh and marker.is_file() and (out / "dataset.json").is_file():
+        try:
+            if json.loads(marker.read_text()) == want:
+                return out, split, True
+        except ValueError:
+            pass
+    simulate_worlds(out, split, spec, progress=progress)
+    write_text(marker, json.dumps(want, indent=1) + "\n")
+    return out, split, False
+
 
 
 def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:

@@ -32,7 +32,7 @@ def write_json(out: Path, name: str, records, prov, budget, base, data, split, s
 
 def scale_text(records, budget, base, data, split, spec, prov) -> str:
     """What the numbers were measured at (the paper trained 250 epochs on KITTI with a GV100)."""
-    from transfusionodom.experiments.common import machine_line
+    from transfusionodom.experiments.run_context import machine_line
 
     cfg = next((r["config"] for r in records if r.get("config")), None)
     lines = [f"- Budget per case: **{budget}** of training; base config `{base}`."]

@@ -1,0 +1,307 @@
+"""What every experiment (and the demo) does with one case: build its config, train under a budget, predict.
+
+- :func:`case_config`: a base config (``small``) plus the *differences* a case YAML makes to the
+  paper config (``configs/ablation/case2.yaml`` without its ``base:``) plus overrides, so a case
+  defined against the paper's scale runs at any scale.
+- :func:`ensure_cache`: the pre-processed cache of a config for the given sequences.
+- :func:`time_to_steps`: a time budget as a step budget (a probe of the step time, s).
+- :func:`train_case`, :func:`predict_case`: ``train.fit`` and prediction into KITTI files.
+- :func:`run_case`: all of it; returns a record (dict) and never raises: a case that fails is
+  recorded with ``status: "failed"`` and its error, so the other cases go on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from transfusionodom.experiments.run_context import Budget
+from transfusionodom.experiments.scoring import load_gt, load_pred, per_frame_rotation_error_deg, summarize
+from transfusionodom.experiments.splits import Split, usable_split
+
+# --------------------------------------------------------------------------- configs
+
+
+def _flat(node: dict, prefix: str = "") -> list[tuple[str, object]]:
+    out = []
+    for k, v in node.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += _flat(v, key + ".")
+        else:
+            out.append((key, v))
+    return out
+
+
+def yaml_overrides(path: str | Path) -> list[str]:
+    """The keys a config YAML sets itself (its ``base:`` left out) as ``key=value`` overrides."""
+    import yaml
+
+    from transfusionodom.config import resolve_config_path
+
+    p = resolve_config_path(path)
+    node = yaml.safe_load(p.read_text()) or {}
+    node.pop("base", None)
+    return [f"{k}={json.dumps(v)}" for k, v in _flat(node)]
+
+
+def resolve_base(name: str) -> str:
+    """``small`` -> ``small.yaml``; paths as given."""
+    return name if name.endswith((".yaml", ".yml")) else f"{name}.yaml"
+
+
+def case_config(base: str, case_yaml: str | Path | None, split: Split, data: Path, overrides: Sequence[str] = (),
+                seed: int | None = None):
+    """``base`` config + the case YAML's own keys + data/split + ``overrides`` -> (Config, overrides used)."""
+    from transfusionodom.config import load_config
+
+    ovs = list(yaml_overrides(case_yaml)) if case_yaml else []
+    ovs += [f"data.root={json.dumps(str(Path(data).resolve()))}", "data.source=kitti",
+            f"data.train_seqs={json.dumps(split.train)}", f"data.val_seqs={json.dumps(split.val)}"]
+    if seed is not None:
+        ovs.append(f"seed={int(seed)}")
+    ovs += list(overrides)
+    return load_config(resolve_base(base), ovs), ovs
+
+
+def cpu_overrides() -> list[str]:
+    """Trainer settings for a machine without a GPU (none when one is there).
+
+    Full fp32 instead of the configs' bf16 autocast: on this 2-core Xeon (no AMX) a ``small``
+    step took 1.5 s in fp32 and 2.1 s with bf16-mixed (measured under load, 1 thread).
+    """
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            return []
+    except Exception:
+        pass
+    return ["trainer.accelerator=cpu", "trainer.devices=1", "trainer.precision=32-true"]
+
+
+# --------------------------------------------------------------------------- cache
+
+
+def ensure_cache(cfg, seqs: Sequence[str], progress: bool = True, workers: int = 1) -> Path:
+    """The cache folder of ``cfg`` holding fresh copies of ``seqs`` (built or completed here)."""
+    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, preprocess
+
+    out = cache_dir_for(cfg)
+    seqs = list(dict.fromkeys(seqs))
+    if not is_fresh(out, cfg, seqs):
+        preprocess(cfg, out, seqs, workers=workers, progress=progress)
+    return out
+
+
+# --------------------------------------------------------------------------- training
+
+
+class StepTimer:
+    """Lightning callback: wall time of each optimiser step (for budgets and reports)."""
+
+    def __new__(cls, *a, **k):  # built lazily so importing this module does not import lightning
+        from lightning.pytorch.callbacks import Callback
+
+        class _StepTimer(Callback):
+            def __init__(self):
+                self.times: list[float] = []
+                self._t = None
+
+            def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+                self._t = time.perf_counter()
+
+            def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+                if self._t is not None:
+                    self.times.append(time.perf_counter() - self._t)
+
+        return _StepTimer()
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path
+    steps: int
+    epochs: int
+    seconds: float
+    step_seconds: float                 # median wall time of an optimiser step
+    stopped_by: str
+    budget: str = ""                    # the step budget actually run (time budgets are converted)
+
+
+def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
+                  data=None, norm_stats: Optional[dict] = None) -> tuple[Budget, float]:
+    """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
+
+    The cosine schedule of train.py needs the run's step count; a bare Lightning ``max_time``
+    leaves it none (the rate would fall to 0 after the first step). The probe trains into
+    ``run_dir/probe`` (removed afterwards) and is paid from the budget. Returns the step budget
+    (capped at the remaining seconds) and the measured seconds per step. ``data`` /
+    ``norm_stats``: the data module to probe with (built from ``cfg`` when not given).
+    """
+    import shutil
+
+    from transfusionodom import train
+
+    t0 = time.perf_counter()
+    timer = StepTimer()
+    if data is None:
+        data, norm_stats = _build_data(cfg)
+    probe = Path(run_dir) / "probe"
+    train.fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
+              max_time=None, enable_progress_bar=False)
+    shutil.rmtree(probe, ignore_errors=True)
+    step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
+    left = float(seconds) - (time.perf_counter() - t0)
+    # up to 10 s for Lightning's set-up and the final checkpoint, 15 % for validation epochs
+    steps = max(1, int((left - min(10.0, 0.25 * left)) / (1.15 * step_s)))
+    return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
+
+
+VALIDATIONS = 8
+
+
+def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkpoint: str = "best",
+               data=None, norm_stats: Optional[dict] = None) -> TrainResult:
+    """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
+
+    A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
+    schedule spans the run. A step budget validates :data:`VALIDATIONS` times, evenly spread
+    (an epoch over many worlds can be longer than the whole run). ``checkpoint="best"``:
+    ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was written, else
+    ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
+    ``norm_stats``: an already built data module to train with (built from ``cfg`` when not given).
+    """
+    from transfusionodom import train
+
+    if checkpoint not in ("best", "last"):
+        raise ValueError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
+    run_dir = Path(run_dir)
+    t0 = time.perf_counter()
+    if data is None:
+        data, norm_stats = _build_data(cfg)
+    if budget.kind == "seconds":
+        budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats)
+    timer = StepTimer()
+    kw = budget.trainer_overrides()
+    kw["enable_progress_bar"] = progress
+    if budget.kind == "steps":
+        kw.update(val_check_interval=max(1, math.ceil(budget.value / VALIDATIONS)), check_val_every_n_epoch=None)
+    module, trainer = train.fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
+    secs = time.perf_counter() - t0
+    ckdir = run_dir / "checkpoints"
+    best, last = ckdir / "best.ckpt", ckdir / "last.ckpt"
+    if not last.is_file():   # the last checkpoint is written every N steps; make sure one exists at the end
+        trainer.save_checkpoint(str(last))
+    ckpt = best if checkpoint == "best" and best.is_file() else last
+    steps = int(trainer.global_step)
+    if budget.kind == "steps":
+        stopped = "steps" if steps >= budget.value else "time cap"
+    else:
+        stopped = budget.kind
+    return TrainResult(run_dir, ckpt, steps, int(trainer.current_epoch), secs,
+                       float(np.median(timer.times)) if timer.times else float("nan"), stopped, str(budget))
+
+
+def _build_data(cfg):
+    """(data module, IMU normalisation stats) for ``cfg`` (``train.build_data``; builds the cache if needed)."""
+    from transfusionodom import train
+
+    data, norm_stats = train.build_data(cfg)[:2]
+    return data, norm_stats
+
+
+# --------------------------------------------------------------------------- prediction
+
+
+def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
+    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity) + ``out/NN_sigma.txt``."""
+    from transfusionodom import predict
+
+    module = predict.load_module(checkpoint)
+    predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
+                            predict.model_pair_fn(module), progress=progress)
+    return Path(out)
+
+
+
+# --------------------------------------------------------------------------- one case
+
+
+@dataclass
+class Case:
+    """One row of an experiment: a name, the case YAML (or None) and extra overrides."""
+
+    name: str
+    yaml: Optional[str] = None
+    overrides: list[str] = field(default_factory=list)
+    paper: dict = field(default_factory=dict)          # the paper's numbers for this row
+    label: str = ""
+
+
+def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, out: Path,
+             eval_train: bool = False, seed: int = 0, extra_overrides: Sequence[str] = (),
+             progress: bool = False, keep_frames: bool = False) -> dict:
+    """Train, predict and evaluate one case into ``out/<case.name>``; a record, ``status`` ok|failed.
+
+    ``eval_train`` also predicts and scores the training worlds (the ablation's train columns).
+    ``keep_frames`` keeps the per-frame rotation errors of the test worlds (rotation box plot).
+    """
+    rec: dict = {"case": case.name, "label": case.label or case.name, "yaml": case.yaml,
+                 "paper": case.paper, "status": "failed", "seed": seed}
+    t0 = time.perf_counter()
+    case_dir = Path(out) / case.name
+    try:
+        split = usable_split(data, split, log=lambda m: None)
+        cfg, ovs = case_config(base, case.yaml, split, data,
+                               [*cpu_overrides(), "trainer.log_every_n_steps=2", *extra_overrides, *case.overrides],
+                               seed=seed)
+        from transfusionodom import config as config_mod
+
+        rec["overrides"] = ovs
+        rec["config"] = config_mod.to_dict(cfg)
+        run_dir = case_dir / "run"
+        if run_dir.exists():
+            import shutil
+
+            shutil.rmtree(run_dir)     # a case re-run starts afresh (no stale checkpoints)
+        ensure_cache(cfg, split.all(), progress=progress)
+        tr = train_case(cfg, run_dir, budget, progress=progress)
+        rec["train"] = {"steps": tr.steps, "epochs": tr.epochs, "seconds": round(tr.seconds, 2),
+                        "step_seconds": tr.step_seconds, "checkpoint": str(tr.checkpoint), "stopped_by": tr.stopped_by,
+                        "budget_run": tr.budget}
+        pred_dir = case_dir / "pred"
+        seqs = list(split.test) + (list(split.train) if eval_train else [])
+        predict_case(tr.checkpoint, data, seqs, pred_dir, progress=progress)
+        gts = load_gt(data, seqs)
+        preds = load_pred(pred_dir, seqs)
+        rec["test"] = summarize({s: gts[s] for s in split.test}, {s: preds[s] for s in split.test})
+        if eval_train:
+            rec["train_metrics"] = summarize({s: gts[s] for s in split.train}, {s: preds[s] for s in split.train})
+        if keep_frames:
+            rec["rot_err_deg"] = per_frame_rotation_error_deg({s: gts[s] for s in split.test},
+                                                              {s: preds[s] for s in split.test}).tolist()
+        from transfusionodom.report import read_scalars
+
+        sc = read_scalars(run_dir)
+        rec["curves"] = {k: sc[k] for k in ("train/loss_step", "train/loss_epoch", "val/loss", "val/loss_epoch",
+                                            "val/t_rel") if k in sc}
+        finite = all(np.isfinite(v) for v in (rec["test"]["all"]["ate_rmse"], rec["test"]["all"]["attitude_rmse_deg"]))
+        rec["status"] = "ok" if finite else "failed"
+        if not finite:
+            rec["error"] = "non-finite metrics"
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:   # a failing case is recorded and the experiment goes on
+        rec["error"] = f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:500]
+        rec["traceback"] = traceback.format_exc(limit=8)
+    rec["seconds"] = round(time.perf_counter() - t0, 2)
+    return rec
