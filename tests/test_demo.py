@@ -9,7 +9,8 @@ import shutil
 
 import pytest
 
-from transfusionodom import demo
+from transfusionodom.cli import main
+from transfusionodom.demo import pipeline, plan, report
 from transfusionodom.experiments import simulate
 from transfusionodom.report import is_png
 
@@ -30,13 +31,13 @@ def _result(fused_t, fused_ate, other_t, other_ate):
 
 
 def test_comparisons_are_computed_both_ways():
-    worse = demo.comparisons(_result(5.0, 9.0, 3.0, 4.0))
+    worse = report.comparisons(_result(5.0, 9.0, 3.0, 4.0))
     assert "t_rel does NOT beat (5.00 vs 3.00 %)" in worse[0] and "ATE does NOT beat" in worse[0]
-    better = demo.comparisons(_result(1.0, 2.0, 3.0, 4.0))
+    better = report.comparisons(_result(1.0, 2.0, 3.0, 4.0))
     assert "t_rel beats (1.00 vs 3.00 %)" in better[0] and "ATE beats (2.00 vs 4.00 m)" in better[0]
-    nan = demo.comparisons(_result(float("nan"), 2.0, 3.0, 4.0))
+    nan = report.comparisons(_result(float("nan"), 2.0, 3.0, 4.0))
     assert "t_rel" not in nan[0] and "ATE beats" in nan[0]        # no segments: only ATE compared
-    assert "no prediction" in demo.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
+    assert "no prediction" in report.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
 def _per_length(values, segments=5):
@@ -47,11 +48,11 @@ def test_comparisons_name_the_segment_lengths_a_baseline_wins():
     res = _result(5.0, 2.0, 6.0, 4.0)
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "200": 5.0, "800": 3.0})
     res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 2.0, "200": 6.0, "800": 10.0})
-    line = demo.comparisons(res)[0]
+    line = report.comparisons(res)[0]
     assert "t_rel beats (5.00 vs 6.00 %)" in line and "does NOT beat it on the 100 m segments" in line
     res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 8.0, "200": 6.0, "800": 10.0})
-    assert "segments" not in demo.comparisons(res)[0]              # better at every length: nothing to add
-    table = demo.length_table(res)
+    assert "segments" not in report.comparisons(res)[0]              # better at every length: nothing to add
+    table = report.length_table(res)
     assert "| t_rel % over | 100 m | 200 m | 800 m |" in table and "| zero motion | 8.00 | 6.00 | 10.00 |" in table
     assert "| segments | 5 | 5 | 5 |" in table
 
@@ -60,13 +61,13 @@ def test_missing_segment_lengths_are_named():
     res = _result(5.0, 2.0, 6.0, 4.0)
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "700": float("nan"),
                                                                 "800": float("nan")})
-    assert demo.missing_lengths(res) == ["700", "800"]
+    assert report.missing_lengths(res) == ["700", "800"]
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0})
-    assert demo.missing_lengths(res) == []
+    assert report.missing_lengths(res) == []
 
 
 def test_default_test_worlds_hold_every_devkit_segment_length():
-    spec = demo.default_spec()
+    spec = plan.default_spec()
     assert spec.frames_test >= 1100 and spec.val_frames() < spec.frames_test   # KITTI 06/07 have 1101 frames
     assert simulate.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
 
@@ -78,7 +79,7 @@ def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
     from transfusionodom.metrics import KITTI_LENGTHS, path_distances
     from transfusionodom.sim.simulate import ground_truth
 
-    spec = demo.default_spec()
+    spec = plan.default_spec()
     for seq in spec.split().test:   # the trajectories only (no ray casting): ~1.5 s a world
         sc = ground_truth(seq, spec.frames_test, spec.seed + TEST_SEED_OFFSET, "town")
         assert path_distances(sc.poses())[-1] > max(KITTI_LENGTHS), seq
@@ -86,26 +87,26 @@ def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
 
 
 def test_calibration_words_follow_the_coverage():
-    assert "too large" in demo.calibration_word(0.99)
-    assert "too small" in demo.calibration_word(0.2)
-    assert "calibrated" in demo.calibration_word(0.7)
+    assert "too large" in report.calibration_word(0.99)
+    assert "too small" in report.calibration_word(0.2)
+    assert "calibrated" in report.calibration_word(0.7)
 
 
 def test_budget_plan_fits_the_minutes():
-    assert demo.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
-    assert demo.reserve_seconds(800, 40, 900.0) < demo.reserve_seconds(2600, 40, 900.0)
-    plan = demo.plan_budget(900.0, 150.0, demo.reserve_seconds(2600, 40, 900.0))   # the demo's two test worlds
-    assert 150 < plan.reserve_s < 300
-    train = plan.fused_s + sum(plan.unimodal_cap_s.values())
-    assert abs(150.0 + plan.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
-    assert plan.fused_s > plan.unimodal_cap_s["lidar_only"] > plan.unimodal_cap_s["imu_only"]
-    two = demo.plan_budget(900.0, 150.0, plan.reserve_s, lanes=2)
+    assert plan.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
+    assert plan.reserve_seconds(800, 40, 900.0) < plan.reserve_seconds(2600, 40, 900.0)
+    one = plan.plan_budget(900.0, 150.0, plan.reserve_seconds(2600, 40, 900.0))   # the demo's two test worlds
+    assert 150 < one.reserve_s < 300
+    train = one.fused_s + sum(one.unimodal_cap_s.values())
+    assert abs(150.0 + one.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
+    assert one.fused_s > one.unimodal_cap_s["lidar_only"] > one.unimodal_cap_s["imu_only"]
+    two = plan.plan_budget(900.0, 150.0, one.reserve_s, lanes=2)
     left = 900.0 - 150.0 - two.reserve_s
     lane2 = sum(two.unimodal_cap_s.values())
     assert two.lanes == 2 and max(two.fused_s, lane2) <= left + 1e-6   # both lanes end inside the budget
-    assert two.fused_s > 1.9 * plan.fused_s                            # side by side: ~2x the fused time
-    assert "at the same time" in two.describe() and "after it" in plan.describe()
-    assert demo.lane_threads(2) == (1, 1) and demo.lane_threads(5) == (2, 3) and demo.lane_threads(1) == (1, 1)
+    assert two.fused_s > 1.9 * one.fused_s                            # side by side: ~2x the fused time
+    assert "at the same time" in two.describe() and "after it" in one.describe()
+    assert plan.lane_threads(2) == (1, 1) and plan.lane_threads(5) == (2, 3) and plan.lane_threads(1) == (1, 1)
 
 
 def test_simulated_dataset_is_reused_when_the_spec_matches(sim):
@@ -125,11 +126,11 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     data, split = sim
     out = tmp_path / "demo"
     shutil.copytree(data, out / "data", ignore=shutil.ignore_patterns("cache"))  # simulated once per session
-    state = demo.demo(out, minutes=0.4, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2,
+    state = pipeline.demo(out, minutes=0.4, base="tiny", spec=TINY_SPEC, progress=False, attention_pairs=2,
                       extra_overrides=["trainer.log_every_n_steps=1"], threads=2, lanes=lanes)
     assert state["training"]["fused"]["status"] == "ok", state["failures"]
     assert state["plan"].count("at the same time" if lanes == 2 else "after it") == 1
-    for name in demo.LEARNED:                                       # the demo predicts with the last checkpoint
+    for name in plan.LEARNED:                                       # the demo predicts with the last checkpoint
         assert state["training"][name]["checkpoint_kind"] == "last", name
     assert not state["failures"], state["failures"]
     res = state["evaluation"]
@@ -138,7 +139,7 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
         for s in split.test:
             assert math.isfinite(m["sequences"][s]["ate_rmse"]), name
     md = (out / "report.md").read_text()
-    for label in demo.LABELS.values():
+    for label in plan.LABELS.values():
         assert f"| {label} |" in md                                 # a metrics row per method
     assert md.count("fused vs **") == 6                             # one computed statement per baseline
     assert "| t_rel % over | 100 m |" in md and "| segments |" in md    # the by-length table
@@ -163,3 +164,60 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
         assert planned["lidar_only"] == planned["imu_only"] == planned["fused"] > 0, planned
         assert all(v["steps"] > 0 for v in doc["training"].values())
     assert "machine" in doc["provenance"] and doc["split"]["test"] == split.test
+    # the report is a function of the results JSON: --report-only writes it again, byte for byte
+    written = {name: (out / name).read_bytes() for name in ("report.md", "report.html")}
+    for name in written:
+        (out / name).unlink()
+    assert main(["demo", "--report-only", str(out)]) == 0
+    assert {name: (out / name).read_bytes() for name in written} == written
+
+
+def _fake_run(out):
+    """A finished demo run's results without running one: demo.json and eval/metrics.json of two
+    short straight trajectories (too short for a KITTI segment: t_rel NaN, null in the JSON)."""
+    import numpy as np
+
+    from transfusionodom.evaluate import evaluate_poses
+
+    gt = np.tile(np.eye(4), (30, 1, 1))
+    gt[:, 2, 3] = np.arange(30) * 1.0
+    zero = np.tile(np.eye(4), (30, 1, 1))
+    res = evaluate_poses({"05": gt}, {"fused": {"05": gt * 1.0}, "zero": {"05": zero}}, out_dir=out / "eval",
+                         plots=False)
+    prov = {"machine": {"cpu": "test cpu", "cores": 2, "memory_gb": 4.0, "gpu": None}, "torch": "t",
+            "torch_threads": 1, "lightning": "l", "transfusionodom": "v", "git_commit": None}
+    state = {"provenance": prov, "base": "tiny", "budget_s": 60.0, "failures": ["baseline imu: boom"],
+             "training": {"fused": {"status": "ok", "steps": 3, "epochs": 1, "seconds": 2.5,
+                                    "step_seconds": float("nan"), "checkpoint_kind": "last", "budget_run": "3 steps"}},
+             "data_text": "two fake worlds.", "config_text": "Scale: tiny.", "overrides": ["a=1"],
+             "plan": "Plan: fake.", "stages": {"simulate worlds": 1.25}, "total_s": 12.4, "report_total_s": 12.4,
+             "reliance": {"sequences": ["05"], "pairs": 29, "variants": {
+                 "as recorded": {a: {"slope": float("nan"), "rmse": 0.5} for a in ("x", "y", "z", "roll", "pitch", "yaw")}},
+                 "forward_mean": {"as recorded": 1.0, "ground truth": 1.0}},
+             "evaluation": res}
+    from transfusionodom.demo.pipeline import write_results
+    from transfusionodom.experiments.splits import Split
+
+    write_results(out, state, Split(["00"], [], ["05"]), TINY_SPEC)
+    return state
+
+
+def test_report_only_rebuilds_the_report_from_the_results_json(tmp_path):
+    state = _fake_run(tmp_path)
+    md_ref, html_ref = (p.read_text() for p in report.build_report(tmp_path, state))   # from the objects in memory
+    assert "| TransFusionOdom (fused) |" in md_ref and "Total wall time: 12 s" in md_ref
+    assert "n/a" in md_ref and "baseline imu: boom" in md_ref          # NaN metrics, failures
+    (tmp_path / "report.md").unlink()
+    assert main(["demo", "--report-only", str(tmp_path)]) == 0
+    assert (tmp_path / "report.md").read_text() == md_ref and (tmp_path / "report.html").read_text() == html_ref
+    assert not (tmp_path / "runs").exists()                            # nothing was run
+
+
+def test_report_only_refuses_a_folder_that_is_not_a_finished_run(tmp_path, capsys):
+    assert main(["demo", "--report-only", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "nowhere" in err
+    (tmp_path / "demo.json").write_text("{not json")
+    assert main(["demo", "--report-only", str(tmp_path)]) == 2
+    assert "demo.json" in capsys.readouterr().err
+    assert not (tmp_path / "report.md").exists()

@@ -1,11 +1,12 @@
-"""Attention statistics, overlays and SMAF summaries (interpret_stats), their plots, and `tfodom attention`."""
+"""Attention statistics, overlays and SMAF summaries (interpret.cross_attention, interpret.smaf), their plots, and `tfodom attention`."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from transfusionodom import interpret_stats as S
+from transfusionodom.interpret import cross_attention as S
+from transfusionodom.interpret import smaf
 
 
 def _hand_built(n_l: int = 6, n_i: int = 4) -> np.ndarray:
@@ -113,15 +114,15 @@ def test_pool_to_grid_matches_torch_adaptive_avg_pool():
 def test_smaf_means_and_turning_spans():
     v = np.stack([np.full((2, 3), 0.2), np.full((2, 3), 0.4)])
     n = 1 - v
-    m = S.smaf_means([(v, n), (v[:, :1, :1], n[:, :1, :1])])
+    m = smaf.smaf_means([(v, n), (v[:, :1, :1], n[:, :1, :1])])
     assert m.shape == (2, 2, 2)
     np.testing.assert_allclose(m[:, 0, 0], [0.2, 0.4])
     np.testing.assert_allclose(m[:, 1, 1], [0.8, 0.6])
-    assert S.turning_spans([0, 1, 1, 0, 0, 1]) == [(1, 3), (5, 6)]
+    assert smaf.turning_spans([0, 1, 1, 0, 0, 1]) == [(1, 3), (5, 6)]
     T = np.tile(np.eye(4), (2, 1, 1))
     c, s = np.cos(0.1), np.sin(0.1)
     T[1, :2, :2] = [[c, -s], [s, c]]
-    np.testing.assert_allclose(S.yaw_rates(T, np.array([0.1, 0.1])), [0.0, 1.0])
+    np.testing.assert_allclose(smaf.yaw_rates(T, np.array([0.1, 0.1])), [0.0, 1.0])
 
 
 # ----------------------------------------------------------------------------- tiny model
@@ -140,7 +141,7 @@ def tiny_model():
 def _pairs(n: int, turning_from: int = 3):
     import torch
 
-    from transfusionodom.interpret import Pair
+    from transfusionodom.interpret.attention import Pair
 
     g = torch.Generator().manual_seed(1)
     out = []
@@ -155,7 +156,7 @@ def _pairs(n: int, turning_from: int = 3):
 
 
 def test_attention_capture_does_not_change_the_prediction(tiny_model):
-    from transfusionodom.interpret import forward_both
+    from transfusionodom.interpret.attention import forward_both
 
     model, _ = tiny_model
     plain, captured = forward_both(model, _pairs(1)[0].inputs)
@@ -165,7 +166,7 @@ def test_attention_capture_does_not_change_the_prediction(tiny_model):
 
 
 def test_recorded_token_grids_match_token_counts_and_attention_shape(tiny_model):
-    from transfusionodom.interpret import analyse, lidar_grid
+    from transfusionodom.interpret.attention import analyse, lidar_grid
 
     model, cfg = tiny_model
     res = analyse(model, _pairs(2))
@@ -182,7 +183,7 @@ def test_recorded_token_grids_match_token_counts_and_attention_shape(tiny_model)
 def test_figures_and_data_written_for_a_short_sequence(tiny_model, tmp_path):
     import json
 
-    from transfusionodom.interpret import analyse, write_outputs
+    from transfusionodom.interpret.attention import analyse, write_outputs
 
     model, _ = tiny_model
     res = analyse(model, _pairs(6), show_frame=4)
@@ -208,7 +209,7 @@ def test_figures_and_data_written_for_a_short_sequence(tiny_model, tmp_path):
 
 def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
     from transfusionodom.errors import UserError
-    from transfusionodom.interpret import analyse, parse_frames, write_outputs
+    from transfusionodom.interpret.attention import analyse, parse_frames, write_outputs
 
     model, _ = tiny_model
     res = analyse(model, _pairs(1))
@@ -250,7 +251,7 @@ def test_single_stage_model_names_its_transformer_by_layer(tmp_path):
 
     from transfusionodom.config import load_config
     from transfusionodom.errors import UserError
-    from transfusionodom.interpret import analyse, write_outputs
+    from transfusionodom.interpret.attention import analyse, write_outputs
     from transfusionodom.model.network import model_from_config
 
     torch.manual_seed(0)

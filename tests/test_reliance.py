@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
-from transfusionodom import reliance
+from transfusionodom.interpret import reliance
 from transfusionodom.geometry import euler_to_matrix
 
 

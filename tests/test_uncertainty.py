@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from transfusionodom import uncertainty as U
+from transfusionodom.interpret import uncertainty as U
 from transfusionodom.io.formats import write_calib, write_poses
 
 

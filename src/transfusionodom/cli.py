@@ -16,17 +16,17 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("transfusionodom.sim.cli", "simulate LiDAR/IMU/camera sequences in KITTI layout"),
     "scan": ("transfusionodom.preprocess.cli_scan", "project one .bin scan to vertex/range/normal maps"),
-    "preprocess": ("transfusionodom.preprocess.cache", "pre-process a dataset into a cache"),
+    "preprocess": ("transfusionodom.preprocess.cli_preprocess", "pre-process a dataset into a cache"),
     "model-info": ("transfusionodom.model.info", "parameters, FLOPs, shapes and tokens of a config"),
     "train": ("transfusionodom.train", "train a model from a config"),
     "predict": ("transfusionodom.predict", "predict trajectories (KITTI format) with sigmas"),
     "baseline": ("transfusionodom.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
     "evaluate": ("transfusionodom.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),
-    "attention": ("transfusionodom.interpret", "attention matrices, cross-attention stats, overlays, SMAF"),
-    "reliance": ("transfusionodom.reliance", "which input each predicted axis follows (LiDAR held still, IMU at its mean)"),
-    "uncertainty": ("transfusionodom.uncertainty", "per-axis error vs predicted sigma and calibration"),
+    "attention": ("transfusionodom.interpret.attention", "attention matrices, cross-attention stats, overlays, SMAF"),
+    "reliance": ("transfusionodom.interpret.reliance", "which input each predicted axis follows (LiDAR held still, IMU at its mean)"),
+    "uncertainty": ("transfusionodom.interpret.uncertainty", "per-axis error vs predicted sigma and calibration"),
     "experiment": ("transfusionodom.experiments", "the paper's experiments: ablation, rotation, modalities"),
-    "demo": ("transfusionodom.demo", "the end-to-end demo: simulate, train, predict, evaluate, report"),
+    "demo": ("transfusionodom.demo.cli", "the end-to-end demo: simulate, train, predict, evaluate, report"),
     "bench": ("transfusionodom.bench", "speed benchmarks (model, preprocess, simulator, loader)"),
 }
 

@@ -125,7 +125,8 @@ def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cac
     ``{seq: SequencePairs}`` (every consecutive pair, IMU normalised with ``norm_stats``)."""
     from transfusionodom.data.datamodule import imu_image_size
     from transfusionodom.data.windows import SequencePairs
-    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
+    from transfusionodom.preprocess.cache import load_cache, preprocess
+    from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh, read_manifest
     from transfusionodom.preprocess.imu_image import ImuNormalizer
 
     data = Path(data)

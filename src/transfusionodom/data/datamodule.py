@@ -18,7 +18,8 @@ from torch.utils.data import DataLoader
 
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
-from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
+from transfusionodom.preprocess.cache import load_cache, preprocess
+from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh, read_manifest
 from transfusionodom.preprocess.imu_image import ImuNormalizer
 from transfusionodom.data.windows import (SequencePairs, WindowDataset, collate_windows, fit_normalizer,
                                           tune_malloc, worker_init)

@@ -92,7 +92,8 @@ def cpu_overrides() -> list[str]:
 
 def ensure_cache(cfg, seqs: Sequence[str], progress: bool = True, workers: int = 1) -> Path:
     """The cache folder of ``cfg`` holding fresh copies of ``seqs`` (built or completed here)."""
-    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, preprocess
+    from transfusionodom.preprocess.cache import preprocess
+    from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh
 
     out = cache_dir_for(cfg)
     seqs = list(dict.fromkeys(seqs))

@@ -1,4 +1,4 @@
-"""The pre-processing cache: ``tfodom preprocess --data DIR --out CACHE``.
+"""The pre-processing cache: ``tfodom preprocess --data DIR --out CACHE`` (:mod:`.cli_preprocess`).
 
 Every sequence is pre-processed once (paper Sec. III.A: vertex and normal maps,
 SG-filtered IMU resampled to gamma rows a pair) into memory-mappable ``.npy``
@@ -23,111 +23,29 @@ data module from these arrays.
 
 A cache is refused (:class:`UserError`, "re-run tfodom preprocess") when its
 version, pre-processing config, source or input files (size + mtime of every file
-a sequence was read from) differ from what the caller has.
+a sequence was read from) differ from what the caller has: keys, fingerprints and
+the manifest checks are :mod:`transfusionodom.preprocess.manifest`; this module builds
+the arrays (:func:`preprocess`) and memory-maps them (:func:`load_cache`).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import Sequence, list_sequences, open_sequence, warn
+from transfusionodom.preprocess.manifest import (CACHE_VERSION, MANIFEST, VERTEX_DTYPES, cache_config, check_manifest,
+                                                 file_groups, fingerprint, read_manifest, reusable_sequences,
+                                                 source_options)
 
-CACHE_VERSION = 1
-MANIFEST = "manifest.json"
-# PreprocessConfig fields applied when the cache is read (not baked into the arrays)
-LOAD_TIME_FIELDS = ("imu_height", "imu_width", "imu_channels")
-VERTEX_DTYPES = ("float16", "float32")
 CHUNK = 64            # frames per parallel task
-
-
-# --------------------------------------------------------------------------- config keys
-
-def cache_config(pcfg) -> dict:
-    """The PreprocessConfig fields that shape the cached arrays (all but the IMU image size)."""
-    d = asdict(pcfg) if not isinstance(pcfg, dict) else dict(pcfg)
-    return {k: v for k, v in d.items() if k not in LOAD_TIME_FIELDS}
-
-
-def source_options(cfg) -> dict:
-    """What a source needs beyond root and sequence name, from ``cfg.data``."""
-    opts = {}
-    if cfg.data.source == "kitti":
-        opts["imu_source"] = cfg.data.imu_source
-        if cfg.data.imu_root:
-            opts["imu_root"] = cfg.data.imu_root
-    elif cfg.data.source == "gazebo":
-        opts["imu"] = cfg.data.imu_source != "none"
-    return opts
-
-
-def cache_key(cfg, vertex_dtype: str = "float16") -> str:
-    blob = json.dumps({"v": CACHE_VERSION, "pre": cache_config(cfg.preprocess), "source": cfg.data.source,
-                       "imu": cfg.data.imu_source, "vertex": vertex_dtype}, sort_keys=True)
-    return hashlib.sha1(blob.encode()).hexdigest()[:10]
-
-
-def cache_dir_for(cfg) -> Path:
-    """``cfg.data.cache``, or ``<data.root>/cache/<key of the pre-processing config>``."""
-    if cfg.data.cache:
-        return Path(cfg.data.cache)
-    return Path(cfg.data.root) / "cache" / cache_key(cfg)
-
-
-# --------------------------------------------------------------------------- fingerprints
-
-def _rel(p: Path, root: Path) -> str:
-    try:
-        return str(p.resolve().relative_to(root.resolve()))
-    except ValueError:
-        return str(p.resolve())
-
-
-def fingerprint(files, root: Path) -> dict:
-    """Hash of (path relative to ``root``, size, mtime_ns) of each file: changes when any input changes."""
-    h = hashlib.sha1()
-    total = 0
-    for p in sorted(Path(f) for f in files):
-        try:
-            st = p.stat()
-        except FileNotFoundError:
-            h.update(f"{_rel(p, root)}\0missing\n".encode())
-            continue
-        total += st.st_size
-        h.update(f"{_rel(p, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return {"sha1": h.hexdigest(), "files": len(files), "bytes": total}
-
-
-def file_groups(files, root: Path) -> list[dict]:
-    """Compact description of a file list: per folder, a suffix when every such file is included, else names."""
-    by: dict[tuple[Path, str], list[Path]] = {}
-    for f in files:
-        f = Path(f)
-        by.setdefault((f.parent, f.suffix), []).append(f)
-    groups = []
-    for (parent, suffix), fs in sorted(by.items(), key=lambda kv: str(kv[0])):
-        every = sorted(parent.glob(f"*{suffix}")) if suffix else []
-        if len(fs) > 3 and sorted(fs) == every:
-            groups.append({"dir": _rel(parent, root), "suffix": suffix})
-        else:
-            groups.append({"dir": _rel(parent, root), "names": sorted(f.name for f in fs)})
-    return groups
-
-
-def expand_groups(groups: list[dict], root: Path) -> list[Path]:
-    out = []
-    for g in groups:
-        d = Path(g["dir"]) if os.path.isabs(g["dir"]) else root / g["dir"]
-        out += sorted(d.glob(f"*{g['suffix']}")) if "suffix" in g else [d / n for n in g["names"]]
-    return out
 
 
 # --------------------------------------------------------------------------- IMU windows
@@ -284,28 +202,6 @@ def _alloc(path: Path, dtype, shape) -> None:
     a = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
     del a
 
-
-def _reusable(out: Path, cfg, vertex_dtype: str) -> dict[str, dict]:
-    """Sequences of an existing cache at ``out`` that are fresh for ``cfg`` (same config, unchanged inputs)."""
-    if not (out / MANIFEST).is_file():
-        return {}
-    try:
-        m = read_manifest(out)
-        if m.get("vertex_dtype") != vertex_dtype:
-            return {}
-        check_manifest(m, cfg, out, [], check_sources=False)
-    except UserError:
-        return {}
-    root = Path(cfg.data.root)
-    if Path(m["data_root"]).resolve() != root.resolve():
-        return {}
-    keep = {}
-    for name, info in m["sequences"].items():
-        if fingerprint(expand_groups(info["inputs"], root), root)["sha1"] == info["fingerprint"]["sha1"]:
-            keep[name] = info
-    return keep
-
-
 def _link_tree(src: Path, dst: Path) -> None:
     import shutil
 
@@ -357,7 +253,7 @@ def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int
         raise UserError("no sequences found", root)
     pcfg = cache_config(cfg.preprocess)
     H, W = int(pcfg["height"]), int(pcfg["width"])
-    old = {} if force else _reusable(out, cfg, vertex_dtype)
+    old = {} if force else reusable_sequences(out, cfg, vertex_dtype)
 
     # open and check everything before writing anything
     opened: dict[str, Sequence] = {}
@@ -444,10 +340,10 @@ def _worker_init() -> None:
     import warnings
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    warnings.formatwarning = _format_warning
+    warnings.formatwarning = format_warning
 
-
-def _format_warning(message, category, filename, lineno, line=None) -> str:
+def format_warning(message, category, filename, lineno, line=None) -> str:
+    """``tfodom: warning: MESSAGE``: one line a warning (``warnings.formatwarning``)."""
     return f"tfodom: warning: {message}\n"
 
 
@@ -474,53 +370,6 @@ class CachedSequence:
     @property
     def n_pairs(self) -> int:
         return len(self.times) - 1
-
-
-def read_manifest(cache_dir: str | Path) -> dict:
-    cache_dir = Path(cache_dir)
-    path = cache_dir / MANIFEST
-    if not path.is_file():
-        raise UserError("no pre-processed cache here (no manifest.json); run `tfodom preprocess "
-                        "--data DATA --out CACHE` first", cache_dir)
-    try:
-        m = json.loads(path.read_text())
-    except ValueError as exc:
-        raise UserError(f"manifest is not valid JSON ({exc}); re-run `tfodom preprocess`", path) from None
-    if m.get("version") != CACHE_VERSION:
-        raise UserError(f"cache version {m.get('version')} but this tfodom reads version {CACHE_VERSION}; "
-                        "re-run `tfodom preprocess`", path)
-    return m
-
-
-def check_manifest(m: dict, cfg, cache_dir: Path, seqs=None, check_sources: bool = True) -> None:
-    """Refuse a cache made with another config or from input files that changed since."""
-    rerun = "; re-run `tfodom preprocess` (the cache is stale)"
-    path = cache_dir / MANIFEST
-    want = cache_config(cfg.preprocess)
-    diff = [f"preprocess.{k}: cache {m['preprocess'].get(k)!r}, config {v!r}"
-            for k, v in want.items() if m["preprocess"].get(k) != v]
-    if diff:
-        raise UserError(f"made with another pre-processing config ({'; '.join(diff)}){rerun}", path)
-    if m["source"] != cfg.data.source:
-        raise UserError(f"made from source {m['source']!r}, config says {cfg.data.source!r}{rerun}", path)
-    if cfg.data.source == "kitti" and m["imu_source"] != cfg.data.imu_source:
-        raise UserError(f"made with imu_source {m['imu_source']!r}, config says {cfg.data.imu_source!r}{rerun}", path)
-    missing = [s for s in (seqs or []) if s not in m["sequences"]]
-    if missing:
-        raise UserError(f"sequences {missing} are not in the cache (it has {sorted(m['sequences'])}){rerun}", path)
-    root = Path(m["data_root"])
-    if not check_sources:
-        return
-    if not root.is_dir():
-        warn(f"{path}: the data it was made from ({root}) is not here; its freshness is not checked")
-        return
-    for name in (seqs or m["sequences"]):
-        info = m["sequences"][name]
-        now = fingerprint(expand_groups(info["inputs"], root), root)
-        if now["sha1"] != info["fingerprint"]["sha1"]:
-            raise UserError(f"the input files of sequence {name} under {root} changed since the cache "
-                            f"was made ({info['fingerprint']['files']} files then, {now['files']} now){rerun}", path)
-
 
 def load_cache(cache_dir: str | Path, cfg=None, seqs=None, check_sources: bool = True) -> dict[str, CachedSequence]:
     """Memory-map the arrays of a cache: ``{name: CachedSequence}`` for ``seqs`` (default: all).
@@ -553,67 +402,3 @@ def load_cache(cache_dir: str | Path, cfg=None, seqs=None, check_sources: bool =
             poses=None if (a := arr("poses", False)) is None else np.asarray(a),
             rgb=arr("rgb", False), depth=arr("depth", False))
     return out
-
-
-def is_fresh(cache_dir: str | Path, cfg, seqs=None) -> bool:
-    """True when ``cache_dir`` holds a cache that :func:`load_cache` would accept for ``cfg``."""
-    try:
-        m = read_manifest(cache_dir)
-        check_manifest(m, cfg, Path(cache_dir), seqs)
-    except UserError:
-        return False
-    return True
-
-
-# --------------------------------------------------------------------------- command
-
-def add_arguments(p) -> None:
-    p.add_argument("--data", required=True, help="dataset root (KITTI odometry layout, or Gazebo layout with --source gazebo)")
-    p.add_argument("--out", default=None, help="cache folder (default: data.cache, else DATA/cache/<config key>)")
-    p.add_argument("--config", default=None, help="YAML config (its preprocess and data sections are used)")
-    p.add_argument("--seqs", nargs="+", default=None, help="sequences to pre-process (default: all found)")
-    p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="parallel processes")
-    p.add_argument("--source", choices=("kitti", "gazebo"), default=None, help="override data.source")
-    p.add_argument("--imu-source", choices=("oxts", "mat", "none"), default=None, help="override data.imu_source")
-    p.add_argument("--imu-root", default=None, help="override data.imu_root (OXTS drives or NN.mat files)")
-    p.add_argument("--vertex-dtype", choices=VERTEX_DTYPES, default="float16",
-                   help="storage of the vertex map (float16: <= 3.1 cm error at 64-120 m; see docs/data.md)")
-    p.add_argument("--force", action="store_true", help="rebuild every sequence, even those still up to date")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", help="config overrides key=value (e.g. preprocess.height=60)")
-
-
-def run(args) -> int:
-    import warnings
-
-    from transfusionodom.config import load_config
-
-    warnings.formatwarning = _format_warning
-    overrides = list(args.overrides) + [f"data.root={args.data}"]
-    if args.source:
-        overrides.append(f"data.source={args.source}")
-    if args.imu_source:
-        overrides.append(f"data.imu_source={args.imu_source}")
-    if args.imu_root:
-        overrides.append(f"data.imu_root={args.imu_root}")
-    cfg = load_config(args.config, overrides)
-    if not Path(args.data).is_dir():
-        raise UserError("data folder not found", args.data)
-    if args.workers < 1:
-        raise UserError(f"--workers must be >= 1, got {args.workers}")
-    if args.seqs and any("=" in v for v in args.seqs):
-        raise UserError(f"--seqs {' '.join(args.seqs)}: put key=value overrides before --seqs")
-    out = Path(args.out) if args.out else cache_dir_for(cfg)
-    rep = preprocess(cfg, out, args.seqs, args.workers, args.vertex_dtype,
-                     progress=not args.no_progress, force=args.force)
-    if rep.up_to_date:
-        print(f"{out}: up to date ({', '.join(rep.reused)}); --force rebuilds it")
-        return 0
-    msg = f"{out}: built {', '.join(rep.built)} ({rep.frames} frames, {rep.seconds:.1f} s, " \
-          f"{rep.frames / max(rep.seconds, 1e-9):.1f} frames/s)"
-    if rep.reused:
-        msg += f"; kept {', '.join(rep.reused)}"
-    if rep.skipped:
-        msg += f"; skipped {', '.join(rep.skipped)} (no IMU)"
-    print(msg)
-    return 0

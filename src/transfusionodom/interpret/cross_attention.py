@@ -1,4 +1,4 @@
-"""Statistics of the fusion's attention and SMAF masks (paper Sec. IV.B), on plain arrays.
+"""Statistics of the fusion's cross-attention (paper Sec. IV.B), on plain arrays.
 
 Token layout (ARCHITECTURE.md, model output): the Transformer T_l of fusion stage l sees
 ``M = n_lidar + n_imu`` tokens, LiDAR first; ``attention[l]`` is (N, heads, M, M), row =
@@ -227,29 +227,3 @@ def overlay(att: np.ndarray, modality: str, index: int, n_lidar: int,
     imu = row[n_lidar:].reshape(grid_imu)
     own, other = (lid, imu) if modality == "lidar" else (imu, lid)
     return Overlay(modality, int(index), other, own, float(own.sum()))
-
-
-# ----------------------------------------------------------------------------- SMAF and turns
-def smaf_means(smaf_masks: list) -> np.ndarray:
-    """Per-sample spatial mean of each layer's vertex and normal masks.
-
-    ``smaf_masks``: list over layers of (mask_v, mask_n), each (N, H_l, W_l).
-    Returns (N, layers, 2): [..., 0] vertex, [..., 1] normal.
-    """
-    return np.stack([np.stack([np.asarray(v).reshape(len(v), -1).mean(1),
-                               np.asarray(n).reshape(len(n), -1).mean(1)], axis=-1)
-                     for v, n in smaf_masks], axis=1)
-
-
-def yaw_rates(f2f_velo: np.ndarray, dt: np.ndarray) -> np.ndarray:
-    """Yaw rate (rad/s) of each pair from its GT f2f pose (LiDAR frame, z up) and duration (s)."""
-    R = np.asarray(f2f_velo)[:, :3, :3]
-    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-    return yaw / np.asarray(dt, dtype=np.float64)
-
-
-def turning_spans(turning: np.ndarray) -> list[tuple[int, int]]:
-    """Runs of True as half-open index spans [a, b)."""
-    t = np.asarray(turning, dtype=bool).astype(np.int8)
-    d = np.diff(np.concatenate([[0], t, [0]]))
-    return list(zip(np.nonzero(d == 1)[0].tolist(), np.nonzero(d == -1)[0].tolist()))

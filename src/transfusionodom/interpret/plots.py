@@ -1,7 +1,7 @@
 """Figures of the fusion's attention and SMAF masks (paper Fig. 8a, 10, 11), from arrays.
 
 Each function returns a matplotlib Figure; :func:`save` writes PNG (and PDF) atomically.
-The numbers behind each figure are saved by the caller (interpret.py) beside it.
+The numbers behind each figure are saved by the caller (:mod:`.attention`, :mod:`.smaf`) beside it.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.interpret_stats import Overlay, token_box, turning_spans, upsample_grid
+from transfusionodom.interpret.cross_attention import Overlay, token_box, upsample_grid
 
 BLOCK_LABELS = {"lidar_self": "LiDAR self", "lidar_to_imu": "LiDAR→IMU",
                 "imu_to_lidar": "IMU→LiDAR", "imu_self": "IMU self"}
@@ -30,6 +30,15 @@ def save(fig, path: Path, pdf: bool = False) -> list[Path]:
         out.append(target)
     plt.close(fig)
     return out
+
+
+def save_npz(path: Path, **arrays) -> Path:
+    """The numbers behind a figure as ``path`` (.npz), written atomically."""
+    from transfusionodom.fsutil import atomic_path
+
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **arrays)
+    return path
 
 
 def attention_matrices(att: list[np.ndarray], token_counts: list[tuple[int, int]], heads: list[int],
@@ -92,7 +101,7 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
     attention), and the attention over the other modality, upsampled onto that modality's image.
 
     Args:
-        ov: from :func:`interpret_stats.overlay`.
+        ov: from :func:`.cross_attention.overlay`.
         images: {"lidar": range image (H, W) m, "imu": IMU image (H_i, W_i)}.
         grids: {"lidar": (h, w), "imu": (h, w)} token grids of the stage.
     """
@@ -135,11 +144,13 @@ def smaf_figure(frames: np.ndarray, means: np.ndarray, yaw_rate: np.ndarray | No
 
     Args:
         frames: (N,) frame index of each pair.
-        means: (N, layers, 2) from :func:`interpret_stats.smaf_means` ([..., 0] vertex, [..., 1] normal).
+        means: (N, layers, 2) from :func:`.smaf.smaf_means` ([..., 0] vertex, [..., 1] normal).
         yaw_rate: (N,) GT yaw rate, rad/s, or None; drawn in a bottom panel.
         turning: (N,) bool, |yaw rate| above ``threshold_deg`` deg/s.
     """
     import matplotlib.pyplot as plt
+
+    from transfusionodom.interpret.smaf import turning_spans   # smaf writes with these figures: import here
 
     L = means.shape[1]
     rows = L + (yaw_rate is not None)

@@ -16,7 +16,7 @@ Runs a trained model over the frame pairs of one sequence with attention capture
   turns (|GT yaw rate| above ``--turn-threshold`` deg/s) shaded (paper Fig. 8a);
 - ``summary.json``: what was run, block masses, file list.
 
-The pure statistics live in :mod:`interpret_stats`, the figures in :mod:`interpret_plots`.
+The pure statistics live in :mod:`.cross_attention` and :mod:`.smaf`, the figures in :mod:`.plots`.
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
-from transfusionodom import interpret_plots as plots
-from transfusionodom import interpret_stats as stats
+from transfusionodom.interpret import cross_attention as stats
+from transfusionodom.interpret import plots, smaf
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import atomic_path, write_text
+from transfusionodom.fsutil import write_text
 
 
 # ----------------------------------------------------------------------------- model side
@@ -154,8 +154,8 @@ def analyse(model, pairs: Iterable[Pair], show_frame: int | None = None, k: int 
             res.token_counts, res.grids = counts, grids
             res.frames.append(pair.frame)
             if out.get("smaf_masks"):
-                res.smaf.append(stats.smaf_means([(_np(v), _np(n)) for v, n, *_ in out["smaf_masks"]])[0])
-            yr = float("nan") if pair.f2f is None else float(stats.yaw_rates(pair.f2f[None], np.array([pair.dt]))[0])
+                res.smaf.append(smaf.smaf_means([(_np(v), _np(n)) for v, n, *_ in out["smaf_masks"]])[0])
+            yr = float("nan") if pair.f2f is None else float(smaf.yaw_rates(pair.f2f[None], np.array([pair.dt]))[0])
             res.yaw_rate.append(yr)
             res.mass.append([stats.block_mass(a, *c) for a, c in zip(att, counts)])
             res.outputs.append({key: _np(out[key])[0] for key in ("translation", "rotation", "log_var") if key in out})
@@ -181,12 +181,6 @@ def parse_query(spec: str) -> tuple[str, str | int]:
     if mod in ("lidar", "imu") and idx.isdigit():
         return mod, int(idx)
     raise UserError(f"query {spec!r}: use one of {', '.join(stats.QUERY_RULES)} or lidar:INDEX / imu:INDEX")
-
-
-def _save_npz(path: Path, **arrays) -> Path:
-    with atomic_path(path) as tmp:
-        np.savez(tmp, **arrays)
-    return path
 
 
 def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, queries: list[str] | None = None,
@@ -227,7 +221,7 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     written += plots.save(plots.attention_matrices(att, res.token_counts, heads,
                                                    f"{title}attention matrices, pair {frame}->{frame + 1}",
                                                    stage_names), out / "attention_matrices.png", pdf)
-    written.append(_save_npz(out / "attention_matrices.npz", frame=frame, heads=np.array(heads) + 1,
+    written.append(plots.save_npz(out / "attention_matrices.npz", frame=frame, heads=np.array(heads) + 1,
                              token_counts=np.array(res.token_counts),
                              **{f"{n}": a for n, a in zip(stage_names, att)}))
 
@@ -269,7 +263,7 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                     ov, images, {"lidar": g_l, "imu": g_i},
                     f"{title}{stage_names[s]} head {head + 1}, query {mod} token {idx} ({q}), pair {frame}->{frame + 1}"),
                     out / f"{name}.png", pdf)
-                written.append(_save_npz(out / f"{name}.npz", modality=mod, index=idx, stage=stage_names[s], head=head + 1,
+                written.append(plots.save_npz(out / f"{name}.npz", modality=mod, index=idx, stage=stage_names[s], head=head + 1,
                                          other=ov.other, own=ov.own, own_sum=ov.own_sum,
                                          image_lidar=images["lidar"], image_imu=images["imu"]))
                 overlays.append({"stage": stage_names[s], "head": head + 1, "query": q, "modality": mod,
@@ -278,21 +272,9 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     # Fig. 8a: SMAF masks vs frame
     smaf_info = None
     if res.smaf:
-        frames = np.asarray(res.frames)
-        means = np.stack(res.smaf)                                   # (N, layers, 2)
-        yr = np.asarray(res.yaw_rate)
-        has_gt = bool(np.all(np.isfinite(yr)))
-        turning = np.abs(yr) > np.radians(turn_threshold_deg) if has_gt else None
-        written += plots.save(plots.smaf_figure(frames, means, yr if has_gt else None, turning, turn_threshold_deg,
-                                                f"{title}SMAF masks per layer"), out / "smaf.png", pdf)
-        written.append(_save_npz(out / "smaf.npz", frames=frames, vertex=means[..., 0], normal=means[..., 1],
-                                 yaw_rate=yr, turning=np.zeros(len(frames), bool) if turning is None else turning))
-        smaf_info = {"layers": int(means.shape[1]),
-                     "mean_vertex": means[..., 0].mean(0).round(5).tolist(),
-                     "mean_normal": means[..., 1].mean(0).round(5).tolist()}
-        if turning is not None and turning.any() and (~turning).any():
-            smaf_info["normal_turning_minus_straight"] = (means[turning, :, 1].mean(0)
-                                                          - means[~turning, :, 1].mean(0)).round(5).tolist()
+        smaf_files, smaf_info = smaf.write_smaf(res.frames, res.smaf, res.yaw_rate, out, turn_threshold_deg, pdf,
+                                                title)
+        written += smaf_files
 
     mass = {stage_names[s]: {b: float(np.mean([m[s][b] for m in res.mass])) for b in stats.BLOCKS}
             for s in range(len(att))}

@@ -1,0 +1,205 @@
+"""The demo run: simulate, pre-process, train, predict, baselines, evaluate, figures; ``OUT/demo.json``.
+
+:func:`demo` runs every stage within the planned minutes (:mod:`.plan`), trains the learned
+models (:mod:`.lanes`), stores in ``demo.json`` everything the report needs and writes the report
+from that document (:mod:`.report`), so ``tfodom demo --report-only`` can write it again.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from transfusionodom.demo.lanes import learned_config, train_learned, train_two_lanes, unimodal_budget
+from transfusionodom.demo.report import attention_report_parts, comparisons, rebuild_report
+from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, LABELS, LEARNED, default_spec, plan_budget,
+                                       reserve_seconds)
+from transfusionodom.errors import UserError
+from transfusionodom.experiments import cases, run_context
+from transfusionodom.experiments.simulate import TEST_SEED_OFFSET, SimSpec, simulate_dataset
+from transfusionodom.experiments.splits import usable_split
+from transfusionodom.fsutil import write_text
+from transfusionodom.report import plot_curves, read_scalars
+
+
+def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
+    """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded."""
+    from transfusionodom.baselines import write_baseline
+
+    info = {}
+    for name in names:
+        try:
+            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log)
+            info[name] = {"status": "ok", "sequences": summary.get("sequences", {}), "options": summary.get("options")}
+        except Exception as exc:  # one baseline failing must not lose the others
+            info[name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
+            log(f"baseline {name} failed: {info[name]['error']}")
+    return info
+
+
+def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
+    from transfusionodom.interpret import uncertainty
+
+    res = {}
+    for s in seqs:
+        cal = uncertainty.evaluate_sequence(pred_dir, Path(data) / "poses", s, out)
+        res[s] = {"inside": cal["inside"]["all"], "nll": cal["nll"]["all"], "n": cal["n"],
+                  "figures": cal.get("figures", [])}
+    return res
+
+
+def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: int = 80) -> dict:
+    from transfusionodom.interpret import attention
+
+    model, cfg, norm = attention.load_model(checkpoint)
+    it = attention.sequence_pairs(cfg, norm, Path(data), seq, f"0:{pairs}")
+    res = attention.analyse(model, it)
+    # two query rules at T1 and T4 (of the four): the report shows four overlays
+    return attention.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
+
+
+
+def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: SimSpec | None = None,
+         progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
+         lanes: int | None = None) -> dict:
+    """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
+    out = Path(out)
+    budget_s = float(minutes) * 60.0
+    spec = spec or default_spec()
+    run_context.quiet_lightning()
+    n_threads = run_context.set_threads(threads)
+    if lanes is None:   # two lanes need a core each
+        lanes = 2 if n_threads >= 2 else 1
+    if lanes not in (1, 2):
+        raise UserError(f"--lanes {lanes}: 1 (models in turn) or 2 (uni-modal models beside the fused one)")
+    st = run_context.Stages("demo")
+    st.log(f"torch uses {n_threads} thread(s); {lanes} training lane(s)")
+    prov = run_context.provenance()
+    state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
+    if fresh:
+        for sub in ("data", "runs", "pred", "eval", "uncertainty", "attention"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+
+    data, split, reused = st.run("simulate worlds", simulate_dataset, out / "data", spec, progress)
+    if reused:
+        st.log(f"reused the simulated dataset in {data} (spec.json matches; --fresh re-simulates)")
+    meta = json.loads((Path(data) / "dataset.json").read_text())
+    lengths = {s: meta["sequences"][s].get("path_length_m") for s in split.all() if s in meta["sequences"]}
+    state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
+                          f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
+                          f"validation {', '.join(split.val)} ({spec.val_frames()} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
+                          f"({spec.frames_test} frames, seed {spec.seed + TEST_SEED_OFFSET}); path lengths "
+                          + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
+    st.log(state["data_text"])
+    split = usable_split(data, split, log=st.log)
+
+    cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
+    state["overrides"] = [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
+    st.run("pre-process (cache)", cases.ensure_cache, cfg_f, split.all(), progress)
+    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
+    plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
+    state["plan"] = "Plan: " + plan.describe() + "."
+    st.log(state["plan"])
+    p, m = cfg_f.preprocess, cfg_f.model
+    state["config_text"] = (f"Scale: inputs {p.height} x {p.width}, widths {m.widths}, blocks {m.lidar_layers} / "
+                            f"{m.imu_layers}, window {cfg_f.data.window}, batch {cfg_f.optim.batch_size}, "
+                            f"lr {cfg_f.optim.lr}, precision {cfg_f.trainer.precision}, seed {cfg_f.seed}.")
+
+    # learned models
+    ckpts: dict[str, Path] = {}
+    runs: dict[str, Path] = {}
+    job = {"base": base, "split": split, "data": str(data), "extra": list(extra_overrides), "out": str(out)}
+    if plan.lanes == 2:
+        entries = train_two_lanes(job, plan, n_threads, st, progress)
+    else:
+        entries, fused_steps = {}, None
+        for name in LEARNED:
+            budget = (run_context.Budget("seconds", plan.fused_s) if name == "fused"
+                      else unimodal_budget(fused_steps, plan.unimodal_cap_s[name]))
+            entries[name] = train_learned(job, name, budget, st, progress)
+            fused_steps = entries["fused"].get("steps") if name == "fused" else fused_steps
+    for name in LEARNED:
+        entry = entries.get(name) or {"status": "failed", "error": "not trained (its lane ended without a result)"}
+        state["training"][name] = entry
+        if entry["status"] == "ok":
+            ckpts[name], runs[name] = Path(entry["checkpoint"]), out / "runs" / name
+        else:
+            state["failures"].append(f"training {name}: {entry['error']}")
+
+    # predictions
+    pred_root = out / "pred"
+    pred_dirs: dict[str, Path] = {}
+    for name, ck in ckpts.items():
+        try:
+            st.run(f"predict {name}", cases.predict_case, ck, data, split.test, pred_root / name, progress)
+            pred_dirs[name] = pred_root / name
+        except Exception as exc:
+            state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
+            st.log(f"prediction {name} FAILED: {exc}")
+    base_info = st.run("baselines", run_baselines, data, split.test, pred_root, GEOMETRIC, st.log)
+    state["baselines"] = base_info
+    for name, inf in base_info.items():
+        if inf["status"] == "ok":
+            pred_dirs[name] = pred_root / name
+        else:
+            state["failures"].append(f"baseline {name}: {inf['error']}")
+
+    # evaluation and figures
+    if pred_dirs:
+        from transfusionodom.evaluate import evaluate_dirs
+
+        res = st.run("evaluate", evaluate_dirs, Path(data) / "poses", pred_dirs, split.test, out / "eval")
+        state["evaluation"] = res
+        for line in comparisons(res):
+            st.log(line.lstrip("- ").replace("**", ""))
+    curves = {LABELS[k]: read_scalars(v) for k, v in runs.items()}
+    state["curves"] = plot_curves(curves, out / "training_curves.png", "Training curves", extra=("val/t_rel",)) \
+        if curves else None
+    if "fused" in pred_dirs:
+        try:
+            state["uncertainty"] = st.run("uncertainty figures", uncertainty_figures, pred_dirs["fused"], data,
+                                          split.test, out / "uncertainty")
+        except Exception as exc:
+            state["failures"].append(f"uncertainty: {exc.__class__.__name__}: {exc}"[:300])
+    if "fused" in ckpts:
+        try:
+            state["attention_seq"] = split.test[0]
+            state["attention"] = st.run("attention figures", attention_figures, ckpts["fused"], data, split.test[0],
+                                        out / "attention", attention_pairs)
+            state.update(attention_report_parts(out / "attention"))     # what the report shows of it
+        except Exception as exc:
+            state["failures"].append(f"attention: {exc.__class__.__name__}: {exc}"[:300])
+    if "fused" in ckpts:
+        try:
+            from transfusionodom.interpret.reliance import reliance_report
+
+            state["reliance"] = st.run("input reliance", reliance_report, ckpts["fused"], data, split.test,
+                                       out / "reliance")
+        except Exception as exc:
+            state["failures"].append(f"reliance: {exc.__class__.__name__}: {exc}"[:300])
+    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
+    state["total_s"] = st.elapsed()
+    state["report_total_s"] = state["total_s"]          # the wall time the report states
+    # the report is written from the results JSON alone (what `tfodom demo --report-only` reads)
+    write_results(out, state, split, spec)
+    md, html = rebuild_report(out)
+    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
+    state["total_s"] = st.elapsed()
+    write_results(out, state, split, spec)
+    st.log(f"report: {md} and {html} ({st.elapsed():.0f} s of {budget_s:.0f} s)")
+    return state
+
+
+def write_results(out: Path, state: dict, split, spec: SimSpec) -> Path:
+    """``out/demo.json``: ``state`` without the evaluation (that is ``out/eval/metrics.json``; its
+    pooled entries are under ``metrics_all``), with the split and the simulated worlds' spec."""
+    from transfusionodom.experiments.summary import _safe
+
+    doc = {k: v for k, v in state.items() if k != "evaluation"}
+    doc["split"] = split.to_dict()
+    doc["spec"] = spec.to_dict()
+    if state.get("evaluation"):
+        doc["metrics_all"] = {n: m["all"] for n, m in state["evaluation"]["methods"].items()}
+    return write_text(out / "demo.json", json.dumps(_safe(doc), indent=1, default=str) + "\n")
+

@@ -1,0 +1,120 @@
+"""What the demo runs and in how much time: the methods, the time plan, the default worlds.
+
+- :data:`LEARNED` / :data:`GEOMETRIC` / :data:`LABELS`: the methods and their names in the report.
+- :class:`Plan` / :func:`plan_budget`: seconds (wall clock) for the fused model's training and the
+  uni-modal caps; :func:`reserve_seconds`: what is kept for what follows training.
+- :func:`lane_threads`: torch threads of the two training lanes.
+- :func:`default_spec`: the demo's simulated worlds (16 training, 1 validation, 2 long test worlds).
+- :data:`DEMO_OVERRIDES`, :data:`CHECKPOINT`: the fixed recipe of the learned models.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from transfusionodom.experiments.simulate import SimSpec
+
+LEARNED = ("fused", "lidar_only", "imu_only")
+GEOMETRIC = ("kiss-icp", "imu", "zero", "constant-velocity")
+UNIMODAL_YAML = {"lidar_only": "lidar_only.yaml", "imu_only": "imu_only.yaml"}
+LABELS = {"fused": "TransFusionOdom (fused)", "lidar_only": "LiDAR-only (learned)", "imu_only": "IMU-only (learned)",
+          "kiss-icp": "KISS-ICP", "imu": "IMU strapdown", "zero": "zero motion", "constant-velocity": "constant velocity"}
+
+
+@dataclass
+class Plan:
+    """Seconds given to the fused model's training and the cap of each uni-modal run.
+
+    ``lanes`` = 2: the fused model trains in this process while a second process trains the
+    uni-modal models one after the other (each lane with half the cores); 1: all in turn.
+    """
+
+    total_s: float
+    reserve_s: float
+    fused_s: float
+    unimodal_cap_s: dict
+    lanes: int = 1
+
+    def describe(self) -> str:
+        caps = ", ".join(f"{k} <= {v:.0f} s" for k, v in self.unimodal_cap_s.items())
+        how = ("in a second process at the same time" if self.lanes == 2 else "after it")
+        return (f"budget {self.total_s:.0f} s; fused model trains {self.fused_s:.0f} s, uni-modal runs the same "
+                f"number of steps {how} ({caps}); {self.reserve_s:.0f} s kept for prediction, baselines, "
+                "evaluation, figures and the report")
+
+
+def plan_budget(total_s: float, elapsed_s: float, reserve_s: float, lanes: int = 1) -> Plan:
+    """Split the training time left after data preparation and the reserve.
+
+    The fused model's seconds are converted to a step count by a 4-step probe (so the cosine
+    schedule spans the run); the uni-modal models train that number of steps, LiDAR-only costing
+    ~0.7 of a fused step and IMU-only ~0.33, with time caps as a safety net.
+
+    - ``lanes=1`` (one after another): the fused model gets 48 % of what is left, the caps are
+      36 % and 16 %.
+    - ``lanes=2`` (the uni-modal models in a second process beside the fused one): the fused model
+      gets 92 % of the time left (the uni-modal chain costs ~1.03 fused runs), the caps are 66 %
+      and 34 %, so the second lane also ends inside the budget. On this 2-core machine one
+      thread trains ``small`` as fast as two (0.426 vs 0.558 s a 32-pair step, ``tfodom bench
+      --threads 1`` / ``2``) and two 1-thread runs side by side keep that speed (0.43 s a step
+      each), so two lanes give the fused model 1.9x the steps of one.
+    """
+    left = max(total_s - elapsed_s - reserve_s, 0.1 * total_s)
+    if lanes == 2:
+        return Plan(total_s, reserve_s, 0.92 * left, {"lidar_only": 0.66 * left, "imu_only": 0.34 * left}, 2)
+    return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left}, 1)
+
+
+def lane_threads(total: int) -> tuple[int, int]:
+    """torch threads of the two lanes (fused, uni-modal) out of ``total``."""
+    first = max(1, total // 2)
+    return first, max(1, total - first)
+
+
+def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
+    """Time kept for what follows training. Measured on this 2-core machine: KISS-ICP 20-22 ms per
+    test frame (1100-frame worlds), the three predictions 15 ms, the input-reliance table (3 float32
+    passes of the fused model) 12 ms, evaluation 2-3 ms: ~0.05 s per test frame; attention figures
+    0.17 s per pair; uncertainty figures and the report ~10 s. Kept, with ~40 % margin for a loaded
+    machine: 30 s + 0.07 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
+    budget. (0.15 s per frame kept 160 s for 75 s of work in demo run 6 and left 168 s unused.)"""
+    return min(0.4 * total_s, 30.0 + 0.07 * test_frames + 0.25 * attention_pairs)
+
+
+
+# The demo trains a few hundred steps, not 250 epochs: log every 2 steps (the configs: 10) and a
+# short-run learning rate. lr 1e-3 (warm-up 20 steps) was chosen over the configs' 1e-4 on the
+# *validation* world (72 steps of `small` each, same seed): f2f_t 0.097 vs 0.130, f2g_t 2.44 vs
+# 3.22, f2g_r 0.013 vs 0.025, val r_rel 272 vs 317 deg/100 m, val t_rel 80 vs 79 %.
+# loss.nll_beta=1 (beta-NLL, see loss.beta_weight) instead of eq. 19-21 as written: chosen on
+# four separately simulated development worlds (`tfodom simulate --seed 4242`, not the demo's
+# test worlds) after 602 steps on the demo's 16 training worlds: pooled t_rel 23.4 % / r_rel
+# 5.7 deg/100 m (beta 1), 26.3 / 7.5 (beta 0.5), 33.5 / 17.6 (beta 0: the model gave the sharp
+# turns a large sigma instead of fitting them). An EMA of the weights (optim.ema_decay 0.99)
+# did not help there (36-40 %).
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0")
+
+
+CHECKPOINT = "last"
+"""The demo predicts with each model's last checkpoint (the end of its cosine schedule), not the
+lowest validation t_rel: the single validation world is short and has no sharp corner, and its
+t_rel jumps between validations (18.6-45.9 % in one run). Measured on four development worlds
+(``tfodom simulate --seed 4242``, not the demo's test worlds), the fused model of a 616-step demo
+run: last 20.9 % t_rel / 6.1 deg/100 m, best-on-validation (step 320) 23.4 / 10.3."""
+
+
+
+# The test worlds are as long as a short KITTI sequence (06, 07: 1101 frames) and longer than
+# 800 m: the devkit's t_rel averages segments of 100, 200, ..., 800 m, and a world shorter than
+# 800 m has none of the longer ones (400 frames, 250-350 m, gave only 100-300 m segments). At 1300
+# frames the town worlds drive 790-1310 m (seeds 1, 7, 1007, 4242; 7 worlds each). Validation
+# stays at 400 frames: it is predicted every epoch to watch the training.
+TEST_FRAMES = 1300
+VAL_FRAMES = 400
+
+
+def default_spec() -> SimSpec:
+    """The demo's worlds: 16 training worlds of 300 frames, one validation world, two unseen test worlds."""
+    return SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
+                   frames_val=VAL_FRAMES, seed=7, columns=512)
+

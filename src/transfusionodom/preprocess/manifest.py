@@ -1,0 +1,187 @@
+"""What identifies a pre-processing cache and tells whether it is fresh: keys, fingerprints, the manifest.
+
+- :func:`cache_key` / :func:`cache_dir_for`: the cache folder of a config (a hash of the
+  pre-processing config, the source and the IMU source).
+- :func:`fingerprint` / :func:`file_groups` / :func:`expand_groups`: the input files a sequence
+  was read from (path, size, mtime), compact in the manifest.
+- :func:`read_manifest` / :func:`check_manifest` / :func:`is_fresh`: ``CACHE/manifest.json`` read
+  and checked against a config; a stale cache is refused with a :class:`UserError`.
+- :func:`reusable_sequences`: the sequences of an existing cache that a rebuild can keep.
+
+The arrays themselves are built and read by :mod:`transfusionodom.preprocess.cache`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+from transfusionodom.errors import UserError
+from transfusionodom.io.sources import warn
+
+CACHE_VERSION = 1
+MANIFEST = "manifest.json"
+# PreprocessConfig fields applied when the cache is read (not baked into the arrays)
+LOAD_TIME_FIELDS = ("imu_height", "imu_width", "imu_channels")
+VERTEX_DTYPES = ("float16", "float32")
+
+
+# --------------------------------------------------------------------------- config keys
+
+def cache_config(pcfg) -> dict:
+    """The PreprocessConfig fields that shape the cached arrays (all but the IMU image size)."""
+    d = asdict(pcfg) if not isinstance(pcfg, dict) else dict(pcfg)
+    return {k: v for k, v in d.items() if k not in LOAD_TIME_FIELDS}
+
+
+def source_options(cfg) -> dict:
+    """What a source needs beyond root and sequence name, from ``cfg.data``."""
+    opts = {}
+    if cfg.data.source == "kitti":
+        opts["imu_source"] = cfg.data.imu_source
+        if cfg.data.imu_root:
+            opts["imu_root"] = cfg.data.imu_root
+    elif cfg.data.source == "gazebo":
+        opts["imu"] = cfg.data.imu_source != "none"
+    return opts
+
+
+def cache_key(cfg, vertex_dtype: str = "float16") -> str:
+    blob = json.dumps({"v": CACHE_VERSION, "pre": cache_config(cfg.preprocess), "source": cfg.data.source,
+                       "imu": cfg.data.imu_source, "vertex": vertex_dtype}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()[:10]
+
+
+def cache_dir_for(cfg) -> Path:
+    """``cfg.data.cache``, or ``<data.root>/cache/<key of the pre-processing config>``."""
+    if cfg.data.cache:
+        return Path(cfg.data.cache)
+    return Path(cfg.data.root) / "cache" / cache_key(cfg)
+
+
+# --------------------------------------------------------------------------- fingerprints
+
+def _rel(p: Path, root: Path) -> str:
+    try:
+        return str(p.resolve().relative_to(root.resolve()))
+    except ValueError:
+        return str(p.resolve())
+
+
+def fingerprint(files, root: Path) -> dict:
+    """Hash of (path relative to ``root``, size, mtime_ns) of each file: changes when any input changes."""
+    h = hashlib.sha1()
+    total = 0
+    for p in sorted(Path(f) for f in files):
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            h.update(f"{_rel(p, root)}\0missing\n".encode())
+            continue
+        total += st.st_size
+        h.update(f"{_rel(p, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return {"sha1": h.hexdigest(), "files": len(files), "bytes": total}
+
+
+def file_groups(files, root: Path) -> list[dict]:
+    """Compact description of a file list: per folder, a suffix when every such file is included, else names."""
+    by: dict[tuple[Path, str], list[Path]] = {}
+    for f in files:
+        f = Path(f)
+        by.setdefault((f.parent, f.suffix), []).append(f)
+    groups = []
+    for (parent, suffix), fs in sorted(by.items(), key=lambda kv: str(kv[0])):
+        every = sorted(parent.glob(f"*{suffix}")) if suffix else []
+        if len(fs) > 3 and sorted(fs) == every:
+            groups.append({"dir": _rel(parent, root), "suffix": suffix})
+        else:
+            groups.append({"dir": _rel(parent, root), "names": sorted(f.name for f in fs)})
+    return groups
+
+
+def expand_groups(groups: list[dict], root: Path) -> list[Path]:
+    out = []
+    for g in groups:
+        d = Path(g["dir"]) if os.path.isabs(g["dir"]) else root / g["dir"]
+        out += sorted(d.glob(f"*{g['suffix']}")) if "suffix" in g else [d / n for n in g["names"]]
+    return out
+
+
+def read_manifest(cache_dir: str | Path) -> dict:
+    cache_dir = Path(cache_dir)
+    path = cache_dir / MANIFEST
+    if not path.is_file():
+        raise UserError("no pre-processed cache here (no manifest.json); run `tfodom preprocess "
+                        "--data DATA --out CACHE` first", cache_dir)
+    try:
+        m = json.loads(path.read_text())
+    except ValueError as exc:
+        raise UserError(f"manifest is not valid JSON ({exc}); re-run `tfodom preprocess`", path) from None
+    if m.get("version") != CACHE_VERSION:
+        raise UserError(f"cache version {m.get('version')} but this tfodom reads version {CACHE_VERSION}; "
+                        "re-run `tfodom preprocess`", path)
+    return m
+
+
+def check_manifest(m: dict, cfg, cache_dir: Path, seqs=None, check_sources: bool = True) -> None:
+    """Refuse a cache made with another config or from input files that changed since."""
+    rerun = "; re-run `tfodom preprocess` (the cache is stale)"
+    path = cache_dir / MANIFEST
+    want = cache_config(cfg.preprocess)
+    diff = [f"preprocess.{k}: cache {m['preprocess'].get(k)!r}, config {v!r}"
+            for k, v in want.items() if m["preprocess"].get(k) != v]
+    if diff:
+        raise UserError(f"made with another pre-processing config ({'; '.join(diff)}){rerun}", path)
+    if m["source"] != cfg.data.source:
+        raise UserError(f"made from source {m['source']!r}, config says {cfg.data.source!r}{rerun}", path)
+    if cfg.data.source == "kitti" and m["imu_source"] != cfg.data.imu_source:
+        raise UserError(f"made with imu_source {m['imu_source']!r}, config says {cfg.data.imu_source!r}{rerun}", path)
+    missing = [s for s in (seqs or []) if s not in m["sequences"]]
+    if missing:
+        raise UserError(f"sequences {missing} are not in the cache (it has {sorted(m['sequences'])}){rerun}", path)
+    root = Path(m["data_root"])
+    if not check_sources:
+        return
+    if not root.is_dir():
+        warn(f"{path}: the data it was made from ({root}) is not here; its freshness is not checked")
+        return
+    for name in (seqs or m["sequences"]):
+        info = m["sequences"][name]
+        now = fingerprint(expand_groups(info["inputs"], root), root)
+        if now["sha1"] != info["fingerprint"]["sha1"]:
+            raise UserError(f"the input files of sequence {name} under {root} changed since the cache "
+                            f"was made ({info['fingerprint']['files']} files then, {now['files']} now){rerun}", path)
+
+
+def is_fresh(cache_dir: str | Path, cfg, seqs=None) -> bool:
+    """True when ``cache_dir`` holds a cache that :func:`load_cache` would accept for ``cfg``."""
+    try:
+        m = read_manifest(cache_dir)
+        check_manifest(m, cfg, Path(cache_dir), seqs)
+    except UserError:
+        return False
+    return True
+
+
+def reusable_sequences(out: Path, cfg, vertex_dtype: str) -> dict[str, dict]:
+    """Sequences of an existing cache at ``out`` that are fresh for ``cfg`` (same config, unchanged inputs)."""
+    if not (out / MANIFEST).is_file():
+        return {}
+    try:
+        m = read_manifest(out)
+        if m.get("vertex_dtype") != vertex_dtype:
+            return {}
+        check_manifest(m, cfg, out, [], check_sources=False)
+    except UserError:
+        return {}
+    root = Path(cfg.data.root)
+    if Path(m["data_root"]).resolve() != root.resolve():
+        return {}
+    keep = {}
+    for name, info in m["sequences"].items():
+        if fingerprint(expand_groups(info["inputs"], root), root)["sha1"] == info["fingerprint"]["sha1"]:
+            keep[name] = info
+    return keep
