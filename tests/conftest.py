@@ -37,7 +37,7 @@ def _torch_threads():
 @pytest.fixture
 def tiny_checkpoint(tmp_path):
     """(dataset root, checkpoint): a 14-frame KITTI-layout dataset with IMU and a random tiny model
-    saved in train.py's checkpoint format (for the commands that load one)."""
+    saved in tfodom train's checkpoint format (for the commands that load one)."""
     import sys
 
     import torch
@@ -46,7 +46,7 @@ def tiny_checkpoint(tmp_path):
     from test_baselines import _write_dataset
 
     from transfusionodom.config import load_config
-    from transfusionodom.train import OdometryModule
+    from transfusionodom.train.module import OdometryModule
 
     root = tmp_path / "data"
     _write_dataset(root)

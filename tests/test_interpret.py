@@ -224,7 +224,7 @@ def test_bad_heads_and_frames_are_user_errors(tiny_model, tmp_path):
 
 
 def test_attention_command_end_to_end_on_a_small_dataset_and_checkpoint(tmp_path, tiny_checkpoint):
-    """A checkpoint in train.py's format (random tiny model) + a 14-frame KITTI-layout dataset."""
+    """A checkpoint in tfodom train's format (random tiny model) + a 14-frame KITTI-layout dataset."""
     import json
 
     from transfusionodom.cli import main

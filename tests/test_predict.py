@@ -14,7 +14,7 @@ from transfusionodom.config import load_config
 from transfusionodom.io.formats import read_poses
 from transfusionodom.metrics import evaluate_sequence
 from transfusionodom.predict import (Predictor, model_pair_fn, predict_dataset, read_sigmas)
-from transfusionodom.train import OdometryModule
+from transfusionodom.train.module import OdometryModule
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"

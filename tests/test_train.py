@@ -17,8 +17,10 @@ from torch.utils.data import Dataset
 from transfusionodom import geometry
 from transfusionodom.config import load_config, to_dict
 from transfusionodom.errors import UserError
-from transfusionodom.train import (EpochSampler, OdometryModule, WindowData, check_same_config, fit,
-                                   read_checkpoint, trajectory_metrics)
+from transfusionodom.train.checkpoints import check_same_config, read_checkpoint
+from transfusionodom.train.loaders import EpochSampler, WindowData
+from transfusionodom.train.module import OdometryModule, trajectory_metrics
+from transfusionodom.train.trainer import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -195,7 +197,7 @@ DDP_SCRIPT = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, {tests!r})
     from test_train import SyntheticWindows, tiny_cfg, data_for
-    from transfusionodom.train import fit
+    from transfusionodom.train.trainer import fit
     if __name__ == "__main__":
         out = sys.argv[1]
         cfg = tiny_cfg("trainer.max_steps=2", "trainer.strategy=ddp", "trainer.devices=2", "trainer.max_epochs=5",
@@ -237,7 +239,7 @@ def test_config_key_added_after_checkpoint_is_accepted_at_its_default():
 
 
 def test_lr_schedule_warms_up_decays_and_stays_constant_without_a_step_bound():
-    from transfusionodom.train import lr_factor
+    from transfusionodom.train.module import lr_factor
 
     assert lr_factor(0, 10, 100) == pytest.approx(0.1) and lr_factor(9, 10, 100) == pytest.approx(1.0)
     assert lr_factor(10, 10, 100) == pytest.approx(1.0)

@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scan": ("transfusionodom.preprocess.cli_scan", "project one .bin scan to vertex/range/normal maps"),
     "preprocess": ("transfusionodom.preprocess.cli_preprocess", "pre-process a dataset into a cache"),
     "model-info": ("transfusionodom.model.info", "parameters, FLOPs, shapes and tokens of a config"),
-    "train": ("transfusionodom.train", "train a model from a config"),
+    "train": ("transfusionodom.train.trainer", "train a model from a config"),
     "predict": ("transfusionodom.predict", "predict trajectories (KITTI format) with sigmas"),
     "baseline": ("transfusionodom.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
     "evaluate": ("transfusionodom.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),

@@ -39,7 +39,8 @@ PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
 
 def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     """OdometryModule from a checkpoint (weights_only load), in eval mode on ``device``."""
-    from transfusionodom.train import OdometryModule, read_checkpoint
+    from transfusionodom.train.checkpoints import read_checkpoint
+    from transfusionodom.train.module import OdometryModule
 
     ckpt = read_checkpoint(checkpoint)
     hp = ckpt["hyper_parameters"]
@@ -58,7 +59,7 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
     """
     from transfusionodom.model.network import optimize_for_inference
-    from transfusionodom.train import flatten_inputs
+    from transfusionodom.train.module import flatten_inputs
 
     if precision not in ("fp32", "bf16"):
         raise UserError(f"precision {precision!r}: fp32 or bf16", "tfodom predict")

@@ -6,7 +6,7 @@ embedded as base64) that can be mailed or attached to a review.
 
 Also here, shared by the demo and the experiments:
 
-- :func:`read_scalars`: the scalars of a run's TensorBoard event files (what ``train.py`` logs);
+- :func:`read_scalars`: the scalars of a run's TensorBoard event files (what ``train/`` logs);
 - :func:`plot_curves`: training / validation loss curves of one or several runs;
 - :func:`markdown_table`: a list of rows -> a markdown table.
 """

@@ -142,7 +142,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
                   data=None, norm_stats: Optional[dict] = None) -> tuple[Budget, float]:
     """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
 
-    The cosine schedule of train.py needs the run's step count; a bare Lightning ``max_time``
+    The cosine schedule of train/module.py needs the run's step count; a bare Lightning ``max_time``
     leaves it none (the rate would fall to 0 after the first step). The probe trains into
     ``run_dir/probe`` (removed afterwards) and is paid from the budget. Returns the step budget
     (capped at the remaining seconds) and the measured seconds per step. ``data`` /
@@ -150,14 +150,14 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     """
     import shutil
 
-    from transfusionodom import train
+    from transfusionodom.train.trainer import fit
 
     t0 = time.perf_counter()
     timer = StepTimer()
     if data is None:
         data, norm_stats = _build_data(cfg)
     probe = Path(run_dir) / "probe"
-    train.fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
+    fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
               max_time=None, enable_progress_bar=False)
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
@@ -181,7 +181,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
     ``norm_stats``: an already built data module to train with (built from ``cfg`` when not given).
     """
-    from transfusionodom import train
+    from transfusionodom.train.trainer import fit
 
     if checkpoint not in ("best", "last"):
         raise ValueError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
@@ -196,7 +196,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     kw["enable_progress_bar"] = progress
     if budget.kind == "steps":
         kw.update(val_check_interval=max(1, math.ceil(budget.value / VALIDATIONS)), check_val_every_n_epoch=None)
-    module, trainer = train.fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
+    module, trainer = fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
     secs = time.perf_counter() - t0
     ckdir = run_dir / "checkpoints"
     best, last = ckdir / "best.ckpt", ckdir / "last.ckpt"
@@ -213,10 +213,10 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
 
 
 def _build_data(cfg):
-    """(data module, IMU normalisation stats) for ``cfg`` (``train.build_data``; builds the cache if needed)."""
-    from transfusionodom import train
+    """(data module, IMU normalisation stats) for ``cfg`` (``train.loaders.build_data``; builds the cache if needed)."""
+    from transfusionodom.train.loaders import build_data
 
-    data, norm_stats = train.build_data(cfg)[:2]
+    data, norm_stats = build_data(cfg)[:2]
     return data, norm_stats
 
 

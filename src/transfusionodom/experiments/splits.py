@@ -74,7 +74,7 @@ def usable_split(data: Path, split: Split, min_length: float = 1.0, log=print) -
 
     Training picks the checkpoint by ``val/t_rel``, which a world standing still cannot give
     (Lightning would stop with "could not find the monitored key"); such worlds are dropped
-    (then the last checkpoint is used). Shorter-than-100 m worlds are scored by train.py on
+    (then the last checkpoint is used). Shorter-than-100 m worlds are scored by train/module.py on
     shorter segments.
     """
     keep = []

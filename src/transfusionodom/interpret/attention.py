@@ -307,7 +307,7 @@ def parse_frames(spec: str | None, n_pairs: int) -> range:
 
 
 def load_model(checkpoint: Path):
-    """(model in eval mode, Config, IMU normalisation statistics) from a train.py checkpoint (predict.load_module)."""
+    """(model in eval mode, Config, IMU normalisation statistics) from a tfodom train checkpoint (predict.load_module)."""
     from transfusionodom.predict import load_module
 
     module = load_module(checkpoint)
@@ -340,7 +340,7 @@ def sequence_pairs(cfg, norm_stats: dict, data: Path, seq: str, frames: str | No
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a train.py checkpoint (best.ckpt / last.ckpt)")
+    p.add_argument("--checkpoint", required=True, type=Path, help="a tfodom train checkpoint (best.ckpt / last.ckpt)")
     p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout)")
     p.add_argument("--seq", required=True, help="sequence, e.g. 09")
     p.add_argument("--out", required=True, type=Path, help="output folder")

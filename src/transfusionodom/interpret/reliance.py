@@ -151,7 +151,7 @@ def summary_lines(res: dict) -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a train.py checkpoint (best.ckpt / last.ckpt)")
+    p.add_argument("--checkpoint", required=True, type=Path, help="a tfodom train checkpoint (best.ckpt / last.ckpt)")
     p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout, with poses)")
     p.add_argument("--seqs", required=True, nargs="+", help="sequences, e.g. 09 10")
     p.add_argument("--out", required=True, type=Path, help="output folder for reliance.json / reliance.md")

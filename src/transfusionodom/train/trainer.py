@@ -1,0 +1,149 @@
+"""The engineering of training: the Lightning Trainer, ``fit`` and ``tfodom train``.
+
+``tfodom train --config CFG [key=value ...] [--out RUN] [--resume]``
+
+- :func:`build_trainer`: devices, DDP, precision, TensorBoard, ``last.ckpt`` every
+  ``trainer.checkpoint_every_n_steps`` steps, ``best.ckpt`` by ``val/t_rel``, atomic checkpoint
+  writes (:class:`~transfusionodom.train.checkpoints.AtomicCheckpointIO`).
+- :func:`fit`: train a config on a data module into a run directory (resolved config, IMU
+  normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Iterable, Optional
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
+
+from transfusionodom import config as config_mod
+from transfusionodom.config import Config
+from transfusionodom.errors import UserError
+from transfusionodom.fsutil import write_text
+from transfusionodom.loss import NonFiniteLossError
+from transfusionodom.train.checkpoints import AtomicCheckpointIO, check_same_config, read_checkpoint
+from transfusionodom.train.loaders import LoaderPosition, build_data
+from transfusionodom.train.module import OdometryModule, start_head_at_prior
+
+
+def resolve_precision(precision: str, accelerator: str) -> str:
+    """bf16-mixed where bf16 runs (CPU, Ampere+ GPUs); 16-mixed (with loss scaling) on older GPUs."""
+    if precision == "bf16-mixed" and accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available():
+        if not torch.cuda.is_bf16_supported():
+            return "16-mixed"
+    return precision
+
+
+def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback] = (), logger: bool = True,
+                  validate_trajectory: bool = True, **overrides) -> L.Trainer:
+    """The Lightning Trainer for ``cfg.trainer``, writing into ``run_dir``.
+
+    ``run_dir/checkpoints/last.ckpt`` every ``trainer.checkpoint_every_n_steps`` optimiser steps,
+    ``run_dir/checkpoints/best.ckpt`` (lowest ``val/t_rel``), ``run_dir/tensorboard/``.
+    """
+    t = cfg.trainer
+    run_dir = Path(run_dir)
+    ckpt_dir = run_dir / "checkpoints"
+    last = ModelCheckpoint(dirpath=ckpt_dir, filename="step{step}", save_top_k=0, save_last=True,
+                           every_n_train_steps=max(int(t.checkpoint_every_n_steps), 1),
+                           auto_insert_metric_name=False)
+    best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val/t_rel", mode="min", save_top_k=1,
+                           auto_insert_metric_name=False, enable_version_counter=False,
+                           save_on_train_epoch_end=False)  # after each validation
+    cbs: list[Callback] = [LoaderPosition(), last, *([best] if validate_trajectory else []), *callbacks]
+    if cfg.optim.ema_decay > 0:
+        # Lightning's EMA: validation runs on the averaged weights and every checkpoint's
+        # state_dict holds them (the raw weights go to current_model_state for --resume)
+        from lightning.pytorch.callbacks import EMAWeightAveraging
+
+        cbs.append(EMAWeightAveraging(decay=float(cfg.optim.ema_decay)))
+    tb = False
+    if logger:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        tb = TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version="")
+        cbs.append(LearningRateMonitor(logging_interval="step"))
+    kwargs: dict[str, Any] = dict(
+        accelerator=t.accelerator, devices=t.devices, num_nodes=t.num_nodes, strategy=t.strategy,
+        precision=resolve_precision(t.precision, t.accelerator), max_epochs=t.max_epochs, max_steps=t.max_steps,
+        max_time=t.max_time, log_every_n_steps=t.log_every_n_steps,
+        check_val_every_n_epoch=None if t.val_check_interval else t.check_val_every_n_epoch,
+        val_check_interval=int(t.val_check_interval) if t.val_check_interval else None,
+        deterministic=t.deterministic,
+        gradient_clip_val=cfg.optim.grad_clip or None, default_root_dir=str(run_dir), logger=tb,
+        callbacks=cbs, plugins=[AtomicCheckpointIO()], use_distributed_sampler=False,
+        enable_model_summary=False, num_sanity_val_steps=0,
+    )
+    kwargs.update(overrides)
+    return L.Trainer(**kwargs)
+
+
+def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
+        resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
+        **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
+    """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints)."""
+    run_dir = Path(run_dir)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    ckpt_path = None
+    if resume:
+        if not last.is_file():
+            raise UserError("--resume: no checkpoints/last.ckpt in the run directory", run_dir)
+        ckpt = read_checkpoint(last)
+        check_same_config(ckpt["hyper_parameters"]["config"], config_mod.to_dict(cfg), last)
+        norm_stats = ckpt["hyper_parameters"].get("norm_stats") or norm_stats
+        ckpt_path = str(last)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    module = OdometryModule(cfg, norm_stats)
+    if not resume:
+        start_head_at_prior(module, getattr(data, "train", None))
+    has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
+    trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
+    if trainer.is_global_zero:
+        config_mod.save_config(module.cfg, run_dir / "config.yaml")
+        write_text(run_dir / "norm_stats.json", json.dumps(module.hparams["norm_stats"], indent=1) + "\n")
+    try:
+        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
+    except NonFiniteLossError as exc:
+        raise UserError(str(exc), run_dir) from None
+    return module, trainer
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", help="YAML config (a path, or a packaged name: small.yaml, paper.yaml); "
+                                         "with --resume defaults to RUN_DIR/config.yaml")
+    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.max_epochs=5")
+    parser.add_argument("--out", help="run directory (default runs/<config name>)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from RUN_DIR/checkpoints/last.ckpt (optimiser, scheduler, RNG, data position)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.config is None and not args.resume:
+        raise UserError("--config is required (or --resume with --out RUN_DIR)", "tfodom train")
+    if args.config is None:
+        if not args.out:
+            raise UserError("--resume without --config needs --out RUN_DIR", "tfodom train")
+        cfg_path = Path(args.out) / "config.yaml"
+    else:
+        cfg_path = Path(args.config)
+    cfg = config_mod.load_config(cfg_path, args.overrides)
+    run_dir = Path(args.out) if args.out else Path("runs") / Path(cfg_path).stem
+    if not args.resume and (run_dir / "checkpoints" / "last.ckpt").exists():
+        raise UserError("run directory already holds checkpoints; use --resume or another --out", run_dir)
+    stats = None
+    if args.resume:  # normalise the data exactly as the interrupted run did
+        stats = read_checkpoint(run_dir / "checkpoints" / "last.ckpt")["hyper_parameters"].get("norm_stats") or None
+    data, norm_stats = build_data(cfg, norm_stats=stats)
+    module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume)
+    best = trainer.checkpoint_callbacks[-1].best_model_path if trainer.checkpoint_callbacks else ""
+    print(f"run directory: {run_dir}")
+    if best:
+        print(f"best checkpoint: {best}")
+    return 0
