@@ -16,8 +16,8 @@ is timed and the plan is printed. A second run reuses the simulated data (``OUT/
 equal) and the cache (manifest fresh) unless ``--fresh``; training always runs again.
 
 Nothing is chosen on the test worlds: the configs are fixed before the run and each model predicts with
-its last checkpoint (:data:`CHECKPOINT`). With two or more threads the uni-modal models train in a
-second process beside the fused model (:func:`train_two_lanes`).
+its last checkpoint (:data:`.plan.CHECKPOINT`). With two or more threads the uni-modal models train in a
+second process beside the fused model (:func:`.lanes.train_two_lanes`).
 
 ``tfodom demo --report-only RUN_DIR`` rewrites ``RUN_DIR/report.md`` / ``report.html`` from the
 run's ``demo.json`` and ``eval/metrics.json`` alone, without running anything again.
