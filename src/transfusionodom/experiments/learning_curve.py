@@ -6,7 +6,7 @@
 (options: :func:`transfusionodom.experiments.add_learning_curve_arguments`)
 
 Trains one model per modality set and training seed on the demo's simulated training worlds
-(:func:`transfusionodom.demo.default_spec`: 16 worlds of seed 7) and, at ``--points`` evenly spaced
+(:func:`transfusionodom.demo.plan.default_spec`: 16 worlds of seed 7) and, at ``--points`` evenly spaced
 moments of its training time, predicts a set of *development* worlds simulated with a seed of
 their own (``--dev-seed``; the demo's test seed is refused, so nothing is ever chosen on the test
 worlds). At each point it records
@@ -36,7 +36,7 @@ import numpy as np
 from transfusionodom.errors import UserError
 
 NAME = "learning-curve"
-# modality set -> the demo's name for its learned model (demo.UNIMODAL_YAML holds the YAMLs)
+# modality set -> the demo's name for its learned model (demo.plan.UNIMODAL_YAML holds the YAMLs)
 MODALITIES = {"lidar": "lidar_only", "imu": "imu_only", "fused": "fused"}
 
 
@@ -44,16 +44,15 @@ def dataset(out: Path, dev_seed: int, dev_worlds: int, dev_frames: int, progress
     """The demo's training (+ validation) worlds and ``dev_worlds`` worlds of ``dev_seed`` in one root
     (reused when an earlier run simulated the same). Returns (root, Split with the development worlds
     as ``test``)."""
-    from transfusionodom import demo
-    from transfusionodom.experiments import common
-    from transfusionodom.experiments.simulate import test_seed
+    from transfusionodom.demo import plan
+    from transfusionodom.experiments.simulate import simulate_dataset, test_seed
 
-    spec = demo.default_spec()
+    spec = plan.default_spec()
     if dev_seed in (spec.seed, test_seed(spec)):
         raise UserError(f"--dev-seed {dev_seed} is the seed of the demo's training ({spec.seed}) or test "
                         f"({test_seed(spec)}) worlds; development worlds need a seed of their own")
     spec.n_test, spec.frames_test, spec.test_seed = int(dev_worlds), int(dev_frames), int(dev_seed)
-    root, split, _ = common.simulate_dataset(Path(out), spec, progress=progress)
+    root, split, _ = simulate_dataset(Path(out), spec, progress=progress)
     return root, split
 
 
@@ -100,9 +99,9 @@ def score(module, pairs: dict) -> dict:
     """t_rel / r_rel (mean over worlds) and reliance slopes of ``module`` on ``pairs``."""
     import torch
 
-    from transfusionodom import reliance
+    from transfusionodom.interpret import reliance
     from transfusionodom.predict import model_pair_fn, predict_pairs
-    from transfusionodom.train import trajectory_metrics
+    from transfusionodom.train.module import trajectory_metrics
 
     fn = model_pair_fn(module)
     per_world = {}
@@ -126,20 +125,23 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
             overrides: Sequence[str], progress: bool, steps: int | None = None, log=print) -> dict:
     """Train one model on ``split.train`` for ``minutes`` (or ``steps``), scoring ``split.test`` at
     ``points`` moments along the way."""
-    from transfusionodom import demo, train
-    from transfusionodom.experiments import common
+    from transfusionodom.demo.lanes import learned_config
+    from transfusionodom.experiments.cases import ensure_cache, time_to_steps
+    from transfusionodom.experiments.splits import Split
+    from transfusionodom.train.loaders import build_data
+    from transfusionodom.train.trainer import fit
 
     name = MODALITIES[modality]
-    val_split = common.Split(split.train, list(split.test), [])     # the scored worlds as validation pairs
-    cfg, ovs = demo.learned_config(name, base, val_split, data, [f"seed={int(seed)}", *overrides])
-    common.ensure_cache(cfg, split.all(), progress=progress)
-    dm, norm = train.build_data(cfg)
+    val_split = Split(split.train, list(split.test), [])     # the scored worlds as validation pairs
+    cfg, ovs = learned_config(name, base, val_split, data, [f"seed={int(seed)}", *overrides])
+    ensure_cache(cfg, split.all(), progress=progress)
+    dm, norm = build_data(cfg)
     pairs = {next(iter(ds.seqs)): ds for ds in dm.val_pairs.datasets}
     run_dir = Path(out) / "runs" / f"{modality}-seed{seed}"
     if steps:
         total, step_s = int(steps), float("nan")
     else:
-        budget, step_s = common.time_to_steps(cfg, run_dir, minutes * 60.0, data=dm, norm_stats=norm)
+        budget, step_s = time_to_steps(cfg, run_dir, minutes * 60.0, data=dm, norm_stats=norm)
         total = int(budget.value)
     at = [max(1, round(total * k / points)) for k in range(1, points + 1)]
     curve = DevCurve(pairs, at, log=log)
@@ -148,7 +150,7 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
         import shutil
 
         shutil.rmtree(run_dir)
-    _, trainer = train.fit(cfg, run_dir, dm, norm, callbacks=[curve], logger=False, max_steps=total,
+    _, trainer = fit(cfg, run_dir, dm, norm, callbacks=[curve], logger=False, max_steps=total,
                            max_epochs=-1, max_time=None, limit_val_batches=0, enable_progress_bar=progress)
     return {"modality": modality, "model": name, "seed": int(seed), "steps": int(trainer.global_step),
             "step_s_probe": step_s, "overrides": ovs, "points": curve.records}
@@ -191,7 +193,8 @@ def plot(result: dict, path: Path) -> Path:
 
 
 def run(args) -> int:
-    from transfusionodom.experiments import common
+    from transfusionodom.experiments import run_context
+    from transfusionodom.experiments.splits import Split
     from transfusionodom.fsutil import write_text
 
     for ov in args.overrides:
@@ -201,17 +204,17 @@ def run(args) -> int:
         raise UserError("--minutes, --points, --steps and --dev-worlds must be positive")
     out = Path(args.out or Path("runs") / "experiments" / NAME)
     progress = not args.no_progress
-    common.quiet_lightning()
-    threads = common.set_threads(args.threads)
-    stages = common.Stages("experiment learning-curve")
+    run_context.quiet_lightning()
+    threads = run_context.set_threads(args.threads)
+    stages = run_context.Stages("experiment learning-curve")
     stages.log(f"torch uses {threads} thread(s)")
     data, split = stages.run("simulate data", dataset, Path(args.data or out / "data"), args.dev_seed,
                              args.dev_worlds, args.dev_frames, progress)
     if args.overfit:   # can the model fit one world, and from the motion or from the place?
-        split = common.Split(split.train[:1], [], split.train[:1])
+        split = Split(split.train[:1], [], split.train[:1])
     result = {"experiment": NAME, "dev_seed": args.dev_seed, "steps": args.steps, "overfit": args.overfit,
               "dev_worlds": list(split.test), "train_worlds": list(split.train), "minutes": args.minutes, "points": args.points,
-              "config": args.config, "overrides": list(args.overrides), "provenance": common.provenance(),
+              "config": args.config, "overrides": list(args.overrides), "provenance": run_context.provenance(),
               "runs": []}
     for modality in args.modalities:
         for seed in args.seeds:
