@@ -80,7 +80,7 @@ def test_explicit_precision_wins_and_emulated_bf16_warns_once(machine):
 
 
 def test_one_line_says_what_auto_chose_and_why(machine, capsys):
-    from transfusionodom.train import resolve_precision
+    from transfusionodom.train.trainer import resolve_precision
 
     machine(AVX2)
     assert resolve_precision("auto", "auto") == "32-true"
@@ -91,7 +91,7 @@ def test_one_line_says_what_auto_chose_and_why(machine, capsys):
 
 
 def test_configs_default_to_auto_and_validation_accepts_it(machine, tmp_path):
-    from transfusionodom.train import build_trainer
+    from transfusionodom.train.trainer import build_trainer
 
     assert load_config("paper.yaml").trainer.precision == "auto"
     assert load_config("ablation/case1.yaml").trainer.precision == "auto"

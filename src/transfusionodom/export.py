@@ -158,7 +158,7 @@ class OnnxModel:
         """(batch) -> relative poses (B, 4, 4) float64, bounded log-variances (B, 6), as
         :func:`transfusionodom.predict.model_pair_fn` does for a PyTorch model."""
         from transfusionodom.loss import OdometryLoss
-        from transfusionodom.train import flatten_inputs
+        from transfusionodom.train.module import flatten_inputs
 
         criterion = OdometryLoss(self.cfg.loss)
 
@@ -209,7 +209,7 @@ def speed_in_matmul_terms(cfg, pairs_per_s: dict[str, float]) -> dict:
 
 def _pair_batches(pairs, n_pairs: int, batch_size: int) -> list[dict[str, torch.Tensor]]:
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.train import flatten_inputs
+    from transfusionodom.train.module import flatten_inputs
 
     n = min(n_pairs, len(pairs))
     return [flatten_inputs(collate_windows(pairs.__getitems__(list(range(s, min(s + batch_size, n)))))["inputs"])

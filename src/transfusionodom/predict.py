@@ -39,7 +39,8 @@ PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
 
 def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     """OdometryModule from a checkpoint (weights_only load), in eval mode on ``device``."""
-    from transfusionodom.train import OdometryModule, read_checkpoint
+    from transfusionodom.train.checkpoints import read_checkpoint
+    from transfusionodom.train.module import OdometryModule
 
     ckpt = read_checkpoint(checkpoint)
     hp = ckpt["hyper_parameters"]
@@ -61,14 +62,14 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     """
     from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.precision import announce, inference_precision
-    from transfusionodom.train import flatten_inputs
+    from transfusionodom.train.module import flatten_inputs
 
     dev = torch.device(device)
     if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
         raise UserError(f"precision {precision!r} on {dev.type}: auto, fp32 or bf16 (fp16 on CUDA)", "tfodom predict")
     precision = announce(inference_precision(precision, str(dev)), "inference")
     low = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)   # None: float32
-    net = optimize_for_inference(module.model) if low else module.model
+    net = optimize_for_inference(module.model) if low is not None else module.model
     if compile:
         net = torch.compile(net, dynamic=False)
 
@@ -129,7 +130,8 @@ def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cac
     ``{seq: SequencePairs}`` (every consecutive pair, IMU normalised with ``norm_stats``)."""
     from transfusionodom.data.datamodule import imu_image_size
     from transfusionodom.data.windows import SequencePairs
-    from transfusionodom.preprocess.cache import cache_dir_for, is_fresh, load_cache, preprocess, read_manifest
+    from transfusionodom.preprocess.cache import load_cache, preprocess
+    from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh, read_manifest
     from transfusionodom.preprocess.imu_image import ImuNormalizer
 
     data = Path(data)
