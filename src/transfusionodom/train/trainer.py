@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any, Iterable, Optional
 
 import lightning as L
-import torch
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 
 from transfusionodom import config as config_mod
