@@ -158,11 +158,12 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     assert html.count("data:image/png;base64,") == len(imgs)
     doc = json.loads((out / "demo.json").read_text())
     assert doc["stages"]["simulate worlds"] < 5.0                    # reused, not simulated again
-    assert doc["training"]["lidar_only"]["steps"] <= doc["training"]["fused"]["steps"]
-    if lanes == 2:   # the second lane was given the fused model's step budget (time caps may stop it earlier)
-        planned = {k: int(v["budget_run"].split()[0]) for k, v in doc["training"].items()}
+    if lanes == 1:   # one after the other: the uni-modal models get the steps the fused model made
+        assert doc["training"]["lidar_only"]["steps"] <= doc["training"]["fused"]["steps"]
+    else:            # the second lane was given the fused model's step budget; time caps may stop any
+        planned = {k: int(v["budget_run"].split()[0]) for k, v in doc["training"].items()}   # of them earlier
         assert planned["lidar_only"] == planned["imu_only"] == planned["fused"] > 0, planned
-        assert all(v["steps"] > 0 for v in doc["training"].values())
+        assert all(0 < v["steps"] <= planned[k] for k, v in doc["training"].items())
     assert "machine" in doc["provenance"] and doc["split"]["test"] == split.test
     # the report is a function of the results JSON: --report-only writes it again, byte for byte
     written = {name: (out / name).read_bytes() for name in ("report.md", "report.html")}
