@@ -298,3 +298,13 @@ def test_nll_term_is_eq_19_21_unweighted_and_falls_as_sigma_shrinks_while_beta_n
         vals[name] = (float(t_beta["nll"]), float(t_beta["loss"]))
     assert vals["tight"][0] < vals["loose"][0]      # the NLL falls as sigma approaches the error
     assert vals["tight"][1] > vals["loose"][1]      # the beta-weighted objective's value rises
+
+
+def test_training_curves_plot_the_nll_where_it_was_logged():
+    from transfusionodom.report import loss_series
+
+    sc = {"train/loss_step": [(1, -50.0), (2, -40.0)], "train/nll_step": [(1, -3.0), (2, -4.0)],
+          "val/loss": [(2, -30.0)], "val/nll": [(2, -3.5)]}
+    assert loss_series(sc) == (sc["train/nll_step"], sc["val/nll"])
+    old = {"train/loss_step": [(1, 2.0)], "val/loss_epoch": [(1, 2.5)]}       # runs from before nll existed
+    assert loss_series(old) == (old["train/loss_step"], old["val/loss_epoch"])

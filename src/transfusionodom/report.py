@@ -88,6 +88,15 @@ def _pick(scalars: dict, *names: str) -> list[tuple[int, float]]:
     return []
 
 
+def loss_series(scalars: dict) -> tuple[list, list]:
+    """(train per step, validation) curves of a run: eq. 19-21's NLL where it was logged, else the loss.
+
+    With ``loss.nll_beta`` > 0 the objective's own value is weighted by stop-gradient sigma^2 terms
+    and rises towards 0 while the model improves, so it is no learning curve."""
+    return (_pick(scalars, "train/nll_step", "train/loss_step", "train/loss"),
+            _pick(scalars, "val/nll", "val/nll_epoch", "val/loss", "val/loss_epoch"))
+
+
 def plot_curves(runs: dict[str, dict[str, list[tuple[int, float]]]], path: str | Path, title: str,
                 extra: Sequence[str] = ()) -> Path | None:
     """Train (per step) and validation (per epoch) loss of each run against optimiser steps.
@@ -104,8 +113,7 @@ def plot_curves(runs: dict[str, dict[str, list[tuple[int, float]]]], path: str |
     drawn = 0
     for k, (label, sc) in enumerate(runs.items()):
         c = f"C{k % 10}"
-        tr = _pick(sc, "train/loss_step", "train/loss")
-        va = _pick(sc, "val/loss", "val/loss_epoch")
+        tr, va = loss_series(sc)
         if tr:
             s, v = zip(*tr)
             axs[0].plot(s, v, color=c, lw=0.8, alpha=0.45)
@@ -121,7 +129,7 @@ def plot_curves(runs: dict[str, dict[str, list[tuple[int, float]]]], path: str |
                 axs[1].plot(s, v, "o-", color=c, ms=3, label=f"{label} {tag}")
     if not drawn:
         return None
-    axs[0].set(xlabel="optimiser step", ylabel="loss (multi-task, eq. 19-21)", title=title)
+    axs[0].set(xlabel="optimiser step", ylabel="NLL of eq. 19-21 (multi-task loss)", title=title)
     axs[0].grid(alpha=0.3)
     axs[0].legend(fontsize=7)
     if extra:
