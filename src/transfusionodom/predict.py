@@ -8,12 +8,19 @@ writes
 - ``PRED_DIR/NN.txt``: KITTI poses (12 numbers a line, one line per frame); in the cam0 frame
   for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame;
 - ``PRED_DIR/NN_sigma.txt``: one line per pair i (frames i -> i+1), the six predicted standard
-  deviations ``sigma = exp(s / 2)`` of x, y, z (m) and roll, pitch, yaw (rad) of the relative
-  pose, LiDAR frame, after a ``#`` header naming the columns.
+  deviations of x, y, z (m) and roll, pitch, yaw (rad) of the relative pose, LiDAR frame, after
+  a ``#`` header naming the columns: **calibrated** ``sqrt(k_a) * exp(s_a / 2)`` with the
+  checkpoint's per-axis variance scales ``k`` (:mod:`transfusionodom.calibration`; 1 for an
+  uncalibrated checkpoint or an ONNX model);
+- ``PRED_DIR/NN_sigma_raw.txt``: the same for the raw network sigmas ``exp(s / 2)``;
+- ``PRED_DIR/NN_cov.txt``, ``NN_traj_cov.txt``, ``NN_traj_sigma.txt``: the per-pair diagonal
+  covariances (calibrated), the chained trajectory covariances and position sigmas
+  (:mod:`transfusionodom.covariance` defines the formats and conventions).
 
 :class:`Predictor` is the streaming API: ``step(scan, imu, time)`` with one scan (N, 4) and the
 IMU samples (K, 7) ``[t, ax, ay, az, wx, wy, wz]`` received since the previous scan returns the
-current pose (4x4, LiDAR frame of the first scan) and its six sigmas.
+current pose (4x4, LiDAR frame of the first scan), the six (calibrated) sigmas of the last
+relative pose and the propagated 6x6 covariance of the pose.
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ from transfusionodom.loss import AXES
 
 SIGMA_HEADER = ("# predicted standard deviations of each relative pose (pair i: frame i -> i+1), LiDAR frame\n"
                 "# sigma_x[m] sigma_y[m] sigma_z[m] sigma_roll[rad] sigma_pitch[rad] sigma_yaw[rad]\n")
+RAW_NOTE = "# raw network sigmas exp(s/2), before the checkpoint's calibration (NN_sigma.txt holds the calibrated ones)\n"
+CAL_NOTE = "# calibrated: sqrt(variance scale) per axis = {factors}\n"
 
 # (batch) -> relative poses (B, 4, 4) float64, log-variances (B, 6)
 PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
@@ -42,10 +51,16 @@ def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     from transfusionodom.train.checkpoints import read_checkpoint
     from transfusionodom.train.module import OdometryModule
 
+    from transfusionodom.calibration import checkpoint_calibration
+
     ckpt = read_checkpoint(checkpoint)
     hp = ckpt["hyper_parameters"]
     module = OdometryModule(hp["config"], hp.get("norm_stats") or None)
     module.load_state_dict(ckpt["state_dict"])
+    try:
+        module.calibration = checkpoint_calibration(ckpt)   # identity when the checkpoint has none
+    except ValueError as exc:
+        raise UserError(f"bad calibration entry ({exc})", checkpoint) from None
     return module.eval().to(device)
 
 
@@ -106,10 +121,35 @@ def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict"
     return np.concatenate(Ts), np.concatenate(ss)
 
 
-def sigma_text(s: np.ndarray) -> str:
-    """Log-variances (M, 6) -> the NN_sigma.txt text (header + one line of six sigmas per pair)."""
+def sigma_text(s: np.ndarray, note: str = "") -> str:
+    """Log-variances (M, 6) -> the NN_sigma.txt text (header + one line of six sigmas per pair);
+    ``note``: extra ``#`` header lines."""
     sig = np.exp(0.5 * np.asarray(s, dtype=np.float64))
-    return SIGMA_HEADER + "".join(" ".join(f"{v:.6e}" for v in row) + "\n" for row in sig)
+    return SIGMA_HEADER + note + "".join(" ".join(f"{v:.6e}" for v in row) + "\n" for row in sig)
+
+
+def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=None) -> dict[str, str]:
+    """The uncertainty files of one sequence: ``{file name: text}``.
+
+    Args:
+        rel: predicted relative poses (M, 4, 4), LiDAR frame.
+        s_raw: raw (bounded) log-variances (M, 6).
+        calibration: a :class:`~transfusionodom.calibration.Calibration` (None: identity).
+    """
+    from transfusionodom import covariance, geometry
+    from transfusionodom.calibration import IDENTITY
+
+    cal = calibration or IDENTITY
+    s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64))
+    var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
+    P = covariance.propagate(rel, var)                    # (M+1, 6, 6)
+    poses = geometry.chain(rel) if len(rel) else np.eye(4)[None]
+    factors = " ".join(f"{a} {np.sqrt(k):.4g}" for a, k in zip(AXES, cal.variance_scale))
+    return {f"{seq}_sigma.txt": sigma_text(s_cal, CAL_NOTE.format(factors=factors)),
+            f"{seq}_sigma_raw.txt": sigma_text(s_raw, RAW_NOTE),
+            f"{seq}_cov.txt": covariance.pair_cov_text(var),
+            f"{seq}_traj_cov.txt": covariance.traj_cov_text(P),
+            f"{seq}_traj_sigma.txt": covariance.traj_sigma_text(covariance.position_sigmas(poses, P))}
 
 
 def read_sigmas(path: str | Path) -> np.ndarray:
@@ -160,8 +200,10 @@ def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cac
 
 def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
                     batch_size: int = 32, cache: str | None = None, workers: int = 1,
-                    progress: bool = True) -> dict[str, Path]:
-    """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt + NN_sigma.txt into ``out``.
+                    progress: bool = True, calibration=None) -> dict[str, Path]:
+    """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt, the sigma and
+    the covariance files (module docstring) into ``out``; ``calibration`` scales the sigmas
+    (a :class:`~transfusionodom.calibration.Calibration`; None: raw).
 
     Returns ``{seq: path of NN.txt}``.
     """
@@ -178,8 +220,9 @@ def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], ou
         Tr = _calib_tr(data, seq)
         if Tr is not None:
             poses = geometry.cam_from_velo(poses, Tr)
+        for name, text in uncertainty_texts(seq, rel, s, calibration).items():
+            write_text(out / name, text)
         written[seq] = write_poses(out / f"{seq}.txt", poses)
-        write_text(out / f"{seq}_sigma.txt", sigma_text(s))
     return written
 
 
@@ -192,8 +235,10 @@ class StreamResult:
 
     pose: np.ndarray             # (4, 4) pose of the current scan in the LiDAR frame of the first scan
     relative: np.ndarray         # (4, 4) motion from the previous scan (identity for the first)
-    sigma: Optional[np.ndarray]  # (6,) sigmas of `relative` (x, y, z m; roll, pitch, yaw rad); None first
+    sigma: Optional[np.ndarray]  # (6,) calibrated sigmas of `relative` (x, y, z m; roll, pitch, yaw rad); None first
     imu_valid: bool              # the IMU covered the interval (else a zero IMU window was used)
+    sigma_raw: Optional[np.ndarray] = None   # (6,) the raw network sigmas; None first
+    covariance: Optional[np.ndarray] = None  # (6, 6) of `pose`, [rho, phi] right perturbation (covariance.py)
 
 
 class Predictor:
@@ -227,6 +272,9 @@ class Predictor:
         self.params = ProjectionParams.from_config(self.cfg.preprocess)
         self.imu_history = int(imu_history)
         self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision)
+        from transfusionodom.calibration import IDENTITY
+
+        self.calibration = getattr(module, "calibration", None) or IDENTITY   # ONNX models: uncalibrated
         self.reset()
 
     @classmethod
@@ -246,6 +294,7 @@ class Predictor:
         self._prev_time: Optional[float] = None
         self._imu = np.zeros((0, 7))
         self.pose = np.eye(4)
+        self.covariance = np.zeros((6, 6))
 
     def _maps(self, scan: np.ndarray) -> dict[str, np.ndarray]:
         from transfusionodom.preprocess import scan_maps
@@ -296,18 +345,24 @@ class Predictor:
         time = float(time)
         if self._prev is None:
             self._prev, self._prev_time = cur, time
-            return StreamResult(self.pose.copy(), np.eye(4), None, True)
+            return StreamResult(self.pose.copy(), np.eye(4), None, True, None, self.covariance.copy())
         if not time > self._prev_time:
             raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
         win, ok = self._imu_window(self._prev_time, time)
         T, s = self._fn({"inputs": self._inputs(cur, win)})
+        from transfusionodom import covariance
+
         rel = T[0].double().numpy()
+        s_raw = s[0].double().numpy()
+        s_cal = self.calibration.apply_log_var(s_raw)
+        self.covariance = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance)[-1]
         self.pose = self.pose @ rel
         self._prev, self._prev_time = cur, time
         # keep the samples that can still reach into the next interval
         keep = self._imu[:, 0] >= time - 1.0
         self._imu = self._imu[keep] if keep.any() else self._imu[-1:]
-        return StreamResult(self.pose.copy(), rel, np.exp(0.5 * s[0].double().numpy()), ok)
+        return StreamResult(self.pose.copy(), rel, np.exp(0.5 * s_cal), ok, np.exp(0.5 * s_raw),
+                            self.covariance.copy())
 
 
 # --------------------------------------------------------------------------- CLI
@@ -319,7 +374,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--onnx", help="a model.onnx written by tfodom export (ONNX Runtime, CPU, float32)")
     parser.add_argument("--data", required=True, help="dataset folder (KITTI layout or the Gazebo layout)")
     parser.add_argument("--seqs", nargs="+", required=True, help="sequences to predict, e.g. 09 10")
-    parser.add_argument("--out", required=True, help="folder for NN.txt and NN_sigma.txt")
+    parser.add_argument("--out", required=True, help="folder for NN.txt, NN_sigma.txt (calibrated), NN_sigma_raw.txt, "
+                                                     "NN_cov.txt, NN_traj_cov.txt, NN_traj_sigma.txt")
     parser.add_argument("--batch-size", type=int, default=32, help="pairs per forward pass (default 32)")
     parser.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -346,8 +402,10 @@ def run(args: argparse.Namespace) -> int:
         module = load_module(args.checkpoint, args.device)
         fn = model_pair_fn(module, args.device, args.precision, args.compile)
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
+    cal = getattr(module, "calibration", None)
     written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
-                              fn, args.batch_size, args.cache, args.workers)
+                              fn, args.batch_size, args.cache, args.workers, calibration=cal)
+    state = "uncalibrated sigmas" if cal is None or cal.is_identity else "calibrated sigmas"
     for seq, path in written.items():
-        print(f"{seq}: {path} and {path.with_name(f'{seq}_sigma.txt')}")
+        print(f"{seq}: {path}, {path.with_name(f'{seq}_sigma.txt')} ({state}) and the covariance files")
     return 0

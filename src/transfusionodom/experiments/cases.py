@@ -224,12 +224,12 @@ def _build_data(cfg):
 
 
 def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
-    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity) + ``out/NN_sigma.txt``."""
+    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and covariance files."""
     from transfusionodom import predict
 
     module = predict.load_module(checkpoint)
     predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
-                            predict.model_pair_fn(module), progress=progress)
+                            predict.model_pair_fn(module), progress=progress, calibration=module.calibration)
     return Path(out)
 
 

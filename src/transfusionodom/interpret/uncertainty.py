@@ -125,8 +125,14 @@ def relative_errors(pred_velo: np.ndarray, gt_velo: np.ndarray) -> np.ndarray:
     gt_velo = np.asarray(gt_velo, dtype=np.float64)
     if pred_velo.shape != gt_velo.shape:
         raise ValueError(f"trajectories differ in length: {pred_velo.shape} vs {gt_velo.shape}")
-    d = pose_components(relative_poses(pred_velo)) - pose_components(relative_poses(gt_velo))
-    d[:, 3:] = _wrap(d[:, 3:])
+    return pair_errors(relative_poses(pred_velo), relative_poses(gt_velo))
+
+
+def pair_errors(rel_pred: np.ndarray, rel_gt: np.ndarray) -> np.ndarray:
+    """Per-axis error (..., 6) of relative poses (..., 4, 4): translation (m) and wrapped Euler
+    angles (rad), prediction minus ground truth (the quantities the sigmas are predicted for)."""
+    d = pose_components(rel_pred) - pose_components(rel_gt)
+    d[..., 3:] = _wrap(d[..., 3:])
     return d
 
 

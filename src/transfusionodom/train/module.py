@@ -76,6 +76,11 @@ class OdometryModule(L.LightningModule):
 
         self.model = model_from_config(self.cfg)
         self.criterion = OdometryLoss(self.cfg.loss)
+        from transfusionodom.calibration import Calibration
+
+        # the per-axis sigma calibration (identity while training; predict.load_module sets the
+        # checkpoint's; transfusionodom.calibration)
+        self.calibration = Calibration()
         self._val_pairs: list[tuple[torch.Tensor, ...]] = []
         self._rng_to_restore: Optional[dict] = None
 

@@ -6,7 +6,9 @@
   ``trainer.checkpoint_every_n_steps`` steps, ``best.ckpt`` by ``val/t_rel``, atomic checkpoint
   writes (:class:`~transfusionodom.train.checkpoints.AtomicCheckpointIO`).
 - :func:`fit`: train a config on a data module into a run directory (resolved config, IMU
-  normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``.
+  normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``. At the
+  end, ``best.ckpt`` and ``last.ckpt`` are calibrated on the validation pairs
+  (:func:`calibrate_run`, :mod:`transfusionodom.calibration`).
 """
 
 from __future__ import annotations
@@ -82,9 +84,12 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
 
 
 def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
-        resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
+        resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True, calibrate: bool = True,
         **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
-    """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints)."""
+    """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints).
+
+    ``calibrate``: when the data module has validation pairs, fit the per-axis sigma calibration
+    of ``best.ckpt`` and ``last.ckpt`` on them after training (:func:`calibrate_run`)."""
     run_dir = Path(run_dir)
     last = run_dir / "checkpoints" / "last.ckpt"
     ckpt_path = None
@@ -108,7 +113,28 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
     except NonFiniteLossError as exc:
         raise UserError(str(exc), run_dir) from None
+    if calibrate and has_pairs and len(data.val_pairs):
+        if not last.is_file():   # written every N steps: make sure the end of training has one
+            trainer.save_checkpoint(str(last))
+        if trainer.is_global_zero:
+            calibrate_run(run_dir, data.val_pairs, cfg.data.val_seqs)
     return module, trainer
+
+
+def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, list[float]]:
+    """Fit and store the sigma calibration of ``run_dir/checkpoints/{best,last}.ckpt`` (each with its
+    own weights) on ``val_pairs``; returns ``{checkpoint name: variance scales}``."""
+    from transfusionodom.calibration import calibrate_module, write_calibrated
+    from transfusionodom.predict import load_module
+
+    done = {}
+    for name in ("best.ckpt", "last.ckpt"):
+        path = Path(run_dir) / "checkpoints" / name
+        if path.is_file():
+            cal = calibrate_module(load_module(path), val_pairs, seqs)
+            write_calibrated(path, cal)
+            done[name] = cal.to_dict()["variance_scale"]
+    return done
 
 
 # --------------------------------------------------------------------------- CLI
