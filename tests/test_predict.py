@@ -147,3 +147,54 @@ def test_bf16_fast_path_predicts_the_fp32_trajectory(sim_data, tmp_path):
     assert 0 < np.abs(pa - pb).max() < 0.02 * np.linalg.norm(pa[-1, :3, 3])
     with pytest.raises(Exception, match="fp32 or bf16"):
         model_pair_fn(module, precision="fp16")
+
+
+def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_data, tmp_path, capsys):
+    from transfusionodom import covariance
+    from transfusionodom.calibration import Calibration, write_calibrated
+
+    torch.manual_seed(0)
+    module = OdometryModule(tiny())
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    # tfodom calibrate on the (only) sequence: a calibrated copy, the source untouched
+    assert main(["calibrate", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
+                 "--out", str(tmp_path / "c.ckpt")]) == 0
+    assert "calibrated" in capsys.readouterr().out
+    k_fit = torch.load(tmp_path / "c.ckpt", weights_only=True)["calibration"]["variance_scale"]
+    assert "calibration" not in torch.load(ckpt, weights_only=True)
+    # k = mean(e^2 / sigma^2) on that sequence: the calibrated sigmas meet the errors there
+    assert main(["predict", "--checkpoint", str(tmp_path / "c.ckpt"), "--data", str(sim_data), "--seqs", "00",
+                 "--out", str(tmp_path / "p"), "--precision", "fp32"]) == 0
+    raw, cal = read_sigmas(tmp_path / "p" / "00_sigma_raw.txt"), read_sigmas(tmp_path / "p" / "00_sigma.txt")
+    assert np.allclose(cal / raw, np.sqrt(k_fit), rtol=1e-5)
+    from transfusionodom.interpret.uncertainty import relative_errors
+
+    gt, _ = read_poses(sim_data / "poses" / "00.txt")
+    pred, _ = read_poses(tmp_path / "p" / "00.txt")
+    Tr = geometry_tr(sim_data)
+    e = relative_errors(geometry.velo_from_cam(pred, Tr), geometry.velo_from_cam(gt, Tr))
+    assert np.allclose(np.mean(e**2 / cal**2, 0), 1.0, rtol=1e-3)
+    # the covariance files hold the calibrated variances and a growing position sigma
+    C = covariance.read_pair_cov(tmp_path / "p" / "00_cov.txt")
+    assert np.allclose(np.diagonal(C, axis1=1, axis2=2), cal**2, rtol=1e-5)
+    P = covariance.read_traj_cov(tmp_path / "p" / "00_traj_cov.txt")
+    ps = covariance.read_traj_sigma(tmp_path / "p" / "00_traj_sigma.txt")
+    assert P.shape == (FRAMES, 6, 6) and ps.shape == (FRAMES, 4) and np.all(ps[0] == 0)
+    assert np.all(np.diff(ps[:, 3]) > 0)
+    # the streaming Predictor applies the same calibration
+    write_calibrated(ckpt, Calibration(np.full(6, 4.0)), tmp_path / "four.ckpt")
+    p = Predictor.from_checkpoint(tmp_path / "four.ckpt", precision="fp32")
+    from transfusionodom.io.sources import open_sequence
+
+    seq = open_sequence("kitti", sim_data, "00")
+    p.step(seq.scan(0), seq.imu[seq.imu[:, 0] <= seq.times[0]], seq.times[0])
+    r = p.step(seq.scan(1), seq.imu[(seq.imu[:, 0] > seq.times[0]) & (seq.imu[:, 0] <= seq.times[1])], seq.times[1])
+    assert np.allclose(r.sigma, 2.0 * r.sigma_raw) and r.covariance.shape == (6, 6)
+    assert np.all(np.diag(r.covariance) > 0)
+
+
+def geometry_tr(data):
+    from transfusionodom.io.formats import read_calib
+
+    return read_calib(data / "sequences" / "00" / "calib.txt")["Tr"]
