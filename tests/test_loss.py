@@ -298,3 +298,27 @@ def test_nll_term_is_eq_19_21_unweighted_and_falls_as_sigma_shrinks_while_beta_n
         vals[name] = (float(t_beta["nll"]), float(t_beta["loss"]))
     assert vals["tight"][0] < vals["loose"][0]      # the NLL falls as sigma approaches the error
     assert vals["tight"][1] > vals["loose"][1]      # the beta-weighted objective's value rises
+
+
+def test_separate_f2g_log_var_learns_the_f2f_error_alone_while_eq_19_21_learns_the_sum():
+    # an error on pair 0 of a 3-pair window: its f2f error is 0.2 m, its f2g error 0.2 m on
+    # every later pair as well; the shared s learns d_f2f + d_f2g, the separate one d_f2f
+    f2f = random_rel(1, 3)
+    a, b = targets(f2f)
+    out = perfect_output(f2f, "euler")
+    out["translation"] = out["translation"] + torch.tensor([0.2, 0.0, 0.0])
+    learned = {}
+    for sep in (False, True):
+        loss = OdometryLoss(LossConfig(separate_f2g_log_var=sep))
+        s = torch.zeros(3, 6, requires_grad=True)
+        g = torch.zeros(3, 6, requires_grad=True)
+        opt = torch.optim.Adam([s, g], lr=0.05)
+        for _ in range(600):
+            opt.zero_grad()
+            loss({**out, "log_var": s, "log_var_f2g": g}, a, b)["loss"].backward()
+            opt.step()
+        learned[sep] = float(bound_log_var(s.detach(), -12.0, 8.0)[:, 0].mean())
+    assert learned[True] == pytest.approx(math.log(0.04), abs=0.05)
+    assert learned[False] > math.log(0.04) + 0.3                 # wider: it also carries the f2g error
+    with pytest.raises(ValueError, match="f2g log-variance"):
+        OdometryLoss(LossConfig(separate_f2g_log_var=True))(out, a, b)

@@ -290,3 +290,46 @@ def test_imu_dropout_zeroes_whole_pairs_at_its_rate_and_only_in_training():
     assert seen[0].abs().sum() > 0 and torch.count_nonzero(seen[1]) == 0
     with pytest.raises(UserError, match="imu_dropout"):
         tiny_cfg("data.imu_dropout=1.5")
+
+
+def test_separate_f2g_log_var_trains_a_step_and_predicts_with_the_f2f_head(tmp_path):
+    from transfusionodom.data.windows import collate_windows
+    from transfusionodom.predict import load_module
+
+    cfg = tiny_cfg("loss.separate_f2g_log_var=true", "trainer.max_steps=2", "trainer.max_epochs=10",
+                   "optim.batch_size=4")
+    module, _ = fit(cfg, tmp_path / "run", data_for(cfg, n_train=5), logger=False, enable_progress_bar=False,
+                    limit_val_batches=0)
+    head = module.model.head
+    assert head.separate_f2g and head.log_var_f2g_translation.weight.grad is not None
+    assert float(head.log_var_f2g_translation.weight.grad.abs().sum()) > 0
+    ck = load_module(tmp_path / "run" / "checkpoints" / "last.ckpt")
+    # prediction reads the f2f decoders: changing the f2g ones leaves the sigmas unchanged
+    batch = next(iter(torch.utils.data.DataLoader(SyntheticWindows(cfg, n_pairs=4, window=1), batch_size=4,
+                                                  collate_fn=collate_windows)))
+    inputs = {k: v.flatten(0, 1) for k, v in batch["inputs"].items()}
+    with torch.no_grad():
+        _, s1 = ck.predict_pairs(inputs)
+        ck.model.head.log_var_f2g_translation.bias.add_(5.0)
+        _, s2 = ck.predict_pairs(inputs)
+        ck.model.head.log_var_translation.bias.add_(1.0)
+        _, s3 = ck.predict_pairs(inputs)
+    assert torch.equal(s1, s2) and not torch.allclose(s1, s3)
+
+
+def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
+    from transfusionodom.interpret.uncertainty import calibration
+    from transfusionodom.calibration import pair_errors_and_sigmas
+    from transfusionodom.predict import load_module
+
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4")
+    data = data_for(cfg, n_train=5, val=True)
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    for name in ("last.ckpt", "best.ckpt"):
+        raw = torch.load(tmp_path / "run" / "checkpoints" / name, weights_only=True)
+        assert raw["calibration"]["pairs"] == len(data.val_pairs)
+        m = load_module(tmp_path / "run" / "checkpoints" / name)
+        e, sig = pair_errors_and_sigmas(m, data.val_pairs)
+        cal_sig = np.exp(0.5 * m.calibration.apply_log_var(np.log(sig**2)))
+        assert np.allclose(np.mean(e**2 / cal_sig**2, 0), 1.0, rtol=1e-3)
+        assert calibration(e, cal_sig)["nll"]["all"] <= calibration(e, sig)["nll"]["all"] + 1e-9

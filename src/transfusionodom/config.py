@@ -108,6 +108,10 @@ class LossConfig:
     # weighted by stopgrad(sigma^2 / scale^2)^beta (scale: the head's output standardisation).
     # 0 = eq. 19-21 as written; 1 = the mean is fitted as by a standardised L2 loss.
     nll_beta: float = 0.0
+    # not in the paper (issue 17): separate log-variances for the f2f and the f2g terms (a second
+    # pair of log-variance decoders used only for f2g), so the predicted f2f sigma is trained for
+    # the f2f error alone. false = eq. 19-21 as written (one s per axis for both).
+    separate_f2g_log_var: bool = False
 
 
 @dataclass

@@ -17,6 +17,9 @@ For a window of W pairs the network predicts, per pair i, a translation ``t_i`` 
       ``0.5 * exp(-s_k) * (d_f2f_k + f2g_weight * d_f2g_k) + 0.5 * s_k``, summed over the six
       axes, averaged over the valid pairs of the batch. One ``s`` per axis weighs both the f2f
       and the f2g error of that pair, as in the paper, so ``exp(s)`` estimates their sum.
+      With ``loss.separate_f2g_log_var`` (not in the paper) the f2g term has its own
+      log-variances ``g`` (``out["log_var_f2g"]``): ``0.5 exp(-s_k) d_f2f_k + 0.5 s_k +
+      0.5 exp(-g_k) f2g_weight d_f2g_k + 0.5 g_k``, so ``exp(s)`` estimates the f2f error alone.
     * ``fixed`` (eq. 15): ``D_t + beta * D_r`` with fixed ``loss.beta``.
     * ``learned_scalar`` (eq. 16): ``D_t exp(-s_x) + s_x + D_r exp(-s_q) + s_q`` with two learned
       scalars (``nn.Parameter``, initialised to 0 and -3 as in Kendall et al.'s PoseNet).
@@ -147,9 +150,9 @@ class OdometryLoss(nn.Module):
         return geometry.pose_from_representation(out["translation"].to(dtype), out["rotation"].to(dtype),
                                                  self.cfg.f2f_rotation)
 
-    def log_var(self, out: dict) -> torch.Tensor:
-        """Bounded log-variances (N, 6) from the model output."""
-        return bound_log_var(out["log_var"].float(), self.cfg.log_var_min, self.cfg.log_var_max)
+    def log_var(self, out: dict, key: str = "log_var") -> torch.Tensor:
+        """Bounded log-variances (N, 6) from the model output (``key="log_var_f2g"``: the f2g term's)."""
+        return bound_log_var(out[key].float(), self.cfg.log_var_min, self.cfg.log_var_max)
 
     @torch.no_grad()
     def prior(self, f2f: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -159,7 +162,8 @@ class OdometryLoss(nn.Module):
         its per-axis standard deviation (``translation_scale``, ``rotation_scale``: the
         head's output standardisation), and the raw ``log_var`` (6,) whose bounded value is the per-axis optimum
         ``s = log(d_f2f + f2g_weight * d_f2g)`` of eq. 19-20 for a model that predicts that mean
-        motion for every pair. Starting there instead of at zero motion and sigma = 1 matters:
+        motion for every pair (with ``separate_f2g_log_var``: ``log(d_f2f)``, and ``log_var_f2g``
+        ``log(f2g_weight * d_f2g)``). Starting there instead of at zero motion and sigma = 1 matters:
         relative rotations are ~1e-2 rad, so with s = 0 their squared errors (~1e-4) weigh
         nothing against the translation's, and s itself moves only ~lr per optimiser step.
         """
@@ -177,16 +181,22 @@ class OdometryLoss(nn.Module):
         f2g = compose_window(f2f)
         tg, rg = geometry.pose_to_representation(G, cfg.f2g_rotation)
         d_f2g = pose_distances(tg, rg, f2g, cfg.f2g_rotation, cfg.distance)
-        d = (d_f2f + cfg.f2g_weight * d_f2g).reshape(-1, 6).mean(0)
         lo, hi = cfg.log_var_min, cfg.log_var_max
         margin = 0.05 * (hi - lo)
-        s = torch.log(d.clamp_min(1e-30)).clamp(lo + margin, hi - margin)
+
+        def optimum(d):  # (..., 6) distances -> the clamped s = log(mean d)
+            return torch.log(d.reshape(-1, 6).mean(0).clamp_min(1e-30)).clamp(lo + margin, hi - margin)
+
+        sep = cfg.separate_f2g_log_var
+        s = optimum(d_f2f if sep else d_f2f + cfg.f2g_weight * d_f2g)
+        g = optimum(cfg.f2g_weight * d_f2g)
         # per-axis spread of the motion, floored so that an axis that never moves in the
         # training split (or the quaternion's w) still has a usable output scale
         t_std = t_all.std(0).clamp_min(1e-2)
         r_std = r_all.std(0).clamp_min(1e-3)
         return {"translation": t0.float(), "rotation": r0.float(),
                 "log_var": unbound_log_var(s, lo, hi).float(),
+                **({"log_var_f2g": unbound_log_var(g, lo, hi).float()} if sep else {}),
                 "translation_scale": t_std.float(), "rotation_scale": r_std.float()}
 
     def forward(self, out: dict, f2f: torch.Tensor, f2g: torch.Tensor,
@@ -239,7 +249,14 @@ class OdometryLoss(nn.Module):
                     raise ValueError("loss.weighting=uncertainty needs the model's log_var head "
                                      "(model.multi_task=true)")
                 s = self.log_var(out).reshape(B, W, 6)
-                nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
+                if cfg.separate_f2g_log_var:
+                    if out.get("log_var_f2g") is None:
+                        raise ValueError("loss.separate_f2g_log_var needs the head's f2g log-variance decoders")
+                    g = self.log_var(out, "log_var_f2g").reshape(B, W, 6)
+                    nll = (0.5 * torch.exp(-s) * d_f2f + 0.5 * s
+                           + 0.5 * torch.exp(-g) * cfg.f2g_weight * d_f2g + 0.5 * g)   # (B, W, 6)
+                else:
+                    nll = 0.5 * torch.exp(-s) * d + 0.5 * s                  # (B, W, 6)
                 # eq. 19-21's value, logged whatever nll_beta is: beta-NLL multiplies each term by
                 # stopgrad(exp(s) / scale^2) ** beta, a weight that shrinks with sigma, so the
                 # weighted objective's value rises towards 0 while every error and the NLL fall

@@ -25,14 +25,16 @@ from torch import nn
 
 
 class PoseHead(nn.Module):
-    """Pooled features -> translation (N,3), rotation (N,rotation_dim), log_var (N,6).
+    """Pooled features -> translation (N,3), rotation (N,rotation_dim), log_var (N,6)
+    (and log_var_f2g (N,6) with ``separate_f2g``: the f2g term's own log-variances).
 
     With ``multi_task=False`` (the ablation switch) the two uncertainty decoders do not
     exist and ``log_var`` is all zeros (sigma = 1, i.e. unweighted losses).
     Outputs are float32 even under bfloat16 autocast, so losses see full precision.
     """
 
-    def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True):
+    def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True,
+                 separate_f2g: bool = False):
         super().__init__()
         self.proj: nn.Module = nn.Identity()
         if in_features != width:
@@ -48,20 +50,37 @@ class PoseHead(nn.Module):
         for dec in decoders:   # start near zero motion and sigma = 1, whatever the feature scale
             nn.init.normal_(dec.weight, std=1e-3)
             nn.init.zeros_(dec.bias)
+        self.width = width
+        self.separate_f2g = False
+        if separate_f2g:
+            self.add_f2g_log_var()
         # standardisation of the motion outputs (identity until set_prior)
         self.register_buffer("t_mean", torch.zeros(3))
         self.register_buffer("t_scale", torch.ones(3))
         self.register_buffer("r_mean", torch.zeros(rotation_dim))
         self.register_buffer("r_scale", torch.ones(rotation_dim))
 
+    def add_f2g_log_var(self) -> None:
+        """``loss.separate_f2g_log_var``: a second pair of log-variance decoders (width -> 3 + 3),
+        read by the loss' f2g term only (``out["log_var_f2g"]``); a no-op without ``multi_task``."""
+        if not self.multi_task or self.separate_f2g:
+            return
+        self.separate_f2g = True
+        self.log_var_f2g_translation = nn.Linear(self.width, 3)
+        self.log_var_f2g_rotation = nn.Linear(self.width, 3)
+        for dec in (self.log_var_f2g_translation, self.log_var_f2g_rotation):
+            nn.init.normal_(dec.weight, std=1e-3)
+            nn.init.zeros_(dec.bias)
+
     @torch.no_grad()
     def set_prior(self, translation: torch.Tensor, rotation: torch.Tensor,
                   log_var: torch.Tensor | None = None, translation_scale: torch.Tensor | None = None,
-                  rotation_scale: torch.Tensor | None = None) -> None:
+                  rotation_scale: torch.Tensor | None = None, log_var_f2g: torch.Tensor | None = None) -> None:
         """Start the head at a prior: the given motion becomes the output offset (the
         decoder weights stay small, so a new model predicts about this for every pair),
         the scales (per-axis std of the training motion) the output standardisation, and
-        the log-variance decoders' biases the given ``log_var``."""
+        the log-variance decoders' biases the given ``log_var`` (and ``log_var_f2g`` for the
+        separate f2g decoders)."""
         self.t_mean.copy_(translation)
         self.r_mean.copy_(rotation)
         self.translation.bias.zero_()
@@ -73,6 +92,9 @@ class PoseHead(nn.Module):
         if self.multi_task and log_var is not None:
             self.log_var_translation.bias.copy_(log_var[:3])
             self.log_var_rotation.bias.copy_(log_var[3:])
+        if self.separate_f2g and log_var_f2g is not None:
+            self.log_var_f2g_translation.bias.copy_(log_var_f2g[:3])
+            self.log_var_f2g_rotation.bias.copy_(log_var_f2g[3:])
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints written before the output standardisation existed hold no scales:
@@ -92,6 +114,9 @@ class PoseHead(nn.Module):
         out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:
             out["log_var"] = torch.cat([self.log_var_translation(h), self.log_var_rotation(h)], dim=1).float()
+            if self.separate_f2g:   # for the loss' f2g term only; prediction reads log_var
+                out["log_var_f2g"] = torch.cat([self.log_var_f2g_translation(h),
+                                                self.log_var_f2g_rotation(h)], dim=1).float()
         else:
             out["log_var"] = h.new_zeros(h.shape[0], 6, dtype=torch.float32)
         return out

@@ -225,9 +225,12 @@ def model_from_config(cfg) -> TransFusionOdom:
     from transfusionodom.errors import UserError
 
     try:
-        return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
+        model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
     except ValueError as exc:
         raise UserError(f"model config cannot be built: {exc}", "model") from None
+    if getattr(cfg.loss, "separate_f2g_log_var", False):   # the f2g term's own log-variance decoders
+        model.head.add_f2g_log_var()
+    return model
 
 
 def optimize_for_inference(model: TransFusionOdom, channels_last: bool = True) -> TransFusionOdom:

@@ -263,5 +263,5 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
         return False
     prior = module.criterion.prior(torch.from_numpy(targets()))
     module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"],
-                                prior["translation_scale"], prior["rotation_scale"])
+                                prior["translation_scale"], prior["rotation_scale"], prior.get("log_var_f2g"))
     return True
