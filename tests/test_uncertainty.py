@@ -139,3 +139,24 @@ def test_reads_the_sigma_files_predict_writes(tmp_path):
 
     with pytest.raises(UserError):
         U.read_sigmas(tmp_path / "00_sigma.txt", 5)
+
+
+def test_reliability_diagonal_for_calibrated_sigmas_and_report_table_states_the_ranges():
+    from transfusionodom.demo.report import uncertainty_table
+    from transfusionodom.interpret.uncertainty import AXES, calibration
+
+    rng = np.random.default_rng(0)
+    sig = rng.uniform(0.5, 2.0, (20000, 6))
+    e = rng.normal(size=sig.shape) * sig * 0.3
+    good = calibration(e, sig * 0.3)
+    assert np.allclose(good["reliability"]["x"], good["reliability"]["p"], atol=0.02)
+    loose = calibration(e, sig)
+    assert loose["reliability"]["x"][0] > 0.1 + loose["reliability"]["p"][0]
+    entry = lambda c: {"inside": c["inside"], "nll": c["nll"]}   # noqa: E731
+    unc = {"17": {"n": 20000, "calibrated": entry(good), "raw": entry(loose)}}
+    table, lines = uncertainty_table(unc)
+    assert all(a in table for a in AXES)
+    assert "every axis: **yes**" in lines[0] and "every axis: **yes**" in lines[1]
+    unc = {"17": {"n": 20000, "calibrated": entry(loose), "raw": entry(good)}}
+    _, lines = uncertainty_table(unc)
+    assert "**no** (outside: x 1σ" in lines[0] and "**no**" in lines[1]

@@ -44,8 +44,14 @@ def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
     res = {}
     for s in seqs:
         cal = uncertainty.evaluate_sequence(pred_dir, Path(data) / "poses", s, out)
+        drift = cal.get("drift") or None
         res[s] = {"inside": cal["inside"]["all"], "nll": cal["nll"]["all"], "n": cal["n"],
-                  "figures": cal.get("figures", [])}
+                  "figures": cal.get("figures", []),
+                  # per axis, calibrated (NN_sigma.txt) and raw (NN_sigma_raw.txt), for the report
+                  "calibrated": {"inside": cal["inside"], "nll": cal["nll"]},
+                  "raw": {"inside": cal["raw"]["inside"], "nll": cal["raw"]["nll"]} if cal.get("raw") else None,
+                  "drift": {k: drift[k] for k in ("inside_1x", "inside_2x", "final_error_m", "final_envelope_m")}
+                  if drift else None}
     return res
 
 

@@ -90,6 +90,55 @@ def calibration_word(inside_1sigma: float) -> str:
     return "roughly calibrated at 1 sigma"
 
 
+def pooled_uncertainty(unc: dict, kind: str) -> dict | None:
+    """Coverage and NLL per axis pooled over the test worlds (weighted by their pairs) from the
+    demo's ``uncertainty`` entries; ``kind`` is ``calibrated`` or ``raw``; None when absent."""
+    from transfusionodom.interpret.uncertainty import AXES
+
+    entries = [v for v in unc.values() if v.get(kind)]
+    if not entries or len(entries) != len(unc):
+        return None
+    n = np.array([v["n"] for v in entries], dtype=np.float64)
+    w = n / n.sum()
+    out = {"n": int(n.sum()), "inside": {}, "nll": {}}
+    for a in AXES:
+        out["inside"][a] = {k: float(sum(wi * v[kind]["inside"][a][k] for wi, v in zip(w, entries)))
+                            for k in ("1", "2", "3")}
+        out["nll"][a] = float(sum(wi * v[kind]["nll"][a] for wi, v in zip(w, entries)))
+    return out
+
+
+def uncertainty_table(unc: dict) -> tuple[str, list[str]]:
+    """The raw vs calibrated coverage and NLL table per axis (pooled over the test worlds) and the
+    computed statements of the issue's acceptance check (coverage ranges, NLL lower)."""
+    from transfusionodom.interpret.uncertainty import AXES, COVERAGE_RANGES
+
+    cal, raw = pooled_uncertainty(unc, "calibrated"), pooled_uncertainty(unc, "raw")
+    if cal is None:
+        return "", []
+
+    def cov(c, a):
+        return " / ".join(f"{100 * c['inside'][a][k]:.1f}" for k in ("1", "2", "3"))
+
+    rows = [[a, cov(raw, a) if raw else "-", cov(cal, a), fmt(raw["nll"][a], "{:.3f}") if raw else "-",
+             fmt(cal["nll"][a], "{:.3f}")] for a in AXES]
+    table = markdown_table(["axis", "raw inside 1/2/3 σ %", "calibrated inside 1/2/3 σ %", "raw NLL", "calibrated NLL"],
+                           rows)
+    lines = []
+    ranges = ", ".join(f"{100 * lo:g}-{100 * hi:g}" for lo, hi in COVERAGE_RANGES.values())
+    bad = [f"{a} {k}σ {100 * cal['inside'][a][k]:.1f} %" for a in AXES for k, (lo, hi) in COVERAGE_RANGES.items()
+           if not lo <= cal["inside"][a][k] <= hi]
+    lines.append(f"Calibrated 1 / 2 / 3 σ coverage within {ranges} % on every axis: "
+                 + ("**yes**" if not bad else f"**no** (outside: {', '.join(bad)})") + f" ({cal['n']} test pairs).")
+    if raw:
+        worse = [a for a in AXES if not cal["nll"][a] < raw["nll"][a]]
+        lines.append("Calibrated NLL lower than the raw one on every axis: "
+                     + ("**yes**" if not worse else f"**no** (not on {', '.join(worse)})") + ".")
+    else:
+        lines.append("No raw sigmas (NN_sigma_raw.txt) in the predictions: the raw vs calibrated comparison is missing.")
+    return table, lines
+
+
 def metrics_tables(result: dict) -> str:
     seqs = result["sequences"]
     names = list(result["methods"])
@@ -148,17 +197,32 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                                 [(state["curves"], "Training and validation curves")]))
     unc = state.get("uncertainty") or {}
     if unc:
-        lines = [f"- {s}: {v['n']} pairs, errors inside 1/2/3 sigma: {100 * v['inside']['1']:.0f} / "
+        lines = [f"- {s}: {v['n']} pairs, errors inside the calibrated 1/2/3 sigma: {100 * v['inside']['1']:.0f} / "
                  f"{100 * v['inside']['2']:.0f} / {100 * v['inside']['3']:.0f} % (Gaussian 68 / 95 / 99.7), "
                  f"NLL {v['nll']:.2f}; {calibration_word(v['inside']['1'])}" for s, v in unc.items()]
+        for s, v in unc.items():
+            d = v.get("drift")
+            if d:
+                lines.append(f"- {s}: the chained position error lies inside 1x / 2x the predicted drift envelope "
+                             f"on {100 * d['inside_1x']:.0f} / {100 * d['inside_2x']:.0f} % of frames (end: error "
+                             f"{d['final_error_m']:.2f} m, envelope {d['final_envelope_m']:.2f} m)")
         imgs = []
         for s in unc:
             imgs += [(out / "uncertainty" / f"{s}_uncertainty.png", f"Sequence {s}: f2f error and predicted ±1σ"),
-                     (out / "uncertainty" / f"{s}_calibration.png", f"Sequence {s}: calibration")]
+                     (out / "uncertainty" / f"{s}_calibration.png", f"Sequence {s}: calibration"),
+                     (out / "uncertainty" / f"{s}_reliability.png", f"Sequence {s}: reliability, raw vs calibrated")]
+            if unc[s].get("drift"):
+                imgs.append((out / "uncertainty" / f"{s}_drift.png", f"Sequence {s}: error vs predicted drift envelope"))
+        table, checks = uncertainty_table(unc)
         why = ("\n\nThe errors are the f2f errors; the network's one log-variance per axis weighs the pair's f2f "
-               "error and its window-accumulated f2g error together (paper eq. 19-21), so exp(s) estimates their "
-               "sum and is expected to be wider than the f2f error alone.")
-        sections.append(Section("Uncertainty of the fused model", "\n".join(lines) + why, imgs))
+               "error and its window-accumulated f2g error together (paper eq. 19-21), so the raw exp(s) estimates "
+               "their sum and is wider than the f2f error alone. The calibrated sigmas scale it by one factor per "
+               "axis fitted on the validation worlds after training (`tfodom calibrate`, docs/interpretability.md).")
+        body = "\n".join(lines) + why
+        if table:
+            body += ("\n\nPer axis, pooled over the test worlds (computed):\n\n" + table + "\n"
+                     + "\n".join(f"- {c}" for c in checks))
+        sections.append(Section("Uncertainty of the fused model", body, imgs))
     att = state.get("attention")
     if att:
         adir = out / "attention"

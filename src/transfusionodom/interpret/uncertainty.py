@@ -16,8 +16,19 @@ Outputs in DIR:
 - ``NN_calibration.png`` (+ ``.pdf``): fraction of errors inside 1, 2, 3 sigma
   per axis against the Gaussian 68.3 / 95.4 / 99.7 %, and the Gaussian negative
   log-likelihood per axis;
+- ``NN_reliability.png``: the continuous reliability diagram per axis (expected against observed
+  coverage of the central p-interval, p in (0, 1)), raw network sigmas (``NN_sigma_raw.txt``,
+  dashed) against the calibrated ones (``NN_sigma.txt``, solid);
+- ``NN_drift.png`` (when ``NN_traj_sigma.txt`` exists): the position error of the chained
+  trajectory against distance travelled, with the predicted drift envelope ``sqrt(trace Sigma_p)``
+  (and twice it) from the first-order covariance propagation;
 - ``NN_uncertainty.npz``: ``errors`` (N-1, 6), ``sigmas`` (N-1, 6), ``times`` (N-1,);
-- ``NN_calibration.json``: what :func:`calibration` returns.
+- ``NN_calibration.json``: what :func:`calibration` returns for the sigmas of ``NN_sigma.txt``, with
+  ``raw`` (the same for ``NN_sigma_raw.txt``, when present) and ``drift`` (:func:`drift_summary`).
+
+``NN_sigma.txt`` holds the calibrated sigmas when the checkpoint was calibrated
+(:mod:`transfusionodom.calibration`); prediction folders written before that have no
+``NN_sigma_raw.txt``, and their sigmas are evaluated as they are.
 """
 
 from __future__ import annotations
@@ -35,6 +46,9 @@ from transfusionodom.fsutil import atomic_path, write_text
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 UNITS = ("m", "m", "m", "deg", "deg", "deg")
 SIGMA_LEVELS = (1, 2, 3)
+RELIABILITY_P = tuple(round(0.05 * i, 2) for i in range(1, 20)) + (0.99,)
+# the issue's acceptance ranges for the calibrated 1 / 2 / 3 sigma coverage on unseen worlds
+COVERAGE_RANGES = {"1": (0.60, 0.76), "2": (0.90, 0.98), "3": (0.985, 1.0)}
 
 
 def gaussian_coverage(k: float) -> float:
@@ -58,7 +72,8 @@ def calibration(errors: np.ndarray, sigmas: np.ndarray, levels=SIGMA_LEVELS) -> 
          "inside": {"x": {"1": frac, "2": frac, "3": frac}, ..., "all": {...}},
          "nll": {"x": mean NLL, ..., "all": mean over axes},  # 0.5 log(2 pi s^2) + e^2 / (2 s^2), nats
          "rmse": {...}, "mean_sigma": {...},
-         "z_std": {...}}                                    # std of e / sigma (1 when calibrated)
+         "z_std": {...},                                    # std of e / sigma (1 when calibrated)
+         "reliability": {"p": [0.05, ..., 0.99], "x": [observed coverage of the central p-interval], ...}}
 
     Rows with a non-finite error or sigma are ignored.
     """
@@ -91,7 +106,35 @@ def calibration(errors: np.ndarray, sigmas: np.ndarray, levels=SIGMA_LEVELS) -> 
         out["z_std"][name] = float(np.sqrt(np.mean((e[:, j] / s[:, j]) ** 2))) if len(e) else nan
     out["inside"]["all"] = {str(k): float(np.mean(z <= k)) if len(e) else nan for k in levels}
     out["nll"]["all"] = float(np.mean(nll)) if len(e) else nan
+    # continuous reliability: |e| inside the central p-interval iff erf(|z| / sqrt 2) <= p
+    u = np.vectorize(math.erf)(z / math.sqrt(2.0)) if len(e) else z
+    out["reliability"] = {"p": list(RELIABILITY_P)}
+    for j, name in enumerate(axes):
+        out["reliability"][name] = [float(np.mean(u[:, j] <= p)) if len(e) else nan for p in RELIABILITY_P]
     return out
+
+
+def drift_summary(gt_velo: np.ndarray, pred_velo: np.ndarray, traj_sigma: np.ndarray, points: int = 120) -> dict:
+    """The chained trajectory's position error against the predicted drift envelope.
+
+    Args:
+        gt_velo, pred_velo: (N, 4, 4) poses in the LiDAR frame of the first scan.
+        traj_sigma: (N, 4) ``NN_traj_sigma.txt`` (last column ``sqrt(trace Sigma_p)``, m).
+        points: how many evenly spaced frames the returned curves keep (for plots and JSON).
+
+    Returns ``{"distance_m", "error_m", "envelope_m": [...] (subsampled), "inside_1x", "inside_2x"
+    (fraction of frames with error <= 1x / 2x the envelope), "final_error_m", "final_envelope_m"}``.
+    """
+    err = np.linalg.norm(pred_velo[:, :3, 3] - gt_velo[:, :3, 3], axis=1)
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt_velo[:, :3, 3], axis=0), axis=1))])
+    env = np.asarray(traj_sigma, dtype=np.float64)[:, 3]
+    idx = np.unique(np.linspace(0, len(err) - 1, min(points, len(err))).round().astype(int))
+    later = slice(1, None)   # frame 0 has no error and no envelope
+    return {"distance_m": [float(v) for v in dist[idx]], "error_m": [float(v) for v in err[idx]],
+            "envelope_m": [float(v) for v in env[idx]],
+            "inside_1x": float(np.mean(err[later] <= env[later])) if len(err) > 1 else float("nan"),
+            "inside_2x": float(np.mean(err[later] <= 2 * env[later])) if len(err) > 1 else float("nan"),
+            "final_error_m": float(err[-1]), "final_envelope_m": float(env[-1])}
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -244,6 +287,50 @@ def plot_calibration(cal: dict, title: str):
     return fig
 
 
+def plot_reliability(cal: dict, raw: dict | None, title: str):
+    """Continuous reliability diagram per axis: observed vs expected coverage, calibrated (solid)
+    and raw (dashed); the diagonal is perfect calibration."""
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(2, 3, figsize=(12, 7), sharex=True, sharey=True)
+    p = np.asarray(cal["reliability"]["p"])
+    for j, name in enumerate(cal["axes"]):
+        ax = axs[j // 3, j % 3]
+        ax.plot([0, 1], [0, 1], color="k", lw=0.7, ls=":", label="perfect")
+        ax.plot(p, cal["reliability"][name], color="tab:blue", marker=".", label="calibrated")
+        if raw is not None:
+            ax.plot(p, raw["reliability"][name], color="tab:red", ls="--", marker=".", label="raw")
+        ax.set_title(f"{name}: NLL {cal['nll'][name]:.2f}" + (f" (raw {raw['nll'][name]:.2f})" if raw else ""))
+        ax.grid(alpha=0.3)
+    for ax in axs[-1]:
+        ax.set_xlabel("expected coverage p")
+    for ax in axs[:, 0]:
+        ax.set_ylabel("observed coverage")
+    axs[0, 0].legend(fontsize=8, loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def plot_drift(drift: dict, title: str):
+    """Position error of the chained trajectory against distance, with the predicted envelope."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    d, e, env = (np.asarray(drift[k]) for k in ("distance_m", "error_m", "envelope_m"))
+    ax.fill_between(d, 0, 2 * env, color="tab:orange", alpha=0.2, lw=0, label="2x predicted RMS drift")
+    ax.plot(d, env, color="tab:orange", label="predicted RMS drift sqrt(tr Σp)")
+    ax.plot(d, e, color="tab:blue", label="position error |p_pred − p_gt|")
+    ax.set_xlabel("distance travelled [m]")
+    ax.set_ylabel("[m]")
+    ax.set_title(f"{title}: error inside 1x / 2x envelope on {100 * drift['inside_1x']:.0f} / "
+                 f"{100 * drift['inside_2x']:.0f} % of frames")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
 def save_figure(fig, path: Path, pdf: bool = False) -> list[Path]:
     """Save ``fig`` as PNG (and PDF) atomically, close it; return the paths written."""
     import matplotlib.pyplot as plt
@@ -272,11 +359,24 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
     if len(gt_cam) < 2:
         raise UserError("need at least two poses", gt_dir / f"{seq}.txt")
     sig = read_sigmas(pred_dir / f"{seq}_sigma.txt", len(gt_cam) - 1)
+    raw_path = pred_dir / f"{seq}_sigma_raw.txt"
+    raw_sig = read_sigmas(raw_path, len(gt_cam) - 1) if raw_path.is_file() else None
     Tr = _find_tr(gt_dir, seq, pred_dir)
-    err = relative_errors(velo_from_cam(pred_cam, Tr), velo_from_cam(gt_cam, Tr))
+    pred_velo, gt_velo = velo_from_cam(pred_cam, Tr), velo_from_cam(gt_cam, Tr)
+    err = relative_errors(pred_velo, gt_velo)
     times = _read_times(gt_dir, seq, len(gt_cam))[1:]
     cal = calibration(err, sig)
     cal["seq"] = seq
+    cal["raw"] = calibration(err, raw_sig) if raw_sig is not None else None
+    traj_path = pred_dir / f"{seq}_traj_sigma.txt"
+    cal["drift"] = None
+    if traj_path.is_file():
+        from transfusionodom.covariance import read_traj_sigma
+
+        ts = read_traj_sigma(traj_path)
+        if len(ts) != len(gt_cam):
+            raise UserError(f"{len(ts)} lines but the trajectory has {len(gt_cam)} poses", traj_path)
+        cal["drift"] = drift_summary(gt_velo, pred_velo, ts)
     out_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(out_dir / f"{seq}_uncertainty.npz") as tmp:
         np.savez(tmp, errors=err, sigmas=sig, times=times, axes=np.array(AXES))
@@ -285,6 +385,10 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
                        out_dir / f"{seq}_uncertainty.png", pdf)
     figs += save_figure(plot_calibration(cal, f"Sequence {seq}: uncertainty calibration"),
                         out_dir / f"{seq}_calibration.png", pdf)
+    figs += save_figure(plot_reliability(cal, cal["raw"], f"Sequence {seq}: reliability, calibrated vs raw sigmas"),
+                        out_dir / f"{seq}_reliability.png", pdf)
+    if cal["drift"] is not None:
+        figs += save_figure(plot_drift(cal["drift"], f"Sequence {seq}"), out_dir / f"{seq}_drift.png", pdf)
     cal["figures"] = [str(p) for p in figs]
     return cal
 
@@ -300,8 +404,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     for seq in args.seq:
         cal = evaluate_sequence(args.pred, args.gt, seq, args.out, args.pdf)
-        inside = cal["inside"]["all"]
-        print(f"{seq}: {cal['n']} pairs, inside 1/2/3 sigma = "
-              f"{100 * inside['1']:.1f} / {100 * inside['2']:.1f} / {100 * inside['3']:.1f} % "
-              f"(Gaussian 68.3 / 95.4 / 99.7), NLL {cal['nll']['all']:.3f}; wrote {args.out}")
+        for label, c in (("raw", cal["raw"]), ("calibrated" if cal["raw"] else "sigmas", cal)):
+            if c is None:
+                continue
+            inside = c["inside"]["all"]
+            print(f"{seq} {label}: {c['n']} pairs, inside 1/2/3 sigma = "
+                  f"{100 * inside['1']:.1f} / {100 * inside['2']:.1f} / {100 * inside['3']:.1f} % "
+                  f"(Gaussian 68.3 / 95.4 / 99.7), NLL {c['nll']['all']:.3f}")
+        if cal["drift"]:
+            print(f"{seq}: position error inside 1x / 2x the predicted drift envelope on "
+                  f"{100 * cal['drift']['inside_1x']:.0f} / {100 * cal['drift']['inside_2x']:.0f} % of frames")
+        print(f"{seq}: wrote {args.out}")
     return 0
