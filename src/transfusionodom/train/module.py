@@ -76,6 +76,11 @@ class OdometryModule(L.LightningModule):
 
         self.model = model_from_config(self.cfg)
         self.criterion = OdometryLoss(self.cfg.loss)
+        from transfusionodom.calibration import Calibration
+
+        # the per-axis sigma calibration (identity while training; predict.load_module sets the
+        # checkpoint's; transfusionodom.calibration)
+        self.calibration = Calibration()
         self._val_pairs: list[tuple[torch.Tensor, ...]] = []
         self._rng_to_restore: Optional[dict] = None
 
@@ -258,5 +263,5 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
         return False
     prior = module.criterion.prior(torch.from_numpy(targets()))
     module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"],
-                                prior["translation_scale"], prior["rotation_scale"])
+                                prior["translation_scale"], prior["rotation_scale"], prior.get("log_var_f2g"))
     return True
