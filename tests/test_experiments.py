@@ -80,7 +80,7 @@ def test_every_case_yaml_exists_and_loads_on_the_tiny_base(tmp_path):
         for case in mod.cases():
             cfg, _ = cases.case_config("tiny", case.yaml, split, tmp_path)
             assert cfg.data.window == 2, case.name
-    assert {c.paper["case"] for c in ablation.cases()} == set(range(1, 8))
+    assert {c.paper["case"] for c in ablation.cases()} == set(range(1, 8)) | {None}   # None: extra rows
 
 
 def test_default_split_keeps_test_worlds_out_of_training():

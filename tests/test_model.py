@@ -17,7 +17,10 @@ from transfusionodom.model.info import example_inputs, model_info
 from transfusionodom.model.network import optimize_for_inference
 
 # the size fields of configs/tiny.yaml, applied to any config: structure stays, sizes shrink
+# (one Transformer encoder layer per stage as in tiny.yaml; paper.yaml's depth 8 is built at full
+# size in test_paper_parameter_count_follows_the_table)
 TINY = [
+    "model.depth=1",
     "preprocess.height=16", "preprocess.width=64",
     "model.lidar_layers=[1,1,1,1]", "model.imu_layers=[1,1,1,1]",
     "model.widths=[8,16,16,32]", "model.stem_width=8", "model.head_width=64",
@@ -344,7 +347,11 @@ def test_paper_parameter_count_follows_the_table():
     assert blocks["head"] == 4 * (1024 * 3 + 3)
     smaf = sum(2 * (2 * c * c + c) for c in (64, 128, 256, 512))
     assert sum(v for k, v in blocks.items() if "smaf" in k) == smaf
-    assert sum(p.numel() for p in model.parameters()) == 38_287_884
+    # T_l at depth 8 (TransFuser's 8 encoder layers); at depth 1 the model had 38,287,884
+    per_layer = {c: 12 * c * c + 13 * c for c in (64, 128, 256, 512)}    # qkv, proj, 2 MLP (x4), 2 LayerNorms
+    assert blocks["l4.heterogeneous.transformer"] == 8 * per_layer[512] + 512 * 2 + 2 * 512 * 6 * 10 + 2 * 512
+    assert sum(p.numel() for p in model.parameters()) == 67_620_684
+    assert all(len(st.heterogeneous.fuse.blocks) == 8 for st in model.stages.values())
 
 
 def test_bench_model_runs_on_tiny_config():

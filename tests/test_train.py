@@ -201,8 +201,9 @@ DDP_SCRIPT = textwrap.dedent("""
     if __name__ == "__main__":
         out = sys.argv[1]
         cfg = tiny_cfg("trainer.max_steps=2", "trainer.strategy=ddp", "trainer.devices=2", "trainer.max_epochs=5",
-                       "trainer.precision=32-true")
-        # 5 pairs -> 4 windows -> 2 a rank -> one step an epoch; validation (pairs gathered) after each
+                       "trainer.precision=32-true", "optim.batch_size=4")
+        # 5 pairs -> 4 windows -> 2 a rank -> one step an epoch (global batch 4 = 2 a rank);
+        # validation (pairs gathered) after each
         module, trainer = fit(cfg, out, data_for(cfg, n_train=5, val=True), logger=False, enable_progress_bar=False)
         assert trainer.world_size == 2 and trainer.global_step == 2
         t_rel = float(trainer.callback_metrics["val/t_rel"])

@@ -86,8 +86,12 @@ class ModelConfig:
     # how a LiDAR pair enters the stem: "stack" = [frame_i; frame_i+1] (paper), "difference" =
     # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper)
     pair_input: str = "stack"
+    # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
+    # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
+    # passes the raw window and the network enlarges it (backbone.LearnedImuEnlarge)
+    imu_enlarge: str = "interpolate"
     heads: int = 4
-    depth: int = 1                     # Transformer encoder layers per stage
+    depth: int = 8                     # Transformer encoder layers per stage (TransFuser's 8)
     mlp_ratio: float = 4.0
     dropout: float = 0.1
     head_width: int = 1024             # [SMAF_l4; IMU_l4] pooled to this width
@@ -211,6 +215,7 @@ _CHOICES = {
     ("model", "heterogeneous_fusion"): ("transformer", "concat", "smaf"),
     ("model", "transformer_mode"): ("two_stage", "joint"),
     ("model", "pair_input"): ("stack", "difference"),
+    ("model", "imu_enlarge"): ("interpolate", "learned"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
     ("trainer", "precision"): TRAINING_PRECISIONS,

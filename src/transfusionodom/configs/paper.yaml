@@ -21,10 +21,15 @@ model:
   multi_task: true
   token_grids: [[15, 18], [12, 15], [10, 12], [6, 10]]
   fixed_token_grid: false
+  # Transformer encoder of T1..T4. The paper takes "most of empirical hyperparameters" from
+  # TransFuser (Prakash et al., CVPR 2021), whose published config (transfuser/config.py,
+  # branch cvpr2021: n_layer = 8, n_head = 4, block_exp = 4, attn/resid/embd_pdrop = 0.1)
+  # uses 8 encoder layers per fusion stage; docs/model.md gives sizes for depth 1 and 8.
   heads: 4
-  depth: 1
+  depth: 8
   mlp_ratio: 4.0
   dropout: 0.1
+  imu_enlarge: interpolate        # Sec. III.A.2: fixed interpolation beat a learnable layer
   head_width: 1024                # [SMAF_l4; IMU_l4] = 512 + 512
 optim:
   batch_size: 16

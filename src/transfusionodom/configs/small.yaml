@@ -10,6 +10,7 @@ model:
   stem_width: 16
   token_grids: [[8, 16], [4, 12], [2, 8], [1, 6]]
   head_width: 256                 # 128 + 128
+  depth: 1                        # one encoder layer per T_l, not paper.yaml's 8: a 2-core CPU budget
 optim:
   batch_size: 4
 trainer:

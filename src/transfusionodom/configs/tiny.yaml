@@ -1,4 +1,5 @@
-# For tests only: one block per layer, tiny widths, 16 x 64 images.
+# For tests only: one block per layer, tiny widths, 16 x 64 images; one Transformer encoder
+# layer per T_l (model.depth: 1, from small.yaml; paper.yaml has 8).
 base: small.yaml
 data:
   window: 2

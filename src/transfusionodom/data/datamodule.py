@@ -51,8 +51,10 @@ def _present(out: Path, seqs) -> list[str]:
 
 
 def imu_image_size(cfg) -> tuple[int, int]:
-    p = cfg.preprocess
-    return (int(p.imu_height) or int(p.height), int(p.imu_width) or int(p.width))
+    """(H, W) of the IMU input the network reads (preprocess.imu_image.imu_input_size)."""
+    from transfusionodom.preprocess.imu_image import imu_input_size
+
+    return imu_input_size(cfg)
 
 
 class TFOdomDataModule(L.LightningDataModule):

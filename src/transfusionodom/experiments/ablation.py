@@ -2,7 +2,10 @@
 
 Every ``configs/ablation/case*.yaml`` is a row; where the paper's case has two readings (case 3:
 two-stage or joint Transformer; cases 4 and 5: which fusion comes first) both are run and both
-carry the paper's numbers of that case. The YAMLs are written against the paper config; only the
+carry the paper's numbers of that case. Case (3) runs without the shared vertex/normal backbone,
+as in the paper (which added the sharing against case 3's overfitting). Extra rows the paper has
+no numbers for (``paper case`` None): case (3) with sharing, and case (6) with the learnable IMU
+enlargement that Sec. III.A.2 reports as worse than interpolation. The YAMLs are written against the paper config; only the
 keys they set themselves are applied to the base config (``--config``, default small).
 Train columns: the training worlds predicted by the trained model; test columns: the unseen
 test worlds. t_rel in %, r_rel in deg/100 m (KITTI devkit, the project's evaluator).
@@ -38,7 +41,15 @@ CASES = [
     ("case5_transformer_concat", "ablation/case5_transformer_concat.yaml", 5, "Transformer (v,n) + concat (L,I)"),
     ("case6", "ablation/case6.yaml", 6, "TransFusionOdom: SMAF + Transformer, multi-scale"),
     ("case7", "ablation/case7.yaml", 7, "SMAF + Transformer, fixed layer-4 token grid"),
+    # not paper rows (no numbers): what sharing does to case 3; the learned IMU enlargement
+    ("case3_two_stage_shared", "ablation/case3_two_stage_shared.yaml", None,
+     "case 3 (two stages) with the shared vertex/normal backbone"),
+    ("case3_joint_shared", "ablation/case3_joint_shared.yaml", None,
+     "case 3 (joint) with the shared vertex/normal backbone"),
+    ("imu_learned", "ablation/imu_learned.yaml", None,
+     "TransFusionOdom, IMU image enlarged by a learned layer (paper: interpolation is better)"),
 ]
+NO_PAPER = (None, None, None, None)
 
 NOTE = ("Each case trains from scratch with the same seed, data and budget; the checkpoint is the one with "
         "the lowest validation t_rel (validation worlds), else the last. Paper cases 3, 4 and 5 are ambiguous "
@@ -49,10 +60,10 @@ NOTE = ("Each case trains from scratch with the same seed, data and budget; the 
 def cases() -> list[Case]:
     out = []
     for name, yaml, k, desc in CASES:
-        tr_t, tr_r, te_t, te_r = PAPER[k]
+        tr_t, tr_r, te_t, te_r = PAPER.get(k, NO_PAPER)
         out.append(Case(name, yaml, paper={"case": k, "train_t_rel": tr_t, "train_r_rel": tr_r,
                                            "test_t_rel": te_t, "test_r_rel": te_r},
-                        label=f"({k}) {desc}"))
+                        label=f"({k}) {desc}" if k is not None else f"(extra) {desc}"))
     return out
 
 
@@ -63,10 +74,10 @@ def table(records) -> str:
     for r in records:
         p = r["paper"]
         rows.append([r["case"], r["label"],
-                     f"{cell(r, 'train_metrics', 't_rel')} ({p['train_t_rel']})",
-                     f"{cell(r, 'train_metrics', 'r_rel')} ({p['train_r_rel']})",
-                     f"{cell(r, 'test', 't_rel')} ({p['test_t_rel']})",
-                     f"{cell(r, 'test', 'r_rel')} ({p['test_r_rel']})",
+                     f"{cell(r, 'train_metrics', 't_rel')} ({_paper(p['train_t_rel'])})",
+                     f"{cell(r, 'train_metrics', 'r_rel')} ({_paper(p['train_r_rel'])})",
+                     f"{cell(r, 'test', 't_rel')} ({_paper(p['test_t_rel'])})",
+                     f"{cell(r, 'test', 'r_rel')} ({_paper(p['test_r_rel'])})",
                      str(r.get("train", {}).get("steps", "")), r["status"]])
     txt = markdown_table(header, rows)
     ok = [r for r in records if r["status"] == "ok" and math.isfinite(_finite(r["test"]["all"]["t_rel"]))]
@@ -75,6 +86,11 @@ def table(records) -> str:
         txt += (f"\nLowest test t_rel here: **{best['case']}**. The paper's best on test is case (6), "
                 "TransFusionOdom (0.61 % / 0.71).\n")
     return txt
+
+
+def _paper(v) -> str:
+    """A paper number as printed beside ours; an extra row has none."""
+    return "-" if v is None else str(v)
 
 
 def _finite(v) -> float:

@@ -84,6 +84,35 @@ def init_resnet_(module: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
+class LearnedImuEnlarge(nn.Module):
+    """``model.imu_enlarge=learned``: a transposed convolution that enlarges the raw IMU window
+    (N, C, gamma, 6) to the IMU image (N, C, H_IMU, W_IMU), in place of the fixed bilinear resize
+    (Sec. III.A.2 compared the two and kept the interpolation; this is the other arm).
+
+    Per axis, stride ``s = out // in`` and kernel ``k = out - (in - 1) * s`` (>= s, so every output
+    cell is covered): exactly ``out`` cells, e.g. 10 x 6 -> 64 x 720 with k = (10, 120),
+    s = (6, 120). The weights start as a box filter (each output the mean of the inputs that
+    reach it, averaged over the channels); the bias at 0.
+    """
+
+    def __init__(self, channels: int, raw_size: tuple[int, int], image_size: tuple[int, int]):
+        super().__init__()
+        (h_in, w_in), (h_out, w_out) = raw_size, image_size
+        if h_out < h_in or w_out < w_in:
+            raise ValueError(f"model.imu_enlarge=learned needs an IMU image of at least the raw window "
+                             f"{h_in} x {w_in}, got {h_out} x {w_out}")
+        stride = (h_out // h_in, w_out // w_in)
+        kernel = (h_out - (h_in - 1) * stride[0], w_out - (w_in - 1) * stride[1])
+        self.image_size = (int(h_out), int(w_out))
+        self.up = nn.ConvTranspose2d(channels, channels, kernel_size=kernel, stride=stride)
+        overlap = -(-kernel[0] // stride[0]) * -(-kernel[1] // stride[1])   # inputs reaching one output, at most
+        nn.init.constant_(self.up.weight, 1.0 / (channels * overlap))
+        nn.init.zeros_(self.up.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.up(x)                                   # (N, C, gamma, 6) -> (N, C, H_IMU, W_IMU)
+
+
 class Branch(nn.Module):
     """The backbone of one modality group: a stem per member, then ResNet layers 1-4.
 

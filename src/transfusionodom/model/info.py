@@ -29,12 +29,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def example_inputs(cfg, batch: int = 1, channels_last: bool = False) -> dict[str, torch.Tensor]:
     """Random inputs of the config's sizes: {modality: (batch, C, H, W)} float32."""
     from transfusionodom.model.network import in_channels_from_config
+    from transfusionodom.preprocess.imu_image import imu_input_size
 
     pp = cfg.preprocess
     chans = in_channels_from_config(cfg)
     sizes = {
         "vertex": (pp.height, pp.width), "normal": (pp.height, pp.width),
-        "imu": (pp.imu_height or pp.height, pp.imu_width or pp.width),
+        "imu": imu_input_size(cfg),
         "rgb": (pp.image_height or pp.height, pp.image_width or pp.width),
         "depth": (pp.image_height or pp.height, pp.image_width or pp.width),
     }
@@ -53,6 +54,8 @@ def count_parameters(module: nn.Module) -> int:
 def parameter_blocks(model) -> dict[str, int]:
     """Parameters per box of Fig. 2: stems, ResNet layers per group, fusion stages, head."""
     blocks: dict[str, int] = {}
+    if model.imu_enlarge is not None:
+        blocks["imu.enlarge"] = count_parameters(model.imu_enlarge)
     for (name, _), branch in zip(model.groups, model.branches):
         blocks[f"{name}.stems"] = count_parameters(branch.stems)
         blocks[f"{name}.layers"] = count_parameters(branch.layers)
@@ -99,7 +102,7 @@ def _flops_per_block(model, counts: dict) -> dict[str, float]:
     """Group the counter's per-module FLOPs into the blocks of :func:`parameter_blocks`.
     (Branches run through their stems and layers, not their own forward, so the counter
     sees ``branches.i.stems.*`` and ``branches.i.layers.*``.)"""
-    prefixes = {}
+    prefixes = {"TransFusionOdom.imu_enlarge": "imu.enlarge"}
     for i, (name, _) in enumerate(model.groups):
         prefixes[f"TransFusionOdom.branches.{i}.stems."] = f"{name}.stems"
         prefixes[f"TransFusionOdom.branches.{i}.layers."] = f"{name}.layers"

@@ -23,7 +23,7 @@ from typing import Optional
 import torch
 from torch import nn
 
-from transfusionodom.model.backbone import Branch, init_resnet_
+from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resnet_
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
@@ -133,12 +133,20 @@ class TransFusionOdom(nn.Module):
     """inputs {modality: (N, C, H, W)} -> {translation (N,3), rotation (N,r), log_var (N,6), ...}.
 
     N is batch x window (pairs). See docs/ARCHITECTURE.md "Model" for the output dict.
+    With ``cfg.imu_enlarge == "learned"`` the imu input is the raw window (N, C, gamma, 6) and
+    ``imu_sizes = ((gamma, 6), (H_IMU, W_IMU))`` says what :class:`LearnedImuEnlarge` maps it to.
     """
 
-    def __init__(self, cfg, modalities: list[str] | tuple[str, ...], in_channels: dict[str, int] | None = None):
+    def __init__(self, cfg, modalities: list[str] | tuple[str, ...], in_channels: dict[str, int] | None = None,
+                 imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None):
         super().__init__()
         channels = dict(DEFAULT_IN_CHANNELS, **(in_channels or {}))
         self.modalities = list(modalities)
+        self.imu_enlarge: Optional[LearnedImuEnlarge] = None
+        if getattr(cfg, "imu_enlarge", "interpolate") == "learned" and "imu" in self.modalities:
+            if imu_sizes is None:
+                raise ValueError("model.imu_enlarge=learned needs imu_sizes ((gamma, 6), (H_IMU, W_IMU))")
+            self.imu_enlarge = LearnedImuEnlarge(channels["imu"], *imu_sizes)
         self.groups = group_modalities(self.modalities)
         widths = list(cfg.widths)
         blocks = {name: list(getattr(cfg, attr)) for name, _, attr in GROUPS}
@@ -164,6 +172,8 @@ class TransFusionOdom(nn.Module):
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
         if self.pair_difference:
             inputs = pair_differences(inputs)
+        if self.imu_enlarge is not None:
+            inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
         feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
         attention, homo_attention, masks, tokens = [], [], [], []
         maps: list[torch.Tensor] = []
@@ -207,14 +217,23 @@ class TransFusionOdom(nn.Module):
         return d
 
 
-def build_model(model_cfg, modalities=("vertex", "normal", "imu"), in_channels: dict[str, int] | None = None) -> TransFusionOdom:
-    """The network for ``model_cfg`` (ModelConfig) and ``modalities`` (data.modalities)."""
-    return TransFusionOdom(model_cfg, list(modalities), in_channels)
+def build_model(model_cfg, modalities=("vertex", "normal", "imu"), in_channels: dict[str, int] | None = None,
+                imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> TransFusionOdom:
+    """The network for ``model_cfg`` (ModelConfig) and ``modalities`` (data.modalities);
+    ``imu_sizes`` for ``imu_enlarge=learned`` (see :class:`TransFusionOdom`)."""
+    return TransFusionOdom(model_cfg, list(modalities), in_channels, imu_sizes)
 
 
 def in_channels_from_config(cfg) -> dict[str, int]:
     """Input channels per modality for a full Config (IMU: preprocess.imu_channels)."""
     return dict(DEFAULT_IN_CHANNELS, imu=int(cfg.preprocess.imu_channels))
+
+
+def imu_sizes_from_config(cfg) -> tuple[tuple[int, int], tuple[int, int]]:
+    """((gamma, 6) raw IMU window, (H_IMU, W_IMU) IMU image) of a full Config."""
+    from transfusionodom.preprocess.imu_image import CHANNELS, imu_image_size
+
+    return (int(cfg.preprocess.imu_gamma), len(CHANNELS)), imu_image_size(cfg.preprocess)
 
 
 def model_from_config(cfg) -> TransFusionOdom:
@@ -225,7 +244,7 @@ def model_from_config(cfg) -> TransFusionOdom:
     from transfusionodom.errors import UserError
 
     try:
-        return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg))
+        return build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg))
     except ValueError as exc:
         raise UserError(f"model config cannot be built: {exc}", "model") from None
 

@@ -10,7 +10,10 @@ Steps, in the order they are applied:
    (both scan times included; KITTI has 10-13 raw samples per interval).
 3. :class:`ImuNormalizer` - per-channel ``(x - mean) / std``, statistics fitted on the
    training split and stored with the model (``to_dict`` / ``from_dict``).
-4. :func:`imu_image` - bilinear resize of the (gamma, 6) matrix to (H_IMU, W_IMU).
+4. :func:`imu_image` - bilinear resize of the (gamma, 6) matrix to (H_IMU, W_IMU)
+   (:func:`imu_image_size`). With ``model.imu_enlarge=learned`` the loader keeps the
+   (gamma, 6) window instead (:func:`imu_input_size`) and the network enlarges it with a
+   learned layer (``model.backbone.LearnedImuEnlarge``; the paper found interpolation better).
 
 Orientation of the raw image I_IMU^{t,t+1} (eq. 3): one row per sample (time runs down
 the image, row 0 = time t0), six columns ``[ax, ay, az, wx, wy, wz]`` (m/s^2 including
@@ -140,6 +143,23 @@ class ImuNormalizer:
         if mean.shape != (6,) or std.shape != (6,) or np.any(~np.isfinite(std)) or np.any(std <= 0):
             raise UserError("stored IMU normaliser must have 6 means and 6 positive stds")
         return cls(mean, std)
+
+
+def imu_image_size(pcfg) -> tuple[int, int]:
+    """(H_IMU, W_IMU) of the enlarged IMU image for a ``preprocess`` config (0 = the LiDAR size)."""
+    return (int(pcfg.imu_height) or int(pcfg.height), int(pcfg.imu_width) or int(pcfg.width))
+
+
+def imu_input_size(cfg) -> tuple[int, int]:
+    """(H, W) of the IMU input the data loader hands the network, for a full Config.
+
+    ``model.imu_enlarge=interpolate`` (default, the paper): the enlarged image
+    :func:`imu_image_size`; ``learned``: the raw window (gamma, 6), enlarged inside the network
+    (:func:`imu_image` to its own size is the identity, so the same loader code serves both).
+    """
+    if cfg.model.imu_enlarge == "learned":
+        return (int(cfg.preprocess.imu_gamma), len(CHANNELS))
+    return imu_image_size(cfg.preprocess)
 
 
 def imu_image(window_samples: np.ndarray, height: int, width: int, channels: int = 1) -> np.ndarray:

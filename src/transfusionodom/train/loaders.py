@@ -154,6 +154,22 @@ def set_rng_state(state: dict) -> None:
 # --------------------------------------------------------------------------- data
 
 
+def per_device_batch(global_batch: int, world_size: int) -> int:
+    """Windows per device and step for a global batch of ``global_batch`` windows (``optim.batch_size``,
+    the paper's 16 on one GPU) split over ``world_size`` processes (devices x nodes).
+
+    The configured batch is the global one, so the learning rate means the same on any number of
+    devices; a batch the devices cannot share evenly is a :class:`UserError`.
+    """
+    if world_size < 1:
+        raise ValueError(f"world size must be >= 1, got {world_size}")
+    if global_batch < 1 or global_batch % world_size:
+        raise UserError(f"optim.batch_size={global_batch} is the global batch and must split evenly over the "
+                        f"{world_size} training processes (devices x nodes); choose a multiple of {world_size}",
+                        "optim.batch_size")
+    return global_batch // world_size
+
+
 class WindowData(L.LightningDataModule):
     """Resumable, rank-sharded loaders over given datasets.
 
@@ -161,6 +177,8 @@ class WindowData(L.LightningDataModule):
         train: dataset of window dicts (the batch contract of docs/ARCHITECTURE.md, unbatched).
         val: dataset of validation windows (loss terms) or None.
         val_pairs: dataset of validation pairs (window of 1, ``seq`` and ``start`` set) or None.
+        batch_size: the GLOBAL batch in windows; each of the trainer's processes loads
+            :attr:`batch_size` = ``batch_size / world_size`` (:func:`per_device_batch`).
     """
 
     def __init__(self, train: Dataset, val: Optional[Dataset], val_pairs: Optional[Dataset], batch_size: int,
@@ -168,7 +186,7 @@ class WindowData(L.LightningDataModule):
                  pair_batch_size: Optional[int] = None):
         super().__init__()
         self.train, self.val, self.val_pairs = train, val, val_pairs
-        self.batch_size, self.seed, self.num_workers = batch_size, seed, num_workers
+        self.global_batch_size, self.seed, self.num_workers = int(batch_size), seed, num_workers
         self.collate_fn = collate_fn
         self.pair_batch_size = pair_batch_size or max(batch_size * 4, 1)
 
@@ -176,9 +194,14 @@ class WindowData(L.LightningDataModule):
         t = self.trainer
         return (t.global_rank, t.world_size) if t is not None else (0, 1)
 
+    @property
+    def batch_size(self) -> int:
+        """Windows per process and step: the global batch over the trainer's world size."""
+        return per_device_batch(self.global_batch_size, self._rank()[1])
+
     def train_dataloader(self):
         rank, world = self._rank()
-        drop_last = len(self.train) > self.batch_size * world  # type: ignore[arg-type]
+        drop_last = len(self.train) > self.global_batch_size  # type: ignore[arg-type]
         return ResumableLoader(self.train, self.batch_size, True, self.seed, rank, world, self.num_workers,
                                self.collate_fn, drop_last=drop_last)
 

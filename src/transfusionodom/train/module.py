@@ -188,7 +188,7 @@ class OdometryModule(L.LightningModule):
         if not isinstance(dm, WindowData):
             return max(int(t.estimated_stepping_batches), 1)
         per_rank = math.ceil(len(dm.train) / t.world_size)  # type: ignore[arg-type]
-        drop_last = len(dm.train) > dm.batch_size * t.world_size  # type: ignore[arg-type]
+        drop_last = len(dm.train) > dm.global_batch_size  # type: ignore[arg-type]
         batches = per_rank // dm.batch_size if drop_last else math.ceil(per_rank / dm.batch_size)
         per_epoch = batches / max(int(t.accumulate_grad_batches), 1)
         steps = [math.ceil(per_epoch * t.max_epochs)] if t.max_epochs and t.max_epochs > 0 else []

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from typing import Any, Callable, Iterable, Optional
 
 import lightning as L
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
@@ -25,7 +25,7 @@ from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
 from transfusionodom.loss import NonFiniteLossError
 from transfusionodom.train.checkpoints import AtomicCheckpointIO, check_same_config, read_checkpoint
-from transfusionodom.train.loaders import LoaderPosition, build_data
+from transfusionodom.train.loaders import LoaderPosition, build_data, per_device_batch
 from transfusionodom.train.module import OdometryModule, start_head_at_prior
 
 
@@ -83,8 +83,13 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
 
 def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
         resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
-        **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
-    """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints)."""
+        log: Optional[Callable[[str], None]] = None, **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
+    """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints).
+
+    ``optim.batch_size`` is the global batch, split over the trainer's processes
+    (:func:`~transfusionodom.train.loaders.per_device_batch`; refused before anything is written
+    when it does not split evenly); ``log`` (e.g. ``print``) gets one line with the global batch,
+    the per-device batch and the learning rate."""
     run_dir = Path(run_dir)
     last = run_dir / "checkpoints" / "last.ckpt"
     ckpt_path = None
@@ -101,6 +106,9 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         start_head_at_prior(module, getattr(data, "train", None))
     has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
     trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
+    per_device = per_device_batch(int(cfg.optim.batch_size), trainer.world_size)
+    if log is not None and trainer.is_global_zero:
+        log(batch_line(cfg, trainer.world_size, per_device))
     if trainer.is_global_zero:
         config_mod.save_config(module.cfg, run_dir / "config.yaml")
         write_text(run_dir / "norm_stats.json", json.dumps(module.hparams["norm_stats"], indent=1) + "\n")
@@ -109,6 +117,13 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
     except NonFiniteLossError as exc:
         raise UserError(str(exc), run_dir) from None
     return module, trainer
+
+
+def batch_line(cfg: Config, world_size: int, per_device: int) -> str:
+    """The line ``tfodom train`` prints: global batch (windows and pairs), its split, learning rate."""
+    b, w = int(cfg.optim.batch_size), int(cfg.data.window)
+    return (f"batch: {b} windows ({b * w} pairs) a step globally = {per_device} per process x {world_size} "
+            f"process(es); learning rate {cfg.optim.lr:g} (optim.lr, not scaled: the batch is global)")
 
 
 # --------------------------------------------------------------------------- CLI
@@ -140,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:  # normalise the data exactly as the interrupted run did
         stats = read_checkpoint(run_dir / "checkpoints" / "last.ckpt")["hyper_parameters"].get("norm_stats") or None
     data, norm_stats = build_data(cfg, norm_stats=stats)
-    module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume)
+    module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume, log=print)
     best = trainer.checkpoint_callbacks[-1].best_model_path if trainer.checkpoint_callbacks else ""
     print(f"run directory: {run_dir}")
     if best:
