@@ -162,3 +162,20 @@ def test_train_line_names_global_batch_and_learning_rate():
     line = batch_line(load_config("paper.yaml"), 4, 4)
     assert line.startswith("batch: 16 windows (128 pairs) a step globally = 4 per process x 4")
     assert "learning rate 0.0001" in line
+
+
+def test_fit_prints_the_batch_line_and_refuses_an_uneven_split_before_writing(tmp_path, monkeypatch):
+    import lightning as L
+
+    from test_train import data_for, tiny_cfg
+    from transfusionodom.train.trainer import fit
+
+    cfg = tiny_cfg("trainer.max_steps=1", "trainer.precision=32-true")          # global batch 2
+    lines: list[str] = []
+    fit(cfg, tmp_path / "one", data_for(cfg), logger=False, enable_progress_bar=False, log=lines.append)
+    assert lines == ["batch: 2 windows (4 pairs) a step globally = 2 per process x 1 process(es); learning rate "
+                     "0.0001 (optim.lr, not scaled: the batch is global)"]
+    monkeypatch.setattr(L.Trainer, "world_size", property(lambda self: 3))      # as on 3 devices
+    with pytest.raises(UserError, match="optim.batch_size=2 .* multiple of 3"):
+        fit(cfg, tmp_path / "three", data_for(cfg), logger=False, enable_progress_bar=False, log=lines.append)
+    assert not (tmp_path / "three").exists()

@@ -169,7 +169,7 @@ def test_gpu_check_parts_that_run_on_a_cpu(tmp_path):
 
     cmd = train_command(tmp_path / "sim", tmp_path / "run", devices=4, steps=50)
     assert {"trainer.strategy=ddp", "trainer.devices=4", "trainer.max_steps=50", "trainer.precision=auto",
-            "trainer.accelerator=gpu"} <= set(cmd)
+            "trainer.accelerator=gpu", "optim.batch_size=8"} <= set(cmd)   # global: 2 windows a GPU
     assert cmd[cmd.index("--config") + 1] == "paper.yaml"
     w = SummaryWriter(str(tmp_path / "run" / "tensorboard"))
     for step in range(4):

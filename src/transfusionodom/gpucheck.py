@@ -97,12 +97,13 @@ def _sync(device: str) -> None:
 
 def train_command(data: Path, run_dir: Path, devices: int, steps: int = 50,
                   batch_size: int = TRAIN_BATCH) -> list[str]:
-    """The ``tfodom train`` command of check 2 (paper config, DDP over ``devices`` GPUs)."""
+    """The ``tfodom train`` command of check 2 (paper config, DDP over ``devices`` GPUs);
+    ``batch_size`` windows per GPU (``optim.batch_size`` is the global batch: x devices)."""
     return [sys.executable, "-m", "transfusionodom", "train", "--config", "paper.yaml", "--out", str(run_dir),
             f"data.root={data}", f"data.train_seqs=[{SIM['seqs'][0]}]", f"data.val_seqs=[{SIM['seqs'][1]}]",
             "trainer.accelerator=gpu", f"trainer.devices={devices}", "trainer.strategy=ddp",
             "trainer.precision=auto", f"trainer.max_steps={steps}", "trainer.log_every_n_steps=1",
-            f"optim.batch_size={batch_size}", "trainer.checkpoint_every_n_steps=1000000"]
+            f"optim.batch_size={batch_size * devices}", "trainer.checkpoint_every_n_steps=1000000"]
 
 
 def step_seconds(run_dir: str | Path, tag: str = "train/loss_step") -> list[float]:
