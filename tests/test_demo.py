@@ -40,6 +40,24 @@ def test_comparisons_are_computed_both_ways():
     assert "no prediction" in report.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
+def test_lidar_checks_state_which_acceptance_lines_hold():
+    def method(t, ate):
+        return {"all": {"t_rel": t}, "sequences": {"05": {"ate_rmse": ate}}}
+
+    res = {"sequences": ["05"], "methods": {"fused": method(4.0, 2.0), "lidar_only": method(8.0, 3.0),
+                                            "imu_only": method(20.0, 9.0), "zero": method(80.0, 50.0),
+                                            "constant-velocity": method(80.0, 50.0), "imu": method(3.0, 60.0),
+                                            "kiss-icp": method(1.0, 0.5)}}
+    rel = {"variants": {"as recorded": {"x": {"slope": 0.8}}, "LiDAR still": {"x": {"slope": 0.6}}}}
+    lines = report.lidar_checks(res, rel)
+    assert "8.00 % — **holds**" in lines[0]                               # LiDAR-only <= 10 %
+    assert "= 6.40 %: 4.00 % — **holds**" in lines[1]                    # 4 < 0.8 x 8
+    assert "**does not hold**" in lines[2]                               # the strapdown's t_rel 3 % wins
+    assert "0.80 -> 0.60 (25 %) — **does not hold**" in lines[3]
+    assert "(3.00 %): 4.00 % — **does not hold**" in lines[4]
+    assert len(report.lidar_checks(res, None)) == 4                       # no reliance: no slope line
+
+
 def _per_length(values, segments=5):
     return {k: {"t_rel": v, "r_rel": 1.0, "segments": segments if v == v else 0} for k, v in values.items()}
 

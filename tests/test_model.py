@@ -355,7 +355,7 @@ def test_paper_parameter_count_follows_the_table():
 
 
 def test_bench_model_runs_on_tiny_config():
-    from transfusionodom.bench import bench_model_config, calibrate_batchnorm_
+    from transfusionodom.model_bench import bench_model_config, calibrate_batchnorm_
 
     lines = []
     res = bench_model_config("tiny.yaml", batches=(2,), train_batch=2, repeats=1, log=lines.append, precision="all")

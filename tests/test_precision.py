@@ -131,7 +131,7 @@ def test_predict_auto_takes_the_bf16_path_only_where_native(machine, tiny_checkp
 
 
 def test_bench_skips_modes_the_cpu_only_emulates(machine):
-    from transfusionodom.bench import bench_model_config, percent_of, timed_dtypes
+    from transfusionodom.model_bench import bench_model_config, percent_of, timed_dtypes
 
     matmul = {"gflops": {"fp32": 100.0, "bf16": 1.0}, "size": {"fp32": 4096, "bf16": 512}}
     machine(AVX2)
@@ -200,10 +200,10 @@ def test_cpu_info_reads_flags(monkeypatch):
 def test_bench_command_names_the_cpu_and_its_instruction_sets(machine, monkeypatch, tmp_path, capsys):
     import json
 
-    from transfusionodom import bench
+    from transfusionodom import model_bench
 
     matmul = {"gflops": {"fp32": 180.0, "bf16": 0.9}, "size": {"fp32": 4096, "bf16": 512}}
-    monkeypatch.setattr(bench, "matmul_figures", lambda repeats=5: matmul)
+    monkeypatch.setattr(model_bench, "matmul_figures", lambda repeats=5: matmul)
     machine(AVX2)
     out = tmp_path / "bench.json"
     assert main(["bench", "--configs", "tiny.yaml", "--batches", "2", "--repeats", "1", "--train-batch", "2",

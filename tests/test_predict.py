@@ -108,7 +108,7 @@ def test_streaming_predictor_matches_batched_prediction(sim_data, tmp_path):
 
 
 def test_bench_checkpoint_measures_bf16_against_fp32_on_real_pairs(sim_data, tmp_path, capsys):
-    from transfusionodom.bench import bf16_accuracy
+    from transfusionodom.model_bench import bf16_accuracy
 
     torch.manual_seed(0)
     module = OdometryModule(tiny())

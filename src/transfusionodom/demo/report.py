@@ -47,6 +47,42 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
     return out
 
 
+def lidar_checks(result: dict, rel: dict | None) -> list[str]:
+    """The checks of "the LiDAR must carry the motion", computed from this run: each line says the
+    figures and whether it holds (pooled t_rel and mean ATE over the test worlds; the reliance slopes)."""
+    methods = result["methods"]
+
+    def t(name):
+        v = methods.get(name, {}).get("all", {}).get("t_rel")
+        return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
+
+    def ate(name):
+        m = methods.get(name)
+        return float(np.mean([m["sequences"][s]["ate_rmse"] for s in result["sequences"]])) if m else float("nan")
+
+    def word(ok: bool) -> str:
+        return "**holds**" if ok else "**does not hold**"
+
+    lines = []
+    lo, io, fu = t("lidar_only"), t("imu_only"), t("fused")
+    lines.append(f"- learned LiDAR-only t_rel <= 10 %: {lo:.2f} % — {word(lo <= 10.0)}")
+    best_uni = min(lo, io)
+    lines.append(f"- fused t_rel < 0.8 x min(LiDAR-only, IMU-only) = {0.8 * best_uni:.2f} %: {fu:.2f} % — "
+                 f"{word(fu < 0.8 * best_uni)}")
+    beaten = [n for n in ("zero", "constant-velocity", "imu") if n in methods]
+    ok = all(fu < t(n) and ate("fused") < ate(n) for n in beaten)
+    lines.append(f"- fused beats {', '.join(LABELS.get(n, n) for n in beaten)} on t_rel and ATE — {word(ok)}")
+    if rel and "LiDAR still" in rel.get("variants", {}):
+        a, b = rel["variants"]["as recorded"]["x"]["slope"], rel["variants"]["LiDAR still"]["x"]["slope"]
+        cut = 1.0 - b / a if a else float("nan")
+        lines.append(f"- holding the LiDAR still cuts the fused forward-motion slope by >= 50 %: {a:.2f} -> {b:.2f} "
+                     f"({100 * cut:.0f} %) — {word(cut >= 0.5)}")
+    if "kiss-icp" in methods:
+        k = t("kiss-icp")
+        lines.append(f"- stretch: fused t_rel <= 3 x KISS-ICP's ({3 * k:.2f} %): {fu:.2f} % — {word(fu <= 3 * k)}")
+    return lines
+
+
 def length_pairs(a: dict, b: dict) -> dict[str, tuple[float, float]]:
     """{length: (t_rel of a, t_rel of b)} over the segment lengths both have (pooled ``all`` entries)."""
     out = {}
@@ -186,7 +222,9 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
             "length.\n\n" + length_table(res))))
         sections.append(Section("Where the fused model stands",
                                 "Pooled over the test worlds (computed, not written by hand):\n\n"
-                                + "\n".join(comparisons(res))))
+                                + "\n".join(comparisons(res))
+                                + "\n\nDoes the LiDAR carry the motion? The project's acceptance checks, computed "
+                                  "from this run:\n\n" + "\n".join(lidar_checks(res, state.get("reliance")))))
         traj = [(out / "eval" / "plots" / f"{s}_trajectory.png", f"Sequence {s}: every method against ground truth")
                 for s in res["sequences"]]
         traj.append((out / "eval" / "plots" / "all_errors_vs_length.png", "Errors against segment length, pooled"))
