@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "attention": ("transfusionodom.interpret.attention", "attention matrices, cross-attention stats, overlays, SMAF"),
     "reliance": ("transfusionodom.interpret.reliance", "which input each predicted axis follows (LiDAR held still, IMU at its mean)"),
     "uncertainty": ("transfusionodom.interpret.uncertainty", "per-axis error vs predicted sigma and calibration"),
-    "experiment": ("transfusionodom.experiments", "the paper's experiments: ablation, rotation, modalities"),
+    "experiment": ("transfusionodom.experiments", "the paper's experiments (ablation, rotation, modalities) and learning-curve"),
     "demo": ("transfusionodom.demo.cli", "the end-to-end demo: simulate, train, predict, evaluate, report"),
     "bench": ("transfusionodom.bench", "speed benchmarks (model, preprocess, simulator, loader)"),
 }
