@@ -17,7 +17,7 @@ from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, LABELS, LEARNE
                                        reserve_seconds)
 from transfusionodom.errors import UserError
 from transfusionodom.experiments import cases, run_context
-from transfusionodom.experiments.simulate import TEST_SEED_OFFSET, SimSpec, simulate_dataset
+from transfusionodom.experiments.simulate import SimSpec, simulate_dataset, test_seed
 from transfusionodom.experiments.splits import usable_split
 from transfusionodom.fsutil import write_text
 from transfusionodom.report import plot_curves, read_scalars
@@ -95,7 +95,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
                           f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
                           f"validation {', '.join(split.val)} ({spec.val_frames()} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
-                          f"({spec.frames_test} frames, seed {spec.seed + TEST_SEED_OFFSET}); path lengths "
+                          f"({spec.frames_test} frames, seed {test_seed(spec)}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
     st.log(state["data_text"])
     split = usable_split(data, split, log=st.log)

@@ -22,6 +22,12 @@ from transfusionodom.experiments.run_context import machine_line
 from transfusionodom.report import Section, fmt, markdown_table, write_report
 
 
+def mean_ate(result: dict, name: str) -> float:
+    """A method's ATE RMSE (m) averaged over the test worlds; NaN when the method is absent."""
+    m = result["methods"].get(name)
+    return float(np.mean([m["sequences"][s]["ate_rmse"] for s in result["sequences"]])) if m else float("nan")
+
+
 def comparisons(result: dict, fused: str = "fused") -> list[str]:
     """Statements 'fused beats / does not beat X' on pooled t_rel and mean ATE over the test worlds."""
     methods = result["methods"]
@@ -29,11 +35,11 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
         return ["The fused model has no prediction (its training or prediction failed)."]
     out = []
     f_all = methods[fused]["all"]
-    f_ate = float(np.mean([methods[fused]["sequences"][s]["ate_rmse"] for s in result["sequences"]]))
+    f_ate = mean_ate(result, fused)
     for name, m in methods.items():
         if name == fused:
             continue
-        ate = float(np.mean([m["sequences"][s]["ate_rmse"] for s in result["sequences"]]))
+        ate = mean_ate(result, name)
         t_f, t_b = f_all["t_rel"], m["all"]["t_rel"]
         parts = []
         if t_f is not None and t_b is not None and math.isfinite(t_f) and math.isfinite(t_b):
@@ -56,10 +62,6 @@ def lidar_checks(result: dict, rel: dict | None) -> list[str]:
         v = methods.get(name, {}).get("all", {}).get("t_rel")
         return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
 
-    def ate(name):
-        m = methods.get(name)
-        return float(np.mean([m["sequences"][s]["ate_rmse"] for s in result["sequences"]])) if m else float("nan")
-
     def word(ok: bool) -> str:
         return "**holds**" if ok else "**does not hold**"
 
@@ -70,7 +72,7 @@ def lidar_checks(result: dict, rel: dict | None) -> list[str]:
     lines.append(f"- fused t_rel < 0.8 x min(LiDAR-only, IMU-only) = {0.8 * best_uni:.2f} %: {fu:.2f} % — "
                  f"{word(fu < 0.8 * best_uni)}")
     beaten = [n for n in ("zero", "constant-velocity", "imu") if n in methods]
-    ok = all(fu < t(n) and ate("fused") < ate(n) for n in beaten)
+    ok = all(fu < t(n) and mean_ate(result, "fused") < mean_ate(result, n) for n in beaten)
     lines.append(f"- fused beats {', '.join(LABELS.get(n, n) for n in beaten)} on t_rel and ATE — {word(ok)}")
     if rel and "LiDAR still" in rel.get("variants", {}):
         a, b = rel["variants"]["as recorded"]["x"]["slope"], rel["variants"]["LiDAR still"]["x"]["slope"]

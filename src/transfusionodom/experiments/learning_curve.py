@@ -104,14 +104,14 @@ def score(module, pairs: dict) -> dict:
     from transfusionodom.train.module import trajectory_metrics
 
     fn = model_pair_fn(module)
-    per_world = {}
+    per_world, recorded = {}, {}
     with torch.no_grad():
         for name, ds in pairs.items():
-            T = predict_pairs(ds, fn, batch_size=64, progress=False)[0]
+            recorded[name] = T = predict_pairs(ds, fn, batch_size=64, progress=False)[0]
             G = reliance.ground_truth(ds)
             m = trajectory_metrics(np.zeros(len(T), int), np.arange(len(T)), T, G)[0]
             per_world[name] = {"t_rel": float(m["t_rel"]), "r_rel": float(m["r_rel"])}
-        rel = reliance.analyse(module, pairs)
+        rel = reliance.analyse(module, pairs, recorded=recorded)   # the as-recorded pairs are not predicted again
     return {"t_rel": float(np.mean([v["t_rel"] for v in per_world.values()])),
             "r_rel": float(np.mean([v["r_rel"] for v in per_world.values()])), "worlds": per_world,
             "reliance": {variant: {ax: axes[ax] for ax in ("x", "yaw")} for variant, axes in rel["variants"].items()}}
@@ -151,7 +151,7 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
 
         shutil.rmtree(run_dir)
     _, trainer = fit(cfg, run_dir, dm, norm, callbacks=[curve], logger=False, max_steps=total,
-                           max_epochs=-1, max_time=None, limit_val_batches=0, enable_progress_bar=progress)
+                     max_epochs=-1, max_time=None, limit_val_batches=0, enable_progress_bar=progress)
     return {"modality": modality, "model": name, "seed": int(seed), "steps": int(trainer.global_step),
             "step_s_probe": step_s, "overrides": ovs, "points": curve.records}
 

@@ -79,7 +79,7 @@ def simulate_dataset(out: Path, spec: SimSpec, progress: bool = True, fresh: boo
 
 def test_seed(spec) -> int:
     """The seed of ``spec``'s test worlds: ``spec.test_seed``, else ``spec.seed + TEST_SEED_OFFSET``."""
-    return int(spec.seed + TEST_SEED_OFFSET if getattr(spec, "test_seed", None) is None else spec.test_seed)
+    return int(spec.seed + TEST_SEED_OFFSET if spec.test_seed is None else spec.test_seed)
 
 
 def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:

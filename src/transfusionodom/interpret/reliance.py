@@ -100,10 +100,11 @@ def ground_truth(pairs) -> np.ndarray | None:
     return pairs.f2f_targets()[:, 0]
 
 
-def analyse(module, pairs_by_seq: dict, batch_size: int = 64) -> dict:
+def analyse(module, pairs_by_seq: dict, batch_size: int = 64, recorded: dict | None = None) -> dict:
     """{"pairs", "sequences", "variants": {name: {axis: {slope, rmse}}}, "forward_mean": {name: mean predicted x}}.
 
-    Sequences without ground-truth poses are left out."""
+    Sequences without ground-truth poses are left out. ``recorded``: the as-recorded predictions
+    {seq: (N, 4, 4)} when the caller already has them (they are not predicted again)."""
     from transfusionodom.predict import model_pair_fn
 
     fn = model_pair_fn(module)
@@ -114,7 +115,8 @@ def analyse(module, pairs_by_seq: dict, batch_size: int = 64) -> dict:
     gt = np.concatenate([axis_values(G) for G in truth.values()])
     res: dict = {"sequences": list(truth), "pairs": int(len(gt)), "variants": {}, "forward_mean": {}}
     for name, change in variants(module.cfg.data.modalities).items():
-        pred = np.concatenate([axis_values(predict_variant(fn, pairs_by_seq[seq], change, batch_size))
+        pred = np.concatenate([axis_values(recorded[seq] if change is None and recorded is not None
+                                           else predict_variant(fn, pairs_by_seq[seq], change, batch_size))
                                for seq in truth])
         res["variants"][name] = fit(pred, gt)
         res["forward_mean"][name] = float(pred[:, 0].mean())
