@@ -133,25 +133,20 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     :class:`~transfusionodom.data.windows.SequencePairs` or the trainer's ``val_pairs``).
     Errors as :func:`transfusionodom.interpret.uncertainty.pair_errors` (m, rad; LiDAR frame).
     """
-    import torch
-    from torch.utils.data import DataLoader
-
-    from transfusionodom.data.windows import collate_windows
     from transfusionodom.interpret.uncertainty import pair_errors
-    from transfusionodom.train.module import flatten_inputs
+    from transfusionodom.predict import model_pair_fn, predict_pairs
 
-    module = module.eval().to(device)
-    errs, sigs = [], []
-    with torch.no_grad():
-        for batch in DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows):
-            inputs = {k: v.to(device) for k, v in flatten_inputs(batch["inputs"]).items()}
-            T, s = module.predict_pairs(inputs)
-            G = batch["f2f"].flatten(0, 1).double().numpy()
-            errs.append(pair_errors(T.cpu().double().numpy(), G))
-            sigs.append(np.exp(0.5 * s.cpu().double().numpy()))
-    if not errs:
+    if not len(pairs):
         return np.zeros((0, 6)), np.zeros((0, 6))
-    return np.concatenate(errs), np.concatenate(sigs)
+    fn = model_pair_fn(module.eval().to(device), device)
+    truth = []
+
+    def with_truth(batch: dict):   # the project's prediction path, keeping each batch's true f2f
+        truth.append(batch["f2f"].flatten(0, 1).double().numpy())
+        return fn(batch)
+
+    T, s = predict_pairs(pairs, with_truth, batch_size=batch_size, progress=False)
+    return pair_errors(T, np.concatenate(truth)), np.exp(0.5 * s.astype(np.float64))
 
 
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32) -> Calibration:

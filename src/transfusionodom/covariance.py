@@ -47,11 +47,12 @@ TRAJ_SIGMA_HEADER = ("# predicted position standard deviation of frame k in the 
 
 
 def _hat(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> skew matrices (..., 3, 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+    """(..., 3) -> skew matrices (..., 3, 3) (:func:`transfusionodom.geometry.hat` in float64)."""
+    import torch
+
+    from transfusionodom import geometry
+
+    return geometry.hat(torch.as_tensor(np.asarray(v, dtype=np.float64))).numpy()
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
