@@ -153,7 +153,9 @@ def test_rerun_keeps_fresh_sequences_and_adds_new_ones(tmp_path):
     assert sorted(read_manifest(out)["sequences"]) == ["00", "01"]
     assert os.stat(out / "00" / "vertex.npy").st_ino == ino        # hard-linked, not recomputed
     assert preprocess(cfg, out, progress=False).up_to_date
-    assert preprocess(cfg, out, seqs=["00"], progress=False, force=True).built == ["00"]
+    # --force rebuilds what --seqs names and everything the cache already held: it never shrinks
+    assert preprocess(cfg, out, seqs=["00"], progress=False, force=True).built == ["00", "01"]
+    assert sorted(read_manifest(out)["sequences"]) == ["00", "01"]
 
 
 def test_parallel_workers_write_the_same_cache(tmp_path):

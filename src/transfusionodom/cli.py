@@ -70,14 +70,59 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"tfodom {name}", description=COMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(rest)
+    from transfusionodom.errors import Terminated, on_terminate
+
+    on_terminate()   # SIGTERM unwinds like Ctrl-C: workers stopped, temporary folders removed
     try:
         return int(module.run(args) or 0)
     except UserError as exc:
-        print(f"tfodom {name}: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(name, str(exc))
+    except OSError as exc:
+        from transfusionodom.errors import os_error_line
+
+        line = os_error_line(exc)
+        if line is None:
+            return _bug(name, exc)
+        return _fail(name, line)
+    except Terminated:
+        _close_bars()
+        print(f"tfodom {name}: terminated (SIGTERM); nothing half-written was left", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
+        _close_bars()
         print(f"tfodom {name}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug, not the user's mistake
+        return _bug(name, exc)
+
+
+def _close_bars() -> None:
+    """Finish every open tqdm bar, so that the next line starts on a line of its own."""
+    tqdm = sys.modules.get("tqdm")
+    if tqdm is not None:
+        for bar in list(getattr(tqdm.tqdm, "_instances", ())):
+            bar.close()
+
+
+def _fail(name: str, message: str) -> int:
+    """``tfodom NAME: error: MESSAGE`` (the prefix once, even when the message starts with it), exit 2."""
+    prefix = f"tfodom {name}: "
+    while message.startswith(prefix):
+        message = message[len(prefix):]
+    _close_bars()
+    print(f"{prefix}error: {message}", file=sys.stderr)
+    return 2
+
+
+def _bug(name: str, exc: BaseException) -> int:
+    """One line saying it is a bug and where its full traceback was written, exit 1."""
+    from transfusionodom.errors import first_line, write_traceback
+
+    _close_bars()
+    path = write_traceback(exc, ["tfodom", name, *sys.argv[2:]])
+    where = f"full traceback in {path}" if path else "the traceback could not be written"
+    print(f"tfodom {name}: bug: {first_line(exc)} ({where}; please report it)", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

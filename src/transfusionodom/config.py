@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from transfusionodom.errors import UserError
+from transfusionodom.config_checks import check_values
+from transfusionodom.errors import UserError, first_line
 from transfusionodom.precision import TRAINING_PRECISIONS
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -178,7 +179,7 @@ def _load_yaml_chain(path: Path, seen: tuple[Path, ...] = ()):
     try:
         node = OmegaConf.load(path)
     except Exception as exc:  # yaml errors
-        raise UserError(f"not valid YAML ({exc.__class__.__name__}: {exc})".splitlines()[0], path) from None
+        raise UserError(f"not valid YAML ({first_line(exc)})", path) from None
     base = node.pop("base", None)
     if base is None:
         return [node]
@@ -197,14 +198,14 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     try:
         merged = OmegaConf.merge(schema, *layers)
     except OmegaConfBaseException as exc:
-        raise UserError(f"invalid config: {str(exc).splitlines()[0]}", where) from None
+        raise UserError(f"invalid config: {first_line(exc)}", where) from None
     for ov in overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value", where)
         try:
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([ov]))
         except OmegaConfBaseException as exc:
-            raise UserError(f"override {ov!r}: {str(exc).splitlines()[0]}", where) from None
+            raise UserError(f"override {ov!r}: {first_line(exc)}", where) from None
     cfg: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
     validate(cfg, where)
     return cfg
@@ -243,14 +244,11 @@ def validate(cfg: Config, where: str = "config") -> None:
     bad = [m for m in cfg.data.modalities if m not in MODALITIES]
     if bad or not cfg.data.modalities:
         raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
-    if cfg.data.window < 1:
-        raise UserError("data.window must be >= 1", where)
-    if not 0.0 <= cfg.data.imu_dropout < 1.0:
-        raise UserError(f"data.imu_dropout={cfg.data.imu_dropout} must be in [0, 1)", where)
     if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
         raise UserError("model.token_grids must be four [h, w] pairs", where)
     if cfg.model.widths and len(cfg.model.widths) != 4:
         raise UserError("model.widths must have four entries", where)
+    check_values(cfg, where)
     # the rotation head follows the f2f representation: 4 numbers for quaternions
     cfg.model.rotation_dim = 4 if cfg.loss.f2f_rotation == "quaternion" else 3
 
@@ -261,11 +259,19 @@ def to_dict(cfg: Config) -> dict:
     return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)  # type: ignore[return-value]
 
 
-def from_dict(d: dict) -> Config:
+def from_dict(d: dict, where: str = "config") -> Config:
+    """A :class:`Config` from a dict (a checkpoint's or a model file's config), checked like a file:
+    an unknown key, a wrong type or a value out of range is a :class:`UserError` naming ``where``."""
     from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
 
-    cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), d))
-    validate(cfg)  # type: ignore[arg-type]
+    if not isinstance(d, dict):
+        raise UserError(f"the stored config is a {type(d).__name__}, not a mapping", where)
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), d))
+    except OmegaConfBaseException as exc:
+        raise UserError(f"invalid stored config: {first_line(exc)}", where) from None
+    validate(cfg, where)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]
 
 

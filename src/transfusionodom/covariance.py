@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.errors import UserError
+from transfusionodom.errors import UserError, first_line
 
 PAIR_COV_HEADER = ("# per-pair covariance (diagonal) of the relative pose of pair i (frame i -> i+1), LiDAR frame of frame i\n"
                    "# var_x[m^2] var_y[m^2] var_z[m^2] var_roll[rad^2] var_pitch[rad^2] var_yaw[rad^2]\n")
@@ -181,7 +181,7 @@ def _read_table(path: str | Path, widths: tuple[int, ...], what: str) -> np.ndar
     try:
         a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:
-        raise UserError(f"not a table of numbers ({str(exc).splitlines()[0]})", path) from None
+        raise UserError(f"not a table of numbers ({first_line(exc)})", path) from None
     if a.size == 0:
         a = a.reshape(0, widths[0])
     if a.shape[1] not in widths:

@@ -33,7 +33,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from transfusionodom.errors import UserError
+from transfusionodom.errors import UserError, first_line
 
 OUTPUTS = ("translation", "rotation", "log_var")
 TOLERANCE = 1e-4        # max |ONNX - PyTorch| accepted on every output
@@ -145,7 +145,7 @@ class OnnxModel:
             raise UserError("not a transfusionodom ONNX model (no config in its metadata; "
                             "make it with tfodom export)", where) from None
         except Exception as exc:  # truncated or foreign file
-            raise UserError(f"cannot read ONNX model ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})",
+            raise UserError(f"cannot read ONNX model ({first_line(exc)})",
                             where) from None
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.hparams = {"config": json.loads(meta[_META_CONFIG]), "norm_stats": self.norm_stats}

@@ -70,3 +70,55 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Pat
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+@contextlib.contextmanager
+def folder_lock(path: str | os.PathLike, what: str = "output folder") -> Iterator[Path]:
+    """Hold an exclusive lock on the output folder ``path`` while writing into it.
+
+    The lock is ``.NAME.lock`` beside the folder (the folder itself may be replaced atomically),
+    an ``flock`` that the kernel releases when the holder dies, so a killed run never leaves a
+    stale lock. A second writer is refused with a :class:`~transfusionodom.errors.UserError`
+    naming the holder's process id. Re-entrant within one process.
+    """
+    import fcntl
+
+    from transfusionodom.errors import UserError
+
+    path = Path(path).absolute()
+    lock = path.parent / f".{path.name}.lock"
+    if lock in _HELD:
+        yield lock
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise UserError(f"another tfodom process (pid {holder}) is writing this {what}; wait for it to "
+                            "finish or choose another folder", path) from None
+        try:   # the previous holder may have removed the file between our open and flock: retry
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD.add(lock)
+    try:
+        yield lock
+    finally:
+        _HELD.discard(lock)
+        try:
+            os.unlink(lock)
+        except OSError:
+            pass
+        os.close(fd)
+
+
+_HELD: set[Path] = set()

@@ -48,15 +48,14 @@ PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
 
 def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     """OdometryModule from a checkpoint (weights_only load), in eval mode on ``device``."""
-    from transfusionodom.train.checkpoints import read_checkpoint
-    from transfusionodom.train.module import OdometryModule
-
     from transfusionodom.calibration import checkpoint_calibration
+    from transfusionodom.train.checkpoints import load_weights, read_checkpoint
+    from transfusionodom.train.module import OdometryModule
 
     ckpt = read_checkpoint(checkpoint)
     hp = ckpt["hyper_parameters"]
     module = OdometryModule(hp["config"], hp.get("norm_stats") or None)
-    module.load_state_dict(ckpt["state_dict"])
+    load_weights(module, ckpt["state_dict"], checkpoint)
     try:
         module.calibration = checkpoint_calibration(ckpt)   # identity when the checkpoint has none
     except ValueError as exc:
@@ -165,9 +164,10 @@ def _calib_tr(data: Path, seq: str) -> Optional[np.ndarray]:
 
 
 def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cache: str | None = None,
-                   workers: int = 1, progress: bool = True) -> dict:
-    """Pre-process ``data`` with ``cfg`` where its cache is missing or stale, and return
-    ``{seq: SequencePairs}`` (every consecutive pair, IMU normalised with ``norm_stats``)."""
+                   workers: int = 1, progress: bool = True, rebuild_cache: bool = False) -> dict:
+    """Pre-process ``data`` with ``cfg`` where its cache lacks ``seqs``, and return ``{seq: SequencePairs}``
+    (every consecutive pair, IMU normalised with ``norm_stats``). A stale cache is refused unless
+    ``rebuild_cache`` (then rebuilt with every sequence it held)."""
     from transfusionodom.data.datamodule import imu_image_size
     from transfusionodom.data.windows import SequencePairs
     from transfusionodom.preprocess.cache import load_cache, preprocess
@@ -186,7 +186,7 @@ def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cac
     except UserError:
         have = set()
     if not set(seqs) <= have or not is_fresh(cache_dir, cfg, list(seqs)):
-        preprocess(cfg, cache_dir, list(seqs), workers=workers, progress=progress)
+        preprocess(cfg, cache_dir, list(seqs), workers=workers, progress=progress, rebuild=rebuild_cache)
     skipped = set(read_manifest(cache_dir).get("skipped", []))
     if set(seqs) & skipped:
         raise UserError(f"sequences {sorted(set(seqs) & skipped)} could not be pre-processed (no IMU?)", data)
@@ -200,19 +200,28 @@ def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cac
 
 def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
                     batch_size: int = 32, cache: str | None = None, workers: int = 1,
-                    progress: bool = True, calibration=None) -> dict[str, Path]:
+                    progress: bool = True, calibration=None, rebuild_cache: bool = False) -> dict[str, Path]:
     """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt, the sigma and
     the covariance files (module docstring) into ``out``; ``calibration`` scales the sigmas
     (a :class:`~transfusionodom.calibration.Calibration`; None: raw).
 
-    Returns ``{seq: path of NN.txt}``.
+    Returns ``{seq: path of NN.txt}``. One writer at a time per ``out`` (a lock beside it).
     """
+    from transfusionodom.fsutil import folder_lock
+
+    data, out = Path(data), Path(out)
+    with folder_lock(out, "prediction folder"):
+        return _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, workers, progress,
+                               calibration, rebuild_cache)
+
+
+def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, workers, progress, calibration,
+                    rebuild_cache) -> dict[str, Path]:
     from transfusionodom import geometry
     from transfusionodom.fsutil import write_text
     from transfusionodom.io.formats import write_poses
 
-    data, out = Path(data), Path(out)
-    all_pairs = sequence_pairs(cfg, norm_stats, data, seqs, cache, workers, progress)
+    all_pairs = sequence_pairs(cfg, norm_stats, data, seqs, cache, workers, progress, rebuild_cache)
     written: dict[str, Path] = {}
     for seq in seqs:
         rel, s = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress)
@@ -378,6 +387,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                      "NN_cov.txt, NN_traj_cov.txt, NN_traj_sigma.txt")
     parser.add_argument("--batch-size", type=int, default=32, help="pairs per forward pass (default 32)")
     parser.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
+    parser.add_argument("--rebuild-cache", action="store_true",
+                        help="rebuild a cache made with another pre-processing config or from changed inputs "
+                             "(default: refuse it); every sequence it held is rebuilt")
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     parser.add_argument("--workers", type=int, default=1, help="processes for pre-processing")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
@@ -389,6 +401,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise UserError("--batch-size must be >= 1", "tfodom predict")
+    try:
+        torch.device(args.device)
+    except (RuntimeError, ValueError):
+        raise UserError(f"--device {args.device!r} is not a device: cpu, cuda or cuda:N", "tfodom predict") from None
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {args.device}: no CUDA device here", "tfodom predict")
     if args.onnx:
@@ -404,7 +420,8 @@ def run(args: argparse.Namespace) -> int:
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     cal = getattr(module, "calibration", None)
     written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
-                              fn, args.batch_size, args.cache, args.workers, calibration=cal)
+                              fn, args.batch_size, args.cache, args.workers, calibration=cal,
+                              rebuild_cache=args.rebuild_cache)
     state = "uncalibrated sigmas" if cal is None or cal.is_identity else "calibrated sigmas"
     for seq, path in written.items():
         print(f"{seq}: {path}, {path.with_name(f'{seq}_sigma.txt')} ({state}) and the covariance files")

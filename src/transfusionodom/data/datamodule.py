@@ -25,12 +25,13 @@ from transfusionodom.data.windows import (SequencePairs, WindowDataset, collate_
                                           tune_malloc, worker_init)
 
 
-def ensure_cache(cfg, workers: int = 1, progress: bool = True) -> Path:
-    """Build (or bring up to date) the cache of ``cfg`` for its train + val sequences; returns its folder."""
+def ensure_cache(cfg, workers: int = 1, progress: bool = True, rebuild: bool = False) -> Path:
+    """Build (or complete) the cache of ``cfg`` for its train + val sequences; returns its folder.
+    A stale cache is refused unless ``rebuild`` (:func:`~transfusionodom.preprocess.cache.preprocess`)."""
     out = cache_dir_for(cfg)
     seqs = list(dict.fromkeys([*cfg.data.train_seqs, *cfg.data.val_seqs]))
     if not is_fresh(out, cfg, _present(out, seqs)) or not set(seqs) <= _known(out):
-        preprocess(cfg, out, seqs, workers=workers, progress=progress)
+        preprocess(cfg, out, seqs, workers=workers, progress=progress, rebuild=rebuild)
     return out
 
 

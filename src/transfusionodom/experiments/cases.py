@@ -91,14 +91,15 @@ def cpu_overrides() -> list[str]:
 
 
 def ensure_cache(cfg, seqs: Sequence[str], progress: bool = True, workers: int = 1) -> Path:
-    """The cache folder of ``cfg`` holding fresh copies of ``seqs`` (built or completed here)."""
+    """The cache folder of ``cfg`` holding fresh copies of ``seqs`` (built or completed here). The experiment
+    owns its simulated data and cache, so a stale cache is rebuilt (with every sequence it held)."""
     from transfusionodom.preprocess.cache import preprocess
     from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh
 
     out = cache_dir_for(cfg)
     seqs = list(dict.fromkeys(seqs))
     if not is_fresh(out, cfg, seqs):
-        preprocess(cfg, out, seqs, workers=workers, progress=progress)
+        preprocess(cfg, out, seqs, workers=workers, progress=progress, rebuild=True)
     return out
 
 

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.errors import UserError
+from transfusionodom.errors import UserError, first_line
 from transfusionodom.fsutil import atomic_path, write_text
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -192,7 +192,7 @@ def read_sigmas(path: str | Path, n_pairs: int | None = None) -> np.ndarray:
     try:
         s = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:
-        raise UserError(f"not a table of numbers ({str(exc).splitlines()[0]})", path) from None
+        raise UserError(f"not a table of numbers ({first_line(exc)})", path) from None
     if s.shape[1] == 7:
         s = s[:, 1:]
     if s.shape[1] != 6:

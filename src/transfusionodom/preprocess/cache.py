@@ -30,6 +30,7 @@ the arrays (:func:`preprocess`) and memory-maps them (:func:`load_cache`).
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import sys
@@ -43,7 +44,7 @@ from transfusionodom.errors import UserError
 from transfusionodom.io.sources import Sequence, list_sequences, open_sequence, warn
 from transfusionodom.preprocess.manifest import (CACHE_VERSION, MANIFEST, VERTEX_DTYPES, cache_config, check_manifest,
                                                  file_groups, fingerprint, read_manifest, reusable_sequences,
-                                                 source_options)
+                                                 source_options, stale_reason)
 
 CHUNK = 64            # frames per parallel task
 
@@ -199,8 +200,20 @@ def _open_for_cache(cfg, root: Path, seq: str) -> Sequence | None:
 
 
 def _alloc(path: Path, dtype, shape) -> None:
+    """A zero-filled ``.npy`` of ``shape``, its blocks reserved now: a full disk is an OSError (ENOSPC)
+    here, not a SIGBUS when a worker later writes into the memory map."""
     a = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
     del a
+    fd = os.open(path, os.O_RDWR)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            try:
+                os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+            except OSError as exc:
+                if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                    raise OSError(exc.errno, os.strerror(exc.errno), str(path.parent)) from None
+    finally:
+        os.close(fd)
 
 def _link_tree(src: Path, dst: Path) -> None:
     import shutil
@@ -227,33 +240,53 @@ class PreprocessReport:
         return not self.built
 
 
+REBUILD_HINT = ("; pass --rebuild-cache (tfodom train / predict) or --force (tfodom preprocess) to rebuild it "
+                "with every sequence it holds, or choose another cache folder")
+
+
 def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int = 1,
-               vertex_dtype: str = "float16", progress: bool = True, force: bool = False) -> PreprocessReport:
+               vertex_dtype: str = "float16", progress: bool = True, force: bool = False,
+               rebuild: bool = False) -> PreprocessReport:
     """Pre-process the sequences of ``cfg.data.root`` into the cache folder ``out``.
 
-    ``seqs`` defaults to every sequence found. Sequences of an existing cache at
-    ``out`` that are still fresh are kept (hard links) unless ``force``; sequences
-    without IMU when one is needed (KITTI 03) are skipped with a warning. Written
-    atomically: on any error ``out`` is left as it was.
+    ``seqs`` defaults to every sequence found. Sequences of an existing cache at ``out`` that
+    are still fresh are kept (hard links); a cache made with another pre-processing config,
+    source or vertex dtype, or one whose inputs changed, is refused (:class:`UserError`) unless
+    ``rebuild`` (or ``force``, which also rebuilds fresh sequences): then every sequence it holds is
+    rebuilt beside ``seqs``, so a cache never loses a sequence. Sequences without IMU when one is
+    needed (KITTI 03) are skipped with a warning. One writer at a time (a lock beside ``out``);
+    written atomically: on any error or signal ``out`` is left as it was.
     """
+    from transfusionodom.fsutil import folder_lock
+
+    if vertex_dtype not in VERTEX_DTYPES:
+        raise UserError(f"vertex dtype {vertex_dtype!r} is not one of {', '.join(VERTEX_DTYPES)}")
+    out = Path(out)
+    with folder_lock(out, "cache folder"):
+        return _preprocess_locked(cfg, out, seqs, workers, vertex_dtype, progress, force, rebuild)
+
+
+def _preprocess_locked(cfg, out: Path, seqs, workers, vertex_dtype, progress, force, rebuild) -> PreprocessReport:
     from tqdm import tqdm
 
     from transfusionodom import __version__
     from transfusionodom.fsutil import atomic_dir, write_text
 
     t_start = time.perf_counter()
-    if vertex_dtype not in VERTEX_DTYPES:
-        raise UserError(f"vertex dtype {vertex_dtype!r} is not one of {', '.join(VERTEX_DTYPES)}")
     root = Path(cfg.data.root)
-    out = Path(out)
     if out.exists() and not (out / MANIFEST).is_file() and (not out.is_dir() or any(out.iterdir())):
         raise UserError("exists and is not a tfodom cache (no manifest.json); refusing to replace it", out)
     names = list(dict.fromkeys(seqs)) if seqs else list_sequences(cfg.data.source, root)
     if not names:
         raise UserError("no sequences found", root)
+    reason, held = stale_reason(out, cfg, vertex_dtype)
+    if reason and not (force or rebuild):
+        raise UserError(f"{reason}{REBUILD_HINT}", out)
+    if force or rebuild:
+        names += [n for n in held if n not in names]     # a rebuild keeps every sequence the cache had
     pcfg = cache_config(cfg.preprocess)
     H, W = int(pcfg["height"]), int(pcfg["width"])
-    old = {} if force else reusable_sequences(out, cfg, vertex_dtype)
+    old = {} if (force or reason) else reusable_sequences(out, cfg, vertex_dtype)
 
     # open and check everything before writing anything
     opened: dict[str, Sequence] = {}
@@ -323,7 +356,11 @@ def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int
         else:
             import multiprocessing as mp
 
-            with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            from transfusionodom.workers import pool_initializer
+
+            # leaving the block (also on SIGTERM / Ctrl-C) terminates the workers; atomic_dir then
+            # removes the temporary folder
+            with mp.get_context("spawn").Pool(workers, initializer=pool_initializer(_worker_init)) as pool:
                 _collect(pool.imap_unordered(_run_task, tasks), manifest, bar)
         bar.close()
         write_text(tmp / MANIFEST, json.dumps(manifest, indent=1))

@@ -21,7 +21,10 @@ def add_arguments(p) -> None:
     p.add_argument("--imu-root", default=None, help="override data.imu_root (OXTS drives or NN.mat files)")
     p.add_argument("--vertex-dtype", choices=VERTEX_DTYPES, default="float16",
                    help="storage of the vertex map (float16: <= 3.1 cm error at 64-120 m; see docs/data.md)")
-    p.add_argument("--force", action="store_true", help="rebuild every sequence, even those still up to date")
+    p.add_argument("--force", "--rebuild-cache", dest="force", action="store_true",
+                   help="rebuild every sequence (those --seqs names and those the cache already holds), even those "
+                        "still up to date; without it a cache made with another config or from changed inputs "
+                        "is refused")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="config overrides key=value (e.g. preprocess.height=60)")
 

@@ -7,6 +7,7 @@
 - :func:`read_manifest` / :func:`check_manifest` / :func:`is_fresh`: ``CACHE/manifest.json`` read
   and checked against a config; a stale cache is refused with a :class:`UserError`.
 - :func:`reusable_sequences`: the sequences of an existing cache that a rebuild can keep.
+- :func:`stale_reason`: why an existing cache may not be extended for a config (refused unless rebuilt).
 
 The arrays themselves are built and read by :mod:`transfusionodom.preprocess.cache`.
 """
@@ -177,11 +178,36 @@ def reusable_sequences(out: Path, cfg, vertex_dtype: str) -> dict[str, dict]:
         check_manifest(m, cfg, out, [], check_sources=False)
     except UserError:
         return {}
-    root = Path(cfg.data.root)
-    if Path(m["data_root"]).resolve() != root.resolve():
-        return {}
+    root = Path(cfg.data.root)   # fingerprints are relative to the data root: a moved data folder still matches
     keep = {}
     for name, info in m["sequences"].items():
         if fingerprint(expand_groups(info["inputs"], root), root)["sha1"] == info["fingerprint"]["sha1"]:
             keep[name] = info
     return keep
+
+
+def stale_reason(out: Path, cfg, vertex_dtype: str) -> tuple[str | None, list[str]]:
+    """(why the cache at ``out`` is stale for ``cfg``, the sequences it holds); (None, held) when it is
+    absent or fresh. Stale: unreadable manifest, another version, vertex dtype, pre-processing config,
+    source or IMU source, or a sequence whose input files (under ``cfg.data.root``) changed."""
+    if not (out / MANIFEST).is_file():
+        return None, []
+    try:
+        m = read_manifest(out)
+    except UserError as exc:
+        return str(exc).removeprefix(f"{out / MANIFEST}: "), []
+    held = sorted(m.get("sequences", {}))
+    try:
+        if m.get("vertex_dtype") != vertex_dtype:
+            return f"made with vertex dtype {m.get('vertex_dtype')!r}, {vertex_dtype!r} asked for", held
+        check_manifest(m, cfg, out, [], check_sources=False)
+    except UserError as exc:
+        return str(exc).removeprefix(f"{out / MANIFEST}: ").split("; re-run")[0], held
+    except (KeyError, TypeError) as exc:
+        return f"manifest is damaged (no {exc})", held
+    fresh = reusable_sequences(out, cfg, vertex_dtype)
+    changed = [n for n in held if n not in fresh]
+    if changed:
+        return (f"the input files of sequence(s) {', '.join(changed)} under {cfg.data.root} changed since the "
+                f"cache was made (from {m.get('data_root')})"), held
+    return None, held

@@ -312,15 +312,17 @@ def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
         if workers == 1:
             return [run_sequence(j, progress=bar.update) for j in jobs]
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, wait
+        from concurrent.futures import wait
+
+        from transfusionodom.workers import process_pool
 
         # spawn, not fork: the parent may already run numba threads. A worker that dies
         # breaks the pool and raises here instead of hanging.
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
         threads = max(1, (os.cpu_count() or 1) // workers)
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(queue, threads)) as pool:
+        # SIGTERM / Ctrl-C here: the workers are terminated, then atomic_dir removes the folder
+        with process_pool(workers, ctx, _init_worker, (queue, threads)) as pool:
             futures = [pool.submit(_worker, j) for j in jobs]
             pending = set(futures)
             while pending:

@@ -217,19 +217,21 @@ class WindowData(L.LightningDataModule):
         return [dl for dl in loaders] if any(isinstance(d, DataLoader) for d in loaders) else []
 
 
-def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1) -> tuple[WindowData, dict]:
+def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1,
+               rebuild_cache: bool = False) -> tuple[WindowData, dict]:
     """The project's cache and datasets for ``cfg`` -> (:class:`WindowData`, IMU normalisation stats).
 
     Builds (or refreshes) the pre-processing cache of the train + val sequences first
     (:func:`transfusionodom.data.ensure_cache`). ``norm_stats`` (from a checkpoint) replaces the
-    statistics fitted on the training split.
+    statistics fitted on the training split. A cache made with another config or from changed inputs
+    is refused unless ``rebuild_cache``.
     """
     from torch.utils.data import ConcatDataset
 
     from transfusionodom.data.datamodule import TFOdomDataModule, ensure_cache
     from transfusionodom.data.windows import collate_windows
 
-    cache = ensure_cache(cfg, workers=workers)
+    cache = ensure_cache(cfg, workers=workers, rebuild=rebuild_cache)
     dm = TFOdomDataModule(cfg, normalization_stats=norm_stats, cache_dir=cache)
     dm.setup()
     if dm.train_set is None:

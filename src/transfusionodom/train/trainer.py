@@ -26,7 +26,8 @@ from transfusionodom.config import Config
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
 from transfusionodom.loss import NonFiniteLossError
-from transfusionodom.train.checkpoints import AtomicCheckpointIO, check_same_config, read_checkpoint
+from transfusionodom.train.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
+                                               newest_checkpoint, read_checkpoint, remove_partial_writes)
 from transfusionodom.train.loaders import LoaderPosition, build_data, per_device_batch
 from transfusionodom.train.module import OdometryModule, start_head_at_prior
 
@@ -43,15 +44,14 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
                   validate_trajectory: bool = True, **overrides) -> L.Trainer:
     """The Lightning Trainer for ``cfg.trainer``, writing into ``run_dir``.
 
-    ``run_dir/checkpoints/last.ckpt`` every ``trainer.checkpoint_every_n_steps`` optimiser steps,
+    ``run_dir/checkpoints/last.ckpt`` every ``trainer.checkpoint_every_n_steps`` optimiser steps and
+    after every validation (:class:`~transfusionodom.train.checkpoints.LastCheckpoint`),
     ``run_dir/checkpoints/best.ckpt`` (lowest ``val/t_rel``), ``run_dir/tensorboard/``.
     """
     t = cfg.trainer
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
-    last = ModelCheckpoint(dirpath=ckpt_dir, filename="step{step}", save_top_k=0, save_last=True,
-                           every_n_train_steps=max(int(t.checkpoint_every_n_steps), 1),
-                           auto_insert_metric_name=False)
+    last = LastCheckpoint(ckpt_dir / "last.ckpt", int(t.checkpoint_every_n_steps))
     best = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor="val/t_rel", mode="min", save_top_k=1,
                            auto_insert_metric_name=False, enable_version_counter=False,
                            save_on_train_epoch_end=False)  # after each validation
@@ -77,6 +77,8 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
         deterministic=t.deterministic,
         gradient_clip_val=cfg.optim.grad_clip or None, default_root_dir=str(run_dir), logger=tb,
         callbacks=cbs, plugins=[AtomicCheckpointIO()], use_distributed_sampler=False,
+        # no Lightning default checkpoint (it writes in on_train_epoch_end, where a resume is not exact)
+        enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in cbs),
         enable_model_summary=False, num_sanity_val_steps=0,
     )
     kwargs.update(overrides)
@@ -94,38 +96,104 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
     the per-device batch and the learning rate. ``calibrate``: when the data module has validation
     pairs, fit the per-axis sigma calibration of ``best.ckpt`` and ``last.ckpt`` on them after
     training (:func:`calibrate_run`)."""
+    from transfusionodom.fsutil import folder_lock
+
     run_dir = Path(run_dir)
+    if not _launched_worker():   # the processes DDP starts share the first one's lock
+        with folder_lock(run_dir, "run directory"):
+            return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, calibrate, log,
+                               trainer_overrides)
+    return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, calibrate, log, trainer_overrides)
+
+
+def _launched_worker() -> bool:
+    """True in a training process other than the first (DDP ranks, other nodes, SLURM tasks)."""
+    import os
+
+    return any(os.environ.get(k, "0") not in ("", "0") for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"))
+
+
+def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger, calibrate, log, trainer_overrides):
     last = run_dir / "checkpoints" / "last.ckpt"
+    remove_partial_writes(run_dir / "checkpoints")   # temporary files of a writer killed mid-write
     ckpt_path = None
     if resume:
-        if not last.is_file():
-            raise UserError("--resume: no checkpoints/last.ckpt in the run directory", run_dir)
-        ckpt = read_checkpoint(last)
-        check_same_config(ckpt["hyper_parameters"]["config"], config_mod.to_dict(cfg), last)
+        ckpt_path = newest_checkpoint(run_dir)
+        ckpt = read_checkpoint(ckpt_path)
+        check_same_config(ckpt["hyper_parameters"]["config"], config_mod.to_dict(cfg), ckpt_path)
         norm_stats = ckpt["hyper_parameters"].get("norm_stats") or norm_stats
-        ckpt_path = str(last)
+    elif any((run_dir / "checkpoints").glob("*.ckpt")):
+        raise UserError("run directory already holds checkpoints; use --resume or another --out", run_dir)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     module = OdometryModule(cfg, norm_stats)
-    if not resume:
+    if resume:
+        load_weights(module, ckpt["state_dict"], ckpt_path)   # refuse weights that do not fit before Lightning
+        del ckpt
+    else:
         start_head_at_prior(module, getattr(data, "train", None))
     has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
     trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
     per_device = per_device_batch(int(cfg.optim.batch_size), trainer.world_size)
     if log is not None and trainer.is_global_zero:
         log(batch_line(cfg, trainer.world_size, per_device))
+    fresh_files = []
     if trainer.is_global_zero:
+        if not resume:
+            fresh_files = _clear_failed_start(run_dir)
         config_mod.save_config(module.cfg, run_dir / "config.yaml")
         write_text(run_dir / "norm_stats.json", json.dumps(module.hparams["norm_stats"], indent=1) + "\n")
     try:
-        trainer.fit(module, datamodule=data, ckpt_path=ckpt_path, weights_only=True)
+        trainer.fit(module, datamodule=data, ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
     except NonFiniteLossError as exc:
+        _undo_failed_start(run_dir, fresh_files, resume)
         raise UserError(str(exc), run_dir) from None
+    except BaseException:
+        _undo_failed_start(run_dir, fresh_files, resume)
+        raise
     if calibrate and has_pairs and len(data.val_pairs):
         if not last.is_file():   # written every N steps: make sure the end of training has one
             trainer.save_checkpoint(str(last))
         if trainer.is_global_zero:
             calibrate_run(run_dir, data.val_pairs, cfg.data.val_seqs)
     return module, trainer
+
+
+# what a fresh start writes into a run directory before its first checkpoint
+_START_FILES = ("config.yaml", "norm_stats.json", "tensorboard")
+
+
+def _clear_failed_start(run_dir: Path) -> list[Path]:
+    """A fresh start into a run directory without checkpoints: remove what an earlier start that failed
+    (or was killed) before its first checkpoint wrote, so its TensorBoard file is not mixed with this one's."""
+    import shutil
+
+    if not ((run_dir / "config.yaml").is_file() and (run_dir / "norm_stats.json").is_file()):
+        return [run_dir / n for n in _START_FILES if not (run_dir / n).exists()]
+    for name in _START_FILES:
+        p = run_dir / name
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+    return [run_dir / n for n in _START_FILES]
+
+
+def _undo_failed_start(run_dir: Path, files: list[Path], resume: bool) -> None:
+    """A fresh start that failed before its first checkpoint leaves nothing behind (resumed runs keep all)."""
+    import shutil
+
+    if resume or not files or any((run_dir / "checkpoints").glob("*.ckpt")):
+        return
+    for p in files:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    for d in (run_dir / "checkpoints", run_dir):
+        try:
+            d.rmdir()        # only when empty
+        except OSError:
+            pass
 
 
 def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, list[float]]:
@@ -160,7 +228,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.max_epochs=5")
     parser.add_argument("--out", help="run directory (default runs/<config name>)")
     parser.add_argument("--resume", action="store_true",
-                        help="continue from RUN_DIR/checkpoints/last.ckpt (optimiser, scheduler, RNG, data position)")
+                        help="continue from the run's newest checkpoint (RUN_DIR/checkpoints/last.ckpt, or best.ckpt "
+                             "when newer): optimiser, scheduler, RNG, data position")
+    parser.add_argument("--rebuild-cache", action="store_true",
+                        help="rebuild a pre-processing cache made with another config or from changed inputs "
+                             "(default: refuse it); every sequence it held is rebuilt")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -174,15 +246,19 @@ def run(args: argparse.Namespace) -> int:
         cfg_path = Path(args.config)
     cfg = config_mod.load_config(cfg_path, args.overrides)
     run_dir = Path(args.out) if args.out else Path("runs") / Path(cfg_path).stem
-    if not args.resume and (run_dir / "checkpoints" / "last.ckpt").exists():
+    if not args.resume and any((run_dir / "checkpoints").glob("*.ckpt")):
         raise UserError("run directory already holds checkpoints; use --resume or another --out", run_dir)
     stats = None
-    if args.resume:  # normalise the data exactly as the interrupted run did
-        stats = read_checkpoint(run_dir / "checkpoints" / "last.ckpt")["hyper_parameters"].get("norm_stats") or None
-    data, norm_stats = build_data(cfg, norm_stats=stats)
+    if args.resume:  # check the checkpoint first, then normalise the data exactly as the interrupted run did
+        ckpt_path = newest_checkpoint(run_dir)
+        ckpt = read_checkpoint(ckpt_path)
+        check_same_config(ckpt["hyper_parameters"]["config"], config_mod.to_dict(cfg), ckpt_path)
+        stats = ckpt["hyper_parameters"].get("norm_stats") or None
+        del ckpt
+    data, norm_stats = build_data(cfg, norm_stats=stats, rebuild_cache=args.rebuild_cache)
     module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume, log=print)
-    best = trainer.checkpoint_callbacks[-1].best_model_path if trainer.checkpoint_callbacks else ""
+    best = run_dir / "checkpoints" / "best.ckpt"
     print(f"run directory: {run_dir}")
-    if best:
+    if best.is_file():
         print(f"best checkpoint: {best}")
     return 0
