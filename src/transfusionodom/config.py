@@ -204,7 +204,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             raise UserError(f"override {ov!r} is not key=value", where)
         try:
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([ov]))
-        except OmegaConfBaseException as exc:
+        except Exception as exc:  # OmegaConf's own errors, and YAML errors from parsing the value
             raise UserError(f"override {ov!r}: {first_line(exc)}", where) from None
     cfg: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
     validate(cfg, where)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -32,8 +33,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         if tmp.exists():  # mkstemp makes 0600 files; give them the usual umask permissions
             os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
+        _name_full_disk(exc, path.parent)
         raise
 
 
@@ -67,9 +69,28 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Pat
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        _name_full_disk(exc, path)
         raise
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _name_full_disk(exc: BaseException, target: Path) -> None:
+    """A full disk while writing a temporary file or folder: raise it naming the target folder (the
+    temporary name is gone), so the user's one line says which output did not fit."""
+    if isinstance(exc, OSError) and exc.errno in _FULL:
+        raise OSError(exc.errno, os.strerror(exc.errno), str(target)) from None
+
+
+def full_disk(folder: str | os.PathLike, margin: int = 1 << 20) -> bool:
+    """True when the file system of ``folder`` has less than ``margin`` bytes left (after a failed write)."""
+    try:
+        return shutil.disk_usage(folder).free < margin
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager

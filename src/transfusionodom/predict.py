@@ -223,15 +223,25 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
 
     all_pairs = sequence_pairs(cfg, norm_stats, data, seqs, cache, workers, progress, rebuild_cache)
     written: dict[str, Path] = {}
-    for seq in seqs:
-        rel, s = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress)
-        poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
-        Tr = _calib_tr(data, seq)
-        if Tr is not None:
-            poses = geometry.cam_from_velo(poses, Tr)
-        for name, text in uncertainty_texts(seq, rel, s, calibration).items():
-            write_text(out / name, text)
-        written[seq] = write_poses(out / f"{seq}.txt", poses)
+    made: list[Path] = []          # files this call created: removed again if it fails half-way
+    try:
+        for seq in seqs:
+            rel, s = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress)
+            poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
+            Tr = _calib_tr(data, seq)
+            if Tr is not None:
+                poses = geometry.cam_from_velo(poses, Tr)
+            for name, text in [*uncertainty_texts(seq, rel, s, calibration).items(), (f"{seq}.txt", None)]:
+                if not (out / name).exists():
+                    made.append(out / name)
+                if text is None:
+                    written[seq] = write_poses(out / name, poses)
+                else:
+                    write_text(out / name, text)
+    except BaseException:
+        for p in made:
+            p.unlink(missing_ok=True)
+        raise
     return written
 
 

@@ -69,7 +69,11 @@ def read_pcd(path: str | Path) -> np.ndarray:
         raise UserError(f"PCD header is incomplete or malformed ({exc})", path) from None
     if "x" not in fields or "y" not in fields or "z" not in fields:
         raise UserError(f"PCD has no x y z fields (fields: {fields})", path)
-    kind = header["DATA"][0].lower()
+    kind = (header["DATA"] or [""])[0].lower()
+    if n < 0 or any(c < 1 for c in counts) or len(counts) != len(fields) or len(sizes) != len(fields) \
+            or len(types) != len(fields):
+        raise UserError(f"PCD header is malformed (FIELDS {fields}, SIZE {sizes}, TYPE {types}, COUNT {counts}, "
+                        f"POINTS {n})", path)
     names, formats = [], []
     for f, s, t, c in zip(fields, sizes, types, counts):
         if (t, s) not in _PCD_TYPES:
@@ -81,7 +85,10 @@ def read_pcd(path: str | Path) -> np.ndarray:
         text = raw[pos:].decode("ascii", "replace").split()
         if len(text) < n * len(names):
             raise UserError(f"PCD says {n} points but holds {len(text) // max(len(names), 1)}", path)
-        vals = np.asarray(text[: n * len(names)], dtype=np.float64).reshape(n, len(names))
+        try:
+            vals = np.asarray(text[: n * len(names)], dtype=np.float64).reshape(n, len(names))
+        except ValueError:
+            raise UserError("PCD ascii data holds something that is not a number", path) from None
         cols = {nm: vals[:, k] for k, nm in enumerate(names)}
     elif kind == "binary":
         dt = np.dtype({"names": names, "formats": formats})

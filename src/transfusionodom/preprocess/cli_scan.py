@@ -85,12 +85,31 @@ def save_figure(path: Path, rng: np.ndarray, mask: np.ndarray, normal: np.ndarra
     plt.close(fig)
 
 
+# point-cloud formats recognised by their first bytes (or name) but not read by tfodom scan
+_OTHER_FORMATS = {b"# .PCD": ".pcd", b"VERSION": ".pcd", b"ply": ".ply", b"LASF": ".las"}
+
+
+def refuse_other_format(path: Path) -> None:
+    """A UserError for a .pcd / .ply / .las scan (by name or by its first bytes): only KITTI .bin is read."""
+    head = b""
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(16)
+    kind = next((fmt for magic, fmt in _OTHER_FORMATS.items() if head.startswith(magic)), None)
+    if kind is None and path.suffix.lower() in (".pcd", ".ply", ".las", ".laz"):
+        kind = path.suffix.lower()
+    if kind is not None:
+        raise UserError(f"a {kind} point cloud: this format is not read yet; tfodom scan reads KITTI .bin "
+                        "scans (float32 x, y, z, reflectance)", path)
+
+
 def run(args: argparse.Namespace) -> int:
     from transfusionodom.fsutil import atomic_path
     from transfusionodom.io.formats import read_bin
     from transfusionodom.preprocess import scan_maps
 
     params = params_from_args(args)
+    refuse_other_format(Path(args.scan))
     points = read_bin(args.scan)                                   # refuses size % 16 != 0
     if points.shape[0] == 0:
         raise UserError("scan is empty (0 points)", args.scan)

@@ -247,7 +247,7 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
     ``imu_noise`` scales every IMU noise level (0: noiseless). ``lidar`` defaults to hdl64 for
     the KITTI layout and vlp16 for the Gazebo one. See docs/simulator.md.
     """
-    from transfusionodom.fsutil import atomic_dir, write_text
+    from transfusionodom.fsutil import folder_lock
 
     out = Path(out)
     seqs = [str(s) for s in seqs]
@@ -280,9 +280,17 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
                 raise UserError(f"--frames {frames}: KITTI sequence {s} has only {n} poses", kroot / "poses" / f"{s}.txt")
             if real_imu and not (kroot / "imu" / f"{s}.mat").is_file():
                 raise UserError("real IMU file for --real-imu not found", kroot / "imu" / f"{s}.mat")
-    _check_out(out, overwrite)
-    noise = ImuNoise().scaled(imu_noise) if imu_noise > 0 else None
+    with folder_lock(out, "dataset folder"):   # one writer; SIGTERM stops the workers, the folder is removed
+        _check_out(out, overwrite)
+        return _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise,
+                                kroot, progress)
 
+
+def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise, kroot,
+                     progress) -> dict:
+    from transfusionodom.fsutil import atomic_dir, write_text
+
+    noise = ImuNoise().scaled(imu_noise) if imu_noise > 0 else None
     t0 = time.perf_counter()
     with atomic_dir(out, overwrite=True) as tmp:
         jobs = [Job(str(tmp), s, frames, seed, preset, model, cam, layout, noise, real_imu, str(kroot)) for s in seqs]

@@ -16,7 +16,9 @@ statistics as lists): ``torch.load(path, weights_only=True)`` reads them.
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import os
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -27,7 +29,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from transfusionodom import config as config_mod
 from transfusionodom.config import Config
 from transfusionodom.errors import UserError, first_line
-from transfusionodom.fsutil import atomic_path
+from transfusionodom.fsutil import atomic_path, full_disk
 
 # Config keys that may differ between a checkpoint and the config that loads it: where and how
 # the run executes, not what is learned.
@@ -176,7 +178,12 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if isinstance(checkpoint.get("state_dict"), dict):
             checkpoint[DIGEST_KEY] = weights_digest(checkpoint["state_dict"])
         with atomic_path(path) as tmp:
-            torch.save(checkpoint, tmp)
+            try:
+                torch.save(checkpoint, tmp)
+            except RuntimeError as exc:   # torch's zip writer: "file write failed" / "unexpected pos"
+                if full_disk(Path(path).parent):
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(Path(path).parent)) from None
+                raise
 
 
 class LastCheckpoint(Callback):
