@@ -172,7 +172,7 @@ def resolve_config_path(path: str | Path) -> Path:
 
 
 def _load_yaml_chain(path: Path, seen: tuple[Path, ...] = ()):
-    from omegaconf import OmegaConf
+    from omegaconf import DictConfig, OmegaConf
 
     if path in seen:
         raise UserError("config 'base:' chain loops back to itself", path)
@@ -180,9 +180,13 @@ def _load_yaml_chain(path: Path, seen: tuple[Path, ...] = ()):
         node = OmegaConf.load(path)
     except Exception as exc:  # yaml errors
         raise UserError(f"not valid YAML ({first_line(exc)})", path) from None
+    if not isinstance(node, DictConfig):
+        raise UserError(f"a config is a mapping of sections, not a {type(node).__name__}", path)
     base = node.pop("base", None)
     if base is None:
         return [node]
+    if not isinstance(base, str) or not base:
+        raise UserError(f"'base: {base}' is not the name of a YAML file", path)
     base_path = (path.parent / base) if (path.parent / base).is_file() else resolve_config_path(base)
     return _load_yaml_chain(base_path, seen + (path,)) + [node]
 
@@ -197,7 +201,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     where = str(path) if path is not None else "defaults"
     try:
         merged = OmegaConf.merge(schema, *layers)
-    except OmegaConfBaseException as exc:
+    except (OmegaConfBaseException, TypeError, ValueError) as exc:  # merge raises TypeError for {} vs a list
         raise UserError(f"invalid config: {first_line(exc)}", where) from None
     for ov in overrides:
         if "=" not in ov:
@@ -206,7 +210,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([ov]))
         except Exception as exc:  # OmegaConf's own errors, and YAML errors from parsing the value
             raise UserError(f"override {ov!r}: {first_line(exc)}", where) from None
-    cfg: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
+    try:
+        cfg: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
+    except (OmegaConfBaseException, TypeError, ValueError) as exc:  # e.g. an interpolation that does not resolve
+        raise UserError(f"invalid config: {first_line(exc)}", where) from None
     validate(cfg, where)
     return cfg
 
@@ -269,7 +276,7 @@ def from_dict(d: dict, where: str = "config") -> Config:
         raise UserError(f"the stored config is a {type(d).__name__}, not a mapping", where)
     try:
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), d))
-    except OmegaConfBaseException as exc:
+    except (OmegaConfBaseException, TypeError, ValueError) as exc:
         raise UserError(f"invalid stored config: {first_line(exc)}", where) from None
     validate(cfg, where)  # type: ignore[arg-type]
     return cfg  # type: ignore[return-value]

@@ -65,8 +65,8 @@ def read_pcd(path: str | Path) -> np.ndarray:
         types = header["TYPE"]
         counts = [int(v) for v in header.get("COUNT", ["1"] * len(fields))]
         n = int(header.get("POINTS", header.get("WIDTH", ["0"]))[0])
-    except (KeyError, ValueError) as exc:
-        raise UserError(f"PCD header is incomplete or malformed ({exc})", path) from None
+    except (KeyError, ValueError, IndexError) as exc:
+        raise UserError(f"PCD header is incomplete or malformed ({exc.__class__.__name__}: {exc})", path) from None
     if "x" not in fields or "y" not in fields or "z" not in fields:
         raise UserError(f"PCD has no x y z fields (fields: {fields})", path)
     kind = (header["DATA"] or [""])[0].lower()
