@@ -64,8 +64,11 @@ def test_a_stored_config_is_checked_like_a_file():
 
 
 def test_train_with_a_bad_value_writes_nothing(tmp_path):
-    assert cli.main(["train", "--config", "tiny.yaml", "optim.lr=-1", "--out", str(tmp_path / "run")]) == 2
-    assert not (tmp_path / "run").exists()
+    root = make_kitti(tmp_path / "d", seqs=("00", "01"), n=5)
+    args = ["train", "--config", "tiny.yaml", f"data.root={root}", "data.imu_source=oxts", "data.train_seqs=[00]",
+            "data.val_seqs=[01]", "optim.lr=-1", "--out", str(tmp_path / "run")]
+    assert cli.main(args) == 2
+    assert not (tmp_path / "run").exists() and not (root / "cache").exists()
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -128,8 +128,13 @@ def folder_lock(path: str | os.PathLike, what: str = "output folder") -> Iterato
         if same:
             break
         os.close(fd)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError as exc:   # a full disk: say which folder
+        os.close(fd)
+        os.unlink(lock)
+        raise OSError(exc.errno, os.strerror(exc.errno), str(path)) from None
     _HELD.add(lock)
     try:
         yield lock
