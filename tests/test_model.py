@@ -390,7 +390,7 @@ def test_unbuildable_model_config_is_a_user_error():
 
 
 def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
-    from transfusionodom.model.network import pair_differences
+    from transfusionodom.model.pair_encoding import pair_differences
 
     x = {"vertex": torch.randn(2, 6, 4, 5), "normal": torch.randn(2, 6, 4, 5), "imu": torch.randn(2, 1, 4, 5)}
     d = pair_differences(x)
@@ -409,3 +409,81 @@ def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
     torch.testing.assert_close(a["translation"], b["translation"])
     with pytest.raises(Exception, match="pair_input"):
         load_config("tiny.yaml", ["model.pair_input=sum"])
+
+
+def test_point_to_plane_terms_recover_a_known_translation_by_least_squares():
+    """Two scans of the same planes from places t apart: r = n . t at every pixel that sees a
+    plane twice, so the Gauss-Newton step over the channels r n and r (v x n) gives t back."""
+    from transfusionodom.model.pair_encoding import MOMENT_SCALE_M, point_to_plane_terms
+
+    g = torch.Generator().manual_seed(3)
+    n = torch.nn.functional.normalize(torch.randn(1, 3, 8, 16, generator=g), dim=1)   # one plane a pixel
+    v1 = torch.randn(1, 3, 8, 16, generator=g) * 10                                     # frame i+1 points
+    t = torch.tensor([0.7, -0.05, 0.02]).view(1, 3, 1, 1)
+    # frame i sees another point of the same plane: v0 = v1 + t + (a shift along the plane)
+    along = torch.randn(1, 3, 8, 16, generator=g)
+    along = along - (along * n).sum(1, keepdim=True) * n
+    v0 = v1 + t + along
+    v0[..., 0, 0] = 0                                   # an empty pixel in frame i: zeroed terms
+    terms = point_to_plane_terms(torch.cat([v0, v1], 1), torch.cat([n, n], 1))
+    assert terms.shape == (1, 7, 8, 16)
+    assert torch.all(terms[..., 0, 0] == 0)
+    r = terms[:, 0].flatten()
+    torch.testing.assert_close(r[1:], (n * t).sum(1).flatten()[1:], atol=1e-4, rtol=0)
+    J = torch.cat([n, torch.linalg.cross(v1, n, dim=1) / MOMENT_SCALE_M], 1).flatten(2)[0].T[1:]   # seen pixels
+    x = torch.linalg.solve(J.T @ J, terms[0, 1:].flatten(1).sum(1))
+    torch.testing.assert_close(x[:3], t.flatten(), atol=1e-4, rtol=0)
+    torch.testing.assert_close(x[3:], torch.zeros(3), atol=1e-4, rtol=0)
+
+
+def test_pair_input_residual_adds_seven_vertex_channels_and_needs_normals():
+    from transfusionodom.errors import UserError
+    from transfusionodom.model.pair_encoding import RESIDUAL_CHANNELS
+
+    cfg = load_config("tiny.yaml", ["model.pair_input=residual"])
+    model = model_from_config(cfg).eval()
+    assert model.branches[0].stems["vertex"].conv.in_channels == 6 + RESIDUAL_CHANNELS
+    assert model.branches[0].stems["normal"].conv.in_channels == 6
+    with torch.no_grad():
+        out = model(example_inputs(cfg, batch=2))
+    assert out["translation"].shape == (2, 3) and torch.isfinite(out["translation"]).all()
+    with pytest.raises(UserError, match="normal"):
+        model_from_config(load_config("tiny.yaml", ["model.pair_input=residual", "data.modalities=[vertex,imu]"]))
+
+
+def test_gauss_newton_step_recovers_a_small_motion_of_planes():
+    """Frame i sees each pixel's plane moved by (t, theta): one step recovers both (first order)."""
+    from transfusionodom.model.pair_encoding import gauss_newton_step
+
+    g = torch.Generator().manual_seed(5)
+    n = torch.nn.functional.normalize(torch.randn(2, 3, 16, 32, generator=g), dim=1)
+    v1 = torch.randn(2, 3, 16, 32, generator=g) * 8
+    t = torch.tensor([0.6, -0.04, 0.01])
+    theta = torch.tensor([0.001, -0.002, 0.008])
+    moved = v1 + torch.linalg.cross(theta.view(1, 3, 1, 1).expand_as(v1), v1, dim=1) + t.view(1, 3, 1, 1)
+    along = torch.randn(2, 3, 16, 32, generator=g)          # another point of the same plane
+    along = along - (along * n).sum(1, keepdim=True) * n
+    step = gauss_newton_step(torch.cat([moved + along, v1], 1), torch.cat([n, n], 1), damping=1e-6)
+    torch.testing.assert_close(step[:, :3], t.expand(2, 3), atol=1e-3, rtol=0)
+    torch.testing.assert_close(step[:, 3:], theta.expand(2, 3), atol=1e-4, rtol=0)
+    still = gauss_newton_step(torch.cat([v1, v1], 1), torch.cat([n, n], 1))
+    assert still.abs().max() < 1e-6
+
+
+def test_lidar_prior_model_starts_at_the_geometric_step_and_needs_normals():
+    from transfusionodom.errors import UserError
+
+    cfg = load_config("tiny.yaml", ["model.lidar_prior=point_to_plane"])
+    model = model_from_config(cfg).eval()
+    inputs = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        model.head.set_prior(torch.tensor([0.7, 0.0, 0.0]), torch.zeros(3))
+        model.head.translation.weight.zero_()        # the decoder's part is zero: the gain's part alone
+        out = model(inputs)
+    # gain 1 at the start: the prediction is the prior
+    torch.testing.assert_close(out["translation"], out["lidar_prior"][:, :3])
+    assert out["lidar_prior"].shape == (2, 6)
+    with pytest.raises(UserError, match="normal"):
+        model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))
+    with pytest.raises(Exception, match="lidar_prior"):
+        load_config("tiny.yaml", ["model.lidar_prior=icp"])

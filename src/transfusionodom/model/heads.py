@@ -16,6 +16,13 @@ step moves a decoder output by about ``lr * fan_in`` in metres or radians whatev
 target's scale, which is a ~1 m translation but a ~0.01 rad rotation per pair: the
 rotation output then jumps by many times its own size every step, and uni-modal models
 were seen to collapse to a constant prediction.
+
+LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior=True`` the head
+also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
+(``pair_encoding.gauss_newton_step``). Its standardised value joins the pooled features at the
+decoders' input, and ``alpha * (g - mean)`` (one learned gain per axis, 1 at the start) is added to
+the translation and rotation outputs, so an untrained model predicts the geometric step itself and
+the decoders learn its correction.
 """
 
 from __future__ import annotations
@@ -34,23 +41,29 @@ class PoseHead(nn.Module):
     """
 
     def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True,
-                 separate_f2g: bool = False):
+                 separate_f2g: bool = False, prior: bool = False):
         super().__init__()
         self.proj: nn.Module = nn.Identity()
         if in_features != width:
             self.proj = nn.Sequential(nn.Linear(in_features, width), nn.ReLU(inplace=True))
-        self.translation = nn.Linear(width, 3)
-        self.rotation = nn.Linear(width, rotation_dim)
+        if prior and rotation_dim != 3:
+            raise ValueError("model.lidar_prior needs a 3-number rotation (not quaternions)")
+        self.prior = prior
+        dec_in = width + (6 if prior else 0)
+        self.translation = nn.Linear(dec_in, 3)
+        self.rotation = nn.Linear(dec_in, rotation_dim)
+        if prior:
+            self.prior_gain = nn.Parameter(torch.ones(6))
         self.multi_task = multi_task
         decoders = [self.translation, self.rotation]
         if multi_task:
-            self.log_var_translation = nn.Linear(width, 3)
-            self.log_var_rotation = nn.Linear(width, 3)
+            self.log_var_translation = nn.Linear(dec_in, 3)
+            self.log_var_rotation = nn.Linear(dec_in, 3)
             decoders += [self.log_var_translation, self.log_var_rotation]
         for dec in decoders:   # start near zero motion and sigma = 1, whatever the feature scale
             nn.init.normal_(dec.weight, std=1e-3)
             nn.init.zeros_(dec.bias)
-        self.width = width
+        self.width = dec_in
         self.separate_f2g = False
         if separate_f2g:
             self.add_f2g_log_var()
@@ -104,12 +117,23 @@ class PoseHead(nn.Module):
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def forward(self, maps: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-        """maps: one layer-4 map (N, C_g, H_g, W_g) per group -> the pose dict."""
+    def forward(self, maps: list[torch.Tensor], prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """maps: one layer-4 map (N, C_g, H_g, W_g) per group (and ``prior`` (N, 6) with
+        ``prior=True``) -> the pose dict."""
         pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
         h = self.proj(pooled)                                            # (N, head_width)
-        out = {"translation": self.t_mean + self.t_scale * self.translation(h).float(),
-               "rotation": self.r_mean + self.r_scale * self.rotation(h).float()}
+        if not self.prior:
+            out = {"translation": self.t_mean + self.t_scale * self.translation(h).float(),
+                   "rotation": self.r_mean + self.r_scale * self.rotation(h).float()}
+        else:
+            if prior is None:
+                raise ValueError("this head was built with a LiDAR prior: forward(maps, prior) needs it")
+            mean = torch.cat([self.t_mean, self.r_mean])
+            offset = prior.float() - mean                                # (N, 6)
+            h = torch.cat([h, (offset / torch.cat([self.t_scale, self.r_scale])).to(h.dtype)], dim=1)
+            gained = self.prior_gain * offset
+            out = {"translation": self.t_mean + self.t_scale * self.translation(h).float() + gained[:, :3],
+                   "rotation": self.r_mean + self.r_scale * self.rotation(h).float() + gained[:, 3:]}
         # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss
         out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:

@@ -27,6 +27,7 @@ from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resne
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
+from transfusionodom.model.pair_encoding import LIDAR_PRIORS, encode_pairs, encoded_channels, gauss_newton_step
 
 # group name -> its members in token order, and which block counts its backbone uses
 GROUPS: tuple[tuple[str, tuple[str, ...], str], ...] = (
@@ -111,19 +112,6 @@ class FusionStage(nn.Module):
         return maps, info
 
 
-def pair_differences(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``model.pair_input=difference``: each LiDAR pair [frame_i; frame_i+1] (N, 2c, H, W) becomes
-    [frame_i; frame_i+1 - frame_i], so a first-layer filter sees the motion without having to learn
-    two weights that cancel on the (much larger) coordinates themselves."""
-    out = dict(inputs)
-    for m in ("vertex", "normal"):
-        if m in out:
-            x = out[m]
-            c = x.shape[1] // 2
-            out[m] = torch.cat([x[:, :c], x[:, c:] - x[:, :c]], dim=1)
-    return out
-
-
 def _count(t: TransformerFusion, x: torch.Tensor) -> int:
     gh, gw = t.token_grid(tuple(x.shape[-2:]))
     return int(gh * gw)
@@ -142,6 +130,13 @@ class TransFusionOdom(nn.Module):
         super().__init__()
         channels = dict(DEFAULT_IN_CHANNELS, **(in_channels or {}))
         self.modalities = list(modalities)
+        self.pair_input = str(getattr(cfg, "pair_input", "stack"))
+        channels = encoded_channels(self.pair_input, channels, self.modalities)
+        self.lidar_prior = str(getattr(cfg, "lidar_prior", "none"))
+        if self.lidar_prior not in LIDAR_PRIORS:
+            raise ValueError(f"model.lidar_prior {self.lidar_prior!r} is not one of {', '.join(LIDAR_PRIORS)}")
+        if self.lidar_prior != "none" and not {"vertex", "normal"} <= set(self.modalities):
+            raise ValueError(f"model.lidar_prior={self.lidar_prior} needs both vertex and normal in data.modalities")
         self.imu_enlarge: Optional[LearnedImuEnlarge] = None
         if getattr(cfg, "imu_enlarge", "interpolate") == "learned" and "imu" in self.modalities:
             if imu_sizes is None:
@@ -161,8 +156,8 @@ class TransFusionOdom(nn.Module):
         self.stages = nn.ModuleDict({
             f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
         })
-        self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task)
-        self.pair_difference = cfg.pair_input == "difference"
+        self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task,
+                             prior=self.lidar_prior != "none")
         for b in self.branches:
             init_resnet_(b)
 
@@ -170,8 +165,8 @@ class TransFusionOdom(nn.Module):
         missing = [m for m in self.modalities if m not in inputs]
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
-        if self.pair_difference:
-            inputs = pair_differences(inputs)
+        prior = gauss_newton_step(inputs["vertex"], inputs["normal"]) if self.lidar_prior != "none" else None
+        inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
         feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
@@ -191,7 +186,9 @@ class TransFusionOdom(nn.Module):
                 tokens.append(info["token_counts"])
             if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
-        out = self.head(maps)
+        out = self.head(maps, prior)
+        if prior is not None:
+            out["lidar_prior"] = prior
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
         if return_attention:
