@@ -487,3 +487,13 @@ def test_lidar_prior_model_starts_at_the_geometric_step_and_needs_normals():
         model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))
     with pytest.raises(Exception, match="lidar_prior"):
         load_config("tiny.yaml", ["model.lidar_prior=icp"])
+
+
+def test_solve_spd_equals_torch_solve():
+    from transfusionodom.model.pair_encoding import solve_spd
+
+    g = torch.Generator().manual_seed(1)
+    M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
+    A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(4, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])

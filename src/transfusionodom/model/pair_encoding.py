@@ -84,8 +84,35 @@ def _gauss_newton_step(vertex: torch.Tensor, normal: torch.Tensor, damping: floa
     H = torch.einsum("nihw,njhw->nij", Jw, J) / count[..., None]
     b = torch.einsum("nihw,nhw->ni", Jw, r) / count
     eye = torch.eye(6, dtype=H.dtype, device=H.device)
-    x = torch.linalg.solve(H + damping * eye, b[..., None])[..., 0]    # (N, 6)
+    x = solve_spd(H + damping * eye, b)                                # (N, 6)
     return torch.cat([x[:, :3], x[:, 3:] / MOMENT_SCALE_M], dim=1)     # theta back to radians
+
+
+def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(N, k, k) symmetric positive-definite A, (N, k) b -> (N, k) x = A^-1 b by a Cholesky
+    factorisation written out in elementwise operations (k = 6 here): the same numbers as
+    ``torch.linalg.solve``, but exportable to ONNX, which has no linear solver."""
+    k = A.shape[-1]
+    L = [[None] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            s = A[:, i, j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            L[i][j] = torch.sqrt(s.clamp(min=1e-12)) if i == j else s / L[j][j]
+    y = []
+    for i in range(k):                       # L y = b
+        s = b[:, i]
+        for m in range(i):
+            s = s - L[i][m] * y[m]
+        y.append(s / L[i][i])
+    x = [None] * k
+    for i in reversed(range(k)):             # L^T x = y
+        s = y[i]
+        for m in range(i + 1, k):
+            s = s - L[m][i] * x[m]
+        x[i] = s / L[i][i]
+    return torch.stack(x, dim=1)
 
 
 def encode_pairs(pair_input: str, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

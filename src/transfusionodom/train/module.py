@@ -264,4 +264,36 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
     prior = module.criterion.prior(torch.from_numpy(targets()))
     module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"],
                                 prior["translation_scale"], prior["rotation_scale"], prior.get("log_var_f2g"))
+    if getattr(module.model.head, "prior", False):
+        fit_prior_gain(module, train)
     return True
+
+
+PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitted on (~1 s)
+
+
+@torch.no_grad()
+def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_GAIN_WINDOWS) -> torch.Tensor:
+    """``model.lidar_prior``: start each axis' gain at the least-squares slope of the training
+    motion on the geometric step, about the head's mean (``y - mean ~ alpha (g - mean)``), so the
+    untrained model predicts the best linear rescaling of the step (one step with identity
+    association underestimates the motion: slopes 0.4-0.7 were measured). Clamped to [0, 3]."""
+    from transfusionodom import geometry
+    from transfusionodom.model.pair_encoding import gauss_newton_step
+
+    head = module.model.head
+    picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
+    g, y = [], []
+    for k in picks:
+        sample = train[int(k)]
+        x = sample["inputs"]
+        g.append(gauss_newton_step(x["vertex"], x["normal"]))                     # (W, 6)
+        t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
+        y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[sample["valid"]])
+        g[-1] = g[-1][sample["valid"]]
+    g, y = torch.cat(g), torch.cat(y)
+    mean = torch.cat([head.t_mean, head.r_mean[-3:]]).float()
+    dg, dy = g - mean, y - mean
+    gain = ((dg * dy).sum(0) / (dg * dg).sum(0).clamp_min(1e-12)).clamp(0.0, 3.0)
+    head.prior_gain.copy_(gain)
+    return gain
