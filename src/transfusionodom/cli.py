@@ -14,8 +14,10 @@ import sys
 
 # name -> (module, one-line help). Order is the order of the data flow.
 COMMANDS: dict[str, tuple[str, str]] = {
+    "import": ("transfusionodom.importers", "bring real recordings in: a KITTI raw drive, a ROS bag, a point-cloud folder"),
+    "inspect": ("transfusionodom.inspect", "one screen on a dataset: frames, duration, path, scans, IMU, ground truth"),
     "simulate": ("transfusionodom.sim.cli", "simulate LiDAR/IMU/camera sequences in KITTI layout"),
-    "scan": ("transfusionodom.preprocess.cli_scan", "project one .bin scan to vertex/range/normal maps"),
+    "scan": ("transfusionodom.preprocess.cli_scan", "project one scan (.bin, .pcd, .ply) to vertex/range/normal maps"),
     "preprocess": ("transfusionodom.preprocess.cli_preprocess", "pre-process a dataset into a cache"),
     "model-info": ("transfusionodom.model.info", "parameters, FLOPs, shapes and tokens of a config"),
     "train": ("transfusionodom.train.trainer", "train a model from a config"),

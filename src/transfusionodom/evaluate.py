@@ -212,6 +212,7 @@ def evaluate_poses(gts: dict, preds: dict, out_dir=None, lengths=KITTI_LENGTHS, 
         "sequences": seqs,
         "lengths": [float(v) for v in lengths],
         "step": int(step),
+        "path_length_m": {s: float(np.linalg.norm(np.diff(gts[s][:, :3, 3], axis=0), axis=1).sum()) for s in seqs},
         "gt_dir": gt_dir,
         "pred_dirs": pred_dirs if pred_dirs is not None else {k: "(arrays)" for k in loaded},
         "units": {"t_rel": "%", "r_rel": "deg/100m", "ate_rmse": "m", "ate_rmse_aligned": "m",
@@ -390,5 +391,13 @@ def run(args: argparse.Namespace) -> int:
               f"({a['segments']} segments over {', '.join(res['sequences'])}"
               + (f"; {a['skipped_segments']} skipped: ends not predicted" if a["skipped_segments"] else "")
               + ")")
+        ate = "  ".join(f"{s} {_fmt(e['ate_rmse'], '{:.3f}')} m ({_fmt(e['ate_rmse_aligned'], '{:.3f}')} aligned)"
+                        for s, e in m["sequences"].items())
+        print(f"{name}: ATE RMSE {ate};  RPE per frame {_fmt(a['rpe_trans_rmse'], '{:.4f}')} m, "
+              f"{_fmt(a['rpe_rot_rmse_deg'], '{:.4f}')} deg RMSE ({a['rpe_pairs']} pairs)")
+    if all(m["all"]["segments"] == 0 for m in res["methods"].values()):
+        longest = max(res["path_length_m"].values())
+        print(f"no {min(args.lengths):g} m segment exists (the longest ground-truth path is {longest:.1f} m): "
+              f"t_rel and r_rel are undefined, ATE and RPE above are the measures (--lengths sets shorter segments)")
     print(f"wrote {args.out}/metrics.json, metrics.md" + ("" if args.no_plots else ", plots/"))
     return 0

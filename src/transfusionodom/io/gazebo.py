@@ -26,6 +26,7 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.io.kitti import MAX_GAP_S, check_coverage, fill_short_gaps, pair_validity
+from transfusionodom.io.clouds import read_pcd, write_pcd  # noqa: F401  (re-exported: the Gazebo layout's clouds)
 from transfusionodom.io.sources import Sequence, read_depth_png, read_rgb, register_source, warn
 
 LIDAR_DIRS = ("velodyne", "lidar", "pcd", "velodyne_points", "points")
@@ -34,81 +35,6 @@ IMU_FILES = ("imu.txt",)
 RGB_DIRS = ("rgb", "color", "image")
 DEPTH_DIRS = ("depth",)
 IMAGE_TOLERANCE_S = 0.05     # an image further than this from its scan is refused
-
-_PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "<i1", ("I", 2): "<i2", ("I", 4): "<i4",
-              ("I", 8): "<i8", ("U", 1): "<u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
-
-
-def read_pcd(path: str | Path) -> np.ndarray:
-    """A PCD point cloud (ascii or binary) -> (N, 4) float32 ``x y z intensity`` (0 if no intensity field)."""
-    path = Path(path)
-    if not path.is_file():
-        raise UserError("point cloud not found", path)
-    raw = path.read_bytes()
-    header: dict[str, list[str]] = {}
-    pos = 0
-    while True:
-        end = raw.find(b"\n", pos)
-        if end < 0:
-            raise UserError("PCD header has no DATA line", path)
-        line = raw[pos:end].decode("ascii", "replace").strip()
-        pos = end + 1
-        if not line or line.startswith("#"):
-            continue
-        key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(v) for v in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(v) for v in header.get("COUNT", ["1"] * len(fields))]
-        n = int(header.get("POINTS", header.get("WIDTH", ["0"]))[0])
-    except (KeyError, ValueError) as exc:
-        raise UserError(f"PCD header is incomplete or malformed ({exc})", path) from None
-    if "x" not in fields or "y" not in fields or "z" not in fields:
-        raise UserError(f"PCD has no x y z fields (fields: {fields})", path)
-    kind = header["DATA"][0].lower()
-    names, formats = [], []
-    for f, s, t, c in zip(fields, sizes, types, counts):
-        if (t, s) not in _PCD_TYPES:
-            raise UserError(f"PCD field {f!r} has unsupported type {t}{s}", path)
-        for k in range(c):
-            names.append(f if c == 1 else f"{f}_{k}")
-            formats.append(_PCD_TYPES[(t, s)])
-    if kind == "ascii":
-        text = raw[pos:].decode("ascii", "replace").split()
-        if len(text) < n * len(names):
-            raise UserError(f"PCD says {n} points but holds {len(text) // max(len(names), 1)}", path)
-        vals = np.asarray(text[: n * len(names)], dtype=np.float64).reshape(n, len(names))
-        cols = {nm: vals[:, k] for k, nm in enumerate(names)}
-    elif kind == "binary":
-        dt = np.dtype({"names": names, "formats": formats})
-        if len(raw) - pos < n * dt.itemsize:
-            raise UserError(f"PCD says {n} points but the data is {len(raw) - pos} bytes", path)
-        rec = np.frombuffer(raw, dtype=dt, count=n, offset=pos)
-        cols = {nm: rec[nm] for nm in names}
-    else:
-        raise UserError(f"PCD DATA {kind!r} not supported (ascii or binary; re-save binary_compressed clouds)", path)
-    inten = next((cols[k] for k in ("intensity", "reflectance", "i") if k in cols), np.zeros(n))
-    return np.column_stack([cols["x"], cols["y"], cols["z"], inten]).astype(np.float32)
-
-
-def write_pcd(path: str | Path, points: np.ndarray) -> Path:
-    """Write (N, 4) ``x y z intensity`` as a binary PCD (atomically)."""
-    from transfusionodom.fsutil import atomic_path
-
-    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 4))
-    head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-            "SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
-            f"WIDTH {len(pts)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(head.encode("ascii"))
-            fh.write(pts.tobytes())
-    return Path(path)
-
 
 def _stamp(p: Path) -> float:
     try:

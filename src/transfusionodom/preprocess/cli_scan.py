@@ -1,4 +1,4 @@
-"""``tfodom scan``: project one Velodyne .bin scan to vertex / range / mask / normal maps.
+"""``tfodom scan``: project one scan (.bin, .pcd, .ply) to vertex / range / mask / normal maps.
 
 Writes ``DIR/<name>.npz`` (arrays ``vertex`` (H,W,3), ``range`` (H,W), ``mask`` (H,W),
 ``normal`` (H,W,3)) and ``DIR/<name>.png`` (range image with a colour bar over the normal
@@ -19,7 +19,7 @@ _FIELDS = ("height", "width", "fov_up", "fov_down", "min_range", "max_range")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scan", type=Path, help="Velodyne .bin scan (float32 x y z reflectance)")
+    parser.add_argument("scan", type=Path, help="one scan: KITTI .bin (float32 x y z reflectance), .pcd (ascii/binary) or .ply")
     parser.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
     base = parser.add_mutually_exclusive_group()
     base.add_argument("--preset", choices=sorted(PRESETS), default=None,
@@ -87,11 +87,11 @@ def save_figure(path: Path, rng: np.ndarray, mask: np.ndarray, normal: np.ndarra
 
 def run(args: argparse.Namespace) -> int:
     from transfusionodom.fsutil import atomic_path
-    from transfusionodom.io.formats import read_bin
+    from transfusionodom.io.clouds import read_scan
     from transfusionodom.preprocess import scan_maps
 
     params = params_from_args(args)
-    points = read_bin(args.scan)                                   # refuses size % 16 != 0
+    points = read_scan(args.scan)                                  # by extension; refuses bad files
     if points.shape[0] == 0:
         raise UserError("scan is empty (0 points)", args.scan)
     finite = np.isfinite(points[:, :3]).all(axis=1)

@@ -21,9 +21,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from transfusionodom.io.clouds import write_pcd
 from transfusionodom.io.formats import write_bin, write_calib, write_times
+from transfusionodom.io.kitti_raw import EARTH_RADIUS, OXTS_FIELDS
 
-# ----------------------------------------------------------------------------- PNG / PCD
+# ----------------------------------------------------------------------------- PNG
 
 
 def png_bytes(img: np.ndarray) -> bytes:
@@ -49,24 +51,11 @@ def write_png(path: Path, img: np.ndarray) -> None:
     Path(path).write_bytes(png_bytes(img))
 
 
-def write_pcd(path: Path, points: np.ndarray) -> None:
-    """Binary PCD v0.7 with float32 fields x y z intensity."""
-    pts = np.ascontiguousarray(points, dtype="<f4").reshape(-1, 4)
-    n = len(pts)
-    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-              "SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"
-              f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
-    Path(path).write_bytes(header.encode("ascii") + pts.tobytes())
-
-
 # ----------------------------------------------------------------------------- OXTS
 
-OXTS_FIELDS = ("lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
-               "pos_accuracy vel_accuracy navstat numsats posmode velmode orimode").split()
 OXTS_ORIGIN_LATLON = (49.011, 8.4229)        # the first OXTS sample (Karlsruhe, like KITTI)
 OXTS_ORIGIN_ALT = 110.0                       # m, world z = 0
 TIME_ORIGIN = _dt.datetime(2000, 1, 1, 12, 0, 0)  # the datetime of t = 0 s
-EARTH_RADIUS = 6378137.0
 
 
 def datetime_line(t: float) -> str:

@@ -1,0 +1,3 @@
+"""placeholder"""
+def add_bag_arguments(p):
+    pass

@@ -1,0 +1,3 @@
+"""placeholder"""
+def add_clouds_arguments(p):
+    pass
