@@ -84,11 +84,12 @@ def cloud_points(msg, topic: str) -> np.ndarray:
     return pts[np.isfinite(pts).all(axis=1)]
 
 
-def _pose_row(ns: int, p, q) -> list[float]:
-    return [ns / 1e9, p.x, p.y, p.z, q.x, q.y, q.z, q.w]
+def _pose_row(ns: int, p, q) -> tuple[int, list[float]]:
+    return ns, [p.x, p.y, p.z, q.x, q.y, q.z, q.w]
 
 
-def gt_row(msg, msgtype: str, ns: int) -> list[float]:
+def gt_row(msg, msgtype: str, ns: int) -> tuple[int, list[float]]:
+    """(stamp ns, [tx, ty, tz, qx, qy, qz, qw]) of a ground-truth message (integer ns: float64 s loses 0.2 us)."""
     kind = msgtype.rsplit("/", 1)[-1]
     if kind == "Odometry" or kind == "PoseWithCovarianceStamped":
         return _pose_row(ns, msg.pose.pose.position, msg.pose.pose.orientation)
@@ -242,15 +243,16 @@ def import_bag(args: argparse.Namespace, progress: bool = True) -> dict:
         scan_dir.mkdir()
         got = read_bag(bag, args, scan_dir, progress)
         ns = np.asarray(got["scan_ns"], dtype=np.int64)
-        imu = np.asarray(got["imu"], dtype=np.float64)
         imu_ns = np.asarray([r[0] for r in got["imu"]], dtype=np.int64)
+        imu = np.asarray([r[1:] for r in got["imu"]], dtype=np.float64)
+        imu = np.column_stack([(imu_ns - int(ns[0])) / 1e9, imu])
         t0 = int(ns[0])
-        scan_s, imu[:, 0] = (ns - t0) / 1e9, (imu_ns - t0) / 1e9
+        scan_s = (ns - t0) / 1e9
         spans = {"IMU stream": (imu[0, 0], imu[-1, 0])}
         gt = None
         if got["gt"]:
-            gt = np.asarray(got["gt"], dtype=np.float64)
-            gt[:, 0] = gt[:, 0] - t0 / 1e9
+            gt = np.column_stack([(np.array([r[0] for r in got["gt"]], dtype=np.int64) - t0) / 1e9,
+                                  np.array([r[1] for r in got["gt"]], dtype=np.float64)])
             spans["ground truth"] = (gt[0, 0], gt[-1, 0])
         keep, notes = _keep_span(scan_s, spans)
         if keep.sum() < 2:
