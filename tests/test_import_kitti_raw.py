@@ -196,3 +196,18 @@ def test_real_drive_runs_through_kiss_icp_preprocess_and_evaluate(real_drive, tm
     assert "no 100 m segment exists (the longest ground-truth path is 17.0 m)" in out
     m = json.loads((ev / "metrics.json").read_text())["methods"]["kiss"]
     assert m["sequences"]["00"]["ate_rmse_aligned"] < 0.2 and m["all"]["rpe_trans_rmse"] < 0.1
+
+
+def test_inspect_shows_frames_path_imu_and_provenance(tmp_path, capsys):
+    drive, *_ = write_raw_drive(tmp_path / "raw", drop_oxts=(4,))
+    import_kitti_raw(drive, tmp_path / "ds", progress=False)
+    capsys.readouterr()
+    assert main(["inspect", str(tmp_path / "ds")]) == 0
+    out = capsys.readouterr().out
+    assert "sequence 00: 11 frames, 1.1 s" in out
+    P = open_sequence("kitti", tmp_path / "ds", "00").poses[:, :3, 3]
+    assert f"ground truth: {np.linalg.norm(np.diff(P, axis=0), axis=1).sum():.1f} m path" in out
+    assert "shorter than KITTI's 100 m segments" in out
+    assert "IMU: 11 samples, 10.0 Hz" in out and "1 holes, 1/10 pairs not covered" in out
+    assert "scans: 50..50 points" in out and "from: kitti-raw" in out and "no OXTS record" in out
+    assert main(["inspect", str(tmp_path / "nothing")]) == 2
