@@ -1,27 +1,39 @@
-"""Post-hoc calibration of the predicted sigmas (one variance scale per axis), stored in checkpoints.
+"""Post-hoc calibration of the predicted sigmas, per axis, stored in checkpoints.
 
 The network is trained by eq. 19-21, where one log-variance per axis weighs the pair's f2f
 error *and* its window-accumulated f2g error, so ``exp(s)`` estimates their sum and is several
-times wider than the f2f error alone. After training, one variance scale ``k_a`` per axis
-(x, y, z, roll, pitch, yaw) is fitted on the validation sequences by maximum likelihood of the
-f2f errors (:func:`fit_variance_scales`), and the calibrated sigma is ``sqrt(k_a) * sigma_a``
-(i.e. ``s_a + log k_a``).
+times wider than the f2f error alone. After training a map per axis (x, y, z, roll, pitch, yaw)
+from the raw sigma to a calibrated one is fitted on held-out pairs (``calibration.method``):
+
+- ``isotonic`` (default): ``sigma' = f_a(sigma)`` with ``f_a`` nondecreasing
+  (:func:`fit_isotonic`): the pairs are sorted by their raw sigma into ``calibration.bins``
+  equal-count bins, each bin's knot is (mean log raw sigma, log RMS f2f error of the bin), the
+  bin variances are made nondecreasing by isotonic regression, and ``log f`` is piecewise linear
+  in ``log sigma`` between the knots (constant ratio ``sigma'/sigma`` beyond the end knots).
+  ``sigma'`` stays a Gaussian standard deviation per pair: the error's RMS among pairs with that
+  raw sigma. It changes the *shape* of ``e / sigma'``: where the raw sigma ranks the errors but
+  with the wrong slope, ``e / (k sigma)`` is a heavy-tailed scale mixture for every one scale ``k``;
+- ``variance_scale``: one scale ``k_a`` per axis by maximum likelihood (:func:`fit_variance_scales`),
+  ``sigma' = sqrt(k_a) sigma`` (the special case ``f_a(sigma) = sqrt(k_a) sigma``).
 
 Where it lives: ``checkpoint["calibration"]`` (a top-level key of plain Python numbers, so
 ``torch.load(weights_only=True)`` reads it)::
 
-    {"method": "variance_scale", "family": "gaussian", "axes": ["x", ..., "yaw"],
-     "variance_scale": [k_x, ..., k_yaw], "pairs": N, "sequences": ["08", ...]}
+    {"method": "isotonic", "axes": ["x", ..., "yaw"],
+     "log_sigma_raw": [[...knots of x...], ..., [...yaw...]], "log_sigma": [[...], ...],
+     "pairs": N, "sequences": ["08", ...]}
+    {"method": "variance_scale", "family": "gaussian", "axes": [...], "variance_scale": [k_x, ..., k_yaw], ...}
 
-A checkpoint without the key is uncalibrated (every scale 1, :data:`IDENTITY`). It is written
-by :func:`transfusionodom.train.trainer.fit` at the end of training into ``best.ckpt`` and
-``last.ckpt`` (each fitted with its own weights) when validation sequences exist, and by
-``tfodom calibrate`` for any checkpoint::
+A checkpoint without the key is uncalibrated (:data:`IDENTITY`); one without ``method`` is a
+variance scale (the first format). It is written by :func:`transfusionodom.train.trainer.fit` at
+the end of training into ``best.ckpt`` and ``last.ckpt`` (each fitted with its own weights) with
+the configured method on the validation pairs (``calibration.fit_on: train+val``: also on every
+training pair), and by ``tfodom calibrate`` for any checkpoint::
 
-    tfodom calibrate --checkpoint CKPT --data DIR --seqs 08 [--out CALIBRATED.ckpt]
+    tfodom calibrate --checkpoint CKPT --data DIR --seqs 08 [--method isotonic|variance_scale] [--out CALIBRATED.ckpt]
 
 (default ``--out``: ``CKPT`` itself, replaced atomically; the raw sigmas stay recoverable since
-only the scales are stored). Checkpoints Lightning writes during training carry no calibration:
+only the map is stored). Checkpoints Lightning writes during training carry no calibration:
 a calibration is valid for the weights it was fitted with only.
 """
 
@@ -38,6 +50,7 @@ from transfusionodom.errors import UserError
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 FAMILIES = ("gaussian", "laplace")
+METHODS = ("isotonic", "variance_scale")
 
 
 def fit_variance_scales(errors: np.ndarray, sigmas: np.ndarray, family: str = "gaussian") -> np.ndarray:
@@ -65,7 +78,7 @@ def fit_variance_scales(errors: np.ndarray, sigmas: np.ndarray, family: str = "g
         raise ValueError(f"errors {e.shape} and sigmas {s.shape} must both be (N, D)")
     if family not in FAMILIES:
         raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
-    ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
+    ok = _ok_rows(e, s)
     z = np.where(ok, np.abs(e) / np.where(ok, s, 1.0), 0.0)
     n = ok.sum(0)
     if family == "gaussian":
@@ -76,46 +89,140 @@ def fit_variance_scales(errors: np.ndarray, sigmas: np.ndarray, family: str = "g
     return np.maximum(k, 1e-12)
 
 
+def _ok_rows(e: np.ndarray, s: np.ndarray) -> np.ndarray:
+    return np.isfinite(e) & np.isfinite(s) & (s > 0)
+
+
+def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8,
+                 min_per_bin: int = 30) -> tuple[list[list[float]], list[list[float]]]:
+    """A nondecreasing map raw sigma -> calibrated sigma per axis, as knots in log-log.
+
+    Per axis the usable pairs (finite, sigma > 0) are sorted by sigma and split into
+    ``min(bins, n // min_per_bin)`` (at least 1) equal-count bins; a bin's knot is
+    ``x = mean(log sigma)`` and its variance ``mean(e^2)``; the variances are made
+    nondecreasing in ``x`` by isotonic regression (weighted by the bin sizes) and
+    ``y = 0.5 log(variance)``. Bins with the same ``x`` (a constant raw sigma) merge.
+
+    Returns ``(x, y)``: for each axis the knots' ``log sigma_raw`` (increasing) and
+    ``log sigma_calibrated``; an axis with no usable pair gets the identity knot ``([0], [0])``.
+    """
+    from scipy.optimize import isotonic_regression
+
+    e = np.asarray(errors, dtype=np.float64)
+    s = np.asarray(sigmas, dtype=np.float64)
+    if e.ndim != 2 or e.shape != s.shape:
+        raise ValueError(f"errors {e.shape} and sigmas {s.shape} must both be (N, D)")
+    xs, ys = [], []
+    for j in range(e.shape[1]):
+        ok = _ok_rows(e[:, j], s[:, j])
+        ej, lj = e[ok, j], np.log(s[ok, j])
+        if not len(ej):
+            xs.append([0.0]), ys.append([0.0])
+            continue
+        parts = np.array_split(np.argsort(lj, kind="stable"), max(1, min(int(bins), len(ej) // min_per_bin)))
+        x = np.array([lj[p].mean() for p in parts])
+        n = np.array([len(p) for p in parts], dtype=np.float64)
+        v = np.array([np.mean(ej[p] ** 2) for p in parts])
+        keep = np.r_[True, np.diff(x) > 1e-9 * np.maximum(1.0, np.abs(x[1:]))]
+        grp = np.cumsum(keep) - 1                                    # merge knots with the same x
+        n_g = np.bincount(grp, n)
+        x, v = np.bincount(grp, x * n) / n_g, np.bincount(grp, v * n) / n_g
+        v = np.maximum(isotonic_regression(v, weights=n_g).x, 1e-300)
+        xs.append([float(t) for t in x]), ys.append([float(t) for t in 0.5 * np.log(v)])
+    return xs, ys
+
+
+def isotonic_log_sigma(log_sigma: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Calibrated log sigma of raw ``log_sigma`` through knots ``(x, y)`` of :func:`fit_isotonic`:
+    linear between the knots, constant ``y - x`` beyond the end knots."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    ls = np.asarray(log_sigma, dtype=np.float64)
+    inside = np.interp(ls, x, y)
+    return np.where(ls < x[0], ls + (y[0] - x[0]), np.where(ls > x[-1], ls + (y[-1] - x[-1]), inside))
+
+
 @dataclass
 class Calibration:
-    """Per-axis variance scales applied to predicted log-variances: ``s + log(scale)``."""
+    """A per-axis map of predicted log-variances ``s = log sigma^2`` (module docstring).
+
+    ``method="variance_scale"``: ``s + log(variance_scale)``; ``"isotonic"``: through the knots
+    ``log_sigma_raw`` / ``log_sigma`` (six lists, one per axis)."""
 
     variance_scale: np.ndarray = field(default_factory=lambda: np.ones(6))   # (6,) x, y, z, roll, pitch, yaw
     family: str = "gaussian"
     pairs: int = 0
     sequences: list = field(default_factory=list)
+    method: str = "variance_scale"
+    log_sigma_raw: Optional[list] = None      # isotonic: 6 lists of knots (increasing)
+    log_sigma: Optional[list] = None          # isotonic: 6 lists, same lengths
 
     @property
     def is_identity(self) -> bool:
-        return bool(np.all(self.variance_scale == 1.0))
+        return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0))
+
+    def _apply_np(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64)
+        if self.method == "variance_scale":
+            return s + np.log(self.variance_scale)
+        out = np.empty_like(s)
+        for j in range(6):
+            out[..., j] = 2.0 * isotonic_log_sigma(0.5 * s[..., j], self.log_sigma_raw[j], self.log_sigma[j])
+        return out
 
     def apply_log_var(self, s):
-        """Bounded log-variances (..., 6) (numpy or torch) -> calibrated ones, same type."""
-        shift = np.log(self.variance_scale)
+        """Raw (bounded) log-variances (..., 6) (numpy or torch) -> calibrated ones, same type."""
         try:
             import torch
 
             if isinstance(s, torch.Tensor):
-                return s + torch.as_tensor(shift, dtype=s.dtype, device=s.device)
+                return torch.as_tensor(self._apply_np(s.detach().cpu().double().numpy()), dtype=s.dtype,
+                                       device=s.device)
         except ImportError:  # pragma: no cover
             pass
-        return np.asarray(s) + shift
+        return self._apply_np(s)
+
+    def factors(self) -> list[tuple[float, float]]:
+        """Per axis the smallest and largest factor ``sigma' / sigma`` (equal for variance_scale)."""
+        if self.method == "variance_scale":
+            return [(float(np.sqrt(k)), float(np.sqrt(k))) for k in self.variance_scale]
+        r = [np.exp(np.asarray(y) - np.asarray(x)) for x, y in zip(self.log_sigma_raw, self.log_sigma)]
+        return [(float(v.min()), float(v.max())) for v in r]
 
     def to_dict(self) -> dict:
         """Plain-Python form stored as ``checkpoint["calibration"]`` (weights_only safe)."""
-        return {"method": "variance_scale", "family": self.family, "axes": list(AXES),
-                "variance_scale": [float(v) for v in self.variance_scale], "pairs": int(self.pairs),
-                "sequences": [str(x) for x in self.sequences]}
+        d = {"method": self.method, "axes": list(AXES), "pairs": int(self.pairs),
+             "sequences": [str(x) for x in self.sequences]}
+        if self.method == "variance_scale":
+            d.update(family=self.family, variance_scale=[float(v) for v in self.variance_scale])
+        else:
+            d.update(log_sigma_raw=[[float(t) for t in a] for a in self.log_sigma_raw],
+                     log_sigma=[[float(t) for t in a] for a in self.log_sigma])
+        return d
 
     @classmethod
     def from_dict(cls, d: Optional[dict]) -> "Calibration":
         """``checkpoint.get("calibration")`` -> Calibration; None / missing = identity (scale 1)."""
         if not d:
             return cls()
-        k = np.asarray(d["variance_scale"], dtype=np.float64)
-        if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
-            raise ValueError(f"calibration variance_scale must be 6 positive numbers, got {d['variance_scale']!r}")
-        return cls(k, d.get("family", "gaussian"), int(d.get("pairs", 0)), list(d.get("sequences", [])))
+        method = d.get("method", "variance_scale")
+        common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method)
+        if method == "variance_scale":
+            k = np.asarray(d["variance_scale"], dtype=np.float64)
+            if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
+                raise ValueError(f"calibration variance_scale must be 6 positive numbers, got {d['variance_scale']!r}")
+            return cls(k, d.get("family", "gaussian"), **common)
+        if method != "isotonic":
+            raise ValueError(f"calibration method {method!r} is not one of {', '.join(METHODS)}")
+        xs, ys = d.get("log_sigma_raw"), d.get("log_sigma")
+        if not (isinstance(xs, list) and isinstance(ys, list) and len(xs) == len(ys) == 6):
+            raise ValueError("isotonic calibration needs 6 lists of knots in log_sigma_raw and log_sigma")
+        for x, y in zip(xs, ys):
+            x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+            if x.ndim != 1 or not len(x) or x.shape != y.shape or not np.all(np.isfinite(x) & np.isfinite(y)) \
+                    or np.any(np.diff(x) <= 0) or np.any(np.diff(y) < 0):
+                raise ValueError("isotonic knots must be finite, x increasing, y nondecreasing, same lengths")
+        return cls(log_sigma_raw=[list(map(float, x)) for x in xs], log_sigma=[list(map(float, y)) for y in ys],
+                   **common)
 
 
 IDENTITY = Calibration()
@@ -149,16 +256,31 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     return pair_errors(T, np.concatenate(truth)), np.exp(0.5 * s.astype(np.float64))
 
 
-def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32) -> Calibration:
+def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
+                    bins: int = 8, sequences=()) -> Calibration:
+    """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``."""
+    if method not in METHODS:
+        raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
+    common = dict(pairs=len(errors), sequences=[str(s) for s in sequences])
+    if method == "variance_scale":
+        return Calibration(fit_variance_scales(errors, sigmas, family), family, method=method, **common)
+    xs, ys = fit_isotonic(errors, sigmas, bins)
+    return Calibration(method=method, log_sigma_raw=xs, log_sigma=ys, **common)
+
+
+def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
+                     method: Optional[str] = None, bins: Optional[int] = None) -> Calibration:
     """Fit a :class:`Calibration` of ``module`` on ``pairs`` (see :func:`pair_errors_and_sigmas`).
 
-    ``family`` defaults to the loss' distance: ``gaussian`` for ``l2``, ``laplace`` for ``l1``."""
+    ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
+    ``family`` (variance_scale) to the loss' distance: ``gaussian`` for ``l2``, ``laplace`` for ``l1``."""
+    ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
     e, sig = pair_errors_and_sigmas(module, pairs, batch_size)
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
-    return Calibration(fit_variance_scales(e, sig, family), family, len(e), [str(s) for s in sequences])
+    return fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences)
 
 
 def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str | Path | None = None) -> Path:
@@ -178,7 +300,8 @@ def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str |
 
 
 def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[str], out: str | Path | None = None,
-                         cache: str | None = None, family: Optional[str] = None, progress: bool = True) -> Calibration:
+                         cache: str | None = None, family: Optional[str] = None, progress: bool = True,
+                         method: Optional[str] = None, bins: Optional[int] = None) -> Calibration:
     """``tfodom calibrate``: fit on ``seqs`` of dataset ``data`` and write the calibrated checkpoint."""
     from transfusionodom.predict import load_module, sequence_pairs
 
@@ -187,15 +310,18 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
                                progress=progress)
     from torch.utils.data import ConcatDataset
 
-    cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family)
+    cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
+                           method=method, bins=bins)
     write_calibrated(checkpoint, cal, out)
     return cal
 
 
 def describe(cal: Calibration) -> str:
-    """One line: the sigma factors sqrt(k) per axis."""
-    return "sigma x " + ", ".join(f"{a} {np.sqrt(k):.3g}" for a, k in zip(AXES, cal.variance_scale)) + \
-        f" ({cal.family}, {cal.pairs} pairs of {', '.join(cal.sequences) or '?'})"
+    """One line: the factors sigma'/sigma per axis (a range for isotonic)."""
+    f = ", ".join(f"{a} {lo:.3g}" if np.isclose(lo, hi) else f"{a} {lo:.3g}-{hi:.3g}"
+                  for a, (lo, hi) in zip(AXES, cal.factors()))
+    what = cal.family if cal.method == "variance_scale" else f"{len(cal.log_sigma_raw[0])} knots on x"
+    return f"{cal.method}: sigma x {f} ({what}, {cal.pairs} pairs of {', '.join(cal.sequences) or '?'})"
 
 
 # --------------------------------------------------------------------------- CLI
@@ -206,13 +332,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder holding the calibration sequences")
     p.add_argument("--seqs", nargs="+", required=True, help="held-out sequences to fit on (not the test ones)")
     p.add_argument("--out", default=None, help="calibrated checkpoint to write (default: replace --checkpoint)")
+    p.add_argument("--method", choices=METHODS, default=None,
+                   help="isotonic (monotone map raw -> calibrated sigma) or variance_scale (one factor per "
+                        "axis); default: the checkpoint's calibration.method")
+    p.add_argument("--bins", type=int, default=None, help="isotonic: raw-sigma bins per axis (default: "
+                                                           "the checkpoint's calibration.bins)")
     p.add_argument("--family", choices=FAMILIES, default=None,
-                   help="error distribution (default: gaussian for loss.distance=l2, laplace for l1)")
+                   help="variance_scale: error distribution (default: gaussian for loss.distance=l2, laplace for l1)")
     p.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
 
 
 def run(args: argparse.Namespace) -> int:
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
-    cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family)
+    if args.bins is not None and args.bins < 1:
+        raise UserError("--bins must be >= 1", "tfodom calibrate")
+    cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family,
+                               method=args.method, bins=args.bins)
     print(f"{args.out or args.checkpoint}: calibrated, {describe(cal)}")
     return 0

@@ -8,7 +8,7 @@ resolved config that every run directory carries.
 
 Sections, in the order data flows: ``data`` (which sequences), ``preprocess``
 (paper Sec. III.A), ``model`` (III.B-D), ``loss`` (III.E), ``optim`` and
-``trainer`` (IV.A).
+``trainer`` (IV.A), ``calibration`` (the post-hoc sigma calibration, not in the paper).
 """
 
 from __future__ import annotations
@@ -149,6 +149,15 @@ class TrainerConfig:
 
 
 @dataclass
+class CalibrationConfig:
+    """The post-hoc sigma calibration fitted at the end of training (not in the paper; issue 17,
+    :mod:`transfusionodom.calibration`)."""
+    method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
+    fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
+    bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
+
+
+@dataclass
 class Config:
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
@@ -157,6 +166,7 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
 
 def resolve_config_path(path: str | Path) -> Path:
@@ -223,6 +233,8 @@ _CHOICES = {
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
     ("trainer", "precision"): TRAINING_PRECISIONS,
+    ("calibration", "method"): ("isotonic", "variance_scale"),
+    ("calibration", "fit_on"): ("val", "train+val"),
 }
 MODALITIES = ("vertex", "normal", "imu", "rgb", "depth")
 
@@ -243,6 +255,8 @@ def validate(cfg: Config, where: str = "config") -> None:
     bad = [m for m in cfg.data.modalities if m not in MODALITIES]
     if bad or not cfg.data.modalities:
         raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
+    if cfg.calibration.bins < 1:
+        raise UserError(f"calibration.bins={cfg.calibration.bins} must be >= 1", where)
     if cfg.data.window < 1:
         raise UserError("data.window must be >= 1", where)
     if not 0.0 <= cfg.data.imu_dropout < 1.0:

@@ -9,9 +9,9 @@ writes
   for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame;
 - ``PRED_DIR/NN_sigma.txt``: one line per pair i (frames i -> i+1), the six predicted standard
   deviations of x, y, z (m) and roll, pitch, yaw (rad) of the relative pose, LiDAR frame, after
-  a ``#`` header naming the columns: **calibrated** ``sqrt(k_a) * exp(s_a / 2)`` with the
-  checkpoint's per-axis variance scales ``k`` (:mod:`transfusionodom.calibration`; 1 for an
-  uncalibrated checkpoint or an ONNX model);
+  a ``#`` header naming the columns: **calibrated**, the raw ``exp(s_a / 2)`` through the
+  checkpoint's per-axis map (:mod:`transfusionodom.calibration`: isotonic or a variance scale;
+  the identity for an uncalibrated checkpoint or an ONNX model);
 - ``PRED_DIR/NN_sigma_raw.txt``: the same for the raw network sigmas ``exp(s / 2)``;
 - ``PRED_DIR/NN_cov.txt``, ``NN_traj_cov.txt``, ``NN_traj_sigma.txt``: the per-pair diagonal
   covariances (calibrated), the chained trajectory covariances and position sigmas
@@ -40,7 +40,7 @@ from transfusionodom.loss import AXES
 SIGMA_HEADER = ("# predicted standard deviations of each relative pose (pair i: frame i -> i+1), LiDAR frame\n"
                 "# sigma_x[m] sigma_y[m] sigma_z[m] sigma_roll[rad] sigma_pitch[rad] sigma_yaw[rad]\n")
 RAW_NOTE = "# raw network sigmas exp(s/2), before the checkpoint's calibration (NN_sigma.txt holds the calibrated ones)\n"
-CAL_NOTE = "# calibrated: sqrt(variance scale) per axis = {factors}\n"
+CAL_NOTE = "# calibrated, {method}: sigma / raw sigma per axis = {factors}\n"
 
 # (batch) -> relative poses (B, 4, 4) float64, log-variances (B, 6)
 PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
@@ -144,8 +144,9 @@ def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=
     var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
     P = covariance.propagate(rel, var)                    # (M+1, 6, 6)
     poses = geometry.chain(rel) if len(rel) else np.eye(4)[None]
-    factors = " ".join(f"{a} {np.sqrt(k):.4g}" for a, k in zip(AXES, cal.variance_scale))
-    return {f"{seq}_sigma.txt": sigma_text(s_cal, CAL_NOTE.format(factors=factors)),
+    factors = " ".join(f"{a} {lo:.4g}" if lo == hi else f"{a} {lo:.4g}..{hi:.4g}"
+                       for a, (lo, hi) in zip(AXES, cal.factors()))
+    return {f"{seq}_sigma.txt": sigma_text(s_cal, CAL_NOTE.format(method=cal.method, factors=factors)),
             f"{seq}_sigma_raw.txt": sigma_text(s_raw, RAW_NOTE),
             f"{seq}_cov.txt": covariance.pair_cov_text(var),
             f"{seq}_traj_cov.txt": covariance.traj_cov_text(P),

@@ -7,8 +7,8 @@
   writes (:class:`~transfusionodom.train.checkpoints.AtomicCheckpointIO`).
 - :func:`fit`: train a config on a data module into a run directory (resolved config, IMU
   normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``. At the
-  end, ``best.ckpt`` and ``last.ckpt`` are calibrated on the validation pairs
-  (:func:`calibrate_run`, :mod:`transfusionodom.calibration`).
+  end, ``best.ckpt`` and ``last.ckpt`` are calibrated on the validation pairs (and the training
+  pairs for ``calibration.fit_on: train+val``; :func:`calibrate_run`, :mod:`transfusionodom.calibration`).
 """
 
 from __future__ import annotations
@@ -124,13 +124,28 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
         if not last.is_file():   # written every N steps: make sure the end of training has one
             trainer.save_checkpoint(str(last))
         if trainer.is_global_zero:
-            calibrate_run(run_dir, data.val_pairs, cfg.data.val_seqs)
+            pairs, seqs = calibration_pairs(cfg, data)
+            calibrate_run(run_dir, pairs, seqs)
     return module, trainer
 
 
-def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, list[float]]:
-    """Fit and store the sigma calibration of ``run_dir/checkpoints/{best,last}.ckpt`` (each with its
-    own weights) on ``val_pairs``; returns ``{checkpoint name: variance scales}``."""
+def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
+    """The pairs the end-of-training calibration is fitted on (``calibration.fit_on``) and their
+    sequences: the validation pairs, and for ``train+val`` also every pair of the training
+    sequences (``data.train_pairs``, set by :func:`~transfusionodom.train.loaders.build_data`)."""
+    from torch.utils.data import ConcatDataset
+
+    seqs = list(cfg.data.val_seqs)
+    train = getattr(data, "train_pairs", None)
+    if cfg.calibration.fit_on == "train+val" and train is not None and len(train):
+        return ConcatDataset([train, data.val_pairs]), list(cfg.data.train_seqs) + seqs
+    return data.val_pairs, seqs
+
+
+def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, dict]:
+    """Fit and store the sigma calibration (the checkpoint's ``calibration.method``) of
+    ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
+    returns ``{checkpoint name: the stored calibration dict}``."""
     from transfusionodom.calibration import calibrate_module, write_calibrated
     from transfusionodom.predict import load_module
 
@@ -140,7 +155,7 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, list[float]
         if path.is_file():
             cal = calibrate_module(load_module(path), val_pairs, seqs)
             write_calibrated(path, cal)
-            done[name] = cal.to_dict()["variance_scale"]
+            done[name] = cal.to_dict()
     return done
 
 
