@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from transfusionodom import covariance, geometry
-from transfusionodom.calibration import (Calibration, checkpoint_calibration, fit_variance_scales,
+from transfusionodom.calibration import (Calibration, checkpoint_calibration, fit_calibration, fit_variance_scales,
                                          write_calibrated)
+from transfusionodom.interpret.uncertainty import calibration as score
 from transfusionodom.cli import main
 from transfusionodom.config import load_config
 from transfusionodom.train.module import OdometryModule
@@ -61,6 +62,87 @@ def test_calibration_dict_round_trip_and_identity_default():
         Calibration.from_dict({"variance_scale": [1, 2, -1, 1, 1, 1]})
 
 
+def _heteroscedastic(rng, n):
+    """Errors whose true std dev is sigma_true, and raw sigmas that rank it with the wrong slope
+    (sigma_raw = 3 sigma_true^0.4, axis-specific units): e / (k sigma_raw) is a heavy-tailed
+    scale mixture for every one scale k."""
+    true = np.exp(rng.normal(0, 1.0, size=(n, 6))) * np.array([0.2, 0.01, 0.01, 1e-3, 1e-3, 2e-3])
+    return rng.normal(size=true.shape) * true, 3.0 * true**0.4
+
+
+def _sig(cal, raw):
+    return np.exp(0.5 * cal.apply_log_var(np.log(raw**2)))
+
+
+def test_isotonic_fixes_the_shape_of_heavy_tailed_errors_on_fresh_samples():
+    rng = np.random.default_rng(7)
+    e, raw = _heteroscedastic(rng, 30000)
+    iso, var = fit_calibration(e, raw, "isotonic", bins=32), fit_calibration(e, raw, "variance_scale")
+    e2, raw2 = _heteroscedastic(rng, 30000)                       # fresh samples of the same law
+    s_iso, s_var, s_raw = score(e2, _sig(iso, raw2)), score(e2, _sig(var, raw2)), score(e2, raw2)
+    for a in ("x", "y", "z", "roll", "pitch", "yaw"):
+        got = s_iso["inside"][a]
+        assert abs(got["1"] - 0.683) < 0.02 and abs(got["2"] - 0.954) < 0.01 and abs(got["3"] - 0.997) < 0.004
+        assert s_iso["nll"][a] < s_var["nll"][a] < s_raw["nll"][a]
+    # one scale per axis cannot: too many inside 1 sigma, too few inside 3 sigma (the issue's bands)
+    assert s_var["inside"]["all"]["1"] > 0.76 and s_var["inside"]["all"]["3"] < 0.985   # outside the bands
+
+
+def test_isotonic_leaves_a_calibrated_gaussian_input_nearly_alone():
+    rng = np.random.default_rng(8)
+    sig = np.exp(rng.normal(0, 0.5, size=(20000, 6))) * np.array([0.2, 0.01, 0.01, 1e-3, 1e-3, 2e-3])
+    cal = fit_calibration(rng.normal(size=sig.shape) * sig, sig, "isotonic")
+    lo, hi = np.quantile(sig, [0.1, 0.9], axis=0)
+    inner = (sig >= lo) & (sig <= hi)
+    ratio = _sig(cal, sig) / sig
+    assert np.all(np.abs(ratio[inner] - 1.0) < 0.08) and abs(np.median(ratio) - 1.0) < 0.03
+
+
+def test_isotonic_map_is_monotone_and_extrapolates_by_a_constant_ratio():
+    rng = np.random.default_rng(9)
+    e, raw = _heteroscedastic(rng, 4000)
+    cal = fit_calibration(e, raw, "isotonic", bins=8)
+    for x, y in zip(cal.log_sigma_raw, cal.log_sigma):
+        assert len(x) == 8 and np.all(np.diff(x) > 0) and np.all(np.diff(y) >= 0)
+    grid = np.log(np.geomspace(1e-6, 10.0, 400) ** 2)[:, None].repeat(6, 1)
+    out = cal.apply_log_var(grid)
+    assert np.all(np.diff(out, axis=0) >= -1e-12)
+    far = cal.apply_log_var(np.full((2, 6), -30.0)) - cal.apply_log_var(np.full((2, 6), -29.0))
+    assert np.allclose(far, -1.0)                               # below the knots: sigma' / sigma constant
+    # few pairs: fewer knots (>= 30 a bin), a constant sigma: one knot (a variance scale)
+    assert all(len(x) == 2 for x in fit_calibration(e[:70], raw[:70], "isotonic").log_sigma_raw)
+    one = fit_calibration(e, np.ones_like(e), "isotonic")
+    assert all(len(x) == 1 for x in one.log_sigma_raw)
+    assert np.allclose(_sig(one, np.ones((1, 6)))[0], np.sqrt(np.mean(e**2, 0)))
+
+
+def test_isotonic_dict_round_trip_and_bad_entries():
+    rng = np.random.default_rng(10)
+    e, raw = _heteroscedastic(rng, 2000)
+    c = fit_calibration(e, raw, "isotonic", sequences=["16"])
+    back = Calibration.from_dict(c.to_dict())
+    s = np.log(raw[:50] ** 2)
+    assert back.method == "isotonic" and back.sequences == ["16"] and not back.is_identity
+    assert np.array_equal(back.apply_log_var(s), c.apply_log_var(s))
+    assert torch.allclose(back.apply_log_var(torch.as_tensor(s, dtype=torch.float32)),
+                          torch.as_tensor(c.apply_log_var(s), dtype=torch.float32))
+    d = c.to_dict()
+    d["log_sigma"][2] = d["log_sigma"][2][::-1]                 # decreasing: not a monotone map
+    with pytest.raises(ValueError, match="nondecreasing"):
+        Calibration.from_dict(d)
+    with pytest.raises(ValueError, match="not one of"):
+        Calibration.from_dict({"method": "platt"})
+
+
+def test_config_validates_the_calibration_keys():
+    from transfusionodom.errors import UserError
+
+    assert load_config(TINY).calibration.method == "isotonic"
+    for bad in ("calibration.method=platt", "calibration.fit_on=test", "calibration.bins=0"):
+        with pytest.raises(UserError, match="calibration"):
+            load_config(TINY, [bad])
+
+
 def _ckpt(tmp_path, module):
     path = tmp_path / "m.ckpt"
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
@@ -77,6 +159,11 @@ def test_old_checkpoint_loads_uncalibrated_and_calibrated_one_loads_weights_only
     assert raw["calibration"]["variance_scale"] == [0.25] * 6
     assert np.allclose(load_module(tmp_path / "c.ckpt").calibration.variance_scale, 0.25)
     assert load_module(path).calibration.is_identity        # the source is left as it was
+    iso = fit_calibration(*_heteroscedastic(np.random.default_rng(11), 500), "isotonic")
+    write_calibrated(path, iso, tmp_path / "i.ckpt")
+    assert torch.load(tmp_path / "i.ckpt", weights_only=True)["calibration"]["method"] == "isotonic"
+    s = np.log(np.geomspace(1e-4, 1.0, 6) ** 2)[None]
+    assert np.allclose(load_module(tmp_path / "i.ckpt").calibration.apply_log_var(s), iso.apply_log_var(s))
 
 
 # --------------------------------------------------------------------------- covariance

@@ -159,7 +159,7 @@ def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_dat
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
     # tfodom calibrate on the (only) sequence: a calibrated copy, the source untouched
     assert main(["calibrate", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
-                 "--out", str(tmp_path / "c.ckpt")]) == 0
+                 "--out", str(tmp_path / "c.ckpt"), "--method", "variance_scale"]) == 0
     assert "calibrated" in capsys.readouterr().out
     k_fit = torch.load(tmp_path / "c.ckpt", weights_only=True)["calibration"]["variance_scale"]
     assert "calibration" not in torch.load(ckpt, weights_only=True)
@@ -182,6 +182,21 @@ def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_dat
     ps = covariance.read_traj_sigma(tmp_path / "p" / "00_traj_sigma.txt")
     assert P.shape == (FRAMES, 6, 6) and ps.shape == (FRAMES, 4) and np.all(ps[0] == 0)
     assert np.all(np.diff(ps[:, 3]) > 0)
+    # the default method (isotonic): predict writes the raw sigmas through the stored map
+    assert main(["calibrate", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
+                 "--out", str(tmp_path / "iso.ckpt"), "--bins", "2"]) == 0
+    assert "isotonic" in capsys.readouterr().out
+    iso = Calibration.from_dict(torch.load(tmp_path / "iso.ckpt", weights_only=True)["calibration"])
+    assert iso.method == "isotonic"
+    assert main(["predict", "--checkpoint", str(tmp_path / "iso.ckpt"), "--data", str(sim_data), "--seqs", "00",
+                 "--out", str(tmp_path / "q"), "--precision", "fp32"]) == 0
+    raw_q, cal_q = read_sigmas(tmp_path / "q" / "00_sigma_raw.txt"), read_sigmas(tmp_path / "q" / "00_sigma.txt")
+    assert np.allclose(raw_q, raw, rtol=1e-5)
+    assert np.allclose(cal_q, np.exp(0.5 * iso.apply_log_var(np.log(raw_q**2))), rtol=1e-5)
+    C = covariance.read_pair_cov(tmp_path / "q" / "00_cov.txt")
+    assert np.allclose(np.diagonal(C, axis1=1, axis2=2), cal_q**2, rtol=1e-5)
+    assert main(["calibrate", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
+                 "--bins", "0"]) == 2
     # the streaming Predictor applies the same calibration
     write_calibrated(ckpt, Calibration(np.full(6, 4.0)), tmp_path / "four.ckpt")
     p = Predictor.from_checkpoint(tmp_path / "four.ckpt", precision="fp32")
@@ -192,6 +207,11 @@ def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_dat
     r = p.step(seq.scan(1), seq.imu[(seq.imu[:, 0] > seq.times[0]) & (seq.imu[:, 0] <= seq.times[1])], seq.times[1])
     assert np.allclose(r.sigma, 2.0 * r.sigma_raw) and r.covariance.shape == (6, 6)
     assert np.all(np.diag(r.covariance) > 0)
+    p = Predictor.from_checkpoint(tmp_path / "iso.ckpt", precision="fp32")
+    p.step(seq.scan(0), seq.imu[seq.imu[:, 0] <= seq.times[0]], seq.times[0])
+    r = p.step(seq.scan(1), seq.imu[(seq.imu[:, 0] > seq.times[0]) & (seq.imu[:, 0] <= seq.times[1])], seq.times[1])
+    assert np.allclose(r.sigma, np.exp(0.5 * iso.apply_log_var(np.log(r.sigma_raw**2))))
+    assert not np.allclose(r.sigma, r.sigma_raw)
 
 
 def geometry_tr(data):

@@ -323,14 +323,37 @@ def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
     from transfusionodom.calibration import pair_errors_and_sigmas
     from transfusionodom.predict import load_module
 
-    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4")
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
+                   "calibration.method=variance_scale")
     data = data_for(cfg, n_train=5, val=True)
     fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
     for name in ("last.ckpt", "best.ckpt"):
         raw = torch.load(tmp_path / "run" / "checkpoints" / name, weights_only=True)
         assert raw["calibration"]["pairs"] == len(data.val_pairs)
+        assert raw["calibration"]["method"] == "variance_scale"
         m = load_module(tmp_path / "run" / "checkpoints" / name)
         e, sig = pair_errors_and_sigmas(m, data.val_pairs)
         cal_sig = np.exp(0.5 * m.calibration.apply_log_var(np.log(sig**2)))
         assert np.allclose(np.mean(e**2 / cal_sig**2, 0), 1.0, rtol=1e-3)
         assert calibration(e, cal_sig)["nll"]["all"] <= calibration(e, sig)["nll"]["all"] + 1e-9
+
+
+def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.train.trainer import calibration_pairs
+
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
+                   "calibration.fit_on=train+val", "calibration.bins=2")
+    assert cfg.calibration.method == "isotonic"        # the default
+    data = data_for(cfg, n_train=5, val=True)
+    data.train_pairs = ConcatDataset([SyntheticWindows(cfg, n_pairs=70, window=1, seq="00", seed=3)])
+    pairs, seqs = calibration_pairs(cfg, data)
+    assert len(pairs) == 70 + len(data.val_pairs) and seqs == [*cfg.data.train_seqs, *cfg.data.val_seqs]
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    c = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)["calibration"]
+    assert c["method"] == "isotonic" and c["pairs"] == 70 + len(data.val_pairs)
+    assert all(1 <= len(x) <= 2 for x in c["log_sigma_raw"])
+    # fit_on=val ignores the training pairs
+    cfg.calibration.fit_on = "val"
+    assert len(calibration_pairs(cfg, data)[0]) == len(data.val_pairs)
