@@ -256,8 +256,9 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
         table, checks = uncertainty_table(unc)
         why = ("\n\nThe errors are the f2f errors; the network's one log-variance per axis weighs the pair's f2f "
                "error and its window-accumulated f2g error together (paper eq. 19-21), so the raw exp(s) estimates "
-               "their sum and is wider than the f2f error alone. The calibrated sigmas scale it by one factor per "
-               "axis fitted on the validation worlds after training (`tfodom calibrate`, docs/interpretability.md).")
+               "their sum and is wider than the f2f error alone. The calibrated sigmas map it per axis through the "
+               "checkpoint's calibration, fitted after training (`calibration.method`, default a monotone map from "
+               "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md).")
         body = "\n".join(lines) + why
         if table:
             body += ("\n\nPer axis, pooled over the test worlds (computed):\n\n" + table + "\n"
