@@ -411,66 +411,64 @@ def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
         load_config("tiny.yaml", ["model.pair_input=sum"])
 
 
-def test_point_to_plane_terms_recover_a_known_translation_by_least_squares():
-    """Two scans of the same planes from places t apart: r = n . t at every pixel that sees a
-    plane twice, so the Gauss-Newton step over the channels r n and r (v x n) gives t back."""
-    from transfusionodom.model.pair_encoding import MOMENT_SCALE_M, point_to_plane_terms
+def test_solve_spd_equals_torch_solve():
+    from transfusionodom.model.lidar_prior import solve_spd
 
-    g = torch.Generator().manual_seed(3)
-    n = torch.nn.functional.normalize(torch.randn(1, 3, 8, 16, generator=g), dim=1)   # one plane a pixel
-    v1 = torch.randn(1, 3, 8, 16, generator=g) * 10                                     # frame i+1 points
-    t = torch.tensor([0.7, -0.05, 0.02]).view(1, 3, 1, 1)
-    # frame i sees another point of the same plane: v0 = v1 + t + (a shift along the plane)
-    along = torch.randn(1, 3, 8, 16, generator=g)
-    along = along - (along * n).sum(1, keepdim=True) * n
-    v0 = v1 + t + along
-    v0[..., 0, 0] = 0                                   # an empty pixel in frame i: zeroed terms
-    terms = point_to_plane_terms(torch.cat([v0, v1], 1), torch.cat([n, n], 1))
-    assert terms.shape == (1, 7, 8, 16)
-    assert torch.all(terms[..., 0, 0] == 0)
-    r = terms[:, 0].flatten()
-    torch.testing.assert_close(r[1:], (n * t).sum(1).flatten()[1:], atol=1e-4, rtol=0)
-    J = torch.cat([n, torch.linalg.cross(v1, n, dim=1) / MOMENT_SCALE_M], 1).flatten(2)[0].T[1:]   # seen pixels
-    x = torch.linalg.solve(J.T @ J, terms[0, 1:].flatten(1).sum(1))
-    torch.testing.assert_close(x[:3], t.flatten(), atol=1e-4, rtol=0)
-    torch.testing.assert_close(x[3:], torch.zeros(3), atol=1e-4, rtol=0)
+    g = torch.Generator().manual_seed(1)
+    M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
+    A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(4, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])
 
 
-def test_pair_input_residual_adds_seven_vertex_channels_and_needs_normals():
-    from transfusionodom.errors import UserError
-    from transfusionodom.model.pair_encoding import RESIDUAL_CHANNELS
+def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=(3.0, -25.0)):
+    """Vertex and normal maps (3, H, W) of a sensor at pose (R, t) inside a box room (every motion
+    observable): one ray per pixel centre, the first wall hit, in the sensor's frame."""
+    import math
 
-    cfg = load_config("tiny.yaml", ["model.pair_input=residual"])
-    model = model_from_config(cfg).eval()
-    assert model.branches[0].stems["vertex"].conv.in_channels == 6 + RESIDUAL_CHANNELS
-    assert model.branches[0].stems["normal"].conv.in_channels == 6
+    from transfusionodom.preprocess.normals import normals
+
+    up, down = math.radians(fov[0]), math.radians(fov[1])
+    v = (torch.arange(H, dtype=torch.float64) + 0.5) / H
+    u = (torch.arange(W, dtype=torch.float64) + 0.5) / W
+    elev = up - v * (up - down)
+    azim = math.pi * (1 - 2 * u)
+    el, az = torch.meshgrid(elev, azim, indexing="ij")
+    d = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], 0).reshape(3, -1)   # sensor frame
+    dw = R @ d                                                      # room frame
+    lo = torch.tensor([-12.0, -7.0, -1.7], dtype=torch.float64)
+    hi = torch.tensor([18.0, 9.0, 3.5], dtype=torch.float64)
     with torch.no_grad():
-        out = model(example_inputs(cfg, batch=2))
-    assert out["translation"].shape == (2, 3) and torch.isfinite(out["translation"]).all()
-    with pytest.raises(UserError, match="normal"):
-        model_from_config(load_config("tiny.yaml", ["model.pair_input=residual", "data.modalities=[vertex,imu]"]))
+        lam = torch.where(dw > 0, (hi[:, None] - t[:, None]) / dw, (lo[:, None] - t[:, None]) / dw)
+        lam = torch.where(dw.abs() < 1e-12, torch.full_like(lam, float("inf")), lam).min(0).values
+    pts = (d * lam).T.reshape(H, W, 3).numpy().astype("float32")
+    rng = (lam.reshape(H, W)).numpy().astype("float32")
+    mask = rng < 120
+    n = normals(pts, rng, mask)
+    to_chw = lambda x: torch.from_numpy(x).permute(2, 0, 1).float()     # noqa: E731
+    return to_chw(pts), to_chw(n)
 
 
-def test_gauss_newton_step_recovers_a_small_motion_of_planes():
-    """Frame i sees each pixel's plane moved by (t, theta): one step recovers both (first order)."""
-    from transfusionodom.model.pair_encoding import gauss_newton_step
+def test_projective_icp_recovers_a_known_motion_in_a_room_and_zero_for_a_still_pair():
+    from transfusionodom import geometry
+    from transfusionodom.model.lidar_prior import projective_icp
 
-    g = torch.Generator().manual_seed(5)
-    n = torch.nn.functional.normalize(torch.randn(2, 3, 16, 32, generator=g), dim=1)
-    v1 = torch.randn(2, 3, 16, 32, generator=g) * 8
-    t = torch.tensor([0.6, -0.04, 0.01])
-    theta = torch.tensor([0.001, -0.002, 0.008])
-    moved = v1 + torch.linalg.cross(theta.view(1, 3, 1, 1).expand_as(v1), v1, dim=1) + t.view(1, 3, 1, 1)
-    along = torch.randn(2, 3, 16, 32, generator=g)          # another point of the same plane
-    along = along - (along * n).sum(1, keepdim=True) * n
-    step = gauss_newton_step(torch.cat([moved + along, v1], 1), torch.cat([n, n], 1), damping=1e-6)
-    torch.testing.assert_close(step[:, :3], t.expand(2, 3), atol=1e-3, rtol=0)
-    torch.testing.assert_close(step[:, 3:], theta.expand(2, 3), atol=1e-4, rtol=0)
-    still = gauss_newton_step(torch.cat([v1, v1], 1), torch.cat([n, n], 1))
-    assert still.abs().max() < 1e-6
+    theta = torch.tensor([0.002, -0.003, 0.012], dtype=torch.float64)
+    t = torch.tensor([0.8, 0.06, -0.02], dtype=torch.float64)
+    R = geometry.so3_exp(theta)
+    v0, n0 = _room_scan(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    v1, n1 = _room_scan(R, t)                                   # frame i+1 at (R, t) in frame i
+    pair_v, pair_n = torch.cat([v0, v1])[None], torch.cat([n0, n1])[None]
+    est = projective_icp(pair_v, pair_n, 3.0, -25.0)
+    torch.testing.assert_close(est[0, :3], t.float(), atol=0.02, rtol=0)
+    torch.testing.assert_close(est[0, 3:], theta.float(), atol=1e-3, rtol=0)
+    one = projective_icp(pair_v, pair_n, 3.0, -25.0, iterations=1)
+    assert (one[0, :3] - t.float()).norm() > (est[0, :3] - t.float()).norm()   # the iterations matter
+    still = projective_icp(torch.cat([v1, v1])[None], torch.cat([n1, n1])[None], 3.0, -25.0)
+    assert still.abs().max() < 1e-4
 
 
-def test_lidar_prior_model_starts_at_the_geometric_step_and_needs_normals():
+def test_lidar_prior_model_adds_the_icp_motion_and_needs_normals():
     from transfusionodom.errors import UserError
 
     cfg = load_config("tiny.yaml", ["model.lidar_prior=point_to_plane"])
@@ -481,19 +479,9 @@ def test_lidar_prior_model_starts_at_the_geometric_step_and_needs_normals():
         model.head.translation.weight.zero_()        # the decoder's part is zero: the gain's part alone
         out = model(inputs)
     # gain 1 at the start: the prediction is the prior
-    torch.testing.assert_close(out["translation"], out["lidar_prior"][:, :3])
     assert out["lidar_prior"].shape == (2, 6)
+    torch.testing.assert_close(out["translation"], out["lidar_prior"][:, :3])
     with pytest.raises(UserError, match="normal"):
         model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))
     with pytest.raises(Exception, match="lidar_prior"):
         load_config("tiny.yaml", ["model.lidar_prior=icp"])
-
-
-def test_solve_spd_equals_torch_solve():
-    from transfusionodom.model.pair_encoding import solve_spd
-
-    g = torch.Generator().manual_seed(1)
-    M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
-    A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
-    b = torch.randn(4, 6, generator=g, dtype=torch.float64)
-    torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])

@@ -361,7 +361,7 @@ def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
 
 def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
     """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
-    from transfusionodom.model import pair_encoding
+    from transfusionodom.model import lidar_prior
     from transfusionodom.train.module import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane")
@@ -369,7 +369,7 @@ def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypa
     train = SyntheticWindows(cfg, n_pairs=40)
     motion = {}                                   # vertex tensor id -> its window's true motion
 
-    def half_step(vertex, normal):
+    def half_step(vertex, normal, *fov):
         y = motion[vertex.data_ptr()]
         mean = torch.cat([module.model.head.t_mean, module.model.head.r_mean]).float()
         return mean + 0.5 * (y - mean)
@@ -385,7 +385,7 @@ def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypa
     monkeypatch.setattr(SyntheticWindows, "__getitem__", getitem)
     monkeypatch.setattr(SyntheticWindows, "f2f_targets",
                         lambda self: np.stack([self.rel[k:k + self.W] for k in range(self.n)]), raising=False)
-    monkeypatch.setattr(pair_encoding, "gauss_newton_step", half_step)
+    monkeypatch.setattr(lidar_prior, "projective_icp", half_step)
     assert start_head_at_prior(module, train)
     gain = module.model.head.prior_gain.detach()
     torch.testing.assert_close(gain[[0, 5]], torch.tensor([2.0, 2.0]), atol=1e-3, rtol=0)

@@ -84,11 +84,10 @@ class ModelConfig:
     fixed_token_grid: bool = False     # case (7): every layer uses the layer-4 grid
     clamp_token_grid: bool = False     # False: pool to the grid even where it is larger than the map (paper)
     # how a LiDAR pair enters the stem: "stack" = [frame_i; frame_i+1] (paper), "difference" =
-    # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper), "residual" =
-    # stack + per-pixel point-to-plane terms (model/pair_encoding.py; not in the paper)
+    # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper)
     pair_input: str = "stack"
-    # "point_to_plane": the pose head adds a one-step point-to-plane Gauss-Newton motion of the
-    # LiDAR pair to its output and reads it (model/pair_encoding.py, heads.py; not in the paper)
+    # "point_to_plane": the pose head adds the motion of a few projective point-to-plane ICP
+    # iterations on the LiDAR pair to its output and reads it (model/lidar_prior.py; not in the paper)
     lidar_prior: str = "none"
     # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
     # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
@@ -232,7 +231,7 @@ _CHOICES = {
     ("model", "homogeneous_fusion"): ("smaf", "concat", "transformer"),
     ("model", "heterogeneous_fusion"): ("transformer", "concat", "smaf"),
     ("model", "transformer_mode"): ("two_stage", "joint"),
-    ("model", "pair_input"): ("stack", "difference", "residual"),
+    ("model", "pair_input"): ("stack", "difference"),
     ("model", "imu_enlarge"): ("interpolate", "learned"),
     ("model", "lidar_prior"): ("none", "point_to_plane"),
     ("data", "source"): ("kitti", "gazebo"),

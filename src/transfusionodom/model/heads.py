@@ -19,7 +19,7 @@ were seen to collapse to a constant prediction.
 
 LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior=True`` the head
 also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
-(``pair_encoding.gauss_newton_step``). Its standardised value joins the pooled features at the
+(``lidar_prior.projective_icp``). Its standardised value joins the pooled features at the
 decoders' input, and ``alpha * (g - mean)`` (one learned gain per axis, 1 at the start) is added to
 the translation and rotation outputs, so an untrained model predicts the geometric step itself and
 the decoders learn its correction.

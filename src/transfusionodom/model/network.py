@@ -27,7 +27,8 @@ from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resne
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
-from transfusionodom.model.pair_encoding import LIDAR_PRIORS, encode_pairs, encoded_channels, gauss_newton_step
+from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
+from transfusionodom.model.pair_encoding import encode_pairs
 
 # group name -> its members in token order, and which block counts its backbone uses
 GROUPS: tuple[tuple[str, tuple[str, ...], str], ...] = (
@@ -126,12 +127,13 @@ class TransFusionOdom(nn.Module):
     """
 
     def __init__(self, cfg, modalities: list[str] | tuple[str, ...], in_channels: dict[str, int] | None = None,
-                 imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None):
+                 imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None,
+                 fov: tuple[float, float] = (3.0, -25.0)):
         super().__init__()
+        self.fov = (float(fov[0]), float(fov[1]))      # the range images' fov_up / fov_down (deg)
         channels = dict(DEFAULT_IN_CHANNELS, **(in_channels or {}))
         self.modalities = list(modalities)
         self.pair_input = str(getattr(cfg, "pair_input", "stack"))
-        channels = encoded_channels(self.pair_input, channels, self.modalities)
         self.lidar_prior = str(getattr(cfg, "lidar_prior", "none"))
         if self.lidar_prior not in LIDAR_PRIORS:
             raise ValueError(f"model.lidar_prior {self.lidar_prior!r} is not one of {', '.join(LIDAR_PRIORS)}")
@@ -165,7 +167,9 @@ class TransFusionOdom(nn.Module):
         missing = [m for m in self.modalities if m not in inputs]
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
-        prior = gauss_newton_step(inputs["vertex"], inputs["normal"]) if self.lidar_prior != "none" else None
+        prior = None
+        if self.lidar_prior != "none":
+            prior = projective_icp(inputs["vertex"], inputs["normal"], *self.fov)
         inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
@@ -215,10 +219,12 @@ class TransFusionOdom(nn.Module):
 
 
 def build_model(model_cfg, modalities=("vertex", "normal", "imu"), in_channels: dict[str, int] | None = None,
-                imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> TransFusionOdom:
+                imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None,
+                fov: tuple[float, float] = (3.0, -25.0)) -> TransFusionOdom:
     """The network for ``model_cfg`` (ModelConfig) and ``modalities`` (data.modalities);
-    ``imu_sizes`` for ``imu_enlarge=learned`` (see :class:`TransFusionOdom`)."""
-    return TransFusionOdom(model_cfg, list(modalities), in_channels, imu_sizes)
+    ``imu_sizes`` for ``imu_enlarge=learned`` (see :class:`TransFusionOdom`); ``fov`` (fov_up,
+    fov_down) of the range images for ``lidar_prior``."""
+    return TransFusionOdom(model_cfg, list(modalities), in_channels, imu_sizes, fov)
 
 
 def in_channels_from_config(cfg) -> dict[str, int]:
@@ -241,7 +247,8 @@ def model_from_config(cfg) -> TransFusionOdom:
     from transfusionodom.errors import UserError
 
     try:
-        model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg))
+        model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg),
+                            (cfg.preprocess.fov_up, cfg.preprocess.fov_down))
     except ValueError as exc:
         raise UserError(f"model config cannot be built: {exc}", "model") from None
     if getattr(cfg.loss, "separate_f2g_log_var", False):   # the f2g term's own log-variance decoders

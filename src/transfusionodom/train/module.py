@@ -275,11 +275,11 @@ PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitte
 @torch.no_grad()
 def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_GAIN_WINDOWS) -> torch.Tensor:
     """``model.lidar_prior``: start each axis' gain at the least-squares slope of the training
-    motion on the geometric step, about the head's mean (``y - mean ~ alpha (g - mean)``), so the
-    untrained model predicts the best linear rescaling of the step (one step with identity
-    association underestimates the motion: slopes 0.4-0.7 were measured). Clamped to [0, 3]."""
+    motion on the ICP estimate, about the head's mean (``y - mean ~ alpha (g - mean)``), so the
+    untrained model predicts the best linear rescaling of the estimate (close to 1 for the
+    default iterations; one iteration underestimates the motion: slopes 0.4-0.7). Clamped to [0, 3]."""
     from transfusionodom import geometry
-    from transfusionodom.model.pair_encoding import gauss_newton_step
+    from transfusionodom.model import lidar_prior
 
     head = module.model.head
     picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
@@ -287,7 +287,7 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     for k in picks:
         sample = train[int(k)]
         x = sample["inputs"]
-        g.append(gauss_newton_step(x["vertex"], x["normal"]))                     # (W, 6)
+        g.append(lidar_prior.projective_icp(x["vertex"], x["normal"], *module.model.fov))   # (W, 6)
         t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
         y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[sample["valid"]])
         g[-1] = g[-1][sample["valid"]]

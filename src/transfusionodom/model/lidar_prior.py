@@ -1,0 +1,122 @@
+"""The LiDAR prior (``model.lidar_prior=point_to_plane``; not in the paper): a few iterations of
+projective point-to-plane ICP between the two range images of a pair, computed inside the network
+from its own inputs; the pose head adds the result to its output and reads it (``heads.PoseHead``
+with ``prior=True``), so the learned layers correct a geometric estimate instead of finding the
+motion in stacked coordinates.
+
+Why: the stacked-pair network of the small configs did not learn LiDAR odometry on a CPU budget
+(issue 16: the LiDAR-only model's yaw slope stayed ~0 after 900 steps, 44.7 % t_rel; in the fused
+model holding the LiDAR still changed nothing). Measured on development worlds of seed 5151
+(32 x 256 images, the demo's sensor), ICP alone with :data:`ITERATIONS` iterations gives 2-3 %
+t_rel; one iteration (identity association) 32-41 %, two 11-21 %. docs/training.md has the table.
+
+One iteration, for frame i's maps (a, n_a) and frame i+1's points p under the current estimate
+(R, t): each q = R p + t is projected into frame i's image with the pre-processing's spherical
+projection (H and W from the maps, ``fov_up`` / ``fov_down``), the pixel's point a and normal n
+are its association, and the residual r = n . (a - q) is linear in a small motion (dt, dtheta):
+r ~ n . dt + (q x n) . dtheta. The damped Gauss-Newton step over the pixels with |r| below the
+iteration's threshold (:data:`MAX_RESIDUAL_M`) updates R <- exp(dtheta) R, t <- exp(dtheta) t + dt.
+Everything is elementwise torch (gathers, a Cholesky solve written out), so it runs in float32
+under any autocast, needs no gradient, and exports to ONNX.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+LIDAR_PRIORS = ("none", "point_to_plane")
+ITERATIONS = 6
+MAX_RESIDUAL_M = (1.0, 0.5, 0.3)        # per iteration; the last value repeats
+MOMENT_SCALE_M = 10.0                   # q x n is in metres: scaled to ~ n for the solve
+DAMPING = 1e-3                          # times the identity, on the mean normal matrix
+
+
+def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(N, k, k) symmetric positive-definite A, (N, k) b -> (N, k) x = A^-1 b by a Cholesky
+    factorisation written out in elementwise operations (k = 6 here): the same numbers as
+    ``torch.linalg.solve``, but exportable to ONNX, which has no linear solver."""
+    k = A.shape[-1]
+    L = [[None] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            s = A[:, i, j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            L[i][j] = torch.sqrt(s.clamp(min=1e-12)) if i == j else s / L[j][j]
+    y = []
+    for i in range(k):                       # L y = b
+        s = b[:, i]
+        for m in range(i):
+            s = s - L[i][m] * y[m]
+        y.append(s / L[i][i])
+    x = [None] * k
+    for i in reversed(range(k)):             # L^T x = y
+        s = y[i]
+        for m in range(i + 1, k):
+            s = s - L[m][i] * x[m]
+        x[i] = s / L[i][i]
+    return torch.stack(x, dim=1)
+
+
+def _small_rotation(theta: torch.Tensor) -> torch.Tensor:
+    """(N, 3) rad -> (N, 3, 3) exp(theta) to second order (per-iteration steps are < 0.05 rad:
+    the error, |theta|^3 / 6, is below 2e-5)."""
+    x, y, z = theta.unbind(1)
+    o = torch.zeros_like(x)
+    K = torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=1).view(-1, 3, 3)
+    eye = torch.eye(3, dtype=theta.dtype, device=theta.device).expand_as(K)
+    return eye + K + 0.5 * K @ K
+
+
+def _project(q: torch.Tensor, height: int, width: int, fov_up: float, fov_down: float) -> torch.Tensor:
+    """(N, 3, P) points -> (N, P) flat pixel index v * W + u of the spherical projection
+    (``preprocess.projection.project``'s formulas)."""
+    up, down = math.radians(fov_up), math.radians(fov_down)
+    fov = up - down
+    u = torch.floor(-0.5 * width / math.pi * torch.atan2(q[:, 1], q[:, 0]) + 0.5 * width).clamp(0, width - 1)
+    rng = torch.linalg.vector_norm(q, dim=1).clamp(min=1e-6)
+    v = torch.floor(-height / fov * torch.asin((q[:, 2] / rng).clamp(-1.0, 1.0)) + height * (1.0 + down / fov))
+    v = v.clamp(0, height - 1)
+    return (v * width + u).long()
+
+
+def projective_icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: float,
+                   iterations: int = ITERATIONS) -> torch.Tensor:
+    """(N, 6, H, W) vertex and normal pairs [frame_i; frame_i+1] -> (N, 6) [t (m), theta (rad)]:
+    frame i+1's pose in frame i (p_i = R p_i+1 + t), theta the small-angle rotation vector of R
+    (vee of its antisymmetric part, equal to the rotation vector, the Euler angles and se(3)'s phi
+    to second order at per-pair rotations). Zero motion for a pair with no usable pixel."""
+    with torch.no_grad(), torch.autocast(vertex.device.type, enabled=False):
+        return _icp(vertex.float(), normal.float(), fov_up, fov_down, iterations)
+
+
+def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: float, iterations: int):
+    N, _, H, W = vertex.shape
+    a, na = vertex[:, :3].flatten(2), normal[:, :3].flatten(2)               # frame i (N, 3, HW)
+    p, npn = vertex[:, 3:].flatten(2), normal[:, 3:].flatten(2)              # frame i+1
+    seen_a = ((a.abs().sum(1) > 0) & (na.abs().sum(1) > 0)).float()          # (N, HW)
+    seen_p = (p.abs().sum(1) > 0) & (npn.abs().sum(1) > 0)
+    R = torch.eye(3, dtype=vertex.dtype, device=vertex.device).expand(N, 3, 3)
+    t = vertex.new_zeros(N, 3)
+    eye6 = torch.eye(6, dtype=vertex.dtype, device=vertex.device)
+    for k in range(iterations):
+        q = R @ p + t[:, :, None]                                            # (N, 3, HW)
+        idx = _project(q, H, W, fov_up, fov_down)                            # (N, HW)
+        idx3 = idx[:, None].expand(N, 3, idx.shape[1])
+        a_k, n_k = torch.gather(a, 2, idx3), torch.gather(na, 2, idx3)
+        r = (n_k * (a_k - q)).sum(1)                                         # (N, HW)
+        limit = MAX_RESIDUAL_M[min(k, len(MAX_RESIDUAL_M) - 1)]
+        w = (seen_p & (r.abs() <= limit)).float() * torch.gather(seen_a, 1, idx)
+        J = torch.cat([n_k, torch.linalg.cross(q, n_k, dim=1) / MOMENT_SCALE_M], dim=1)   # (N, 6, HW)
+        count = w.sum(1).clamp(min=1.0)[:, None]
+        Jw = J * w[:, None]
+        Hm = torch.einsum("nip,njp->nij", Jw, J) / count[..., None]
+        b = torch.einsum("nip,np->ni", Jw, r) / count
+        d = solve_spd(Hm + DAMPING * eye6, b)                                # (N, 6)
+        Rd = _small_rotation(d[:, 3:] / MOMENT_SCALE_M)
+        R = Rd @ R
+        t = (Rd @ t[:, :, None])[..., 0] + d[:, :3]
+    theta = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=1)
+    return torch.cat([t, theta], dim=1)
