@@ -136,12 +136,34 @@ def pcd_files(draw):
 
 
 def _read_pcd(data):
-    from transfusionodom.io.gazebo import read_pcd
+    from transfusionodom.io.clouds import read_scan
 
-    ends_well(read_pcd, write("c.pcd", data))
+    ends_well(read_scan, write("c.pcd", data))
 
 
 test_pcd, test_pcd_long = fuzz(pcd_files())(_read_pcd)
+
+
+@st.composite
+def ply_files(draw):
+    if draw(st.booleans()):
+        return draw(st.binary(max_size=200))
+    fmt = draw(st.sampled_from(["ascii", "binary_little_endian", "binary_big_endian", "bogus"]))
+    n = draw(st.sampled_from(["0", "2", "-1", "x", ""]))
+    props = draw(st.lists(st.tuples(st.sampled_from(["float", "uchar", "int", "double", "list uchar int", "q"]),
+                                    st.sampled_from(["x", "y", "z", "intensity", "a"])), max_size=5))
+    head = f"ply\nformat {fmt} 1.0\nelement {draw(st.sampled_from(['vertex', 'face']))} {n}\n" + \
+        "".join(f"property {t} {name}\n" for t, name in props) + "end_header\n"
+    return head.encode() + draw(st.one_of(st.binary(max_size=64), lines.map(str.encode)))
+
+
+def _read_ply(data):
+    from transfusionodom.io.clouds import read_scan
+
+    ends_well(read_scan, write("c.ply", data))
+
+
+test_ply, test_ply_long = fuzz(ply_files())(_read_ply)
 
 
 # --------------------------------------------------------------------------- OXTS and the aligned .mat IMU

@@ -390,7 +390,7 @@ def test_unbuildable_model_config_is_a_user_error():
 
 
 def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
-    from transfusionodom.model.network import pair_differences
+    from transfusionodom.model.pair_encoding import pair_differences
 
     x = {"vertex": torch.randn(2, 6, 4, 5), "normal": torch.randn(2, 6, 4, 5), "imu": torch.randn(2, 1, 4, 5)}
     d = pair_differences(x)
@@ -409,3 +409,79 @@ def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
     torch.testing.assert_close(a["translation"], b["translation"])
     with pytest.raises(Exception, match="pair_input"):
         load_config("tiny.yaml", ["model.pair_input=sum"])
+
+
+def test_solve_spd_equals_torch_solve():
+    from transfusionodom.model.lidar_prior import solve_spd
+
+    g = torch.Generator().manual_seed(1)
+    M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
+    A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(4, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])
+
+
+def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=(3.0, -25.0)):
+    """Vertex and normal maps (3, H, W) of a sensor at pose (R, t) inside a box room (every motion
+    observable): one ray per pixel centre, the first wall hit, in the sensor's frame."""
+    import math
+
+    from transfusionodom.preprocess.normals import normals
+
+    up, down = math.radians(fov[0]), math.radians(fov[1])
+    v = (torch.arange(H, dtype=torch.float64) + 0.5) / H
+    u = (torch.arange(W, dtype=torch.float64) + 0.5) / W
+    elev = up - v * (up - down)
+    azim = math.pi * (1 - 2 * u)
+    el, az = torch.meshgrid(elev, azim, indexing="ij")
+    d = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], 0).reshape(3, -1)   # sensor frame
+    dw = R @ d                                                      # room frame
+    lo = torch.tensor([-12.0, -7.0, -1.7], dtype=torch.float64)
+    hi = torch.tensor([18.0, 9.0, 3.5], dtype=torch.float64)
+    with torch.no_grad():
+        lam = torch.where(dw > 0, (hi[:, None] - t[:, None]) / dw, (lo[:, None] - t[:, None]) / dw)
+        lam = torch.where(dw.abs() < 1e-12, torch.full_like(lam, float("inf")), lam).min(0).values
+    pts = (d * lam).T.reshape(H, W, 3).numpy().astype("float32")
+    rng = (lam.reshape(H, W)).numpy().astype("float32")
+    mask = rng < 120
+    n = normals(pts, rng, mask)
+    to_chw = lambda x: torch.from_numpy(x).permute(2, 0, 1).float()     # noqa: E731
+    return to_chw(pts), to_chw(n)
+
+
+def test_projective_icp_recovers_a_known_motion_in_a_room_and_zero_for_a_still_pair():
+    from transfusionodom import geometry
+    from transfusionodom.model.lidar_prior import projective_icp
+
+    theta = torch.tensor([0.002, -0.003, 0.012], dtype=torch.float64)
+    t = torch.tensor([0.8, 0.06, -0.02], dtype=torch.float64)
+    R = geometry.so3_exp(theta)
+    v0, n0 = _room_scan(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
+    v1, n1 = _room_scan(R, t)                                   # frame i+1 at (R, t) in frame i
+    pair_v, pair_n = torch.cat([v0, v1])[None], torch.cat([n0, n1])[None]
+    est = projective_icp(pair_v, pair_n, 3.0, -25.0)
+    torch.testing.assert_close(est[0, :3], t.float(), atol=0.02, rtol=0)
+    torch.testing.assert_close(est[0, 3:], theta.float(), atol=1e-3, rtol=0)
+    one = projective_icp(pair_v, pair_n, 3.0, -25.0, iterations=1)
+    assert (one[0, :3] - t.float()).norm() > (est[0, :3] - t.float()).norm()   # the iterations matter
+    still = projective_icp(torch.cat([v1, v1])[None], torch.cat([n1, n1])[None], 3.0, -25.0)
+    assert still.abs().max() < 1e-4
+
+
+def test_lidar_prior_model_adds_the_icp_motion_and_needs_normals():
+    from transfusionodom.errors import UserError
+
+    cfg = load_config("tiny.yaml", ["model.lidar_prior=point_to_plane"])
+    model = model_from_config(cfg).eval()
+    inputs = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        model.head.set_prior(torch.tensor([0.7, 0.0, 0.0]), torch.zeros(3))
+        model.head.translation.weight.zero_()        # the decoder's part is zero: the gain's part alone
+        out = model(inputs)
+    # gain 1 at the start: the prediction is the prior
+    assert out["lidar_prior"].shape == (2, 6)
+    torch.testing.assert_close(out["translation"], out["lidar_prior"][:, :3])
+    with pytest.raises(UserError, match="normal"):
+        model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))
+    with pytest.raises(Exception, match="lidar_prior"):
+        load_config("tiny.yaml", ["model.lidar_prior=icp"])

@@ -305,11 +305,12 @@ def test_a_full_disk_while_writing_names_the_target_folder_and_leaves_nothing(tm
     assert e.value.filename == str(tmp_path / "out") and os.listdir(tmp_path / "out") == []
 
 
-def test_scan_says_a_pcd_is_not_read_yet(tmp_path, capsys):
-    from transfusionodom.sim.writer import write_pcd
+def test_scan_reads_a_pcd_now_and_refuses_a_damaged_one_in_one_line(tmp_path, capsys):
+    from transfusionodom.io.clouds import write_pcd
 
-    write_pcd(tmp_path / "a.pcd", np.zeros((10, 4), np.float32))
-    shutil.copy(tmp_path / "a.pcd", tmp_path / "b.bin")      # a PCD under a .bin name: found by its bytes
-    for name in ("a.pcd", "b.bin"):
-        assert cli.main(["scan", str(tmp_path / name), "--out", str(tmp_path / "o")]) == 2
-        assert "a .pcd point cloud: this format is not read yet" in capsys.readouterr().err
+    write_pcd(tmp_path / "a.pcd", np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32))
+    assert cli.main(["scan", str(tmp_path / "a.pcd"), "--out", str(tmp_path / "o")]) == 0
+    (tmp_path / "b.pcd").write_bytes((tmp_path / "a.pcd").read_bytes()[:300])
+    assert cli.main(["scan", str(tmp_path / "b.pcd"), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "b.pcd" in err[0] and not (tmp_path / "o2").exists()

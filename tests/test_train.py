@@ -323,14 +323,70 @@ def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
     from transfusionodom.calibration import pair_errors_and_sigmas
     from transfusionodom.predict import load_module
 
-    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4")
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
+                   "calibration.method=variance_scale")
     data = data_for(cfg, n_train=5, val=True)
     fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
     for name in ("last.ckpt", "best.ckpt"):
         raw = torch.load(tmp_path / "run" / "checkpoints" / name, weights_only=True)
         assert raw["calibration"]["pairs"] == len(data.val_pairs)
+        assert raw["calibration"]["method"] == "variance_scale"
         m = load_module(tmp_path / "run" / "checkpoints" / name)
         e, sig = pair_errors_and_sigmas(m, data.val_pairs)
         cal_sig = np.exp(0.5 * m.calibration.apply_log_var(np.log(sig**2)))
         assert np.allclose(np.mean(e**2 / cal_sig**2, 0), 1.0, rtol=1e-3)
         assert calibration(e, cal_sig)["nll"]["all"] <= calibration(e, sig)["nll"]["all"] + 1e-9
+
+
+def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.train.trainer import calibration_pairs
+
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
+                   "calibration.fit_on=train+val", "calibration.bins=2")
+    assert cfg.calibration.method == "isotonic"        # the default
+    data = data_for(cfg, n_train=5, val=True)
+    data.train_pairs = ConcatDataset([SyntheticWindows(cfg, n_pairs=70, window=1, seq="00", seed=3)])
+    pairs, seqs = calibration_pairs(cfg, data)
+    assert len(pairs) == 70 + len(data.val_pairs) and seqs == [*cfg.data.train_seqs, *cfg.data.val_seqs]
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    c = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)["calibration"]
+    assert c["method"] == "isotonic" and c["pairs"] == 70 + len(data.val_pairs)
+    assert all(1 <= len(x) <= 2 for x in c["log_sigma_raw"])
+    # fit_on=val ignores the training pairs
+    cfg.calibration.fit_on = "val"
+    assert len(calibration_pairs(cfg, data)[0]) == len(data.val_pairs)
+
+
+def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
+    """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
+    from transfusionodom.model import lidar_prior
+    from transfusionodom.train.module import start_head_at_prior
+
+    cfg = tiny_cfg("model.lidar_prior=point_to_plane")
+    module = OdometryModule(cfg)
+    train = SyntheticWindows(cfg, n_pairs=40)
+    motion = {}                                   # vertex tensor id -> its window's true motion
+
+    def half_step(vertex, normal, *fov):
+        y = motion[vertex.data_ptr()]
+        mean = torch.cat([module.model.head.t_mean, module.model.head.r_mean]).float()
+        return mean + 0.5 * (y - mean)
+
+    real_getitem = SyntheticWindows.__getitem__
+
+    def getitem(self, k):
+        s = real_getitem(self, k)
+        t, r = geometry.pose_to_representation(s["f2f"].double(), cfg.loss.f2f_rotation)
+        motion[s["inputs"]["vertex"].data_ptr()] = torch.cat([t, r], -1).float()
+        return s
+
+    monkeypatch.setattr(SyntheticWindows, "__getitem__", getitem)
+    monkeypatch.setattr(SyntheticWindows, "f2f_targets",
+                        lambda self: np.stack([self.rel[k:k + self.W] for k in range(self.n)]), raising=False)
+    monkeypatch.setattr(lidar_prior, "projective_icp", half_step)
+    assert start_head_at_prior(module, train)
+    gain = module.model.head.prior_gain.detach()
+    torch.testing.assert_close(gain[[0, 5]], torch.tensor([2.0, 2.0]), atol=1e-3, rtol=0)
+    assert torch.all((gain >= 0) & (gain <= 3))

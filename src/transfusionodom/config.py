@@ -8,7 +8,7 @@ resolved config that every run directory carries.
 
 Sections, in the order data flows: ``data`` (which sequences), ``preprocess``
 (paper Sec. III.A), ``model`` (III.B-D), ``loss`` (III.E), ``optim`` and
-``trainer`` (IV.A).
+``trainer`` (IV.A), ``calibration`` (the post-hoc sigma calibration, not in the paper).
 """
 
 from __future__ import annotations
@@ -87,6 +87,9 @@ class ModelConfig:
     # how a LiDAR pair enters the stem: "stack" = [frame_i; frame_i+1] (paper), "difference" =
     # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper)
     pair_input: str = "stack"
+    # "point_to_plane": the pose head adds the motion of a few projective point-to-plane ICP
+    # iterations on the LiDAR pair to its output and reads it (model/lidar_prior.py; not in the paper)
+    lidar_prior: str = "none"
     # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
     # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
     # passes the raw window and the network enlarges it (backbone.LearnedImuEnlarge)
@@ -150,6 +153,15 @@ class TrainerConfig:
 
 
 @dataclass
+class CalibrationConfig:
+    """The post-hoc sigma calibration fitted at the end of training (not in the paper; issue 17,
+    :mod:`transfusionodom.calibration`)."""
+    method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
+    fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
+    bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
+
+
+@dataclass
 class Config:
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
@@ -158,6 +170,7 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
 
 
 def resolve_config_path(path: str | Path) -> Path:
@@ -228,9 +241,12 @@ _CHOICES = {
     ("model", "transformer_mode"): ("two_stage", "joint"),
     ("model", "pair_input"): ("stack", "difference"),
     ("model", "imu_enlarge"): ("interpolate", "learned"),
+    ("model", "lidar_prior"): ("none", "point_to_plane"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
     ("trainer", "precision"): TRAINING_PRECISIONS,
+    ("calibration", "method"): ("isotonic", "variance_scale"),
+    ("calibration", "fit_on"): ("val", "train+val"),
 }
 MODALITIES = ("vertex", "normal", "imu", "rgb", "depth")
 
@@ -251,6 +267,8 @@ def validate(cfg: Config, where: str = "config") -> None:
     bad = [m for m in cfg.data.modalities if m not in MODALITIES]
     if bad or not cfg.data.modalities:
         raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
+    if cfg.calibration.bins < 1:
+        raise UserError(f"calibration.bins={cfg.calibration.bins} must be >= 1", where)
     if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
         raise UserError("model.token_grids must be four [h, w] pairs", where)
     if cfg.model.widths and len(cfg.model.widths) != 4:

@@ -27,6 +27,8 @@ from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resne
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
+from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
+from transfusionodom.model.pair_encoding import encode_pairs
 
 # group name -> its members in token order, and which block counts its backbone uses
 GROUPS: tuple[tuple[str, tuple[str, ...], str], ...] = (
@@ -111,19 +113,6 @@ class FusionStage(nn.Module):
         return maps, info
 
 
-def pair_differences(inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """``model.pair_input=difference``: each LiDAR pair [frame_i; frame_i+1] (N, 2c, H, W) becomes
-    [frame_i; frame_i+1 - frame_i], so a first-layer filter sees the motion without having to learn
-    two weights that cancel on the (much larger) coordinates themselves."""
-    out = dict(inputs)
-    for m in ("vertex", "normal"):
-        if m in out:
-            x = out[m]
-            c = x.shape[1] // 2
-            out[m] = torch.cat([x[:, :c], x[:, c:] - x[:, :c]], dim=1)
-    return out
-
-
 def _count(t: TransformerFusion, x: torch.Tensor) -> int:
     gh, gw = t.token_grid(tuple(x.shape[-2:]))
     return int(gh * gw)
@@ -138,10 +127,18 @@ class TransFusionOdom(nn.Module):
     """
 
     def __init__(self, cfg, modalities: list[str] | tuple[str, ...], in_channels: dict[str, int] | None = None,
-                 imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None):
+                 imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None,
+                 fov: tuple[float, float] = (3.0, -25.0)):
         super().__init__()
+        self.fov = (float(fov[0]), float(fov[1]))      # the range images' fov_up / fov_down (deg)
         channels = dict(DEFAULT_IN_CHANNELS, **(in_channels or {}))
         self.modalities = list(modalities)
+        self.pair_input = str(getattr(cfg, "pair_input", "stack"))
+        self.lidar_prior = str(getattr(cfg, "lidar_prior", "none"))
+        if self.lidar_prior not in LIDAR_PRIORS:
+            raise ValueError(f"model.lidar_prior {self.lidar_prior!r} is not one of {', '.join(LIDAR_PRIORS)}")
+        if self.lidar_prior != "none" and not {"vertex", "normal"} <= set(self.modalities):
+            raise ValueError(f"model.lidar_prior={self.lidar_prior} needs both vertex and normal in data.modalities")
         self.imu_enlarge: Optional[LearnedImuEnlarge] = None
         if getattr(cfg, "imu_enlarge", "interpolate") == "learned" and "imu" in self.modalities:
             if imu_sizes is None:
@@ -161,8 +158,8 @@ class TransFusionOdom(nn.Module):
         self.stages = nn.ModuleDict({
             f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
         })
-        self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task)
-        self.pair_difference = cfg.pair_input == "difference"
+        self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task,
+                             prior=self.lidar_prior != "none")
         for b in self.branches:
             init_resnet_(b)
 
@@ -170,8 +167,10 @@ class TransFusionOdom(nn.Module):
         missing = [m for m in self.modalities if m not in inputs]
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
-        if self.pair_difference:
-            inputs = pair_differences(inputs)
+        prior = None
+        if self.lidar_prior != "none":
+            prior = projective_icp(inputs["vertex"], inputs["normal"], *self.fov)
+        inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
         feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
@@ -191,7 +190,9 @@ class TransFusionOdom(nn.Module):
                 tokens.append(info["token_counts"])
             if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
-        out = self.head(maps)
+        out = self.head(maps, prior)
+        if prior is not None:
+            out["lidar_prior"] = prior
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
         if return_attention:
@@ -218,10 +219,12 @@ class TransFusionOdom(nn.Module):
 
 
 def build_model(model_cfg, modalities=("vertex", "normal", "imu"), in_channels: dict[str, int] | None = None,
-                imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None) -> TransFusionOdom:
+                imu_sizes: tuple[tuple[int, int], tuple[int, int]] | None = None,
+                fov: tuple[float, float] = (3.0, -25.0)) -> TransFusionOdom:
     """The network for ``model_cfg`` (ModelConfig) and ``modalities`` (data.modalities);
-    ``imu_sizes`` for ``imu_enlarge=learned`` (see :class:`TransFusionOdom`)."""
-    return TransFusionOdom(model_cfg, list(modalities), in_channels, imu_sizes)
+    ``imu_sizes`` for ``imu_enlarge=learned`` (see :class:`TransFusionOdom`); ``fov`` (fov_up,
+    fov_down) of the range images for ``lidar_prior``."""
+    return TransFusionOdom(model_cfg, list(modalities), in_channels, imu_sizes, fov)
 
 
 def in_channels_from_config(cfg) -> dict[str, int]:
@@ -244,7 +247,8 @@ def model_from_config(cfg) -> TransFusionOdom:
     from transfusionodom.errors import UserError
 
     try:
-        model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg))
+        model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg),
+                            (cfg.preprocess.fov_up, cfg.preprocess.fov_down))
     except ValueError as exc:
         raise UserError(f"model config cannot be built: {exc}", "model") from None
     if getattr(cfg.loss, "separate_f2g_log_var", False):   # the f2g term's own log-variance decoders
