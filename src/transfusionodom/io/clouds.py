@@ -50,11 +50,14 @@ def read_pcd(path: str | Path) -> np.ndarray:
         types = header["TYPE"]
         counts = [int(v) for v in header.get("COUNT", ["1"] * len(fields))]
         n = int(header.get("POINTS", header.get("WIDTH", ["0"]))[0])
-    except (KeyError, ValueError) as exc:
-        raise UserError(f"PCD header is incomplete or malformed ({exc})", path) from None
+    except (KeyError, ValueError, IndexError) as exc:
+        raise UserError(f"PCD header is incomplete or malformed ({exc.__class__.__name__}: {exc})", path) from None
     if "x" not in fields or "y" not in fields or "z" not in fields:
         raise UserError(f"PCD has no x y z fields (fields: {fields})", path)
-    kind = header["DATA"][0].lower()
+    kind = (header["DATA"] or [""])[0].lower()
+    if n < 0 or any(c < 1 for c in counts) or not len(fields) == len(sizes) == len(types) == len(counts):
+        raise UserError(f"PCD header is malformed (FIELDS {fields}, SIZE {sizes}, TYPE {types}, COUNT {counts}, "
+                        f"POINTS {n})", path)
     names, formats = [], []
     for f, s, t, c in zip(fields, sizes, types, counts):
         if (t, s) not in _PCD_TYPES:
@@ -66,7 +69,10 @@ def read_pcd(path: str | Path) -> np.ndarray:
         text = raw[pos:].decode("ascii", "replace").split()
         if len(text) < n * len(names):
             raise UserError(f"PCD says {n} points but holds {len(text) // max(len(names), 1)}", path)
-        vals = np.asarray(text[: n * len(names)], dtype=np.float64).reshape(n, len(names))
+        try:
+            vals = np.asarray(text[: n * len(names)], dtype=np.float64).reshape(n, len(names))
+        except ValueError:
+            raise UserError("PCD ascii data holds something that is not a number", path) from None
         cols = {nm: vals[:, k] for k, nm in enumerate(names)}
     elif kind == "binary":
         dt = np.dtype({"names": names, "formats": formats})
@@ -95,6 +101,29 @@ def write_pcd(path: str | Path, points: np.ndarray) -> Path:
     return Path(path)
 
 
+def _check_ply_header(path: Path) -> None:
+    """Refuse what crashes plyfile's reader itself (a negative element count or an element without
+    properties in a binary file ends the interpreter with SIGFPE): each element needs a count >= 0
+    and at least one property."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        return                                           # plyfile says what is wrong
+    elements: list[list] = []
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["element"]:
+            if len(words) != 3 or not words[2].isdigit():
+                raise UserError(f"PLY header line {line.strip()!r}: expected 'element NAME COUNT' (COUNT >= 0)", path)
+            elements.append([words[1], 0])
+        elif words[:1] == ["property"] and elements:
+            elements[-1][1] += 1
+    empty = [name for name, props in elements if props == 0]
+    if empty:
+        raise UserError(f"PLY element(s) {empty} have no properties", path)
+
+
 def read_ply(path: str | Path) -> np.ndarray:
     """A PLY point cloud (its ``vertex`` element: x y z [intensity]) -> (N, 4) float32."""
     from plyfile import PlyData, PlyParseError
@@ -102,6 +131,7 @@ def read_ply(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise UserError("point cloud not found", path)
+    _check_ply_header(path)
     try:
         ply = PlyData.read(str(path))
     except (PlyParseError, ValueError, EOFError, IndexError) as exc:
