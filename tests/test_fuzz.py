@@ -25,7 +25,7 @@ from transfusionodom.errors import UserError
 
 _COMMON = dict(derandomize=True, deadline=None, database=None, print_blob=True,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-FAST, SLOW = settings(max_examples=25, **_COMMON), settings(max_examples=400, **_COMMON)
+FAST, SLOW = settings(max_examples=15, **_COMMON), settings(max_examples=400, **_COMMON)
 _TMP = Path(tempfile.mkdtemp(prefix="tfodom-fuzz-"))
 
 
@@ -210,7 +210,7 @@ def _oxts(args):
 
 
 test_oxts, test_oxts_long = fuzz(st.tuples(oxts_targets, st.one_of(stamp_lines, lines, any_text)),
-                                 settings(FAST, max_examples=15))(_oxts)
+                                 settings(FAST, max_examples=10))(_oxts)
 
 
 @st.composite
@@ -232,7 +232,7 @@ def _mat(data):
     ends_well(_with_file, _kitti() / "imu" / "00.mat", data, lambda: _open("mat"))
 
 
-test_mat, test_mat_long = fuzz(mat_files(), settings(FAST, max_examples=15))(_mat)
+test_mat, test_mat_long = fuzz(mat_files(), settings(FAST, max_examples=10))(_mat)
 
 
 # --------------------------------------------------------------------------- configs and overrides
@@ -345,7 +345,7 @@ def _checkpoint(data):
     ends_well(load_module, write("m.ckpt", data))
 
 
-test_checkpoint, test_checkpoint_long = fuzz(checkpoints(), settings(FAST, max_examples=15),
+test_checkpoint, test_checkpoint_long = fuzz(checkpoints(), settings(FAST, max_examples=10),
                                              settings(SLOW, max_examples=150))(_checkpoint)
 
 

@@ -383,9 +383,10 @@ def test_stem_is_conv_bn_relu_maxpool():
 
 
 def test_unbuildable_model_config_is_a_user_error():
+    # refused when the config is loaded (config_checks), before any model is built
     from transfusionodom.errors import UserError
 
-    with pytest.raises(UserError, match="divisible"):
+    with pytest.raises(UserError, match="divisor of every model.widths"):
         model_from_config(tiny("paper.yaml", "model.heads=3"))
 
 
