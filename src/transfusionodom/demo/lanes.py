@@ -12,13 +12,13 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from transfusionodom.demo.plan import CHECKPOINT, DEMO_OVERRIDES, UNIMODAL_YAML, Plan, lane_threads
+from transfusionodom.demo.plan import CHECKPOINT, UNIMODAL_YAML, Plan, lane_threads, recipe
 from transfusionodom.experiments import cases, run_context
 
 
 def learned_config(name: str, base: str, split, data: Path, extra=()):
     yaml = UNIMODAL_YAML.get(name)
-    return cases.case_config(base, yaml, split, data, [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra])
+    return cases.case_config(base, yaml, split, data, [*cases.cpu_overrides(), *recipe(name), *extra])
 
 
 

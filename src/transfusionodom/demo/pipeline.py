@@ -13,8 +13,8 @@ from pathlib import Path
 
 from transfusionodom.demo.lanes import learned_config, train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.report import attention_report_parts, comparisons, rebuild_report
-from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, LABELS, LEARNED, default_spec, plan_budget,
-                                       reserve_seconds)
+from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, LABELS, LEARNED, LIDAR_OVERRIDES, default_spec,
+                                       plan_budget, reserve_seconds)
 from transfusionodom.errors import UserError
 from transfusionodom.experiments import cases, run_context
 from transfusionodom.experiments.simulate import SimSpec, simulate_dataset, test_seed
@@ -101,7 +101,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     split = usable_split(data, split, log=st.log)
 
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
-    state["overrides"] = [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides]
+    state["overrides"] = [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides,
+                          *(f"{o} (fused, LiDAR-only)" for o in LIDAR_OVERRIDES)]
     st.run("pre-process (cache)", cases.ensure_cache, cfg_f, split.all(), progress)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)

@@ -92,7 +92,20 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
 # 5.7 deg/100 m (beta 1), 26.3 / 7.5 (beta 0.5), 33.5 / 17.6 (beta 0: the model gave the sharp
 # turns a large sigma instead of fitting them). An EMA of the weights (optim.ema_decay 0.99)
 # did not help there (36-40 %).
-DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0")
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0",
+                  "calibration.fit_on=train+val")
+LIDAR_OVERRIDES = ("model.lidar_prior=point_to_plane",)
+"""For the models with a LiDAR (fused, LiDAR-only): the pose head adds and reads a projective
+point-to-plane ICP estimate of each pair (``model/lidar_prior.py``; not in the paper, and off in
+``paper.yaml``). docs/training.md "The LiDAR prior" has the measured learning curves with and
+without it. ``calibration.fit_on=train+val``: the short demo training barely overfits, and 17
+worlds calibrate the sigmas better than the one validation world (docs/interpretability.md)."""
+
+
+def recipe(name: str) -> tuple[str, ...]:
+    """The demo's overrides of learned model ``name`` (:data:`DEMO_OVERRIDES`, plus
+    :data:`LIDAR_OVERRIDES` for the models that read the LiDAR)."""
+    return DEMO_OVERRIDES + (LIDAR_OVERRIDES if name in ("fused", "lidar_only") else ())
 
 
 CHECKPOINT = "last"
