@@ -92,14 +92,15 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
 # 5.7 deg/100 m (beta 1), 26.3 / 7.5 (beta 0.5), 33.5 / 17.6 (beta 0: the model gave the sharp
 # turns a large sigma instead of fitting them). An EMA of the weights (optim.ema_decay 0.99)
 # did not help there (36-40 %).
-DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0",
-                  "calibration.fit_on=train+val")
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0")
 LIDAR_OVERRIDES = ("model.lidar_prior=point_to_plane",)
 """For the models with a LiDAR (fused, LiDAR-only): the pose head adds and reads a projective
 point-to-plane ICP estimate of each pair (``model/lidar_prior.py``; not in the paper, and off in
 ``paper.yaml``). docs/training.md "The LiDAR prior" has the measured learning curves with and
-without it. ``calibration.fit_on=train+val``: the short demo training barely overfits, and 17
-worlds calibrate the sigmas better than the one validation world (docs/interpretability.md)."""
+without it. (``calibration.fit_on=train+val`` calibrates the sigmas better than the one validation
+world, docs/interpretability.md, but it predicts the 4,800 training pairs for two checkpoints after
+every training: in demo run 11 the 4-step probe, which then calibrated like a training run, took 93 s
+instead of 6 s (with a first, 3x slower ICP), which the demo's 15 minutes do not have.)"""
 
 
 def recipe(name: str) -> tuple[str, ...]:

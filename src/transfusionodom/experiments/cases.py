@@ -158,7 +158,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
         data, norm_stats = _build_data(cfg)
     probe = Path(run_dir) / "probe"
     fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
-              max_time=None, enable_progress_bar=False)
+        max_time=None, enable_progress_bar=False, calibrate=False)   # the probe's checkpoints are thrown away
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)

@@ -31,6 +31,7 @@ ITERATIONS = 6
 MAX_RESIDUAL_M = (1.0, 0.5, 0.3)        # per iteration; the last value repeats
 MOMENT_SCALE_M = 10.0                   # q x n is in metres: scaled to ~ n for the solve
 DAMPING = 1e-3                          # times the identity, on the mean normal matrix
+POINT_STRIDE = 2                        # frame i+1 points used: every 2nd column
 
 
 def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -70,14 +71,15 @@ def _small_rotation(theta: torch.Tensor) -> torch.Tensor:
     return eye + K + 0.5 * K @ K
 
 
-def _project(q: torch.Tensor, height: int, width: int, fov_up: float, fov_down: float) -> torch.Tensor:
-    """(N, 3, P) points -> (N, P) flat pixel index v * W + u of the spherical projection
-    (``preprocess.projection.project``'s formulas)."""
+def _project(qx: torch.Tensor, qy: torch.Tensor, qz: torch.Tensor, height: int, width: int,
+             fov_up: float, fov_down: float) -> torch.Tensor:
+    """Point coordinates (N, P) each -> (N, P) flat pixel index v * W + u of the spherical
+    projection (``preprocess.projection.project``'s formulas)."""
     up, down = math.radians(fov_up), math.radians(fov_down)
     fov = up - down
-    u = torch.floor(-0.5 * width / math.pi * torch.atan2(q[:, 1], q[:, 0]) + 0.5 * width).clamp(0, width - 1)
-    rng = torch.linalg.vector_norm(q, dim=1).clamp(min=1e-6)
-    v = torch.floor(-height / fov * torch.asin((q[:, 2] / rng).clamp(-1.0, 1.0)) + height * (1.0 + down / fov))
+    u = torch.floor(-0.5 * width / math.pi * torch.atan2(qy, qx) + 0.5 * width).clamp(0, width - 1)
+    rng = torch.sqrt(qx * qx + qy * qy + qz * qz).clamp(min=1e-6)
+    v = torch.floor(-height / fov * torch.asin((qz / rng).clamp(-1.0, 1.0)) + height * (1.0 + down / fov))
     v = v.clamp(0, height - 1)
     return (v * width + u).long()
 
@@ -93,27 +95,34 @@ def projective_icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fo
 
 
 def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: float, iterations: int):
+    # coordinates as separate (N, HW) planes: elementwise work on contiguous rows (a reduction
+    # over a 3-long channel axis, torch.linalg.vector_norm / cross, was 60 % of the time)
     N, _, H, W = vertex.shape
-    a, na = vertex[:, :3].flatten(2), normal[:, :3].flatten(2)               # frame i (N, 3, HW)
-    p, npn = vertex[:, 3:].flatten(2), normal[:, 3:].flatten(2)              # frame i+1
-    seen_a = ((a.abs().sum(1) > 0) & (na.abs().sum(1) > 0)).float()          # (N, HW)
-    seen_p = (p.abs().sum(1) > 0) & (npn.abs().sum(1) > 0)
+    flat = lambda x, c: x[:, c].reshape(N, H * W).contiguous()     # noqa: E731
+    a, na = [flat(vertex, c) for c in range(3)], [flat(normal, c) for c in range(3)]        # frame i
+    # frame i+1: every POINT_STRIDE-th column's points (the association still uses all of frame i)
+    sub = lambda x, c: x[:, c, :, ::POINT_STRIDE].reshape(N, -1).contiguous()   # noqa: E731
+    p, npn = [sub(vertex, c) for c in range(3, 6)], [sub(normal, c) for c in range(3, 6)]
+    nonzero = lambda xs: (xs[0] != 0) | (xs[1] != 0) | (xs[2] != 0)  # noqa: E731
+    seen_a = (nonzero(a) & nonzero(na)).to(vertex.dtype)                                      # (N, HW)
+    seen_p = nonzero(p) & nonzero(npn)
     R = torch.eye(3, dtype=vertex.dtype, device=vertex.device).expand(N, 3, 3)
     t = vertex.new_zeros(N, 3)
     eye6 = torch.eye(6, dtype=vertex.dtype, device=vertex.device)
     for k in range(iterations):
-        q = R @ p + t[:, :, None]                                            # (N, 3, HW)
-        idx = _project(q, H, W, fov_up, fov_down)                            # (N, HW)
-        idx3 = idx[:, None].expand(N, 3, idx.shape[1])
-        a_k, n_k = torch.gather(a, 2, idx3), torch.gather(na, 2, idx3)
-        r = (n_k * (a_k - q)).sum(1)                                         # (N, HW)
+        q = [R[:, i, 0:1] * p[0] + R[:, i, 1:2] * p[1] + R[:, i, 2:3] * p[2] + t[:, i:i + 1] for i in range(3)]
+        idx = _project(*q, H, W, fov_up, fov_down)                           # (N, P)
+        a_k = [torch.gather(x, 1, idx) for x in a]
+        n_k = [torch.gather(x, 1, idx) for x in na]
+        r = n_k[0] * (a_k[0] - q[0]) + n_k[1] * (a_k[1] - q[1]) + n_k[2] * (a_k[2] - q[2])   # (N, HW)
         limit = MAX_RESIDUAL_M[min(k, len(MAX_RESIDUAL_M) - 1)]
-        w = (seen_p & (r.abs() <= limit)).float() * torch.gather(seen_a, 1, idx)
-        J = torch.cat([n_k, torch.linalg.cross(q, n_k, dim=1) / MOMENT_SCALE_M], dim=1)   # (N, 6, HW)
+        w = (seen_p & (r.abs() <= limit)).to(r.dtype) * torch.gather(seen_a, 1, idx)
+        moment = [(q[1] * n_k[2] - q[2] * n_k[1]), (q[2] * n_k[0] - q[0] * n_k[2]), (q[0] * n_k[1] - q[1] * n_k[0])]
+        J = torch.stack([*n_k, *(m / MOMENT_SCALE_M for m in moment)], dim=1)   # (N, 6, HW)
         count = w.sum(1).clamp(min=1.0)[:, None]
         Jw = J * w[:, None]
-        Hm = torch.einsum("nip,njp->nij", Jw, J) / count[..., None]
-        b = torch.einsum("nip,np->ni", Jw, r) / count
+        Hm = torch.bmm(Jw, J.transpose(1, 2)) / count[..., None]
+        b = torch.bmm(Jw, r[:, :, None])[..., 0] / count
         d = solve_spd(Hm + DAMPING * eye6, b)                                # (N, 6)
         Rd = _small_rotation(d[:, 3:] / MOMENT_SCALE_M)
         R = Rd @ R
