@@ -76,9 +76,11 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
     test frame (1100-frame worlds), the three predictions 15 ms, the input-reliance table (3 float32
     passes of the fused model) 12 ms, evaluation 2-3 ms: ~0.05 s per test frame; attention figures
     0.17 s per pair; uncertainty figures and the report ~10 s. Kept, with ~40 % margin for a loaded
-    machine: 30 s + 0.07 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
-    budget. (0.15 s per frame kept 160 s for 75 s of work in demo run 6 and left 168 s unused.)"""
-    return min(0.4 * total_s, 30.0 + 0.07 * test_frames + 0.25 * attention_pairs)
+    machine: 30 s + 0.09 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
+    budget. (0.15 s per frame kept 160 s for 75 s of work in demo run 6 and left 168 s unused; with
+    the LiDAR prior, whose ICP runs in every prediction and reliance pass, 0.07 s kept 222 s for 255 s
+    of work in demo run 12: predictions 64 s, baselines 106 s, input reliance 52 s.)"""
+    return min(0.4 * total_s, 30.0 + 0.09 * test_frames + 0.25 * attention_pairs)
 
 
 

@@ -163,8 +163,9 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
-    # up to 10 s for Lightning's set-up and the final checkpoint, 15 % for validation epochs
-    steps = max(1, int((left - min(10.0, 0.25 * left)) / (1.15 * step_s)))
+    # up to 10 s for Lightning's set-up and the final checkpoint, 30 % for validation epochs and the
+    # end-of-training calibration (demo run 12: 89 s of a 559 s fused run went to them)
+    steps = max(1, int((left - min(10.0, 0.25 * left)) / (1.3 * step_s)))
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 
 
