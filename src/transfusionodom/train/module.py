@@ -269,7 +269,8 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
     return True
 
 
-PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitted on (~1 s)
+PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitted on (768 pairs of ICP at
+                            # 0.14 s per 32 pairs on one loaded core: ~3.4 s)
 
 
 @torch.no_grad()
@@ -287,10 +288,10 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     for k in picks:
         sample = train[int(k)]
         x = sample["inputs"]
-        g.append(lidar_prior.projective_icp(x["vertex"], x["normal"], *module.model.fov))   # (W, 6)
+        ok = sample["valid"]
+        g.append(lidar_prior.projective_icp(x["vertex"], x["normal"], *module.model.fov)[ok])   # (W', 6)
         t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
-        y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[sample["valid"]])
-        g[-1] = g[-1][sample["valid"]]
+        y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[ok])
     g, y = torch.cat(g), torch.cat(y)
     mean = torch.cat([head.t_mean, head.r_mean[-3:]]).float()
     dg, dy = g - mean, y - mean
