@@ -486,3 +486,49 @@ def test_lidar_prior_model_adds_the_icp_motion_and_needs_normals():
         model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))
     with pytest.raises(Exception, match="lidar_prior"):
         load_config("tiny.yaml", ["model.lidar_prior=icp"])
+
+
+def test_gyro_weights_read_the_trapezoid_mean_rate_off_the_resized_imu_image():
+    """The (3, H, W) weights applied to imu_image(window) give the trapezoid mean of wx, wy, wz
+    of the (gamma, 6) window, for an enlarging resize and for the identity (imu_enlarge=learned)."""
+    import numpy as np
+
+    from transfusionodom.model.imu_prior import gyro_weights
+    from transfusionodom.preprocess.imu_image import imu_image
+
+    rng = np.random.default_rng(3)
+    gamma = 10
+    window = rng.standard_normal((gamma, 6))
+    tau = np.full(gamma, 1.0)
+    tau[[0, -1]] = 0.5
+    want = (tau / tau.sum()) @ window[:, 3:]
+    for H, W in ((32, 256), (gamma, 6), (16, 64)):
+        img = imu_image(window, H, W)[0]                                        # (H, W)
+        got = torch.einsum("hw,khw->k", torch.from_numpy(img), gyro_weights(gamma, H, W))
+        np.testing.assert_allclose(got.numpy(), want, atol=1e-5)
+    # an accelerometer-only window reads as zero rate
+    accel = window.copy()
+    accel[:, 3:] = 0
+    got = torch.einsum("hw,khw->k", torch.from_numpy(imu_image(accel, 32, 256)[0]), gyro_weights(gamma, 32, 256))
+    assert got.abs().max() < 1e-5
+
+
+def test_gyro_prior_model_adds_the_integrated_rotation_and_needs_the_imu():
+    cfg = load_config("tiny.yaml", ["model.imu_prior=gyro"])
+    model = model_from_config(cfg).eval()
+    assert model.head.prior_axes == (3, 4, 5)
+    inputs = example_inputs(cfg, batch=2)
+    with torch.no_grad():
+        model.gyro.set_normalizer([0.0] * 6, [1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+        model.head.set_prior(torch.zeros(3), torch.tensor([0.0, 0.0, 0.01]))
+        model.head.rotation.weight.zero_()           # the decoder's part is zero: the gain's part alone
+        out = model(inputs)
+        twice = model.gyro(inputs["imu"] * 2)
+    assert out["gyro_prior"].shape == (2, 3) and "lidar_prior" not in out
+    torch.testing.assert_close(out["rotation"], out["gyro_prior"])
+    torch.testing.assert_close(twice, 2 * out["gyro_prior"])               # linear in the image (zero mean)
+    from transfusionodom.errors import UserError
+    with pytest.raises(UserError, match="imu"):
+        model_from_config(load_config("tiny.yaml", ["model.imu_prior=gyro", "data.modalities=[vertex,normal]"]))
+    with pytest.raises(Exception, match="imu_prior"):
+        load_config("tiny.yaml", ["model.imu_prior=strapdown"])

@@ -359,20 +359,9 @@ def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
     assert len(calibration_pairs(cfg, data)[0]) == len(data.val_pairs)
 
 
-def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
-    """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
-    from transfusionodom.model import lidar_prior
-    from transfusionodom.train.module import start_head_at_prior
-
-    cfg = tiny_cfg("model.lidar_prior=point_to_plane")
-    module = OdometryModule(cfg)
-    train = SyntheticWindows(cfg, n_pairs=40)
+def _patch_priors(monkeypatch, module, cfg, estimate):
+    """Make the model's motion priors ``estimate(true motion (W, 6), mean (6,))`` of each window."""
     motion = {}                                   # vertex tensor id -> its window's true motion
-
-    def half_step(vertex, normal, *fov):
-        y = motion[vertex.data_ptr()]
-        mean = torch.cat([module.model.head.t_mean, module.model.head.r_mean]).float()
-        return mean + 0.5 * (y - mean)
 
     real_getitem = SyntheticWindows.__getitem__
 
@@ -382,11 +371,49 @@ def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypa
         motion[s["inputs"]["vertex"].data_ptr()] = torch.cat([t, r], -1).float()
         return s
 
+    def priors(inputs):
+        mean = torch.cat([module.model.head.t_mean, module.model.head.r_mean]).float()
+        return estimate(motion[inputs["vertex"].data_ptr()], mean)
+
     monkeypatch.setattr(SyntheticWindows, "__getitem__", getitem)
     monkeypatch.setattr(SyntheticWindows, "f2f_targets",
                         lambda self: np.stack([self.rel[k:k + self.W] for k in range(self.n)]), raising=False)
-    monkeypatch.setattr(lidar_prior, "projective_icp", half_step)
+    monkeypatch.setattr(module.model, "motion_priors", priors)
+
+
+def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
+    """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
+    from transfusionodom.train.module import start_head_at_prior
+
+    cfg = tiny_cfg("model.lidar_prior=point_to_plane")
+    module = OdometryModule(cfg)
+    train = SyntheticWindows(cfg, n_pairs=40)
+    _patch_priors(monkeypatch, module, cfg, lambda y, mean: {"lidar_prior": mean + 0.5 * (y - mean)})
     assert start_head_at_prior(module, train)
     gain = module.model.head.prior_gain.detach()
     torch.testing.assert_close(gain[[0, 5]], torch.tensor([2.0, 2.0]), atol=1e-3, rtol=0)
     assert torch.all((gain >= 0) & (gain <= 3))
+
+
+def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
+    """With the ICP and the gyro both on the rotation axes, an exact gyro and an ICP rotation that
+    is pure noise: the gyro's yaw gain goes to 1, the ICP's to 0, the ICP's forward gain stays 1
+    (the synthetic motion moves only x and yaw)."""
+    from transfusionodom.train.module import start_head_at_prior
+
+    cfg = tiny_cfg("model.lidar_prior=point_to_plane", "model.imu_prior=gyro")
+    module = OdometryModule(cfg)
+    assert module.model.head.prior_axes == (0, 1, 2, 3, 4, 5, 3, 4, 5)
+    torch.testing.assert_close(module.model.head.prior_gain.detach(), torch.tensor([1.0] * 3 + [0.5] * 6))
+    train = SyntheticWindows(cfg, n_pairs=40)
+    gen = torch.Generator().manual_seed(0)
+
+    def estimate(y, mean):
+        noise = mean[3:] + 1e-3 * torch.randn(y.shape[0], 3, generator=gen)
+        return {"lidar_prior": torch.cat([y[:, :3], noise], 1), "gyro_prior": y[:, 3:]}
+
+    _patch_priors(monkeypatch, module, cfg, estimate)
+    assert start_head_at_prior(module, train)
+    gain = module.model.head.prior_gain.detach()
+    torch.testing.assert_close(gain[[0, 8]], torch.ones(2), atol=0.02, rtol=0)
+    assert gain[5].abs() < 0.05

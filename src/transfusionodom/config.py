@@ -90,6 +90,9 @@ class ModelConfig:
     # "point_to_plane": the pose head adds the motion of a few projective point-to-plane ICP
     # iterations on the LiDAR pair to its output and reads it (model/lidar_prior.py; not in the paper)
     lidar_prior: str = "none"
+    # "gyro": the pose head also adds the pair's rotation integrated from the gyroscope, read off the
+    # IMU input (model/imu_prior.py; not in the paper)
+    imu_prior: str = "none"
     # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
     # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
     # passes the raw window and the network enlarges it (backbone.LearnedImuEnlarge)
@@ -242,6 +245,7 @@ _CHOICES = {
     ("model", "pair_input"): ("stack", "difference"),
     ("model", "imu_enlarge"): ("interpolate", "learned"),
     ("model", "lidar_prior"): ("none", "point_to_plane"),
+    ("model", "imu_prior"): ("none", "gyro"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
     ("trainer", "precision"): TRAINING_PRECISIONS,

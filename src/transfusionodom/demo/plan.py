@@ -105,10 +105,18 @@ every training: in demo run 11 the 4-step probe, which then calibrated like a tr
 instead of 6 s (with a first, 3x slower ICP), which the demo's 15 minutes do not have.)"""
 
 
+IMU_OVERRIDES = ("model.imu_prior=gyro",)
+"""For the models with an IMU (fused, IMU-only): the pose head also adds and reads the pair's rotation
+integrated from the gyroscope, read off the IMU input (``model/imu_prior.py``; not in the paper, and
+off in ``paper.yaml``). docs/training.md "The gyro prior" has the measured effect."""
+
+
 def recipe(name: str) -> tuple[str, ...]:
     """The demo's overrides of learned model ``name`` (:data:`DEMO_OVERRIDES`, plus
-    :data:`LIDAR_OVERRIDES` for the models that read the LiDAR)."""
-    return DEMO_OVERRIDES + (LIDAR_OVERRIDES if name in ("fused", "lidar_only") else ())
+    :data:`LIDAR_OVERRIDES` for the models that read the LiDAR and :data:`IMU_OVERRIDES` for those
+    that read the IMU)."""
+    return (DEMO_OVERRIDES + (LIDAR_OVERRIDES if name in ("fused", "lidar_only") else ())
+            + (IMU_OVERRIDES if name in ("fused", "imu_only") else ()))
 
 
 CHECKPOINT = "last"

@@ -23,6 +23,13 @@ also reads a first estimate of the motion g = [t (3), theta (3)] computed from t
 decoders' input, and ``alpha * (g - mean)`` (one learned gain per axis, 1 at the start) is added to
 the translation and rotation outputs, so an untrained model predicts the geometric step itself and
 the decoders learn its correction.
+
+Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation from the gyroscope
+(``imu_prior.GyroPrior``) joins the same way, as three more prior columns on the rotation axes.
+``prior_axes`` names the output axis (0-5: x, y, z, roll, pitch, yaw) of every prior column; an axis
+with two columns (the ICP's and the gyro's rotation) adds both, each with its own gain, and the gains
+start at the least-squares combination of the columns on the training motion
+(``train.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
 """
 
 from __future__ import annotations
@@ -41,19 +48,29 @@ class PoseHead(nn.Module):
     """
 
     def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True,
-                 separate_f2g: bool = False, prior: bool = False):
+                 separate_f2g: bool = False, prior: bool = False, prior_axes: tuple[int, ...] | None = None):
         super().__init__()
         self.proj: nn.Module = nn.Identity()
         if in_features != width:
             self.proj = nn.Sequential(nn.Linear(in_features, width), nn.ReLU(inplace=True))
-        if prior and rotation_dim != 3:
-            raise ValueError("model.lidar_prior needs a 3-number rotation (not quaternions)")
-        self.prior = prior
-        dec_in = width + (6 if prior else 0)
+        if prior_axes is None:
+            prior_axes = tuple(range(6)) if prior else ()
+        prior_axes = tuple(int(a) for a in prior_axes)
+        if prior_axes and rotation_dim != 3:
+            raise ValueError("model.lidar_prior / model.imu_prior need a 3-number rotation (not quaternions)")
+        if any(not 0 <= a < 6 for a in prior_axes):
+            raise ValueError(f"prior_axes {prior_axes} must be output axes 0-5")
+        self.prior = bool(prior_axes)
+        self.prior_axes = prior_axes
+        dec_in = width + len(prior_axes)
         self.translation = nn.Linear(dec_in, 3)
         self.rotation = nn.Linear(dec_in, rotation_dim)
-        if prior:
-            self.prior_gain = nn.Parameter(torch.ones(6))
+        if prior_axes:
+            # column j -> output axis prior_axes[j]; an axis fed by k columns starts at 1/k each
+            onehot = torch.zeros(len(prior_axes), 6)
+            onehot[torch.arange(len(prior_axes)), torch.tensor(prior_axes)] = 1.0
+            self.register_buffer("prior_onehot", onehot, persistent=False)
+            self.prior_gain = nn.Parameter(1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
         self.multi_task = multi_task
         decoders = [self.translation, self.rotation]
         if multi_task:
@@ -118,8 +135,8 @@ class PoseHead(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, maps: list[torch.Tensor], prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """maps: one layer-4 map (N, C_g, H_g, W_g) per group (and ``prior`` (N, 6) with
-        ``prior=True``) -> the pose dict."""
+        """maps: one layer-4 map (N, C_g, H_g, W_g) per group (and ``prior`` (N, P), the prior
+        columns of ``prior_axes``) -> the pose dict."""
         pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
         h = self.proj(pooled)                                            # (N, head_width)
         if not self.prior:
@@ -127,11 +144,13 @@ class PoseHead(nn.Module):
                    "rotation": self.r_mean + self.r_scale * self.rotation(h).float()}
         else:
             if prior is None:
-                raise ValueError("this head was built with a LiDAR prior: forward(maps, prior) needs it")
-            mean = torch.cat([self.t_mean, self.r_mean])
-            offset = prior.float() - mean                                # (N, 6)
-            h = torch.cat([h, (offset / torch.cat([self.t_scale, self.r_scale])).to(h.dtype)], dim=1)
-            gained = self.prior_gain * offset
+                raise ValueError("this head was built with a motion prior: forward(maps, prior) needs it")
+            axes = list(self.prior_axes)
+            mean, scale = torch.cat([self.t_mean, self.r_mean])[axes], torch.cat([self.t_scale, self.r_scale])[axes]
+            offset = prior.float() - mean                                # (N, P), P = len(prior_axes)
+            h = torch.cat([h, (offset / scale).to(h.dtype)], dim=1)
+            # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
+            gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
             out = {"translation": self.t_mean + self.t_scale * self.translation(h).float() + gained[:, :3],
                    "rotation": self.r_mean + self.r_scale * self.rotation(h).float() + gained[:, 3:]}
         # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss

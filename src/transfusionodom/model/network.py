@@ -27,6 +27,7 @@ from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resne
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
+from transfusionodom.model.imu_prior import IMU_PRIORS, GyroPrior
 from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
 from transfusionodom.model.pair_encoding import encode_pairs
 
@@ -139,6 +140,18 @@ class TransFusionOdom(nn.Module):
             raise ValueError(f"model.lidar_prior {self.lidar_prior!r} is not one of {', '.join(LIDAR_PRIORS)}")
         if self.lidar_prior != "none" and not {"vertex", "normal"} <= set(self.modalities):
             raise ValueError(f"model.lidar_prior={self.lidar_prior} needs both vertex and normal in data.modalities")
+        self.imu_prior = str(getattr(cfg, "imu_prior", "none"))
+        if self.imu_prior not in IMU_PRIORS:
+            raise ValueError(f"model.imu_prior {self.imu_prior!r} is not one of {', '.join(IMU_PRIORS)}")
+        if self.imu_prior != "none" and "imu" not in self.modalities:
+            raise ValueError(f"model.imu_prior={self.imu_prior} needs imu in data.modalities")
+        self.gyro: Optional[GyroPrior] = None
+        if self.imu_prior == "gyro":
+            if imu_sizes is None:
+                raise ValueError("model.imu_prior=gyro needs imu_sizes ((gamma, 6), (H_IMU, W_IMU))")
+            learned = getattr(cfg, "imu_enlarge", "interpolate") == "learned"   # the input is the raw window
+            (gamma, _), image = imu_sizes
+            self.gyro = GyroPrior(gamma, *((gamma, 6) if learned else image))
         self.imu_enlarge: Optional[LearnedImuEnlarge] = None
         if getattr(cfg, "imu_enlarge", "interpolate") == "learned" and "imu" in self.modalities:
             if imu_sizes is None:
@@ -158,8 +171,9 @@ class TransFusionOdom(nn.Module):
         self.stages = nn.ModuleDict({
             f"l{l + 1}": FusionStage(cfg, self.groups, widths[l], grids[l], spec) for l in self.fused_layers
         })
+        prior_axes = (tuple(range(6)) if self.lidar_prior != "none" else ()) + ((3, 4, 5) if self.gyro else ())
         self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task,
-                             prior=self.lidar_prior != "none")
+                             prior_axes=prior_axes)
         for b in self.branches:
             init_resnet_(b)
 
@@ -167,9 +181,7 @@ class TransFusionOdom(nn.Module):
         missing = [m for m in self.modalities if m not in inputs]
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
-        prior = None
-        if self.lidar_prior != "none":
-            prior = projective_icp(inputs["vertex"], inputs["normal"], *self.fov)
+        priors = self.motion_priors(inputs)
         inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
@@ -190,9 +202,8 @@ class TransFusionOdom(nn.Module):
                 tokens.append(info["token_counts"])
             if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
-        out = self.head(maps, prior)
-        if prior is not None:
-            out["lidar_prior"] = prior
+        out = self.head(maps, torch.cat(list(priors.values()), dim=1) if priors else None)
+        out.update(priors)
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
         if return_attention:
@@ -200,6 +211,17 @@ class TransFusionOdom(nn.Module):
             if homo_attention:
                 out["attention_homogeneous"] = homo_attention
         return out
+
+    def motion_priors(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The geometric estimates the head adds, in its ``prior_axes`` order: ``lidar_prior``
+        (N, 6) [t, theta] of the ICP (``model.lidar_prior``), ``gyro_prior`` (N, 3) theta of the
+        gyroscope (``model.imu_prior``); empty without either."""
+        priors: dict[str, torch.Tensor] = {}
+        if self.lidar_prior != "none":
+            priors["lidar_prior"] = projective_icp(inputs["vertex"], inputs["normal"], *self.fov)
+        if self.gyro is not None:
+            priors["gyro_prior"] = self.gyro(inputs["imu"])
+        return priors
 
     def describe(self) -> dict:
         """Which fusion each stage uses (module types), for model-info and tests."""

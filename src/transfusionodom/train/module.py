@@ -264,6 +264,9 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
     prior = module.criterion.prior(torch.from_numpy(targets()))
     module.model.head.set_prior(prior["translation"], prior["rotation"], prior["log_var"],
                                 prior["translation_scale"], prior["rotation_scale"], prior.get("log_var_f2g"))
+    gyro = getattr(module.model, "gyro", None)
+    if gyro is not None and getattr(train, "normalizer", None) is not None:   # the IMU input's statistics
+        gyro.set_normalizer(train.normalizer.mean, train.normalizer.std)
     if getattr(module.model.head, "prior", False):
         fit_prior_gain(module, train)
     return True
@@ -275,26 +278,33 @@ PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitte
 
 @torch.no_grad()
 def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_GAIN_WINDOWS) -> torch.Tensor:
-    """``model.lidar_prior``: start each axis' gain at the least-squares slope of the training
-    motion on the ICP estimate, about the head's mean (``y - mean ~ alpha (g - mean)``), so the
-    untrained model predicts the best linear rescaling of the estimate (close to 1 for the
-    default iterations; one iteration underestimates the motion: slopes 0.4-0.7). Clamped to [0, 3]."""
+    """``model.lidar_prior`` / ``model.imu_prior``: start the gains at the least-squares fit of the
+    training motion on the prior columns of each output axis, about the head's mean
+    (``y_a - mean_a ~ sum_j alpha_j (g_j - mean_a)`` over the columns j of axis a), so the untrained
+    model predicts the best linear combination of the estimates: about 1 for the ICP alone with the
+    default iterations (one iteration underestimates the motion: slopes 0.4-0.7); for a rotation axis
+    with both the ICP and the gyro, the mix that explains the training motion best. Clamped to [0, 3]."""
     from transfusionodom import geometry
-    from transfusionodom.model import lidar_prior
 
     head = module.model.head
     picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
     g, y = [], []
     for k in picks:
         sample = train[int(k)]
-        x = sample["inputs"]
         ok = sample["valid"]
-        g.append(lidar_prior.projective_icp(x["vertex"], x["normal"], *module.model.fov)[ok])   # (W', 6)
+        priors = module.model.motion_priors(sample["inputs"])
+        g.append(torch.cat(list(priors.values()), dim=1)[ok])                        # (W', P)
         t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
-        y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[ok])
-    g, y = torch.cat(g), torch.cat(y)
-    mean = torch.cat([head.t_mean, head.r_mean[-3:]]).float()
-    dg, dy = g - mean, y - mean
-    gain = ((dg * dy).sum(0) / (dg * dg).sum(0).clamp_min(1e-12)).clamp(0.0, 3.0)
+        y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[ok])                  # (W', 6)
+    g, y = torch.cat(g).double(), torch.cat(y).double()
+    axes = torch.tensor(head.prior_axes)
+    mean = torch.cat([head.t_mean, head.r_mean[-3:]]).double()
+    gain = torch.zeros(len(axes), dtype=torch.float64)
+    for a in axes.unique().tolist():
+        cols = (axes == a).nonzero()[:, 0]
+        X, dy = g[:, cols] - mean[a], y[:, a] - mean[a]
+        A = X.T @ X + 1e-12 * torch.eye(len(cols), dtype=X.dtype) * len(X)
+        gain[cols] = torch.linalg.solve(A, X.T @ dy)
+    gain = gain.clamp(0.0, 3.0).float()
     head.prior_gain.copy_(gain)
     return gain
