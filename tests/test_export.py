@@ -104,3 +104,22 @@ def test_export_user_errors_exit_2_name_the_file_and_write_nothing(tiny_checkpoi
                  "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err
     assert "cannot read ONNX model" in err and str(bad_onnx) in err and not (tmp_path / "p").exists()
+
+
+def test_the_motion_priors_export_and_match_pytorch():
+    """The LiDAR prior (a written-out Cholesky, gathers) and the gyro prior (a fixed functional of the
+    IMU input, with its statistics) trace to ONNX and give PyTorch's outputs."""
+    from transfusionodom import export
+    from transfusionodom.config import load_config
+    from transfusionodom.model.info import example_inputs
+    from transfusionodom.train.module import OdometryModule
+
+    cfg = load_config("tiny.yaml", ["model.imu_prior=gyro", "model.lidar_prior=point_to_plane"])
+    module = OdometryModule(cfg).eval()
+    module.model.gyro.set_normalizer([0.1] * 6, [2.0] * 6)
+    x = example_inputs(cfg, batch=3)
+    with torch.no_grad():
+        priors = module.model.motion_priors(x)
+    assert priors["gyro_prior"].abs().min() > 0          # the statistics reach the prior (mean 0.1 rad/s)
+    diff = export.compare(module, export.OnnxModel(export.onnx_bytes(module, x)), [x])["max_abs_diff"]
+    assert max(diff.values()) < 1e-4, diff
