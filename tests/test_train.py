@@ -417,3 +417,30 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     gain = module.model.head.prior_gain.detach()
     torch.testing.assert_close(gain[[0, 8]], torch.ones(2), atol=0.02, rtol=0)
     assert gain[5].abs() < 0.05
+    # x and yaw are explained exactly: their corrections get the smallest scale
+    from transfusionodom.train.module import CORRECTION_MIN
+    c = module.model.head.correction_scale
+    torch.testing.assert_close(c[[0, 5]], torch.full((2,), CORRECTION_MIN), atol=2e-3, rtol=0)
+
+
+def test_correction_scale_is_the_residual_spread_after_the_prior(monkeypatch):
+    """An ICP whose x is the motion plus noise of 0.3 x the motion's spread: x's correction scale is
+    0.3 (the decoder's output is in units of what the prior leaves), yaw's exact prior gets the floor."""
+    from transfusionodom.train.module import start_head_at_prior
+
+    cfg = tiny_cfg("model.lidar_prior=point_to_plane")
+    module = OdometryModule(cfg)
+    train = SyntheticWindows(cfg, n_pairs=400)
+    gen = torch.Generator().manual_seed(1)
+
+    def estimate(y, mean):
+        g = y.clone()
+        g[:, 0] += 0.3 * module.model.head.t_scale[0] * torch.randn(len(y), generator=gen)
+        return {"lidar_prior": g}
+
+    _patch_priors(monkeypatch, module, cfg, estimate)
+    assert start_head_at_prior(module, train)
+    c = module.model.head.correction_scale
+    # least squares shrinks the noisy prior's gain to 1 / (1 + 0.3^2): the residual is 0.3 / sqrt(1.09)
+    assert abs(float(c[0]) - 0.3 / 1.09 ** 0.5) < 0.05, c
+    assert float(c[5]) < 0.02

@@ -30,6 +30,12 @@ Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation fro
 with two columns (the ICP's and the gyro's rotation) adds both, each with its own gain, and the gains
 start at the least-squares combination of the columns on the training motion
 (``train.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
+
+With a prior the decoders' output is a correction, so its standardisation is the prior's: the same fit
+sets ``correction_scale`` (per axis) to the RMS of the training motion's residual after the fitted
+prior, over the motion's own spread. Without it, a decoder moving by its usual step adds the noise of a
+motion-sized output to a prior that is far better: measured in demo run 15, the fused model's rotation
+error per pair was 0.032 deg RMS against the gyro's 0.005.
 """
 
 from __future__ import annotations
@@ -89,6 +95,9 @@ class PoseHead(nn.Module):
         self.register_buffer("t_scale", torch.ones(3))
         self.register_buffer("r_mean", torch.zeros(rotation_dim))
         self.register_buffer("r_scale", torch.ones(rotation_dim))
+        # with a prior: the decoders' part is a correction, scaled to the prior's residual spread
+        # (set by train.module.fit_prior_gain; 1 = the motion's own spread)
+        self.register_buffer("correction_scale", torch.ones(6))
 
     def add_f2g_log_var(self) -> None:
         """``loss.separate_f2g_log_var``: a second pair of log-variance decoders (width -> 3 + 3),
@@ -129,7 +138,7 @@ class PoseHead(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints written before the output standardisation existed hold no scales:
         # they load as the identity standardisation they were trained with
-        for name in ("t_mean", "t_scale", "r_mean", "r_scale"):
+        for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale"):
             state_dict.setdefault(prefix + name, getattr(self, name).new_full(
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -151,8 +160,9 @@ class PoseHead(nn.Module):
             h = torch.cat([h, (offset / scale).to(h.dtype)], dim=1)
             # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
             gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
-            out = {"translation": self.t_mean + self.t_scale * self.translation(h).float() + gained[:, :3],
-                   "rotation": self.r_mean + self.r_scale * self.rotation(h).float() + gained[:, 3:]}
+            c = self.correction_scale
+            out = {"translation": self.t_mean + self.t_scale * c[:3] * self.translation(h).float() + gained[:, :3],
+                   "rotation": self.r_mean + self.r_scale * c[3:] * self.rotation(h).float() + gained[:, 3:]}
         # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss
         out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:

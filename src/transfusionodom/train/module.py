@@ -272,6 +272,7 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
     return True
 
 
+CORRECTION_MIN = 0.01     # smallest correction scale (a prior that explains 99.99 % of the variance)
 PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitted on (768 pairs of ICP at
                             # 0.14 s per 32 pairs on one loaded core: ~3.4 s)
 
@@ -305,6 +306,14 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
         X, dy = g[:, cols] - mean[a], y[:, a] - mean[a]
         A = X.T @ X + 1e-12 * torch.eye(len(cols), dtype=X.dtype) * len(X)
         gain[cols] = torch.linalg.solve(A, X.T @ dy)
-    gain = gain.clamp(0.0, 3.0).float()
-    head.prior_gain.copy_(gain)
-    return gain
+    gain = gain.clamp(0.0, 3.0)
+    head.prior_gain.copy_(gain.float())
+    # the decoders' correction in units of what the prior leaves: residual RMS / the motion's spread
+    fitted = ((g - mean[axes]) * gain)[:, :, None] * torch.nn.functional.one_hot(axes, 6).double()
+    residual = (y - mean) - fitted.sum(1)                                             # (N, 6)
+    spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
+    has = torch.zeros(6, dtype=torch.bool)
+    has[axes] = True
+    ratio = (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
+    head.correction_scale.copy_(torch.where(has, ratio, torch.ones_like(ratio)).float())
+    return gain.float()
