@@ -151,6 +151,7 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     for name in plan.LEARNED:                                       # the demo predicts with the last checkpoint
         assert state["training"][name]["checkpoint_kind"] == "last", name
     assert not state["failures"], state["failures"]
+    assert state["baselines_second_process_s"] > 0          # two threads: the baselines ran beside the predictions
     res = state["evaluation"]
     assert set(res["methods"]) == {"fused", "lidar_only", "imu_only", "kiss-icp", "imu", "zero", "constant-velocity"}
     for name, m in res["methods"].items():
