@@ -76,7 +76,9 @@ class PoseHead(nn.Module):
             onehot = torch.zeros(len(prior_axes), 6)
             onehot[torch.arange(len(prior_axes)), torch.tensor(prior_axes)] = 1.0
             self.register_buffer("prior_onehot", onehot, persistent=False)
-            self.prior_gain = nn.Parameter(1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
+            # fitted (train.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
+            # is a rotation error of lr x the pair's rotation, more than the gyro's own error
+            self.register_buffer("prior_gain", 1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
         self.multi_task = multi_task
         decoders = [self.translation, self.rotation]
         if multi_task:
