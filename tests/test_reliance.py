@@ -108,3 +108,20 @@ def test_reliance_command_on_a_checkpoint(tmp_path, tiny_checkpoint):
     assert main(["reliance", "--checkpoint", str(tmp_path / "missing.ckpt"), "--data", str(root),
                  "--seqs", "00", "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_the_as_recorded_row_can_be_read_from_the_checkpoints_predictions(tmp_path, tiny_checkpoint):
+    """reliance_report(recorded_dir=...) reads the as-recorded poses that tfodom predict wrote with the
+    same checkpoint (the demo does, to save a pass): the same table as predicting them again."""
+    from transfusionodom.cli import main
+    from transfusionodom.interpret.reliance import reliance_report
+
+    root, ckpt = tiny_checkpoint
+    pred = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(root), "--seqs", "00", "--out", str(pred)]) == 0
+    again = reliance_report(ckpt, root, ["00"], tmp_path / "a")
+    read = reliance_report(ckpt, root, ["00"], tmp_path / "b", recorded_dir=pred)
+    assert read["pairs"] == again["pairs"]
+    for variant in again["variants"]:
+        for axis, fit in again["variants"][variant].items():
+            assert abs(read["variants"][variant][axis]["slope"] - fit["slope"]) < 1e-4, (variant, axis)

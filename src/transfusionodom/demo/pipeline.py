@@ -23,72 +23,19 @@ from transfusionodom.fsutil import write_text
 from transfusionodom.report import plot_curves, read_scalars
 
 
-def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print, threads: int = 0) -> dict:
-    """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded.
-    ``threads``: KISS-ICP's registration threads (0: all cores)."""
+def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
+    """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded."""
     from transfusionodom.baselines import write_baseline
 
     info = {}
     for name in names:
         try:
-            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log, threads=threads)
+            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log)
             info[name] = {"status": "ok", "sequences": summary.get("sequences", {}), "options": summary.get("options")}
         except Exception as exc:  # one baseline failing must not lose the others
             info[name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
             log(f"baseline {name} failed: {info[name]['error']}")
     return info
-
-
-def _baseline_log(msg: str) -> None:
-    print(f"[demo baselines] {msg}", flush=True)
-
-
-def _baselines_in_child(data: str, seqs: list, pred_root: str, names: tuple) -> tuple[dict, float]:
-    """:func:`run_baselines` in a second process (what :class:`BackgroundBaselines` runs): its
-    result and its own seconds."""
-    import time
-
-    import torch
-
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    info = run_baselines(Path(data), seqs, Path(pred_root), names, _baseline_log, threads=1)
-    return info, time.perf_counter() - t0
-
-
-class BackgroundBaselines:
-    """The geometric baselines (KISS-ICP above all: ~45 ms a test frame on one core) in a second
-    process while the main one predicts and draws with the other cores; :meth:`result` waits.
-
-    On a 2-core machine after training, the predictions, figures and input reliance (~175 s in demo
-    run 15) and the baselines (~130 s) then overlap instead of adding up. With one core, or when the
-    second process cannot start, the baselines run in this process when :meth:`result` is called."""
-
-    def __init__(self, data: Path, seqs, pred_root: Path, names=GEOMETRIC, cores: int = 1):
-        self.args = (str(data), list(seqs), str(pred_root), tuple(names))
-        self.pool = None
-        self.future = None
-        if cores >= 2:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
-            try:
-                self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
-                self.future = self.pool.submit(_baselines_in_child, *self.args)
-            except Exception:   # no second process: run them inline later
-                self.pool = self.future = None
-
-    def result(self, log=print) -> dict:
-        """{name: status entry} of :func:`run_baselines` (its ``seconds`` under ``_seconds``)."""
-        if self.future is not None:
-            try:
-                info, seconds = self.future.result()
-                return dict(info, _seconds=round(seconds, 1))
-            except Exception as exc:
-                log(f"baselines in a second process failed ({exc.__class__.__name__}: {exc}); running them here")
-            finally:
-                self.pool.shutdown(wait=True)
-        return run_baselines(Path(self.args[0]), self.args[1], Path(self.args[2]), self.args[3], log)
 
 
 def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
@@ -188,11 +135,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         else:
             state["failures"].append(f"training {name}: {entry['error']}")
 
-    # predictions here, the geometric baselines beside them in a second process
+    # predictions
     pred_root = out / "pred"
-    background = BackgroundBaselines(data, split.test, pred_root, GEOMETRIC, cores=n_threads)
-    if background.future is not None:
-        run_context.set_threads(max(1, n_threads - 1))
     pred_dirs: dict[str, Path] = {}
     for name, ck in ckpts.items():
         try:
@@ -201,12 +145,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
             st.log(f"prediction {name} FAILED: {exc}")
-    figures_and_reliance(state, st, ckpts, pred_dirs, data, split, out, attention_pairs)
-    base_info = st.run("baselines", background.result, st.log)
-    state["baselines_second_process_s"] = base_info.pop("_seconds", None)   # None: they ran here
-    if state["baselines_second_process_s"] is not None:
-        st.log(f"baselines took {state['baselines_second_process_s']:.0f} s in a second process")
-    run_context.set_threads(n_threads)
+    base_info = st.run("baselines", run_baselines, data, split.test, pred_root, GEOMETRIC, st.log)
     state["baselines"] = base_info
     for name, inf in base_info.items():
         if inf["status"] == "ok":
@@ -214,7 +153,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         else:
             state["failures"].append(f"baseline {name}: {inf['error']}")
 
-    # evaluation (it needs the baselines)
+    # evaluation and figures
     if pred_dirs:
         from transfusionodom.evaluate import evaluate_dirs
 
@@ -222,24 +161,6 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         state["evaluation"] = res
         for line in comparisons(res):
             st.log(line.lstrip("- ").replace("**", ""))
-    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
-    state["total_s"] = st.elapsed()
-    state["report_total_s"] = state["total_s"]          # the wall time the report states
-    # the report is written from the results JSON alone (what `tfodom demo --report-only` reads)
-    write_results(out, state, split, spec)
-    md, html = rebuild_report(out)
-    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
-    state["total_s"] = st.elapsed()
-    write_results(out, state, split, spec)
-    st.log(f"report: {md} and {html} ({st.elapsed():.0f} s of {budget_s:.0f} s)")
-    return state
-
-
-def figures_and_reliance(state: dict, st, ckpts: dict, pred_dirs: dict, data: Path, split, out: Path,
-                         attention_pairs: int) -> None:
-    """Training curves, uncertainty and attention figures, input reliance into ``state`` (a failing
-    one is recorded in ``state["failures"]``); none of them needs the baselines."""
-    runs = {name: out / "runs" / name for name in ckpts}
     curves = {LABELS[k]: read_scalars(v) for k, v in runs.items()}
     state["curves"] = plot_curves(curves, out / "training_curves.png", "Training curves", extra=("val/t_rel",)) \
         if curves else None
@@ -262,9 +183,20 @@ def figures_and_reliance(state: dict, st, ckpts: dict, pred_dirs: dict, data: Pa
             from transfusionodom.interpret.reliance import reliance_report
 
             state["reliance"] = st.run("input reliance", reliance_report, ckpts["fused"], data, split.test,
-                                       out / "reliance")
+                                       out / "reliance", recorded_dir=pred_dirs.get("fused"))
         except Exception as exc:
             state["failures"].append(f"reliance: {exc.__class__.__name__}: {exc}"[:300])
+    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
+    state["total_s"] = st.elapsed()
+    state["report_total_s"] = state["total_s"]          # the wall time the report states
+    # the report is written from the results JSON alone (what `tfodom demo --report-only` reads)
+    write_results(out, state, split, spec)
+    md, html = rebuild_report(out)
+    state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}
+    state["total_s"] = st.elapsed()
+    write_results(out, state, split, spec)
+    st.log(f"report: {md} and {html} ({st.elapsed():.0f} s of {budget_s:.0f} s)")
+    return state
 
 
 def write_results(out: Path, state: dict, split, spec: SimSpec) -> Path:

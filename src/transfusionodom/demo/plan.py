@@ -76,14 +76,15 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
     test frame (1100-frame worlds), the three predictions 15 ms, the input-reliance table (3 float32
     passes of the fused model) 12 ms, evaluation 2-3 ms: ~0.05 s per test frame; attention figures
     0.17 s per pair; uncertainty figures and the report ~10 s. Kept, with ~40 % margin for a loaded
-    machine: 30 s + 0.09 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
+    machine: 30 s + 0.10 s per test frame + 0.25 s per attention pair, at most 40 % of the whole
     budget. (0.15 s per frame kept 160 s for 75 s of work in demo run 6 and left 168 s unused; with
     the LiDAR prior, whose ICP runs in every prediction and reliance pass, 0.07 s kept 222 s for 255 s
     of work in demo run 12: predictions 64 s, baselines 106 s, input reliance 52 s. On a slower day's
-    machine, demo run 15, 0.09 s kept 274 s for 307 s: predictions 74 s, baselines 128 s, input reliance
-    75 s; since then the baselines run in a second process beside the predictions, figures and input
-    reliance, ``pipeline.BackgroundBaselines``, and the reserve is the margin for such machines.)"""
-    return min(0.4 * total_s, 30.0 + 0.09 * test_frames + 0.25 * attention_pairs)
+    machine, demo run 15, 0.09 s kept 274 s for 307 s: predictions 74 s, baselines 128 s, input
+    reliance 75 s; the reliance now reads the fused predictions for its as-recorded row, and 0.10 s is
+    kept. Running KISS-ICP in a second process beside the predictions was tried in run 16: on one
+    thread under load it took 113 ms a frame against 43 alone, and the demo ran longer.)"""
+    return min(0.4 * total_s, 30.0 + 0.10 * test_frames + 0.25 * attention_pairs)
 
 
 

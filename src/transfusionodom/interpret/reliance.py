@@ -160,15 +160,37 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=None, help="pre-processed cache (default: the config's)")
 
 
-def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path | None = None) -> dict:
+def recorded_from_predictions(pred_dir: Path, data: Path, seqs) -> dict:
+    """{seq: (N-1, 4, 4) LiDAR-frame relative poses} of the trajectories ``pred_dir/NN.txt`` that
+    ``tfodom predict`` wrote with the same checkpoint (in cam0 where ``data`` has a calib.txt, which is
+    undone): the as-recorded row without predicting the pairs again."""
+    from transfusionodom import geometry
+    from transfusionodom.io.formats import read_poses
+    from transfusionodom.predict import _calib_tr
+
+    out = {}
+    for seq in seqs:
+        P, _ = read_poses(Path(pred_dir) / f"{seq}.txt")
+        Tr = _calib_tr(Path(data), seq)
+        if Tr is not None:
+            P = geometry.velo_from_cam(P, Tr)
+        out[seq] = np.linalg.solve(P[:-1], P[1:])          # P_i^-1 P_i+1
+    return out
+
+
+def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path | None = None,
+                    recorded_dir: Path | None = None) -> dict:
     """Load ``checkpoint``, :func:`analyse` ``seqs`` of ``data`` (cache built where missing or stale),
-    write ``out/reliance.json`` and ``out/reliance.md``; returns the analysis."""
+    write ``out/reliance.json`` and ``out/reliance.md``; returns the analysis. ``recorded_dir``: the
+    checkpoint's own ``tfodom predict`` output, read for the as-recorded row (the demo: one pass of
+    the model over the test worlds fewer, ~30 s of its budget with the LiDAR prior)."""
     from transfusionodom import predict
 
     module = predict.load_module(checkpoint)
     pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
                                    str(cache) if cache else None, progress=False)
-    res = analyse(module, pairs)
+    recorded = recorded_from_predictions(recorded_dir, data, list(pairs)) if recorded_dir is not None else None
+    res = analyse(module, pairs, recorded=recorded)
     Path(out).mkdir(parents=True, exist_ok=True)
     write_text(Path(out) / "reliance.json", json.dumps(res, indent=2) + "\n")
     write_text(Path(out) / "reliance.md", markdown(res))
