@@ -240,3 +240,11 @@ def test_report_only_refuses_a_folder_that_is_not_a_finished_run(tmp_path, capsy
     assert main(["demo", "--report-only", str(tmp_path)]) == 2
     assert "demo.json" in capsys.readouterr().err
     assert not (tmp_path / "report.md").exists()
+
+
+def test_a_slower_machine_keeps_more_time_after_training():
+    p = plan.plan_budget(900.0, 200.0, 300.0, lanes=2)
+    assert plan.slow_machine_shift(p, plan.REFERENCE_STEP_S) == 0.0        # the reference machine: as planned
+    assert plan.slow_machine_shift(p, 0.4) == 0.0                          # a faster one too
+    assert plan.slow_machine_shift(p, 1.5 * plan.REFERENCE_STEP_S) == pytest.approx(150.0)   # half again
+    assert plan.slow_machine_shift(p, 10.0) == pytest.approx(0.6 * p.fused_s)   # never more than 60 % of the training

@@ -12,7 +12,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from transfusionodom.demo.plan import CHECKPOINT, UNIMODAL_YAML, Plan, lane_threads, recipe
+from transfusionodom.demo.plan import (CHECKPOINT, REFERENCE_STEP_S, UNIMODAL_YAML, Plan, lane_threads, recipe,
+                                       slow_machine_shift)
 from transfusionodom.experiments import cases, run_context
 
 
@@ -88,28 +89,36 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     run_f = Path(job["out"]) / "runs" / "fused"
     shutil.rmtree(run_f, ignore_errors=True)
     steps, data, norm = None, None, None
+    caps, fused_cap = dict(plan.unimodal_cap_s), plan.fused_s * 1.1
     try:
         data, norm = cases._build_data(cfg_f)
         budget_f, step_s = st.run("probe the fused step time", cases.time_to_steps, cfg_f, run_f, plan.fused_s,
                                   data=data, norm_stats=norm)
         steps = int(budget_f.value)
+        shift = slow_machine_shift(plan, step_s)
+        if shift > 0:   # a slower machine: keep more for what follows training
+            keep = (plan.fused_s - shift) / plan.fused_s
+            steps, caps = max(1, int(steps * keep)), {k: v * keep for k, v in caps.items()}
+            fused_cap *= keep
+            st.log(f"fused step {step_s:.3f} s is slower than the {REFERENCE_STEP_S} s the reserve was measured "
+                   f"with: {shift:.0f} s more kept after training")
         st.log(f"fused step {step_s:.3f} s -> {steps} steps for every model")
     except Exception as exc:   # the uni-modal lane still runs, on its time caps
         entries["fused"] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
         st.log(f"training fused FAILED: {entries['fused']['error']}")
     ctx = multiprocessing.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    lane = dict(job, threads=t_lane, steps=steps, caps=plan.unimodal_cap_s, t0=st.t0)
+    lane = dict(job, threads=t_lane, steps=steps, caps=caps, t0=st.t0)
     proc = ctx.Process(target=_unimodal_lane, args=(lane, send), name="demo-lane-2", daemon=True)
     proc.start()
     send.close()
     if steps:
-        entries["fused"] = train_learned(job, "fused", run_context.Budget("steps", steps, cap_s=plan.fused_s * 1.1),
+        entries["fused"] = train_learned(job, "fused", run_context.Budget("steps", steps, cap_s=fused_cap),
                                          st, progress, data, norm)
     t = time.perf_counter()
     got: dict = {}
     try:   # the pipe also wakes the poll when lane 2 dies without sending (EOF)
-        if recv.poll(sum(plan.unimodal_cap_s.values()) + 120.0):
+        if recv.poll(sum(caps.values()) + 120.0):
             got = recv.recv()
     except EOFError:
         pass

@@ -65,6 +65,20 @@ def plan_budget(total_s: float, elapsed_s: float, reserve_s: float, lanes: int =
     return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left}, 1)
 
 
+REFERENCE_STEP_S = 0.73
+"""The fused step (s) of the machine :func:`reserve_seconds` was measured on (AMD EPYC, demo runs 12-14:
+0.726-0.749 s)."""
+
+
+def slow_machine_shift(plan: Plan, step_s: float) -> float:
+    """Seconds to move from training into the reserve when the probed fused step ``step_s`` is slower
+    than :data:`REFERENCE_STEP_S`: what follows training (the ICP in every prediction, KISS-ICP) slows
+    down with the machine too. ``reserve * (step_s / reference - 1)``, at most 60 % of the fused time; 0
+    on a machine as fast or faster. (Demo runs 15-17 on a slower day: probes 1.12-1.26 s, and after
+    training 307 s of work for 274 s kept in run 15.)"""
+    return min(plan.reserve_s * max(0.0, step_s / REFERENCE_STEP_S - 1.0), 0.6 * plan.fused_s)
+
+
 def lane_threads(total: int) -> tuple[int, int]:
     """torch threads of the two lanes (fused, uni-modal) out of ``total``."""
     first = max(1, total // 2)
