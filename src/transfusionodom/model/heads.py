@@ -17,12 +17,12 @@ target's scale, which is a ~1 m translation but a ~0.01 rad rotation per pair: t
 rotation output then jumps by many times its own size every step, and uni-modal models
 were seen to collapse to a constant prediction.
 
-LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior=True`` the head
-also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
+LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior_axes=(0, ..., 5)``
+the head also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
 (``lidar_prior.projective_icp``). Its standardised value joins the pooled features at the
-decoders' input, and ``alpha * (g - mean)`` (one learned gain per axis, 1 at the start) is added to
-the translation and rotation outputs, so an untrained model predicts the geometric step itself and
-the decoders learn its correction.
+decoders' input, and ``alpha * (g - mean)`` (one gain per prior column, fitted before training and
+then fixed) is added to the translation and rotation outputs, so an untrained model predicts the
+geometric step itself and the decoders learn its correction.
 
 Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation from the gyroscope
 (``imu_prior.GyroPrior``) joins the same way, as three more prior columns on the rotation axes.
@@ -54,13 +54,11 @@ class PoseHead(nn.Module):
     """
 
     def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True,
-                 separate_f2g: bool = False, prior: bool = False, prior_axes: tuple[int, ...] | None = None):
+                 separate_f2g: bool = False, prior_axes: tuple[int, ...] = ()):
         super().__init__()
         self.proj: nn.Module = nn.Identity()
         if in_features != width:
             self.proj = nn.Sequential(nn.Linear(in_features, width), nn.ReLU(inplace=True))
-        if prior_axes is None:
-            prior_axes = tuple(range(6)) if prior else ()
         prior_axes = tuple(int(a) for a in prior_axes)
         if prior_axes and rotation_dim != 3:
             raise ValueError("model.lidar_prior / model.imu_prior need a 3-number rotation (not quaternions)")

@@ -1,7 +1,7 @@
 """The LiDAR prior (``model.lidar_prior=point_to_plane``; not in the paper): a few iterations of
 projective point-to-plane ICP between the two range images of a pair, computed inside the network
 from its own inputs; the pose head adds the result to its output and reads it (``heads.PoseHead``
-with ``prior=True``), so the learned layers correct a geometric estimate instead of finding the
+with ``prior_axes``), so the learned layers correct a geometric estimate instead of finding the
 motion in stacked coordinates.
 
 Why: the stacked-pair network of the small configs did not learn LiDAR odometry on a CPU budget

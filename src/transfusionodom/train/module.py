@@ -309,11 +309,10 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     gain = gain.clamp(0.0, 3.0)
     head.prior_gain.copy_(gain.float())
     # the decoders' correction in units of what the prior leaves: residual RMS / the motion's spread
-    fitted = ((g - mean[axes]) * gain)[:, :, None] * torch.nn.functional.one_hot(axes, 6).double()
-    residual = (y - mean) - fitted.sum(1)                                             # (N, 6)
+    onehot = head.prior_onehot.double()                                               # (P, 6) column -> axis
+    residual = (y - mean) - ((g - mean[axes]) * gain) @ onehot                       # (N, 6)
     spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
-    has = torch.zeros(6, dtype=torch.bool)
-    has[axes] = True
+    has = onehot.sum(0) > 0
     ratio = (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
     head.correction_scale.copy_(torch.where(has, ratio, torch.ones_like(ratio)).float())
     return gain.float()
