@@ -289,3 +289,53 @@ def test_simulator_output_reads_the_same_through_both_layouts(tmp_path):
     np.testing.assert_allclose(a.imu, b.imu, atol=2e-3)                   # text rounding of the two formats
     np.testing.assert_array_equal(a.mask, b.mask)
     np.testing.assert_allclose(a.vertex.astype(np.float32), b.vertex.astype(np.float32), atol=1e-2)
+
+
+def _pathlib_fingerprint(files, root):
+    """The freshness hash as first written, with pathlib (caches made then must stay fresh)."""
+    import hashlib
+    from pathlib import Path
+
+    def rel(p):
+        try:
+            return str(p.resolve().relative_to(root.resolve()))
+        except ValueError:
+            return str(p.resolve())
+
+    h = hashlib.sha1()
+    for p in sorted(Path(f) for f in files):
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            h.update(f"{rel(p)}\0missing\n".encode())
+            continue
+        h.update(f"{rel(p)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()
+
+
+def test_fingerprint_on_strings_hashes_as_the_pathlib_one(tmp_path):
+    """Names that sort differently as strings and as path components, a linked file, a linked folder,
+    a file outside the root, a missing file: the same hash, so existing caches stay fresh."""
+    from transfusionodom.preprocess.manifest import expand_groups, file_groups, fingerprint
+
+    root = tmp_path / "data"
+    for d in ("a", "a-c", "a/b", "seq/velodyne"):
+        (root / d).mkdir(parents=True, exist_ok=True)
+    files = [root / "a" / "x.bin", root / "a-c" / "y.bin", root / "a" / "b" / "z.bin", root / "seq" / "poses.txt"]
+    files += [root / "seq" / "velodyne" / f"{i:06d}.bin" for i in range(5)]
+    for k, f in enumerate(files):
+        f.write_bytes(b"x" * (k + 1))
+    outside = tmp_path / "elsewhere.txt"
+    outside.write_text("o")
+    (root / "seq" / "link.txt").symlink_to(outside)
+    (root / "linked").symlink_to(root / "seq" / "velodyne")
+    files += [root / "seq" / "link.txt", root / "linked" / "000001.bin", outside, root / "seq" / "gone.bin"]
+    assert fingerprint(files, root)["sha1"] == _pathlib_fingerprint(files, root)
+    assert fingerprint([str(f) for f in files], root)["sha1"] == _pathlib_fingerprint(files, root)
+    velo = sorted((root / "seq" / "velodyne").glob("*.bin"))
+    groups = file_groups(velo + [root / "seq" / "poses.txt"], root)
+    assert groups[-1] == {"dir": "seq/velodyne", "suffix": ".bin"}
+    assert expand_groups(groups, root) == [str(p) for p in [root / "seq" / "poses.txt", *velo]]
+    before = fingerprint(velo, root)["sha1"]
+    velo[2].write_bytes(b"changed")
+    assert fingerprint(velo, root)["sha1"] != before

@@ -168,7 +168,10 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
         assert f"## {section}" in md
     rel = json.loads((out / "reliance" / "reliance.json").read_text())
     assert list(rel["variants"]) == ["as recorded", "LiDAR still", "IMU at mean"]
-    assert rel["pairs"] == sum(TINY_SPEC.frames_test - 1 for _ in split.test)
+    # 24 s of budget are long gone: the table reads one pair in RELIANCE_MAX_EVERY, and says so
+    assert rel["every"] == plan.RELIANCE_MAX_EVERY
+    assert rel["pairs"] == sum(math.ceil((TINY_SPEC.frames_test - 1) / rel["every"]) for _ in split.test)
+    assert f"(one pair in {rel['every']})" in md
     assert "| LiDAR still |" in md and "the forward motion slope goes from" in md
     imgs = [out / line.split("](", 1)[1].rstrip(")") for line in md.splitlines() if line.startswith("![")]
     assert len(imgs) >= 8 and all(is_png(p) for p in imgs)
@@ -248,3 +251,26 @@ def test_a_slower_machine_keeps_more_time_after_training():
     assert plan.slow_machine_shift(p, 0.4) == 0.0                          # a faster one too
     assert plan.slow_machine_shift(p, 1.5 * plan.REFERENCE_STEP_S) == pytest.approx(150.0)   # half again
     assert plan.slow_machine_shift(p, 10.0) == pytest.approx(0.6 * p.fused_s)   # never more than 60 % of the training
+
+
+def test_the_reliance_table_thins_its_pairs_to_the_time_left():
+    assert plan.reliance_every(40.0, 200.0) == 1                 # two 40 s passes fit in 200 s: every pair
+    assert plan.reliance_every(40.0, 80.0) == 1
+    assert plan.reliance_every(40.0, 79.0) == 2
+    assert plan.reliance_every(60.0, 50.0) == 3
+    assert plan.reliance_every(60.0, 5.0) == plan.RELIANCE_MAX_EVERY
+    assert plan.reliance_every(60.0, -10.0) == plan.RELIANCE_MAX_EVERY   # already late
+
+
+def test_validation_epochs_are_paid_from_the_training_time():
+    from types import SimpleNamespace
+
+    from transfusionodom.experiments.cases import validation_cost_s
+
+    data = SimpleNamespace(val_pairs=[0] * 399)
+    data.val = type("W", (list,), {"window": 8})([0] * 49)
+    one = validation_cost_s(data, 1.2, 32, 1, calibrated=0)
+    assert one == pytest.approx((49 * 8 + 399) * 1.2 / 96)              # a forward pass: a third of a step
+    assert validation_cost_s(data, 1.2, 32, 4, calibrated=2) == pytest.approx(4 * one + 2 * 399 * 1.2 / 96)
+    assert validation_cost_s(data, 1.2, 32, 0) == 0.0                    # no validation, no calibration
+    assert validation_cost_s(SimpleNamespace(), 1.2, 32, 8) == 0.0       # a data module without validation

@@ -95,6 +95,28 @@ def test_analyse_finds_which_input_the_forward_motion_comes_from():
     assert any("IMU at mean: the forward motion slope goes from 1.00 to 0.00" in s for s in lines)
 
 
+def test_analyse_on_one_pair_in_k_reads_the_same_pairs_of_every_row():
+    """every=3: pairs 0, 3, 6, ... of each sequence, in the predicted rows, the truth and the recorded row."""
+    from transfusionodom.errors import UserError
+
+    seqs = {"00": _Pairs(), "01": _Pairs(10)}
+    recorded = {}
+    for name, p in seqs.items():               # an as-recorded row that is not linear in the truth
+        T = np.eye(4)[None].repeat(len(p), 0)
+        T[:, 0, 3] = p.fwd ** 3
+        recorded[name] = T
+    res = reliance.analyse(_Module(), seqs, batch_size=8, recorded=recorded, every=3)
+    assert res["pairs"] == 14 + 4 and res["every"] == 3
+    gt = np.concatenate([p.fwd[::3] for p in seqs.values()])
+    want = reliance.fit(np.c_[gt ** 3, np.zeros((len(gt), 5))], np.c_[gt, np.zeros((len(gt), 5))])
+    assert res["variants"]["as recorded"]["x"]["slope"] == pytest.approx(want["x"]["slope"])
+    assert res["variants"]["LiDAR still"]["x"]["slope"] == pytest.approx(1.0)
+    assert res["forward_mean"]["ground truth"] == pytest.approx(gt.mean())
+    assert "18 pairs of 00, 01 (one pair in 3)" in reliance.markdown(res)
+    with pytest.raises(UserError, match="every 0"):
+        reliance.analyse(_Module(), seqs, every=0)
+
+
 def test_reliance_command_on_a_checkpoint(tmp_path, tiny_checkpoint):
     from transfusionodom.cli import main
 

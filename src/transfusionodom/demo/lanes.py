@@ -12,8 +12,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from transfusionodom.demo.plan import (CHECKPOINT, REFERENCE_STEP_S, UNIMODAL_YAML, Plan, lane_threads, recipe,
-                                       slow_machine_shift)
+from transfusionodom.demo.plan import (CHECKPOINT, REFERENCE_STEP_S, UNIMODAL_YAML, VALIDATIONS, Plan, lane_threads,
+                                       recipe, slow_machine_shift)
 from transfusionodom.experiments import cases, run_context
 
 
@@ -34,7 +34,7 @@ def train_learned(job: dict, name: str, budget, st, progress: bool, data=None, n
     shutil.rmtree(run_dir, ignore_errors=True)
     try:
         tr = st.run(f"train {name} ({budget})", cases.train_case, cfg, run_dir, budget, progress, CHECKPOINT,
-                    data, norm_stats)
+                    data, norm_stats, VALIDATIONS)
     except Exception as exc:
         st.log(f"training {name} FAILED: {exc.__class__.__name__}: {exc}")
         return {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
@@ -55,7 +55,11 @@ def unimodal_budget(fused_steps: int | None, cap_s: float):
 
 def _unimodal_lane(job: dict, conn) -> None:
     """The second training lane (a spawned process): the uni-modal models one after the other,
-    ``job["steps"]`` steps each under their time caps; sends ``{name: training entry}``."""
+    ``job["steps"]`` steps each under their time caps; sends ``{name: training entry}``. IMU-only's
+    cap is what is left until ``job["deadline"]`` (``time.perf_counter()``; at least a quarter of its
+    planned cap), so an overrun of the LiDAR-only run's overheads does not make the lane end late."""
+    import time
+
     import torch
 
     torch.set_num_threads(int(job["threads"]))
@@ -64,7 +68,10 @@ def _unimodal_lane(job: dict, conn) -> None:
     st.t0 = job["t0"]                                   # perf_counter is system-wide on Linux / macOS
     entries = {}
     for name in ("lidar_only", "imu_only"):
-        entries[name] = train_learned(job, name, unimodal_budget(job["steps"], job["caps"][name]), st, progress=False)
+        cap = job["caps"][name]
+        if name == "imu_only" and job.get("deadline"):   # the last one: what is left until the lane's end
+            cap = max(job["deadline"] - time.perf_counter(), 0.25 * cap)
+        entries[name] = train_learned(job, name, unimodal_budget(job["steps"], cap), st, progress=False)
     conn.send(entries)
     conn.close()
 
@@ -93,7 +100,7 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     try:
         data, norm = cases._build_data(cfg_f)
         budget_f, step_s = st.run("probe the fused step time", cases.time_to_steps, cfg_f, run_f, plan.fused_s,
-                                  data=data, norm_stats=norm)
+                                  data=data, norm_stats=norm, validations=VALIDATIONS)
         steps = int(budget_f.value)
         shift = slow_machine_shift(plan, step_s)
         if shift > 0:   # a slower machine: keep more for what follows training
@@ -108,7 +115,8 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
         st.log(f"training fused FAILED: {entries['fused']['error']}")
     ctx = multiprocessing.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
-    lane = dict(job, threads=t_lane, steps=steps, caps=caps, t0=st.t0)
+    # the lane ends when the training time planned for it (both caps) has passed since now
+    lane = dict(job, threads=t_lane, steps=steps, caps=caps, t0=st.t0, deadline=time.perf_counter() + sum(caps.values()))
     proc = ctx.Process(target=_unimodal_lane, args=(lane, send), name="demo-lane-2", daemon=True)
     proc.start()
     send.close()

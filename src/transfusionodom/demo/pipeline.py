@@ -14,7 +14,7 @@ from pathlib import Path
 from transfusionodom.demo.lanes import learned_config, train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.report import attention_report_parts, comparisons, rebuild_report
 from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, IMU_OVERRIDES, LABELS, LEARNED, LIDAR_OVERRIDES,
-                                       default_spec, plan_budget, reserve_seconds)
+                                       REPORT_S, default_spec, plan_budget, reliance_every, reserve_seconds)
 from transfusionodom.errors import UserError
 from transfusionodom.experiments import cases, run_context
 from transfusionodom.experiments.simulate import SimSpec, simulate_dataset, test_seed
@@ -182,8 +182,13 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         try:
             from transfusionodom.interpret.reliance import reliance_report
 
+            # its two passes as long as the fused prediction each, in what is left of the budget
+            every = reliance_every(st.durations.get("predict fused", 0.0), budget_s - st.elapsed() - REPORT_S)
+            if every > 1:
+                st.log(f"input reliance on one pair in {every}: the time left does not hold two passes over "
+                       "every test pair")
             state["reliance"] = st.run("input reliance", reliance_report, ckpts["fused"], data, split.test,
-                                       out / "reliance", recorded_dir=pred_dirs.get("fused"))
+                                       out / "reliance", recorded_dir=pred_dirs.get("fused"), every=every)
         except Exception as exc:
             state["failures"].append(f"reliance: {exc.__class__.__name__}: {exc}"[:300])
     state["stages"] = {k: round(v, 1) for k, v in st.durations.items()}

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from transfusionodom.experiments.simulate import SimSpec
@@ -53,15 +54,17 @@ def plan_budget(total_s: float, elapsed_s: float, reserve_s: float, lanes: int =
     - ``lanes=1`` (one after another): the fused model gets 48 % of what is left, the caps are
       36 % and 16 %.
     - ``lanes=2`` (the uni-modal models in a second process beside the fused one): the fused model
-      gets 92 % of the time left (the uni-modal chain costs ~1.03 fused runs), the caps are 66 %
-      and 34 %, so the second lane also ends inside the budget. On this 2-core machine one
+      gets 92 % of the time left (the uni-modal chain costs ~1.01 fused steps a step, and two data
+      builds, validations and calibrations more), the caps are 70 % and 30 % (LiDAR-only: 0.71-0.74
+      of a fused step, IMU-only 0.23-0.27, demo runs 15-18), and IMU-only, the last, gets what is
+      left of the lane's time, so the second lane also ends inside the budget. On this 2-core machine one
       thread trains ``small`` as fast as two (0.426 vs 0.558 s a 32-pair step, ``tfodom bench
       --threads 1`` / ``2``) and two 1-thread runs side by side keep that speed (0.43 s a step
       each), so two lanes give the fused model 1.9x the steps of one.
     """
     left = max(total_s - elapsed_s - reserve_s, 0.1 * total_s)
     if lanes == 2:
-        return Plan(total_s, reserve_s, 0.92 * left, {"lidar_only": 0.66 * left, "imu_only": 0.34 * left}, 2)
+        return Plan(total_s, reserve_s, 0.92 * left, {"lidar_only": 0.70 * left, "imu_only": 0.30 * left}, 2)
     return Plan(total_s, reserve_s, 0.48 * left, {"lidar_only": 0.36 * left, "imu_only": 0.16 * left}, 1)
 
 
@@ -77,6 +80,22 @@ def slow_machine_shift(plan: Plan, step_s: float) -> float:
     on a machine as fast or faster. (Demo runs 15-17 on a slower day: probes 1.12-1.26 s, and after
     training 307 s of work for 274 s kept in run 15.)"""
     return min(plan.reserve_s * max(0.0, step_s / REFERENCE_STEP_S - 1.0), 0.6 * plan.fused_s)
+
+
+RELIANCE_MAX_EVERY = 4
+REPORT_S = 5.0
+"""Seconds kept after the input reliance for the demo's report (HTML, Markdown: ~1 s measured)."""
+
+
+def reliance_every(pass_s: float, left_s: float, passes: int = 2) -> int:
+    """The input-reliance table's ``every`` (one pair in k) that fits ``passes`` passes of the fused model
+    over the test worlds, each as long as its prediction took (``pass_s``), into the ``left_s`` seconds
+    the demo has left for it: 1 (every pair) when they fit, at most :data:`RELIANCE_MAX_EVERY` (a
+    table over 650 of the 2,600 pairs still pools both worlds' turns; a demo that has less time left
+    ends late rather than drop the table)."""
+    if left_s <= 0:
+        return RELIANCE_MAX_EVERY
+    return int(min(RELIANCE_MAX_EVERY, max(1, math.ceil(passes * pass_s / left_s))))
 
 
 def lane_threads(total: int) -> tuple[int, int]:
@@ -135,6 +154,13 @@ def recipe(name: str) -> tuple[str, ...]:
     that read the IMU)."""
     return (DEMO_OVERRIDES + (LIDAR_OVERRIDES if name in ("fused", "lidar_only") else ())
             + (IMU_OVERRIDES if name in ("fused", "imu_only") else ()))
+
+
+VALIDATIONS = 4
+"""Validation epochs of each demo training (``tfodom train``'s step budgets: 8). The demo predicts with
+the last checkpoint, so they only draw the validation curves; each costs a forward pass over the
+validation world (~9 s for the fused model on one thread of a slow AMD EPYC, 1.09 s a step), and
+4 fewer gave the fused model ~30 more steps."""
 
 
 CHECKPOINT = "last"

@@ -139,15 +139,38 @@ class TrainResult:
     budget: str = ""                    # the step budget actually run (time budgets are converted)
 
 
+VALIDATIONS = 8
+"""Validation epochs of a step budget (:func:`train_case`), evenly spread."""
+SETUP_S = 10.0
+"""Lightning's set-up, the head's start at the prior and the final checkpoint (s)."""
+
+
+def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2) -> float:
+    """Seconds ``validations`` validation epochs of ``data`` (its validation windows and pairs) and the
+    calibration of ``calibrated`` checkpoints on the validation pairs take, at a forward pass of a
+    third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
+    EPYC (1.09 s a 32-pair step): 7.5-9.5 s an epoch over 49 windows of 8 + 399 pairs (this gives
+    8.9), 10.8 s to calibrate two checkpoints (9.0)."""
+    val = getattr(data, "val", None)
+    pairs = getattr(data, "val_pairs", None)
+    n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
+    n_pairs = len(pairs) if pairs is not None else 0
+    forwards = validations * (n_win + n_pairs) + (calibrated * n_pairs if validations else 0)
+    return forwards * step_s / (3.0 * max(1, pairs_per_step))
+
+
 def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
-                  data=None, norm_stats: Optional[dict] = None) -> tuple[Budget, float]:
+                  data=None, norm_stats: Optional[dict] = None, validations: int = VALIDATIONS,
+                  calibrated: int = 2) -> tuple[Budget, float]:
     """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
 
     The cosine schedule of train/module.py needs the run's step count; a bare Lightning ``max_time``
     leaves it none (the rate would fall to 0 after the first step). The probe trains into
-    ``run_dir/probe`` (removed afterwards) and is paid from the budget. Returns the step budget
-    (capped at the remaining seconds) and the measured seconds per step. ``data`` /
-    ``norm_stats``: the data module to probe with (built from ``cfg`` when not given).
+    ``run_dir/probe`` (removed afterwards) and is paid from the budget; so are :data:`SETUP_S` and
+    the ``validations`` epochs with the calibration of ``calibrated`` checkpoints after them
+    (:func:`validation_cost_s`). Returns the step budget (capped at the remaining seconds) and the
+    measured seconds per step. ``data`` / ``norm_stats``: the data module to probe with (built from
+    ``cfg`` when not given).
     """
     import shutil
 
@@ -163,21 +186,18 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
-    # up to 10 s for Lightning's set-up and the final checkpoint, 30 % for validation epochs and the
-    # end-of-training calibration (demo run 12: 89 s of a 559 s fused run went to them)
-    steps = max(1, int((left - min(10.0, 0.25 * left)) / (1.3 * step_s)))
+    pairs_per_step = int(cfg.optim.batch_size) * int(cfg.data.window)
+    fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated)
+    steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 
 
-VALIDATIONS = 8
-
-
 def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkpoint: str = "best",
-               data=None, norm_stats: Optional[dict] = None) -> TrainResult:
+               data=None, norm_stats: Optional[dict] = None, validations: int = VALIDATIONS) -> TrainResult:
     """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
 
     A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
-    schedule spans the run. A step budget validates :data:`VALIDATIONS` times, evenly spread
+    schedule spans the run. A step budget validates ``validations`` times, evenly spread
     (an epoch over many worlds can be longer than the whole run). ``checkpoint="best"``:
     ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was written, else
     ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
@@ -192,12 +212,13 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     if data is None:
         data, norm_stats = _build_data(cfg)
     if budget.kind == "seconds":
-        budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats)
+        budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats,
+                                  validations=validations)
     timer = StepTimer()
     kw = budget.trainer_overrides()
     kw["enable_progress_bar"] = progress
     if budget.kind == "steps":
-        kw.update(val_check_interval=max(1, math.ceil(budget.value / VALIDATIONS)), check_val_every_n_epoch=None)
+        kw.update(val_check_interval=max(1, math.ceil(budget.value / validations)), check_val_every_n_epoch=None)
     module, trainer = fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
     secs = time.perf_counter() - t0
     ckdir = run_dir / "checkpoints"

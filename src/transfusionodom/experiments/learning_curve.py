@@ -141,7 +141,8 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
     if steps:
         total, step_s = int(steps), float("nan")
     else:
-        budget, step_s = time_to_steps(cfg, run_dir, minutes * 60.0, data=dm, norm_stats=norm)
+        budget, step_s = time_to_steps(cfg, run_dir, minutes * 60.0, data=dm, norm_stats=norm, validations=points,
+                                       calibrated=0)   # the scored points predict like validation epochs
         total = int(budget.value)
     at = [max(1, round(total * k / points)) for k in range(1, points + 1)]
     curve = DevCurve(pairs, at, log=log)

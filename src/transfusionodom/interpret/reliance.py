@@ -100,23 +100,31 @@ def ground_truth(pairs) -> np.ndarray | None:
     return pairs.f2f_targets()[:, 0]
 
 
-def analyse(module, pairs_by_seq: dict, batch_size: int = 64, recorded: dict | None = None) -> dict:
-    """{"pairs", "sequences", "variants": {name: {axis: {slope, rmse}}}, "forward_mean": {name: mean predicted x}}.
+def analyse(module, pairs_by_seq: dict, batch_size: int = 64, recorded: dict | None = None, every: int = 1) -> dict:
+    """{"pairs", "every", "sequences", "variants": {name: {axis: {slope, rmse}}}, "forward_mean": {name: mean predicted x}}.
 
     Sequences without ground-truth poses are left out. ``recorded``: the as-recorded predictions
-    {seq: (N, 4, 4)} when the caller already has them (they are not predicted again)."""
+    {seq: (N, 4, 4)} when the caller already has them (they are not predicted again). ``every``:
+    every k-th pair of each sequence (1: all)."""
+    from torch.utils.data import Subset
+
     from transfusionodom.predict import model_pair_fn
 
+    if every < 1:
+        raise UserError(f"--every {every}: must be >= 1 (1 = every pair)")
     fn = model_pair_fn(module)
     truth = {seq: ground_truth(pairs) for seq, pairs in pairs_by_seq.items()}
-    truth = {seq: G for seq, G in truth.items() if G is not None and len(G)}
+    truth = {seq: G[::every] for seq, G in truth.items() if G is not None and len(G)}
     if not truth:
         raise UserError("no pair with ground truth to compare with", ", ".join(pairs_by_seq))
+    picked = {seq: pairs_by_seq[seq] if every == 1 else Subset(pairs_by_seq[seq], range(0, len(pairs_by_seq[seq]), every))
+              for seq in truth}
     gt = np.concatenate([axis_values(G) for G in truth.values()])
-    res: dict = {"sequences": list(truth), "pairs": int(len(gt)), "variants": {}, "forward_mean": {}}
+    res: dict = {"sequences": list(truth), "pairs": int(len(gt)), "every": int(every), "variants": {},
+                 "forward_mean": {}}
     for name, change in variants(module.cfg.data.modalities).items():
-        pred = np.concatenate([axis_values(recorded[seq] if change is None and recorded is not None
-                                           else predict_variant(fn, pairs_by_seq[seq], change, batch_size))
+        pred = np.concatenate([axis_values(recorded[seq][::every] if change is None and recorded is not None
+                                           else predict_variant(fn, picked[seq], change, batch_size))
                                for seq in truth])
         res["variants"][name] = fit(pred, gt)
         res["forward_mean"][name] = float(pred[:, 0].mean())
@@ -132,7 +140,8 @@ def markdown(res: dict) -> str:
         rows.append(f"| {name} | " + " | ".join(cells)
                     + f" | {axes['x']['rmse']:.3f} | {axes['yaw']['rmse']:.3f} | {res['forward_mean'][name]:.3f} |")
     gt = res["forward_mean"]["ground truth"]
-    return ("\n".join(rows) + f"\n\n{res['pairs']} pairs of {', '.join(res['sequences'])}; slope of the predicted "
+    which = f" (one pair in {res['every']})" if res.get("every", 1) > 1 else ""
+    return ("\n".join(rows) + f"\n\n{res['pairs']} pairs of {', '.join(res['sequences'])}{which}; slope of the predicted "
             f"axis on the true one (1 = follows it, 0 = ignores it); true mean x {gt:.3f} m a pair.\n")
 
 
@@ -158,6 +167,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seqs", required=True, nargs="+", help="sequences, e.g. 09 10")
     p.add_argument("--out", required=True, type=Path, help="output folder for reliance.json / reliance.md")
     p.add_argument("--cache", type=Path, default=None, help="pre-processed cache (default: the config's)")
+    p.add_argument("--every", type=int, default=1, help="every K-th pair of each sequence (default 1: all)")
 
 
 def recorded_from_predictions(pred_dir: Path, data: Path, seqs) -> dict:
@@ -179,18 +189,19 @@ def recorded_from_predictions(pred_dir: Path, data: Path, seqs) -> dict:
 
 
 def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path | None = None,
-                    recorded_dir: Path | None = None) -> dict:
-    """Load ``checkpoint``, :func:`analyse` ``seqs`` of ``data`` (cache built where missing or stale),
-    write ``out/reliance.json`` and ``out/reliance.md``; returns the analysis. ``recorded_dir``: the
-    checkpoint's own ``tfodom predict`` output, read for the as-recorded row (the demo: one pass of
-    the model over the test worlds fewer, ~30 s of its budget with the LiDAR prior)."""
+                    recorded_dir: Path | None = None, every: int = 1) -> dict:
+    """Load ``checkpoint``, :func:`analyse` ``seqs`` of ``data`` (cache built where missing or stale)
+    on every ``every``-th pair, write ``out/reliance.json`` and ``out/reliance.md``; returns the
+    analysis. ``recorded_dir``: the checkpoint's own ``tfodom predict`` output, read for the
+    as-recorded row (the demo: one pass of the model over the test worlds fewer, ~30 s of its budget
+    with the LiDAR prior)."""
     from transfusionodom import predict
 
     module = predict.load_module(checkpoint)
     pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
                                    str(cache) if cache else None, progress=False)
     recorded = recorded_from_predictions(recorded_dir, data, list(pairs)) if recorded_dir is not None else None
-    res = analyse(module, pairs, recorded=recorded)
+    res = analyse(module, pairs, recorded=recorded, every=every)
     Path(out).mkdir(parents=True, exist_ok=True)
     write_text(Path(out) / "reliance.json", json.dumps(res, indent=2) + "\n")
     write_text(Path(out) / "reliance.md", markdown(res))
@@ -198,6 +209,6 @@ def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path |
 
 
 def run(args: argparse.Namespace) -> int:
-    res = reliance_report(args.checkpoint, args.data, args.seqs, args.out, args.cache)
+    res = reliance_report(args.checkpoint, args.data, args.seqs, args.out, args.cache, every=args.every)
     print(markdown(res) + "\n".join(summary_lines(res)))
     return 0

@@ -66,25 +66,66 @@ def cache_dir_for(cfg) -> Path:
 # --------------------------------------------------------------------------- fingerprints
 
 def _rel(p: Path, root: Path) -> str:
-    try:
-        return str(p.resolve().relative_to(root.resolve()))
-    except ValueError:
-        return str(p.resolve())
+    return _Resolver(root)(os.fspath(p))
+
+
+class _Resolver:
+    """``str(Path(p).resolve())`` relative to the resolved ``root`` (absolute when outside it), on
+    strings, with the resolved folders remembered. A sequence has thousands of files in a few
+    folders; with ``pathlib`` (a resolve, a ``relative_to`` and a sort of ``Path`` objects per file)
+    the two freshness checks of a training start took 17 s on 61,000 files (the 17 training and
+    validation worlds of the demo's development data, AMD EPYC)."""
+
+    def __init__(self, root):
+        self.root = os.path.realpath(os.fspath(root))
+        self.dirs: dict[str, str] = {}
+
+    def resolve(self, p: str, link: bool = False) -> str:
+        """``p`` resolved; its folder once per folder, the file itself only when it is a link."""
+        if link or os.path.basename(p) in ("", ".", ".."):
+            return os.path.realpath(p)
+        head, name = os.path.split(p)
+        parent = self.dirs.get(head)
+        if parent is None:
+            parent = self.dirs[head] = os.path.realpath(head or ".")
+        return os.path.join(parent, name)
+
+    def relative(self, full: str) -> str:
+        if full == self.root:
+            return "."
+        prefix = self.root.rstrip(os.sep) + os.sep
+        return full[len(prefix):] if full.startswith(prefix) else full
+
+    def __call__(self, p: str, link: bool = False) -> str:
+        return self.relative(self.resolve(p, link))
+
+
+def _parts_key(p: str) -> list[str]:
+    """The order ``sorted(Path(...))`` gives (by ``Path.parts``: the root, then the components), on strings."""
+    parts = [c for c in p.split(os.sep) if c and c != "."]
+    return [os.sep, *parts] if p.startswith(os.sep) else parts
 
 
 def fingerprint(files, root: Path) -> dict:
     """Hash of (path relative to ``root``, size, mtime_ns) of each file: changes when any input changes."""
+    import stat as stat_mod
+
     h = hashlib.sha1()
     total = 0
-    for p in sorted(Path(f) for f in files):
+    rel = _Resolver(root)
+    names = [os.fspath(f) for f in files]
+    for p in sorted(names, key=_parts_key):
         try:
-            st = p.stat()
+            st = os.lstat(p)
+            link = stat_mod.S_ISLNK(st.st_mode)
+            if link:
+                st = os.stat(p)
         except FileNotFoundError:
-            h.update(f"{_rel(p, root)}\0missing\n".encode())
+            h.update(f"{rel(p, link=True)}\0missing\n".encode())
             continue
         total += st.st_size
-        h.update(f"{_rel(p, root)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return {"sha1": h.hexdigest(), "files": len(files), "bytes": total}
+        h.update(f"{rel(p, link)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return {"sha1": h.hexdigest(), "files": len(names), "bytes": total}
 
 
 def file_groups(files, root: Path) -> list[dict]:
@@ -103,11 +144,20 @@ def file_groups(files, root: Path) -> list[dict]:
     return groups
 
 
-def expand_groups(groups: list[dict], root: Path) -> list[Path]:
-    out = []
+def expand_groups(groups: list[dict], root: Path) -> list[str]:
+    """The file paths a :func:`file_groups` description stands for (strings: a freshness check builds
+    tens of thousands)."""
+    out: list[str] = []
     for g in groups:
-        d = Path(g["dir"]) if os.path.isabs(g["dir"]) else root / g["dir"]
-        out += sorted(d.glob(f"*{g['suffix']}")) if "suffix" in g else [d / n for n in g["names"]]
+        d = g["dir"] if os.path.isabs(g["dir"]) else os.path.join(os.fspath(root), g["dir"])
+        if "suffix" in g:
+            try:
+                names = sorted(n for n in os.listdir(d) if n.endswith(g["suffix"]))   # as Path.glob("*.bin")
+            except (FileNotFoundError, NotADirectoryError):
+                names = []
+            out += [os.path.join(d, n) for n in names]
+        else:
+            out += [os.path.join(d, n) for n in g["names"]]
     return out
 
 
