@@ -166,6 +166,10 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
                     "Attention inside the fusion", "Which input the fused model follows",
                     "Scale, training and timings"):
         assert f"## {section}" in md
+    for s in split.test:                                               # the per-world error offset, computed
+        off = state["uncertainty"][s]["offset"]
+        assert set(off) == {"x", "y", "z", "roll", "pitch", "yaw"} and all(-1 <= v <= 1 for v in off.values())
+        assert f"- {s}: mean f2f error / its RMS (1 = a constant offset): x {off['x']:+.2f}" in md
     rel = json.loads((out / "reliance" / "reliance.json").read_text())
     assert list(rel["variants"]) == ["as recorded", "LiDAR still", "IMU at mean"]
     # 24 s of budget are long gone: the table reads one pair in RELIANCE_MAX_EVERY, and says so

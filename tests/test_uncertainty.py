@@ -160,3 +160,19 @@ def test_reliability_diagonal_for_calibrated_sigmas_and_report_table_states_the_
     unc = {"17": {"n": 20000, "calibrated": entry(loose), "raw": entry(good)}}
     _, lines = uncertainty_table(unc)
     assert "**no** (outside: x 1σ" in lines[0] and "**no**" in lines[1]
+
+
+def test_error_offset_tells_a_constant_bias_from_random_errors():
+    from transfusionodom.interpret.uncertainty import error_offset
+
+    rng = np.random.default_rng(0)
+    e = rng.normal(scale=1e-3, size=(4000, 6))
+    e[:, 3] += 5e-3                    # roll: a bias five times the noise
+    e[:, 4] = -2e-4                    # pitch: nothing but a (negative) bias
+    e[:, 5] = 0.0                      # yaw: no error at all
+    off = error_offset(e)
+    assert list(off) == ["x", "y", "z", "roll", "pitch", "yaw"]
+    assert all(abs(off[a]) < 0.05 for a in ("x", "y", "z"))
+    assert off["roll"] == pytest.approx(5 / np.sqrt(26), abs=0.02)      # mean / RMS = b / sqrt(b^2 + s^2)
+    assert off["pitch"] == pytest.approx(-1.0)
+    assert off["yaw"] == 0.0

@@ -50,6 +50,7 @@ def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
                   # per axis, calibrated (NN_sigma.txt) and raw (NN_sigma_raw.txt), for the report
                   "calibrated": {"inside": cal["inside"], "nll": cal["nll"]},
                   "raw": {"inside": cal["raw"]["inside"], "nll": cal["raw"]["nll"]} if cal.get("raw") else None,
+                  "offset": cal.get("offset"),
                   "drift": {k: drift[k] for k in ("inside_1x", "inside_2x", "final_error_m", "final_envelope_m")}
                   if drift else None}
     return res

@@ -246,6 +246,11 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                 lines.append(f"- {s}: the chained position error lies inside 1x / 2x the predicted drift envelope "
                              f"on {100 * d['inside_1x']:.0f} / {100 * d['inside_2x']:.0f} % of frames (end: error "
                              f"{d['final_error_m']:.2f} m, envelope {d['final_envelope_m']:.2f} m)")
+        for s, v in unc.items():
+            off = v.get("offset")
+            if off:
+                lines.append(f"- {s}: mean f2f error / its RMS (1 = a constant offset): "
+                             + ", ".join(f"{a} {x:+.2f}" for a, x in off.items()))
         imgs = []
         for s in unc:
             imgs += [(out / "uncertainty" / f"{s}_uncertainty.png", f"Sequence {s}: f2f error and predicted ±1σ"),
@@ -258,7 +263,11 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                "error and its window-accumulated f2g error together (paper eq. 19-21), so the raw exp(s) estimates "
                "their sum and is wider than the f2f error alone. The calibrated sigmas map it per axis through the "
                "checkpoint's calibration, fitted after training (`calibration.method`, default a monotone map from "
-               "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md).")
+               "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md). An axis whose mean "
+               "error is near +-1 of its RMS errs by an offset that stays through the world (for rotations: the "
+               "gyro's bias over the scan interval, which the network does not remove); a per-pair sigma cannot "
+               "cover offsets that differ between worlds, and the drift envelope, which treats the pairs as "
+               "independent, grows as the square root of their number where an offset's drift grows linearly.")
         body = "\n".join(lines) + why
         if table:
             body += ("\n\nPer axis, pooled over the test worlds (computed):\n\n" + table + "\n"

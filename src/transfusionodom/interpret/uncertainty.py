@@ -231,6 +231,18 @@ def _read_times(gt_dir: Path, seq: str, n: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- plots
+def error_offset(errors: np.ndarray) -> dict[str, float]:
+    """Per axis, the mean of a sequence's f2f errors as a fraction of their RMS (-1..1; 0 for errors
+    that change sign at random, +-1 for a constant offset such as an uncorrected gyro bias x the scan
+    interval). A per-pair sigma cannot cover an offset that differs between sequences, and the chained
+    drift envelope, which treats the pairs as independent, grows as the square root of their number
+    where an offset's drift grows linearly."""
+    e = np.asarray(errors, dtype=np.float64)
+    rms = np.sqrt(np.nanmean(e ** 2, axis=0))
+    mean = np.nanmean(e, axis=0)
+    return {a: float(m / r) if r > 0 else 0.0 for a, m, r in zip(AXES, mean, rms)}
+
+
 def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf: bool = False) -> dict:
     """Compute errors, sigmas and calibration of one sequence and write figures + data to ``out_dir``."""
     from transfusionodom.geometry import velo_from_cam
@@ -255,6 +267,7 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
     cal = calibration(err, sig)
     cal["seq"] = seq
     cal["raw"] = calibration(err, raw_sig) if raw_sig is not None else None
+    cal["offset"] = error_offset(err)
     traj_path = pred_dir / f"{seq}_traj_sigma.txt"
     cal["drift"] = None
     if traj_path.is_file():
