@@ -336,6 +336,8 @@ def test_fingerprint_on_strings_hashes_as_the_pathlib_one(tmp_path):
     groups = file_groups(velo + [root / "seq" / "poses.txt"], root)
     assert groups[-1] == {"dir": "seq/velodyne", "suffix": ".bin"}
     assert expand_groups(groups, root) == [str(p) for p in [root / "seq" / "poses.txt", *velo]]
+    linked = sorted((root / "linked").glob("*.bin"))                  # a group in a folder that is a link
+    assert file_groups(linked, root) == [{"dir": "seq/velodyne", "suffix": ".bin"}]   # as pathlib's resolve()
     before = fingerprint(velo, root)["sha1"]
     velo[2].write_bytes(b"changed")
     assert fingerprint(velo, root)["sha1"] != before

@@ -230,7 +230,6 @@ def _read_times(gt_dir: Path, seq: str, n: int) -> np.ndarray:
     return np.arange(n) * 0.1
 
 
-# ----------------------------------------------------------------------------- plots
 def error_offset(errors: np.ndarray) -> dict[str, float]:
     """Per axis, the mean of a sequence's f2f errors as a fraction of their RMS (-1..1; 0 for errors
     that change sign at random, +-1 for a constant offset such as an uncorrected gyro bias x the scan
@@ -243,6 +242,7 @@ def error_offset(errors: np.ndarray) -> dict[str, float]:
     return {a: float(m / r) if r > 0 else 0.0 for a, m, r in zip(AXES, mean, rms)}
 
 
+# ----------------------------------------------------------------------------- plots
 def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf: bool = False) -> dict:
     """Compute errors, sigmas and calibration of one sequence and write figures + data to ``out_dir``."""
     from transfusionodom.geometry import velo_from_cam

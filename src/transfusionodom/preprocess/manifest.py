@@ -66,7 +66,8 @@ def cache_dir_for(cfg) -> Path:
 # --------------------------------------------------------------------------- fingerprints
 
 def _rel(p: Path, root: Path) -> str:
-    return _Resolver(root)(os.fspath(p))
+    """``str(p.resolve())`` relative to the resolved ``root`` (a folder that is itself a link resolved too)."""
+    return _Resolver(root)(os.fspath(p), link=os.path.islink(p))
 
 
 class _Resolver:
