@@ -10,6 +10,13 @@ model holding the LiDAR still changed nothing). Measured on development worlds o
 (32 x 256 images, the demo's sensor), ICP alone with :data:`ITERATIONS` iterations gives 2-3 %
 t_rel; one iteration (identity association) 32-41 %, two 11-21 %. docs/training.md has the table.
 
+The first iteration starts from zero motion, so its residual threshold must exceed the largest
+motion of a pair: a plane facing the direction of travel is off by the whole step. With 1.0 m (the
+first version) the ICP stalled near zero forward motion on 4.9 % of the pairs of the development
+worlds (fastest pair 1.42 m, 14 m/s), with forward errors above 0.1 m, and that was the heavy tail of
+the fused model's forward error (issue 17). 3.0 m covers 30 m/s at 10 Hz (KITTI's highway drives run
+at about 25 m/s); the thresholds then halve down to 0.3 m.
+
 One iteration, for frame i's maps (a, n_a) and frame i+1's points p under the current estimate
 (R, t): each q = R p + t is projected into frame i's image with the pre-processing's spherical
 projection (H and W from the maps, ``fov_up`` / ``fov_down``), the pixel's point a and normal n
@@ -28,7 +35,7 @@ import torch
 
 LIDAR_PRIORS = ("none", "point_to_plane")
 ITERATIONS = 6
-MAX_RESIDUAL_M = (1.0, 0.5, 0.3)        # per iteration; the last value repeats
+MAX_RESIDUAL_M = (3.0, 1.5, 0.75, 0.4, 0.3)   # per iteration; the last value repeats
 MOMENT_SCALE_M = 10.0                   # q x n is in metres: scaled to ~ n for the solve
 DAMPING = 1e-3                          # times the identity, on the mean normal matrix
 POINT_STRIDE = 2                        # frame i+1 points used: every 2nd column
