@@ -138,7 +138,10 @@ def test_config_validates_the_calibration_keys():
     from transfusionodom.errors import UserError
 
     assert load_config(TINY).calibration.method == "isotonic"
-    for bad in ("calibration.method=platt", "calibration.fit_on=test", "calibration.bins=0"):
+    assert load_config(TINY).calibration.bias_axes == ["roll", "pitch"]
+    assert load_config(TINY, ["calibration.bias_axes=[]"]).calibration.bias_axes == []
+    for bad in ("calibration.method=platt", "calibration.fit_on=test", "calibration.bins=0",
+                "calibration.bias_axes=[heading]", "calibration.bias_axes=[roll,roll]"):
         with pytest.raises(UserError, match="calibration"):
             load_config(TINY, [bad])
 

@@ -35,6 +35,12 @@ training pair), and by ``tfodom calibrate`` for any checkpoint::
 (default ``--out``: ``CKPT`` itself, replaced atomically; the raw sigmas stay recoverable since
 only the map is stored). Checkpoints Lightning writes during training carry no calibration:
 a calibration is valid for the weights it was fitted with only.
+
+For a model with both priors (``model.lidar_prior`` and ``model.imu_prior=gyro``) the calibration
+also holds the gyro-bias estimate (:mod:`transfusionodom.bias`, ``calibration.bias_axes``;
+``"rotation_bias": {"axes": ["roll", "pitch"], "lidar_offset": [c_roll, c_pitch, c_yaw], "warmup": 50}``):
+the ICP's mean rotation error on the fit pairs. Prediction removes the estimate from each
+sequence's rotations, and the sigma map is fitted to the errors left after it.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from typing import Optional
 
 import numpy as np
 
+from transfusionodom.bias import ROTATION_AXES, RotationBias, fit_rotation_bias
 from transfusionodom.errors import UserError
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -155,10 +162,20 @@ class Calibration:
     method: str = "variance_scale"
     log_sigma_raw: Optional[list] = None      # isotonic: 6 lists of knots (increasing)
     log_sigma: Optional[list] = None          # isotonic: 6 lists, same lengths
+    rotation_bias: RotationBias = field(default_factory=RotationBias)   # the gyro-bias estimate (bias.py)
 
     @property
     def is_identity(self) -> bool:
-        return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0))
+        return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0)) \
+            and not self.rotation_bias.active
+
+    def correct(self, rel: np.ndarray, theta_lidar: Optional[np.ndarray]) -> np.ndarray:
+        """One sequence's relative poses (N, 4, 4) in order, with the gyro-bias estimate removed
+        (:mod:`transfusionodom.bias`) when the calibration has one and the LiDAR prior's rotations
+        (N, 3) are given (None: an ONNX model or no prior; ``rel`` unchanged)."""
+        if theta_lidar is None or not self.rotation_bias.active:
+            return rel
+        return self.rotation_bias.correct(rel, theta_lidar)
 
     def _apply_np(self, s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=np.float64)
@@ -197,6 +214,8 @@ class Calibration:
         else:
             d.update(log_sigma_raw=[[float(t) for t in a] for a in self.log_sigma_raw],
                      log_sigma=[[float(t) for t in a] for a in self.log_sigma])
+        if self.rotation_bias.active:
+            d["rotation_bias"] = self.rotation_bias.to_dict()
         return d
 
     @classmethod
@@ -205,7 +224,8 @@ class Calibration:
         if not d:
             return cls()
         method = d.get("method", "variance_scale")
-        common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method)
+        common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method,
+                      rotation_bias=RotationBias.from_dict(d.get("rotation_bias")))
         if method == "variance_scale":
             k = np.asarray(d["variance_scale"], dtype=np.float64)
             if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
@@ -233,27 +253,47 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
     return Calibration.from_dict(ckpt.get("calibration"))
 
 
-def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
-    """Raw f2f errors (N, 6) and raw sigmas (N, 6) of a model on a dataset of pairs.
+def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
+                           bias_axes=()) -> tuple[np.ndarray, np.ndarray, RotationBias]:
+    """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, and the gyro-bias
+    estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior).
 
-    ``pairs``: a dataset of window-of-1 dicts with ``inputs`` and ``f2f`` (a
-    :class:`~transfusionodom.data.windows.SequencePairs` or the trainer's ``val_pairs``).
-    Errors as :func:`transfusionodom.interpret.uncertainty.pair_errors` (m, rad; LiDAR frame).
+    ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
+    :class:`~transfusionodom.data.windows.SequencePairs`, a concatenation of them, or the trainer's
+    ``val_pairs``). Errors as :func:`transfusionodom.interpret.uncertainty.pair_errors` (m, rad;
+    LiDAR frame), after the bias estimate, which runs along each sequence in order.
     """
     from transfusionodom.interpret.uncertainty import pair_errors
     from transfusionodom.predict import model_pair_fn, predict_pairs
 
     if not len(pairs):
-        return np.zeros((0, 6)), np.zeros((0, 6))
+        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias()
     fn = model_pair_fn(module.eval().to(device), device)
-    truth = []
+    truth, keys = [], []
 
-    def with_truth(batch: dict):   # the project's prediction path, keeping each batch's true f2f
+    def with_truth(batch: dict):   # the project's prediction path, keeping each batch's truth and order
         truth.append(batch["f2f"].flatten(0, 1).double().numpy())
+        seq = batch.get("seq")
+        keys.extend(zip([str(x) for x in seq] if seq is not None else [""] * len(truth[-1]),
+                        [int(x) for x in batch["start"]] if "start" in batch else range(len(truth[-1]))))
         return fn(batch)
 
-    T, s = predict_pairs(pairs, with_truth, batch_size=batch_size, progress=False)
-    return pair_errors(T, np.concatenate(truth)), np.exp(0.5 * s.astype(np.float64))
+    T, s, lidar = predict_pairs(pairs, with_truth, batch_size=batch_size, progress=False, with_lidar=True)
+    gt = np.concatenate(truth)
+    bias = RotationBias()
+    if bias_axes and lidar is not None:
+        bias = fit_rotation_bias(lidar, gt, bias_axes)
+        for seq in dict.fromkeys(k[0] for k in keys):      # each sequence in its own order
+            idx = np.array(sorted((i for i, k in enumerate(keys) if k[0] == seq), key=lambda i: keys[i][1]))
+            T[idx] = bias.correct(T[idx], lidar[idx])
+    return pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias
+
+
+def bias_axes_of(module) -> list[str]:
+    """``calibration.bias_axes`` for a model with both priors (LiDAR ICP and gyro), else none."""
+    mcfg, ccfg = module.cfg.model, module.cfg.calibration
+    both = getattr(mcfg, "lidar_prior", "none") != "none" and getattr(mcfg, "imu_prior", "none") == "gyro"
+    return list(getattr(ccfg, "bias_axes", [])) if both else []
 
 
 def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
@@ -277,10 +317,12 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
-    e, sig = pair_errors_and_sigmas(module, pairs, batch_size)
+    e, sig, bias = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module))
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
-    return fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences)
+    cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences)
+    cal.rotation_bias = bias
+    return cal
 
 
 def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str | Path | None = None) -> Path:
@@ -321,7 +363,12 @@ def describe(cal: Calibration) -> str:
     f = ", ".join(f"{a} {lo:.3g}" if np.isclose(lo, hi) else f"{a} {lo:.3g}-{hi:.3g}"
                   for a, (lo, hi) in zip(AXES, cal.factors()))
     what = cal.family if cal.method == "variance_scale" else f"{len(cal.log_sigma_raw[0])} knots on x"
-    return f"{cal.method}: sigma x {f} ({what}, {cal.pairs} pairs of {', '.join(cal.sequences) or '?'})"
+    line = f"{cal.method}: sigma x {f} ({what}, {cal.pairs} pairs of {', '.join(cal.sequences) or '?'})"
+    b = cal.rotation_bias
+    if b.active:
+        line += ("; gyro bias estimated from the ICP on " + ", ".join(ROTATION_AXES[a] for a in b.axes)
+                 + " (ICP offset " + ", ".join(f"{1e6 * b.lidar_offset[a]:+.0f}" for a in b.axes) + " urad)")
+    return line
 
 
 # --------------------------------------------------------------------------- CLI

@@ -162,6 +162,9 @@ class CalibrationConfig:
     method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
     fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
     bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
+    # models with both priors: rotation axes whose gyro bias is estimated from the ICP along each
+    # sequence and removed (transfusionodom.bias); [] turns it off
+    bias_axes: list = field(default_factory=lambda: ["roll", "pitch"])
 
 
 @dataclass
@@ -273,6 +276,9 @@ def validate(cfg: Config, where: str = "config") -> None:
         raise UserError(f"data.modalities {cfg.data.modalities} must be a non-empty subset of {MODALITIES}", where)
     if cfg.calibration.bins < 1:
         raise UserError(f"calibration.bins={cfg.calibration.bins} must be >= 1", where)
+    axes = list(cfg.calibration.bias_axes)
+    if any(a not in ("roll", "pitch", "yaw") for a in axes) or len(set(axes)) != len(axes):
+        raise UserError(f"calibration.bias_axes={axes} must be distinct names among roll, pitch, yaw", where)
     if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
         raise UserError("model.token_grids must be four [h, w] pairs", where)
     if cfg.model.widths and len(cfg.model.widths) != 4:

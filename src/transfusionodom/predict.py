@@ -43,7 +43,8 @@ RAW_NOTE = "# raw network sigmas exp(s/2), before the checkpoint's calibration (
 CAL_NOTE = "# calibrated, {method}: sigma / raw sigma per axis = {factors}\n"
 
 # (batch) -> relative poses (B, 4, 4) float64, log-variances (B, 6)
-PairFn = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
+# (batch) -> relative poses (B, 4, 4), log-variances (B, 6)[, the LiDAR prior's rotation (B, 3) or None]
+PairFn = Callable[[dict], tuple]
 
 
 def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
@@ -73,6 +74,8 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     ``"auto"``: bf16 where the device runs it natively, fp16 on older GPUs, else fp32
     (:func:`transfusionodom.precision.inference_precision`). ``compile`` wraps that network in
     ``torch.compile`` (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
+    The third output is the ICP prior's rotation (B, 3) (``model.lidar_prior``; None without it), the
+    reference of the gyro-bias estimate (:mod:`transfusionodom.bias`).
     """
     from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.precision import announce, inference_precision
@@ -95,16 +98,18 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
         with torch.autocast(device_type=dev.type, dtype=low or torch.bfloat16, enabled=low is not None):
             out = net(inputs)
         T, s = module.pairs_from_output(out)
-        return T.cpu(), s.cpu()
+        lidar = out.get("lidar_prior")
+        return T.cpu(), s.cpu(), None if lidar is None else lidar[:, 3:].float().cpu()
 
     return fn
 
 
 def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict",
-                  progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                  progress: bool = True, with_lidar: bool = False) -> tuple:
     """Every pair of a :class:`~transfusionodom.data.windows.SequencePairs` in order.
 
-    Returns relative poses (N-1, 4, 4) float64 and log-variances (N-1, 6).
+    Returns relative poses (N-1, 4, 4) float64 and log-variances (N-1, 6); with ``with_lidar`` also
+    the LiDAR prior's rotations (N-1, 3) (None when ``fn`` gives none: no prior, or ONNX).
     """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -112,12 +117,16 @@ def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict"
     from transfusionodom.data.windows import collate_windows
 
     loader = DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows)
-    Ts, ss = [], []
+    Ts, ss, ls = [], [], []
     for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
-        T, s = fn(batch)
+        T, s, *lidar = fn(batch)
         Ts.append(T.double().numpy())
         ss.append(s.float().numpy())
-    return np.concatenate(Ts), np.concatenate(ss)
+        ls.append(lidar[0] if lidar else None)
+    rel, s = np.concatenate(Ts), np.concatenate(ss)
+    if not with_lidar:
+        return rel, s
+    return rel, s, None if any(x is None for x in ls) else np.concatenate([x.double().numpy() for x in ls])
 
 
 def sigma_text(s: np.ndarray, note: str = "") -> str:
@@ -227,7 +236,10 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
     made: list[Path] = []          # files this call created: removed again if it fails half-way
     try:
         for seq in seqs:
-            rel, s = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress)
+            rel, s, lidar = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress,
+                                          with_lidar=True)
+            if calibration is not None:
+                rel = calibration.correct(rel, lidar)   # the gyro-bias estimate (transfusionodom.bias)
             poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
             Tr = _calib_tr(data, seq)
             if Tr is not None:
@@ -315,6 +327,9 @@ class Predictor:
         self._imu = np.zeros((0, 7))
         self.pose = np.eye(4)
         self.covariance = np.zeros((6, 6))
+        from transfusionodom.bias import StreamingBias
+
+        self._bias = StreamingBias(self.calibration.rotation_bias)   # the gyro-bias estimate, restarted
 
     def _maps(self, scan: np.ndarray) -> dict[str, np.ndarray]:
         from transfusionodom.preprocess import scan_maps
@@ -369,10 +384,12 @@ class Predictor:
         if not time > self._prev_time:
             raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
         win, ok = self._imu_window(self._prev_time, time)
-        T, s = self._fn({"inputs": self._inputs(cur, win)})
+        T, s, *lidar = self._fn({"inputs": self._inputs(cur, win)})
         from transfusionodom import covariance
 
         rel = T[0].double().numpy()
+        if lidar and lidar[0] is not None:
+            rel = self._bias.correct(rel, lidar[0][0].double().numpy())
         s_raw = s[0].double().numpy()
         s_cal = self.calibration.apply_log_var(s_raw)
         self.covariance = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance)[-1]

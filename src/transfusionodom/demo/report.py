@@ -265,7 +265,9 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                "checkpoint's calibration, fitted after training (`calibration.method`, default a monotone map from "
                "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md). An axis whose mean "
                "error is near +-1 of its RMS errs by an offset that stays through the world (for rotations: the "
-               "gyro's bias over the scan interval, which the network does not remove); a per-pair sigma cannot "
+               "gyro's bias over the scan interval; the prediction removes a running estimate of it, from the "
+               "model's own ICP, on the axes of `calibration.bias_axes`, roll and pitch by default, and not on "
+               "yaw, where the ICP's own offset varies as much between worlds); a per-pair sigma cannot "
                "cover offsets that differ between worlds, and the drift envelope, which treats the pairs as "
                "independent, grows as the square root of their number where an offset's drift grows linearly.")
         body = "\n".join(lines) + why

@@ -1,0 +1,137 @@
+"""The gyro's bias, estimated from the LiDAR along a sequence (issue 17; not in the paper).
+
+Why: with the gyro prior the fused model's roll and pitch errors are mostly a constant per
+sequence, the simulated gyro's bias (5e-4 rad/s per axis at start, 50 urad a pair at 10 Hz)
+integrated over the pair, which a network that sees one pair cannot tell from motion. On the
+development worlds the mean of a world's roll / pitch error was 0.86-0.95 of its RMS in 8 of 10
+world-axis cases (docs/interpretability.md), so a per-pair sigma fitted on other worlds was too
+narrow for one world and too wide for the next. A LiDAR-inertial filter estimates that bias as a
+state; this is the simplest such estimate.
+
+The model's own ICP (``model.lidar_prior``) measures each pair's rotation without the gyro, noisy
+(150-330 urad RMS a pair on roll and pitch) but with a small, steady offset of its own. For pair k of
+a sequence the bias estimate is
+
+    b_k = mean_{j<k} (theta(rel_j) - theta_icp_j) + c        (0 for the first ``warmup`` pairs)
+
+with ``theta`` the small-angle rotation vector of the predicted relative rotation (the ICP's
+convention, vee of the antisymmetric part), ``c`` the ICP's mean rotation error on the fit pairs
+(``theta_icp - theta_true``), and only the pairs before k (the estimate is causal, as a streaming
+filter's). The corrected relative pose is ``rel_k`` with its rotation times ``exp(-b_k)`` on the
+chosen axes (``calibration.bias_axes``; roll and pitch by default: the ICP's yaw error has a
+per-world mean as large as the gyro's bias, measured below).
+
+Measured on the dev worlds 17-20 (seed 5151) with the demo's fused model (300 steps), ``c`` from
+the 16 training worlds: roll error RMS per world 86/73/67/38 -> 44/41/45/39 urad, pitch 117/72/78/130
+-> 59/41/50/67; correcting yaw as well took world 19's yaw from 87 to 160 urad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+ROTATION_AXES = ("roll", "pitch", "yaw")
+WARMUP = 50          # pairs before the first correction (5 s at 10 Hz)
+
+
+def small_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3) vee of the antisymmetric part (the ICP prior's theta)."""
+    return 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+
+
+def _exp(theta: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(theta).as_matrix()
+
+
+@dataclass
+class RotationBias:
+    """Causal per-sequence bias estimate of the predicted rotations (module docstring)."""
+
+    axes: list = field(default_factory=list)          # indices into ROTATION_AXES
+    lidar_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))   # c (rad)
+    warmup: int = WARMUP
+
+    @property
+    def active(self) -> bool:
+        return bool(self.axes)
+
+    def estimates(self, rel: np.ndarray, theta_lidar: np.ndarray) -> np.ndarray:
+        """Relative poses (N, 4, 4) and the ICP's rotations (N, 3) of one sequence in order ->
+        (N, 3) the bias estimate b_k used for pair k (zero on the axes not corrected)."""
+        d = small_angle(np.asarray(rel)[:, :3, :3]) - np.asarray(theta_lidar, dtype=np.float64)
+        n = len(d)
+        b = np.zeros((n, 3))
+        if n > 1:
+            b[1:] = np.cumsum(d, 0)[:-1] / np.arange(1, n)[:, None] + self.lidar_offset
+        b[: self.warmup] = 0.0
+        keep = np.zeros(3, bool)
+        keep[list(self.axes)] = True
+        b[:, ~keep] = 0.0
+        return b
+
+    def correct(self, rel: np.ndarray, theta_lidar: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) relative poses with the bias estimate removed from their rotations."""
+        rel = np.array(rel, dtype=np.float64)
+        if not self.active or not len(rel):
+            return rel
+        b = self.estimates(rel, theta_lidar)
+        rel[:, :3, :3] = rel[:, :3, :3] @ _exp(-b)
+        return rel
+
+    def to_dict(self) -> Optional[dict]:
+        if not self.active:
+            return None
+        return {"axes": [ROTATION_AXES[a] for a in self.axes], "lidar_offset": [float(v) for v in self.lidar_offset],
+                "warmup": int(self.warmup)}
+
+    @classmethod
+    def from_dict(cls, d: Optional[dict]) -> "RotationBias":
+        if not d:
+            return cls()
+        names = list(d.get("axes", []))
+        bad = [a for a in names if a not in ROTATION_AXES]
+        c = np.asarray(d.get("lidar_offset", [0, 0, 0]), dtype=np.float64)
+        if bad or c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"rotation_bias needs axes among {', '.join(ROTATION_AXES)} and 3 finite lidar_offset values")
+        return cls([ROTATION_AXES.index(a) for a in names], c, int(d.get("warmup", WARMUP)))
+
+
+class StreamingBias:
+    """The same estimate one pair at a time (the streaming ``Predictor``)."""
+
+    def __init__(self, bias: RotationBias):
+        self.bias = bias
+        self.reset()
+
+    def reset(self) -> None:
+        self.sum = np.zeros(3)
+        self.count = 0
+
+    def correct(self, rel: np.ndarray, theta_lidar: np.ndarray) -> np.ndarray:
+        """One relative pose (4, 4) and its ICP rotation (3,) -> the corrected pose; updates the sums."""
+        rel = np.array(rel, dtype=np.float64)
+        if not self.bias.active:
+            return rel
+        d = small_angle(rel[:3, :3]) - np.asarray(theta_lidar, dtype=np.float64)
+        if self.count >= max(self.bias.warmup, 1):
+            b = np.zeros(3)
+            axes = list(self.bias.axes)
+            b[axes] = (self.sum / self.count + self.bias.lidar_offset)[axes]
+            rel[:3, :3] = rel[:3, :3] @ _exp(-b)
+        self.sum += d
+        self.count += 1
+        return rel
+
+
+def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmup: int = WARMUP) -> RotationBias:
+    """The ICP's mean rotation error ``c`` on fit pairs ((N, 3) ICP rotations, (N, 4, 4) true relative
+    poses) and the axes to correct (names or indices)."""
+    idx = [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in axes]
+    err = np.asarray(theta_lidar, dtype=np.float64) - small_angle(np.asarray(rel_true)[:, :3, :3])
+    c = err.mean(0) if len(err) else np.zeros(3)
+    return RotationBias(idx, c, int(warmup))

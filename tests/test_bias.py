@@ -1,0 +1,146 @@
+"""The gyro-bias estimate from the LiDAR (transfusionodom.bias): a known bias is found and removed,
+the streaming form equals the batch one, it travels in the checkpoint's calibration, and
+calibrate_module fits it for a model with both priors only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from transfusionodom.bias import RotationBias, StreamingBias, fit_rotation_bias, small_angle
+from transfusionodom.calibration import Calibration
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "configs" / "tiny.yaml"
+BIAS = np.array([4e-5, -6e-5, 3e-5])          # rad a pair: roll, pitch, yaw
+ICP_OFFSET = np.array([-1e-5, -5e-5, 2e-5])   # the ICP's own mean error
+
+
+def _sequence(rng, n):
+    """True relative poses, the gyro-driven prediction (true times exp(bias + noise)) and the ICP's
+    rotation (true + offset + noise 10x larger), as the fused model and its prior give them."""
+    true = np.tile(np.eye(4), (n, 1, 1))
+    true[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, [0.002, 0.002, 0.02], (n, 3))).as_matrix()
+    true[:, 0, 3] = 1.0
+    pred = true.copy()
+    pred[:, :3, :3] = true[:, :3, :3] @ Rotation.from_rotvec(BIAS + rng.normal(0, 2e-5, (n, 3))).as_matrix()
+    icp = small_angle(true[:, :3, :3]) + ICP_OFFSET + rng.normal(0, 2e-4, (n, 3))
+    return true, pred, icp
+
+
+def _rot_err(pred, true):
+    return small_angle(np.einsum("nji,njk->nik", true[:, :3, :3], pred[:, :3, :3]))
+
+
+def test_a_known_gyro_bias_is_found_from_the_icp_and_removed_on_the_chosen_axes():
+    rng = np.random.default_rng(0)
+    fit_true, _, fit_icp = _sequence(rng, 2000)           # fit pairs: another sequence, same sensors
+    bias = fit_rotation_bias(fit_icp, fit_true, ["roll", "pitch"], warmup=50)
+    assert np.allclose(bias.lidar_offset, ICP_OFFSET, atol=1.5e-5)
+    true, pred, icp = _sequence(rng, 1500)
+    before, after = _rot_err(pred, true)[50:], _rot_err(bias.correct(pred, icp), true)[50:]
+    assert np.allclose(before.mean(0), BIAS, atol=3e-6)
+    assert np.all(np.abs(after.mean(0)[:2]) < 1.5e-5)                    # roll, pitch: bias gone
+    rms = lambda e: np.sqrt((e ** 2).mean(0))                            # noqa: E731
+    assert np.all(rms(after[:, :2]) < 3e-5) and np.all(rms(before[:, :2]) > 4.4e-5)   # noise 2e-5 a pair
+    assert np.allclose(after[:, 2], before[:, 2])                        # yaw left alone
+    assert np.allclose(bias.correct(pred, icp)[:50], pred[:50])          # nothing before the warm-up
+    assert np.allclose(bias.correct(pred, icp)[:, :3, 3], pred[:, :3, 3])  # translations untouched
+    # causal: pair k's correction does not change when later pairs change
+    cut = bias.correct(pred[:300], icp[:300])
+    assert np.allclose(cut, bias.correct(pred, icp)[:300])
+    assert np.allclose(RotationBias().correct(pred, icp), pred)          # inactive: identity
+
+
+def test_streaming_estimate_equals_the_batch_one():
+    rng = np.random.default_rng(1)
+    true, pred, icp = _sequence(rng, 120)
+    bias = RotationBias([0, 1, 2], ICP_OFFSET, warmup=10)
+    stream = StreamingBias(bias)
+    one = np.stack([stream.correct(pred[k], icp[k]) for k in range(len(pred))])
+    assert np.abs(one - bias.correct(pred, icp)).max() < 1e-12
+    stream.reset()
+    assert np.allclose(stream.correct(pred[0], icp[0]), pred[0]) and stream.count == 1
+
+
+def test_the_bias_travels_in_the_calibration_dict_and_bad_entries_are_refused():
+    cal = Calibration(np.full(6, 2.0), rotation_bias=RotationBias([0, 1], ICP_OFFSET, 40))
+    d = cal.to_dict()
+    assert d["rotation_bias"] == {"axes": ["roll", "pitch"], "lidar_offset": list(ICP_OFFSET), "warmup": 40}
+    back = Calibration.from_dict(d)
+    assert back.rotation_bias.axes == [0, 1] and back.rotation_bias.warmup == 40
+    assert np.allclose(back.rotation_bias.lidar_offset, ICP_OFFSET)
+    assert not back.is_identity and not Calibration(rotation_bias=RotationBias([2])).is_identity
+    assert "rotation_bias" not in Calibration().to_dict() and Calibration.from_dict({}).is_identity
+    rel = np.tile(np.eye(4), (3, 1, 1))
+    assert back.correct(rel, None) is rel                               # ONNX / no prior: unchanged
+    for bad in ({"axes": ["heading"]}, {"axes": ["roll"], "lidar_offset": [0, 0]},
+                {"axes": ["roll"], "lidar_offset": [0, float("nan"), 0]}):
+        with pytest.raises(ValueError, match="rotation_bias"):
+            Calibration.from_dict(dict(d, rotation_bias=bad))
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory):
+    sim = pytest.importorskip("transfusionodom.sim.simulate", reason="simulator not available")
+    out = tmp_path_factory.mktemp("sim") / "data"
+    sim.simulate(out, seqs=("00",), frames=14, seed=5, columns=512, workers=1)
+    return out
+
+
+def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(sim_data, tmp_path):
+    from transfusionodom.calibration import calibrate_module
+    from transfusionodom.config import load_config
+    from transfusionodom.predict import Predictor, model_pair_fn, predict_dataset, predict_pairs, sequence_pairs
+    from transfusionodom.train.module import OdometryModule
+
+    torch.manual_seed(0)
+    both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"])).eval()
+    pairs = sequence_pairs(both.cfg, {}, sim_data, ["00"], None, 1, False, False)["00"]
+    cal = calibrate_module(both, pairs, ["00"])
+    assert cal.rotation_bias.axes == [0, 1]                     # calibration.bias_axes' default
+    rel, _, lidar = predict_pairs(pairs, model_pair_fn(both), progress=False, with_lidar=True)
+    gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
+    assert np.allclose(cal.rotation_bias.lidar_offset, (lidar - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
+    # tfodom predict removes the estimate: the written trajectory is the corrected chain
+    cal.rotation_bias.warmup = 3
+    both.calibration = cal
+    out = predict_dataset(both.cfg, {}, sim_data, ["00"], tmp_path / "p", model_pair_fn(both), progress=False,
+                          calibration=cal)
+    from transfusionodom import geometry
+    from transfusionodom.io.formats import read_poses
+
+    poses, _ = read_poses(out["00"])
+    expect = cal.rotation_bias.correct(rel, lidar)
+    assert np.abs(expect - rel).max() > 1e-6
+    velo = geometry.velo_from_cam(poses, _tr(sim_data))
+    written = np.einsum("nji,njk->nik", velo[:-1], velo[1:])        # R^T of pose k times pose k+1
+    written[:, :3, 3] = np.einsum("nji,nj->ni", velo[:-1, :3, :3], velo[1:, :3, 3] - velo[:-1, :3, 3])
+    assert np.abs(written[:, :3, :3] - expect[:, :3, :3]).max() < 1e-5
+    # the streaming Predictor applies the same estimate pair by pair
+    from transfusionodom.io.sources import open_sequence
+
+    seq = open_sequence("kitti", sim_data, "00")
+    p = Predictor(both, precision="fp32")
+    rels = []
+    for i in range(len(seq)):
+        t_prev = seq.times[i - 1] if i else -np.inf
+        r = p.step(seq.scan(i), seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])], seq.times[i])
+        if i:
+            rels.append(r.relative)
+    assert p._bias.count == len(rels)
+    # the causal IMU filter differs slightly from the offline one at the window ends (test_predict)
+    assert np.abs(np.stack(rels)[:, :3, :3] - expect[:, :3, :3]).max() < 0.05
+    # a model with the LiDAR prior alone gets no bias estimate
+    lidar = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane"])).eval()
+    assert not calibrate_module(lidar, pairs, ["00"]).rotation_bias.active
+
+
+def _tr(data):
+    from transfusionodom.predict import _calib_tr
+
+    return _calib_tr(data, "00")
