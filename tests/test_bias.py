@@ -105,7 +105,18 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     assert cal.rotation_bias.axes == [0, 1]                     # calibration.bias_axes' default
     rel, _, lidar = predict_pairs(pairs, model_pair_fn(both), progress=False, with_lidar=True)
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
-    assert np.allclose(cal.rotation_bias.lidar_offset, (lidar - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
+    assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
+    # the trainer measures the ICP's offset without the network, on every pair: the same numbers
+    from transfusionodom.bias import icp_rotation_offset
+
+    c, n = icp_rotation_offset(pairs, both.model.fov)
+    assert n == len(pairs) and np.allclose(c, cal.rotation_bias.lidar_offset, atol=1e-7)
+    moved = calibrate_module(both, pairs, ["00"], lidar_offset=c + 1e-3)
+    assert np.allclose(moved.rotation_bias.lidar_offset, c + 1e-3)
+    # the sigma map reads the ICP's Gauss-Newton sigmas (calibration.icp_feature)
+    assert cal.needs_icp and np.asarray(cal.icp_weights).shape == (6, 3)
+    with pytest.raises(ValueError, match="ICP"):
+        cal.apply_log_var(np.zeros((2, 6)))
     # tfodom predict removes the estimate: the written trajectory is the corrected chain
     cal.rotation_bias.warmup = 3
     both.calibration = cal
@@ -115,7 +126,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     from transfusionodom.io.formats import read_poses
 
     poses, _ = read_poses(out["00"])
-    expect = cal.rotation_bias.correct(rel, lidar)
+    expect = cal.rotation_bias.correct(rel, lidar["theta"])
     assert np.abs(expect - rel).max() > 1e-6
     velo = geometry.velo_from_cam(poses, _tr(sim_data))
     written = np.einsum("nji,njk->nik", velo[:-1], velo[1:])        # R^T of pose k times pose k+1
@@ -137,7 +148,8 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     assert np.abs(np.stack(rels)[:, :3, :3] - expect[:, :3, :3]).max() < 0.05
     # a model with the LiDAR prior alone gets no bias estimate
     lidar = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane"])).eval()
-    assert not calibrate_module(lidar, pairs, ["00"]).rotation_bias.active
+    alone = calibrate_module(lidar, pairs, ["00"])
+    assert not alone.rotation_bias.active and alone.needs_icp
 
 
 def _tr(data):

@@ -278,3 +278,8 @@ def test_validation_epochs_are_paid_from_the_training_time():
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=2) == pytest.approx(4 * one + 2 * 399 * 1.2 / 96)
     assert validation_cost_s(data, 1.2, 32, 0) == 0.0                    # no validation, no calibration
     assert validation_cost_s(SimpleNamespace(), 1.2, 32, 8) == 0.0       # a data module without validation
+    # a model with both priors: one ICP pass over every training and validation pair
+    data.train_pairs = [0] * 4784
+    with_icp = validation_cost_s(data, 1.2, 32, 4, calibrated=2, icp=True)
+    assert with_icp == pytest.approx(4 * one + 2 * 399 * 1.2 / 96 + 0.15 * (4784 + 399) * 1.2 / 32)
+    assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, icp=True) == pytest.approx(4 * one)

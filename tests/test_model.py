@@ -422,7 +422,8 @@ def test_solve_spd_equals_torch_solve():
     torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])
 
 
-def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=(3.0, -25.0)):
+def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=(3.0, -25.0),
+               box=((-12.0, -7.0, -1.7), (18.0, 9.0, 3.5))):
     """Vertex and normal maps (3, H, W) of a sensor at pose (R, t) inside a box room (every motion
     observable): one ray per pixel centre, the first wall hit, in the sensor's frame."""
     import math
@@ -437,8 +438,8 @@ def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=
     el, az = torch.meshgrid(elev, azim, indexing="ij")
     d = torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], 0).reshape(3, -1)   # sensor frame
     dw = R @ d                                                      # room frame
-    lo = torch.tensor([-12.0, -7.0, -1.7], dtype=torch.float64)
-    hi = torch.tensor([18.0, 9.0, 3.5], dtype=torch.float64)
+    lo = torch.tensor(box[0], dtype=torch.float64)
+    hi = torch.tensor(box[1], dtype=torch.float64)
     with torch.no_grad():
         lam = torch.where(dw > 0, (hi[:, None] - t[:, None]) / dw, (lo[:, None] - t[:, None]) / dw)
         lam = torch.where(dw.abs() < 1e-12, torch.full_like(lam, float("inf")), lam).min(0).values
@@ -489,6 +490,30 @@ def test_projective_icp_follows_a_fast_pair_whose_step_exceeds_a_small_first_thr
     assert abs(float(stalled[0, 0]) - 2.5) > 0.3
 
 
+def test_icp_gauss_newton_sigma_grows_on_the_axis_a_corridor_leaves_free():
+    """In the room every axis is pinned; in a corridor whose end walls are out of range (120 m) the
+    forward axis is not (the ICP misses the 0.8 m step), and the ICP's Gauss-Newton sigma on x,
+    against the lateral one, says so."""
+    from transfusionodom.model.lidar_prior import projective_icp
+
+    t = torch.tensor([0.8, 0.05, 0.0], dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    sig = {}
+    for name, box in (("room", ((-12.0, -7.0, -1.7), (18.0, 9.0, 3.5))),
+                      ("corridor", ((-500.0, -4.0, -1.7), (500.0, 4.0, 3.5)))):
+        v0, n0 = _room_scan(eye, torch.zeros(3, dtype=torch.float64), box=box)
+        v1, n1 = _room_scan(eye, t, box=box)
+        motion, sig[name] = projective_icp(torch.cat([v0, v1])[None], torch.cat([n0, n1])[None], 3.0, -25.0,
+                                           with_sigma=True)
+        assert torch.isfinite(sig[name]).all() and (sig[name] > 0).all()
+        assert motion.shape == sig[name].shape == (1, 6)
+    ratio = {k: float(v[0, 0] / v[0, 1]) for k, v in sig.items()}   # forward over lateral
+    assert ratio["corridor"] > 10 and ratio["corridor"] > 5 * ratio["room"]   # forward: free in the corridor
+    # without the flag the prior is the motion alone (what the head reads)
+    v0, n0 = _room_scan(eye, torch.zeros(3, dtype=torch.float64))
+    assert projective_icp(torch.cat([v0, v0])[None], torch.cat([n0, n0])[None], 3.0, -25.0).shape == (1, 6)
+
+
 def test_lidar_prior_model_adds_the_icp_motion_and_needs_normals():
     from transfusionodom.errors import UserError
 
@@ -500,7 +525,7 @@ def test_lidar_prior_model_adds_the_icp_motion_and_needs_normals():
         model.head.translation.weight.zero_()        # the decoder's part is zero: the gain's part alone
         out = model(inputs)
     # gain 1 at the start: the prediction is the prior
-    assert out["lidar_prior"].shape == (2, 6)
+    assert out["lidar_prior"].shape == out["lidar_prior_sigma"].shape == (2, 6)
     torch.testing.assert_close(out["translation"], out["lidar_prior"][:, :3])
     with pytest.raises(UserError, match="normal"):
         model_from_config(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "data.modalities=[vertex,imu]"]))

@@ -128,10 +128,37 @@ class StreamingBias:
         return rel
 
 
-def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmup: int = WARMUP) -> RotationBias:
+def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmup: int = WARMUP,
+                      lidar_offset: Optional[np.ndarray] = None) -> RotationBias:
     """The ICP's mean rotation error ``c`` on fit pairs ((N, 3) ICP rotations, (N, 4, 4) true relative
-    poses) and the axes to correct (names or indices)."""
+    poses), or ``lidar_offset`` when given (:func:`icp_rotation_offset`), and the axes to correct
+    (names or indices)."""
     idx = [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in axes]
+    if lidar_offset is not None:
+        return RotationBias(idx, np.asarray(lidar_offset, dtype=np.float64), int(warmup))
     err = np.asarray(theta_lidar, dtype=np.float64) - small_angle(np.asarray(rel_true)[:, :3, :3])
     c = err.mean(0) if len(err) else np.zeros(3)
     return RotationBias(idx, c, int(warmup))
+
+
+def icp_rotation_offset(pairs, fov: tuple[float, float], batch_size: int = 64) -> tuple[np.ndarray, int]:
+    """The ICP's mean rotation error ``mean(theta_icp - theta_true)`` (3,) (rad) over a dataset of
+    window-of-1 pairs with ``inputs`` and ``f2f``, and the number of pairs. The ICP has no learned
+    weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
+    training and validation pair. ``fov``: (fov_up, fov_down) of the range images (the model's)."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from transfusionodom.data.windows import collate_windows
+    from transfusionodom.model.lidar_prior import projective_icp
+    from transfusionodom.train.module import flatten_inputs
+
+    total, n = np.zeros(3), 0
+    with torch.no_grad():
+        for batch in DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows):
+            x = flatten_inputs(batch["inputs"])
+            theta = projective_icp(x["vertex"], x["normal"], *fov)[:, 3:].double().numpy()
+            true = small_angle(batch["f2f"].flatten(0, 1).double().numpy()[:, :3, :3])
+            total += (theta - true).sum(0)
+            n += len(theta)
+    return (total / max(n, 1)), n

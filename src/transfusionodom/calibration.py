@@ -96,6 +96,46 @@ def fit_variance_scales(errors: np.ndarray, sigmas: np.ndarray, family: str = "g
     return np.maximum(k, 1e-12)
 
 
+def fit_icp_score(errors: np.ndarray, sigmas: np.ndarray, icp_sigmas: np.ndarray) -> list[list[float]]:
+    """Per axis ``w = (a, b, c)`` of the score ``log sigma_s = a + b log sigma_raw + c log sigma_icp``
+    by Gaussian maximum likelihood of ``errors`` (N, 6) (BFGS from ``(log RMS e, 0, 0)``, a small ridge
+    on b and c). ``icp_sigmas``: the ICP's Gauss-Newton sigmas of the same pairs (``lidar_prior``)."""
+    from scipy.optimize import minimize
+
+    e, s, g = (np.asarray(x, dtype=np.float64) for x in (errors, sigmas, icp_sigmas))
+    if not (e.shape == s.shape == g.shape and e.ndim == 2):
+        raise ValueError(f"errors {e.shape}, sigmas {s.shape}, icp sigmas {g.shape} must all be (N, D)")
+    W = []
+    for j in range(e.shape[1]):
+        ok = _ok_rows(e[:, j], s[:, j]) & np.isfinite(g[:, j]) & (g[:, j] > 0)
+        if ok.sum() < 3:
+            W.append([0.0, 1.0, 0.0])
+            continue
+        F = np.stack([np.ones(ok.sum()), np.log(s[ok, j]), np.log(g[ok, j])], 1)
+        F0 = F.mean(0)
+        F0[0] = 0.0
+        Fc = F - F0                                    # centred features: a well-conditioned fit
+        e2 = e[ok, j] ** 2
+
+        def nll(w):
+            ls = Fc @ w
+            q = e2 * np.exp(-2.0 * ls)
+            return np.mean(ls + 0.5 * q) + 1e-4 * (w[1] ** 2 + w[2] ** 2), \
+                np.r_[np.mean(1.0 - q), np.mean(Fc[:, 1] * (1 - q)), np.mean(Fc[:, 2] * (1 - q))] \
+                + 2e-4 * np.r_[0.0, w[1], w[2]]
+
+        w0 = np.array([0.5 * np.log(max(e2.mean(), 1e-300)), 0.0, 0.0])
+        w = minimize(nll, w0, jac=True, method="BFGS").x
+        W.append([float(w[0] - w[1] * F0[1] - w[2] * F0[2]), float(w[1]), float(w[2])])
+    return W
+
+
+def icp_score_log_sigma(weights, log_sigma: np.ndarray, log_icp: np.ndarray) -> np.ndarray:
+    """(..., 6) raw log sigmas and ICP log sigmas -> the score's log sigmas (:func:`fit_icp_score`)."""
+    W = np.asarray(weights, dtype=np.float64)                     # (6, 3)
+    return W[:, 0] + W[:, 1] * log_sigma + W[:, 2] * log_icp
+
+
 def _ok_rows(e: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.isfinite(e) & np.isfinite(s) & (s > 0)
 
@@ -163,6 +203,7 @@ class Calibration:
     log_sigma_raw: Optional[list] = None      # isotonic: 6 lists of knots (increasing)
     log_sigma: Optional[list] = None          # isotonic: 6 lists, same lengths
     rotation_bias: RotationBias = field(default_factory=RotationBias)   # the gyro-bias estimate (bias.py)
+    icp_weights: Optional[list] = None        # 6 x (a, b, c): the map reads a + b log sigma + c log sigma_icp
 
     @property
     def is_identity(self) -> bool:
@@ -186,17 +227,35 @@ class Calibration:
             out[..., j] = 2.0 * isotonic_log_sigma(0.5 * s[..., j], self.log_sigma_raw[j], self.log_sigma[j])
         return out
 
-    def apply_log_var(self, s):
-        """Raw (bounded) log-variances (..., 6) (numpy or torch) -> calibrated ones, same type."""
+    @property
+    def needs_icp(self) -> bool:
+        """The map reads the ICP's Gauss-Newton sigmas (``lidar_prior_sigma``) besides the raw ones."""
+        return self.icp_weights is not None
+
+    def _score(self, s: np.ndarray, icp_sigma) -> np.ndarray:
+        s = np.asarray(s, dtype=np.float64)
+        if self.icp_weights is None:
+            return s
+        if icp_sigma is None:
+            raise ValueError("this calibration reads the ICP's sigmas (icp_weights), and none were given")
+        g = np.log(np.maximum(np.asarray(icp_sigma, dtype=np.float64), 1e-300))
+        return 2.0 * icp_score_log_sigma(self.icp_weights, 0.5 * s, g)
+
+    def apply_log_var(self, s, icp_sigma=None):
+        """Raw (bounded) log-variances (..., 6) (numpy or torch) -> calibrated ones, same type.
+        ``icp_sigma`` (..., 6): the ICP's Gauss-Newton sigmas of the same pairs, needed when
+        :attr:`needs_icp`."""
+        if icp_sigma is not None and not isinstance(icp_sigma, np.ndarray):
+            icp_sigma = icp_sigma.detach().cpu().double().numpy()
         try:
             import torch
 
             if isinstance(s, torch.Tensor):
-                return torch.as_tensor(self._apply_np(s.detach().cpu().double().numpy()), dtype=s.dtype,
-                                       device=s.device)
+                return torch.as_tensor(self._apply_np(self._score(s.detach().cpu().double().numpy(), icp_sigma)),
+                                       dtype=s.dtype, device=s.device)
         except ImportError:  # pragma: no cover
             pass
-        return self._apply_np(s)
+        return self._apply_np(self._score(s, icp_sigma))
 
     def factors(self) -> list[tuple[float, float]]:
         """Per axis the smallest and largest factor ``sigma' / sigma`` (equal for variance_scale)."""
@@ -216,6 +275,8 @@ class Calibration:
                      log_sigma=[[float(t) for t in a] for a in self.log_sigma])
         if self.rotation_bias.active:
             d["rotation_bias"] = self.rotation_bias.to_dict()
+        if self.icp_weights is not None:
+            d["icp_weights"] = [[float(v) for v in w] for w in self.icp_weights]
         return d
 
     @classmethod
@@ -224,8 +285,14 @@ class Calibration:
         if not d:
             return cls()
         method = d.get("method", "variance_scale")
+        icp = d.get("icp_weights")
+        if icp is not None:
+            W = np.asarray(icp, dtype=np.float64)
+            if W.shape != (6, 3) or not np.all(np.isfinite(W)):
+                raise ValueError(f"calibration icp_weights must be 6 x 3 finite numbers, got {icp!r}")
+            icp = W.tolist()
         common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method,
-                      rotation_bias=RotationBias.from_dict(d.get("rotation_bias")))
+                      rotation_bias=RotationBias.from_dict(d.get("rotation_bias")), icp_weights=icp)
         if method == "variance_scale":
             k = np.asarray(d["variance_scale"], dtype=np.float64)
             if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
@@ -254,9 +321,11 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
-                           bias_axes=()) -> tuple[np.ndarray, np.ndarray, RotationBias]:
-    """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, and the gyro-bias
-    estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior).
+                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray]]:
+    """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
+    estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior) and the
+    ICP's Gauss-Newton sigmas (N, 6) (None without the prior). ``lidar_offset``: the ICP's rotation
+    offset measured elsewhere (:func:`transfusionodom.bias.icp_rotation_offset`), else from these pairs.
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
     :class:`~transfusionodom.data.windows.SequencePairs`, a concatenation of them, or the trainer's
@@ -267,7 +336,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     from transfusionodom.predict import model_pair_fn, predict_pairs
 
     if not len(pairs):
-        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias()
+        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None
     fn = model_pair_fn(module.eval().to(device), device)
     truth, keys = [], []
 
@@ -282,11 +351,11 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     gt = np.concatenate(truth)
     bias = RotationBias()
     if bias_axes and lidar is not None:
-        bias = fit_rotation_bias(lidar, gt, bias_axes)
+        bias = fit_rotation_bias(lidar["theta"], gt, bias_axes, lidar_offset=lidar_offset)
         for seq in dict.fromkeys(k[0] for k in keys):      # each sequence in its own order
             idx = np.array(sorted((i for i, k in enumerate(keys) if k[0] == seq), key=lambda i: keys[i][1]))
-            T[idx] = bias.correct(T[idx], lidar[idx])
-    return pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias
+            T[idx] = bias.correct(T[idx], lidar["theta"][idx])
+    return pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"]
 
 
 def bias_axes_of(module) -> list[str]:
@@ -297,11 +366,19 @@ def bias_axes_of(module) -> list[str]:
 
 
 def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
-                    bins: int = 8, sequences=()) -> Calibration:
-    """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``."""
+                    bins: int = 8, sequences=(), icp_sigmas: Optional[np.ndarray] = None) -> Calibration:
+    """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``; with
+    ``icp_sigmas`` (N, 6) the map reads the score of :func:`fit_icp_score` instead of the raw sigma."""
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
     common = dict(pairs=len(errors), sequences=[str(s) for s in sequences])
+    if icp_sigmas is not None:
+        W = fit_icp_score(errors, sigmas, icp_sigmas)
+        score = np.exp(icp_score_log_sigma(W, np.log(np.maximum(sigmas, 1e-300)),
+                                           np.log(np.maximum(icp_sigmas, 1e-300))))
+        cal = fit_calibration(errors, score, method, family, bins, sequences)
+        cal.icp_weights = W
+        return cal
     if method == "variance_scale":
         return Calibration(fit_variance_scales(errors, sigmas, family), family, method=method, **common)
     xs, ys = fit_isotonic(errors, sigmas, bins)
@@ -309,7 +386,8 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
 
 
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
-                     method: Optional[str] = None, bins: Optional[int] = None) -> Calibration:
+                     method: Optional[str] = None, bins: Optional[int] = None,
+                     lidar_offset: Optional[np.ndarray] = None) -> Calibration:
     """Fit a :class:`Calibration` of ``module`` on ``pairs`` (see :func:`pair_errors_and_sigmas`).
 
     ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
@@ -317,10 +395,12 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
-    e, sig, bias = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module))
+    e, sig, bias, icp = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module),
+                                               lidar_offset=lidar_offset)
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
-    cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences)
+    cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
+                          icp if getattr(ccfg, "icp_feature", False) else None)
     cal.rotation_bias = bias
     return cal
 

@@ -43,7 +43,7 @@ RAW_NOTE = "# raw network sigmas exp(s/2), before the checkpoint's calibration (
 CAL_NOTE = "# calibrated, {method}: sigma / raw sigma per axis = {factors}\n"
 
 # (batch) -> relative poses (B, 4, 4) float64, log-variances (B, 6)
-# (batch) -> relative poses (B, 4, 4), log-variances (B, 6)[, the LiDAR prior's rotation (B, 3) or None]
+# (batch) -> relative poses (B, 4, 4), log-variances (B, 6)[, the ICP's {"theta": (B, 3), "sigma": (B, 6)} or None]
 PairFn = Callable[[dict], tuple]
 
 
@@ -74,8 +74,9 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     ``"auto"``: bf16 where the device runs it natively, fp16 on older GPUs, else fp32
     (:func:`transfusionodom.precision.inference_precision`). ``compile`` wraps that network in
     ``torch.compile`` (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
-    The third output is the ICP prior's rotation (B, 3) (``model.lidar_prior``; None without it), the
-    reference of the gyro-bias estimate (:mod:`transfusionodom.bias`).
+    The third output is the ICP prior's ``{"theta": rotation (B, 3), "sigma": Gauss-Newton sigmas (B, 6)}``
+    (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
+    (:mod:`transfusionodom.bias`) and a feature of the sigma calibration.
     """
     from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.precision import announce, inference_precision
@@ -99,7 +100,9 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
             out = net(inputs)
         T, s = module.pairs_from_output(out)
         lidar = out.get("lidar_prior")
-        return T.cpu(), s.cpu(), None if lidar is None else lidar[:, 3:].float().cpu()
+        icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(),
+                                          "sigma": out["lidar_prior_sigma"].float().cpu()}
+        return T.cpu(), s.cpu(), icp
 
     return fn
 
@@ -109,7 +112,8 @@ def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict"
     """Every pair of a :class:`~transfusionodom.data.windows.SequencePairs` in order.
 
     Returns relative poses (N-1, 4, 4) float64 and log-variances (N-1, 6); with ``with_lidar`` also
-    the LiDAR prior's rotations (N-1, 3) (None when ``fn`` gives none: no prior, or ONNX).
+    the ICP prior's ``{"theta": (N-1, 3), "sigma": (N-1, 6)}`` (None when ``fn`` gives none: no prior,
+    or ONNX).
     """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -126,7 +130,9 @@ def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict"
     rel, s = np.concatenate(Ts), np.concatenate(ss)
     if not with_lidar:
         return rel, s
-    return rel, s, None if any(x is None for x in ls) else np.concatenate([x.double().numpy() for x in ls])
+    if any(x is None for x in ls):
+        return rel, s, None
+    return rel, s, {k: np.concatenate([x[k].double().numpy() for x in ls]) for k in ls[0]}
 
 
 def sigma_text(s: np.ndarray, note: str = "") -> str:
@@ -136,19 +142,21 @@ def sigma_text(s: np.ndarray, note: str = "") -> str:
     return SIGMA_HEADER + note + "".join(" ".join(f"{v:.6e}" for v in row) + "\n" for row in sig)
 
 
-def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=None) -> dict[str, str]:
+def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=None,
+                      icp_sigma: Optional[np.ndarray] = None) -> dict[str, str]:
     """The uncertainty files of one sequence: ``{file name: text}``.
 
     Args:
         rel: predicted relative poses (M, 4, 4), LiDAR frame.
         s_raw: raw (bounded) log-variances (M, 6).
         calibration: a :class:`~transfusionodom.calibration.Calibration` (None: identity).
+        icp_sigma: (M, 6) the ICP's Gauss-Newton sigmas, for a calibration that reads them.
     """
     from transfusionodom import covariance, geometry
     from transfusionodom.calibration import IDENTITY
 
     cal = calibration or IDENTITY
-    s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64))
+    s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64), icp_sigma)
     var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
     P = covariance.propagate(rel, var)                    # (M+1, 6, 6)
     poses = geometry.chain(rel) if len(rel) else np.eye(4)[None]
@@ -238,13 +246,14 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
         for seq in seqs:
             rel, s, lidar = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress,
                                           with_lidar=True)
-            if calibration is not None:
-                rel = calibration.correct(rel, lidar)   # the gyro-bias estimate (transfusionodom.bias)
+            if calibration is not None:   # the gyro-bias estimate (transfusionodom.bias)
+                rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
             poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
             Tr = _calib_tr(data, seq)
             if Tr is not None:
                 poses = geometry.cam_from_velo(poses, Tr)
-            for name, text in [*uncertainty_texts(seq, rel, s, calibration).items(), (f"{seq}.txt", None)]:
+            texts = uncertainty_texts(seq, rel, s, calibration, None if lidar is None else lidar["sigma"])
+            for name, text in [*texts.items(), (f"{seq}.txt", None)]:
                 if not (out / name).exists():
                     made.append(out / name)
                 if text is None:
@@ -388,10 +397,11 @@ class Predictor:
         from transfusionodom import covariance
 
         rel = T[0].double().numpy()
-        if lidar and lidar[0] is not None:
-            rel = self._bias.correct(rel, lidar[0][0].double().numpy())
+        icp = lidar[0] if lidar else None
+        if icp is not None:
+            rel = self._bias.correct(rel, icp["theta"][0].double().numpy())
         s_raw = s[0].double().numpy()
-        s_cal = self.calibration.apply_log_var(s_raw)
+        s_cal = self.calibration.apply_log_var(s_raw, None if icp is None else icp["sigma"][0].double().numpy())
         self.covariance = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance)[-1]
         self.pose = self.pose @ rel
         self._prev, self._prev_time = cur, time

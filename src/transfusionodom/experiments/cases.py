@@ -145,7 +145,11 @@ SETUP_S = 10.0
 """Lightning's set-up, the head's start at the prior and the final checkpoint (s)."""
 
 
-def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2) -> float:
+ICP_PASS_STEPS = 0.15      # the ICP alone on one pair, in training steps of one pair (measured 0.11)
+
+
+def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2,
+                      icp: bool = False) -> float:
     """Seconds ``validations`` validation epochs of ``data`` (its validation windows and pairs) and the
     calibration of ``calibrated`` checkpoints on the validation pairs take, at a forward pass of a
     third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
@@ -156,7 +160,12 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
     n_pairs = len(pairs) if pairs is not None else 0
     forwards = validations * (n_win + n_pairs) + (calibrated * n_pairs if validations else 0)
-    return forwards * step_s / (3.0 * max(1, pairs_per_step))
+    # a model with both priors: the ICP's rotation offset over every training and validation pair
+    # (transfusionodom.bias.icp_rotation_offset), once: 17.5 s for 5183 pairs on one loaded thread
+    # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
+    train = getattr(data, "train_pairs", None)
+    icp_pairs = (len(train) if train is not None else 0) + n_pairs if calibrated and validations and icp else 0
+    return (forwards / 3.0 + ICP_PASS_STEPS * icp_pairs) * step_s / max(1, pairs_per_step)
 
 
 def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
@@ -173,7 +182,9 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     ``cfg`` when not given).
     """
     import shutil
+    from types import SimpleNamespace
 
+    from transfusionodom.calibration import bias_axes_of
     from transfusionodom.train.trainer import fit
 
     t0 = time.perf_counter()
@@ -187,7 +198,8 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
     pairs_per_step = int(cfg.optim.batch_size) * int(cfg.data.window)
-    fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated)
+    icp = bool(bias_axes_of(SimpleNamespace(cfg=cfg)))     # the calibration measures the ICP's offset
+    fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp)
     steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 

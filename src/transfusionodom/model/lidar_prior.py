@@ -92,13 +92,19 @@ def _project(qx: torch.Tensor, qy: torch.Tensor, qz: torch.Tensor, height: int, 
 
 
 def projective_icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: float,
-                   iterations: int = ITERATIONS) -> torch.Tensor:
+                   iterations: int = ITERATIONS, with_sigma: bool = False):
     """(N, 6, H, W) vertex and normal pairs [frame_i; frame_i+1] -> (N, 6) [t (m), theta (rad)]:
     frame i+1's pose in frame i (p_i = R p_i+1 + t), theta the small-angle rotation vector of R
     (vee of its antisymmetric part, equal to the rotation vector, the Euler angles and se(3)'s phi
-    to second order at per-pair rotations). Zero motion for a pair with no usable pixel."""
+    to second order at per-pair rotations). Zero motion for a pair with no usable pixel.
+
+    ``with_sigma``: also (N, 6) the Gauss-Newton standard deviations of the last iteration, the
+    square roots of the diagonal of ``var(r) (sum_p J J^T)^-1`` over its inlier pixels (m, rad):
+    large where the scene leaves an axis unconstrained. They feed the sigma calibration
+    (:mod:`transfusionodom.calibration`), not the head."""
     with torch.no_grad(), torch.autocast(vertex.device.type, enabled=False):
-        return _icp(vertex.float(), normal.float(), fov_up, fov_down, iterations)
+        motion, sigma = _icp(vertex.float(), normal.float(), fov_up, fov_down, iterations)
+    return (motion, sigma) if with_sigma else motion
 
 
 def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: float, iterations: int):
@@ -135,4 +141,13 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
         R = Rd @ R
         t = (Rd @ t[:, :, None])[..., 0] + d[:, :3]
     theta = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=1)
-    return torch.cat([t, theta], dim=1)
+    if iterations < 1:
+        return torch.cat([t, theta], dim=1), vertex.new_ones(N, 6)
+    # the last iteration's covariance: var(r) / count * (mean J J^T)^-1, its diagonal by six solves
+    var_r = (w * r * r).sum(1) / count[:, 0]
+    A = Hm + DAMPING * eye6
+    diag = torch.stack([solve_spd(A, eye6[k].expand(N, 6))[:, k] for k in range(6)], dim=1)
+    sd = torch.sqrt((diag * (var_r / count[:, 0])[:, None]).clamp(min=1e-24))
+    scale = torch.tensor([1.0, 1.0, 1.0, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M],
+                         dtype=sd.dtype, device=sd.device)
+    return torch.cat([t, theta], dim=1), sd * scale

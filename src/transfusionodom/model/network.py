@@ -29,6 +29,8 @@ from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion
 from transfusionodom.model.heads import PoseHead
 from transfusionodom.model.imu_prior import IMU_PRIORS, GyroPrior
 from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
+
+PRIOR_KEYS = ("lidar_prior", "gyro_prior")      # what the head adds, in its prior_axes order
 from transfusionodom.model.pair_encoding import encode_pairs
 
 # group name -> its members in token order, and which block counts its backbone uses
@@ -182,6 +184,7 @@ class TransFusionOdom(nn.Module):
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
         priors = self.motion_priors(inputs)
+        lidar_sigma = priors.pop("lidar_prior_sigma", None)
         inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
@@ -204,6 +207,8 @@ class TransFusionOdom(nn.Module):
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
         out = self.head(maps, torch.cat(list(priors.values()), dim=1) if priors else None)
         out.update(priors)
+        if lidar_sigma is not None:
+            out["lidar_prior_sigma"] = lidar_sigma     # the ICP's Gauss-Newton sigmas (calibration only)
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
         if return_attention:
@@ -213,14 +218,19 @@ class TransFusionOdom(nn.Module):
         return out
 
     def motion_priors(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The geometric estimates the head adds, in its ``prior_axes`` order: ``lidar_prior``
-        (N, 6) [t, theta] of the ICP (``model.lidar_prior``), ``gyro_prior`` (N, 3) theta of the
-        gyroscope (``model.imu_prior``); empty without either."""
+        """The geometric estimates the head adds (:data:`PRIOR_KEYS`, in its ``prior_axes`` order):
+        ``lidar_prior`` (N, 6) [t, theta] of the ICP (``model.lidar_prior``), ``gyro_prior`` (N, 3)
+        theta of the gyroscope (``model.imu_prior``); empty without either. With the ICP also
+        ``lidar_prior_sigma`` (N, 6), its Gauss-Newton sigmas, which the head does not read (the
+        sigma calibration does)."""
         priors: dict[str, torch.Tensor] = {}
         if self.lidar_prior != "none":
-            priors["lidar_prior"] = projective_icp(inputs["vertex"], inputs["normal"], *self.fov)
+            priors["lidar_prior"], sigma = projective_icp(inputs["vertex"], inputs["normal"], *self.fov,
+                                                          with_sigma=True)
         if self.gyro is not None:
             priors["gyro_prior"] = self.gyro(inputs["imu"])
+        if self.lidar_prior != "none":
+            priors["lidar_prior_sigma"] = sigma
         return priors
 
     def describe(self) -> dict:

@@ -238,9 +238,9 @@ def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1,
         raise UserError("no training sequences left (data.train_seqs)", cache)
     pairs = [dm.pairs_dataset(s) for s in dm.val_seqs]
     val_pairs = ConcatDataset(pairs) if pairs else None
-    # every training pair, for calibration.fit_on=train+val (views of the cached arrays)
-    train_pairs = ConcatDataset([dm.pairs_dataset(s) for s in dm.train_seqs]) \
-        if cfg.calibration.fit_on == "train+val" and dm.train_seqs else None
+    # every training pair (views of the cached arrays): calibration.fit_on=train+val, and the ICP's
+    # rotation offset of the gyro-bias estimate (train.trainer.offset_pairs)
+    train_pairs = ConcatDataset([dm.pairs_dataset(s) for s in dm.train_seqs]) if dm.train_seqs else None
     data = WindowData(dm.train_set, dm.val_set, val_pairs, batch_size=int(cfg.optim.batch_size), seed=cfg.seed,
                       num_workers=int(cfg.data.num_workers), collate_fn=collate_windows,
                       pair_batch_size=int(cfg.optim.batch_size) * int(cfg.data.window))

@@ -286,6 +286,7 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     default iterations (one iteration underestimates the motion: slopes 0.4-0.7); for a rotation axis
     with both the ICP and the gyro, the mix that explains the training motion best. Clamped to [0, 3]."""
     from transfusionodom import geometry
+    from transfusionodom.model.network import PRIOR_KEYS
 
     head = module.model.head
     picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
@@ -294,7 +295,7 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
         sample = train[int(k)]
         ok = sample["valid"]
         priors = module.model.motion_priors(sample["inputs"])
-        g.append(torch.cat(list(priors.values()), dim=1)[ok])                        # (W', P)
+        g.append(torch.cat([priors[k] for k in PRIOR_KEYS if k in priors], dim=1)[ok])   # (W', P)
         t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
         y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[ok])                  # (W', 6)
     g, y = torch.cat(g).double(), torch.cat(y).double()

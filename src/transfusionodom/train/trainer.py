@@ -155,7 +155,7 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
             trainer.save_checkpoint(str(last))
         if trainer.is_global_zero:
             pairs, seqs = calibration_pairs(cfg, data)
-            calibrate_run(run_dir, pairs, seqs)
+            calibrate_run(run_dir, pairs, seqs, offset_pairs(data))
     return module, trainer
 
 
@@ -210,18 +210,32 @@ def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
     return data.val_pairs, seqs
 
 
-def calibrate_run(run_dir: str | Path, val_pairs, seqs) -> dict[str, dict]:
+def offset_pairs(data):
+    """Every training and validation pair (the ICP's rotation offset of the gyro-bias estimate,
+    :func:`transfusionodom.bias.icp_rotation_offset`, which no learned weight enters)."""
+    from torch.utils.data import ConcatDataset
+
+    parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None)) if d is not None and len(d)]
+    return ConcatDataset(parts) if parts else None
+
+
+def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> dict[str, dict]:
     """Fit and store the sigma calibration (the checkpoint's ``calibration.method``) of
     ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
-    returns ``{checkpoint name: the stored calibration dict}``."""
-    from transfusionodom.calibration import calibrate_module, write_calibrated
+    returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
+    rotation offset is measured for a model with both priors (default: ``val_pairs``)."""
+    from transfusionodom.bias import icp_rotation_offset
+    from transfusionodom.calibration import bias_axes_of, calibrate_module, write_calibrated
     from transfusionodom.predict import load_module
 
-    done = {}
+    done, offset = {}, None
     for name in ("best.ckpt", "last.ckpt"):
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
-            cal = calibrate_module(load_module(path), val_pairs, seqs)
+            module = load_module(path)
+            if offset is None and offset_pairs is not None and bias_axes_of(module):
+                offset, _ = icp_rotation_offset(offset_pairs, module.model.fov)
+            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset)
             write_calibrated(path, cal)
             done[name] = cal.to_dict()
     return done
