@@ -88,7 +88,7 @@ def test_the_bias_travels_in_the_calibration_dict_and_bad_entries_are_refused():
 def sim_data(tmp_path_factory):
     sim = pytest.importorskip("transfusionodom.sim.simulate", reason="simulator not available")
     out = tmp_path_factory.mktemp("sim") / "data"
-    sim.simulate(out, seqs=("00",), frames=14, seed=5, columns=512, workers=1)
+    sim.simulate(out, seqs=("00", "01"), frames=14, seed=5, columns=512, workers=1)
     return out
 
 
@@ -156,3 +156,27 @@ def _tr(data):
     from transfusionodom.predict import _calib_tr
 
     return _calib_tr(data, "00")
+
+
+def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_data, tmp_path, capsys):
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.bias import icp_rotation_offset
+    from transfusionodom.cli import main
+    from transfusionodom.config import load_config
+    from transfusionodom.predict import load_module, sequence_pairs
+    from transfusionodom.train.module import OdometryModule
+
+    torch.manual_seed(0)
+    module = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"]))
+    ckpt = tmp_path / "m.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    assert main(["calibrate", "--checkpoint", str(ckpt), "--data", str(sim_data), "--seqs", "00",
+                 "--offset-seqs", "00", "01", "--out", str(tmp_path / "c.ckpt")]) == 0
+    assert "gyro bias estimated from the ICP on roll, pitch" in capsys.readouterr().out
+    cal = load_module(tmp_path / "c.ckpt").calibration
+    pairs = sequence_pairs(module.cfg, {}, sim_data, ["00", "01"], None, 1, False, False)
+    both, _ = icp_rotation_offset(ConcatDataset([pairs["00"], pairs["01"]]), module.model.fov)
+    one, _ = icp_rotation_offset(pairs["00"], module.model.fov)
+    assert np.allclose(cal.rotation_bias.lidar_offset, both) and not np.allclose(both, one)
+    assert cal.sequences == ["00"] and cal.pairs == len(pairs["00"])

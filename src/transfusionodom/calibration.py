@@ -423,17 +423,25 @@ def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str |
 
 def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[str], out: str | Path | None = None,
                          cache: str | None = None, family: Optional[str] = None, progress: bool = True,
-                         method: Optional[str] = None, bins: Optional[int] = None) -> Calibration:
-    """``tfodom calibrate``: fit on ``seqs`` of dataset ``data`` and write the calibrated checkpoint."""
+                         method: Optional[str] = None, bins: Optional[int] = None,
+                         offset_seqs: Optional[list[str]] = None) -> Calibration:
+    """``tfodom calibrate``: fit on ``seqs`` of dataset ``data`` and write the calibrated checkpoint.
+    ``offset_seqs``: where the ICP's rotation offset of the gyro-bias estimate is measured (a model with
+    both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given)."""
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.bias import icp_rotation_offset
     from transfusionodom.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)
-    all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), cache,
+    extra = [s for s in (offset_seqs or []) if s not in seqs]
+    all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
                                progress=progress)
-    from torch.utils.data import ConcatDataset
-
+    offset = None
+    if offset_seqs and bias_axes_of(module):
+        offset, _ = icp_rotation_offset(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov)
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
-                           method=method, bins=bins)
+                           method=method, bins=bins, lidar_offset=offset)
     write_calibrated(checkpoint, cal, out)
     return cal
 
@@ -467,13 +475,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--family", choices=FAMILIES, default=None,
                    help="variance_scale: error distribution (default: gaussian for loss.distance=l2, laplace for l1)")
     p.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
+    p.add_argument("--offset-seqs", nargs="+", default=None,
+                   help="a model with both priors: sequences on which the ICP's rotation offset of the gyro-bias "
+                        "estimate is measured (default --seqs; tfodom train uses every training and validation one)")
 
 
 def run(args: argparse.Namespace) -> int:
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     if args.bins is not None and args.bins < 1:
         raise UserError("--bins must be >= 1", "tfodom calibrate")
+    offset_seqs = [s.zfill(2) if s.isdigit() else s for s in args.offset_seqs] if args.offset_seqs else None
     cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family,
-                               method=args.method, bins=args.bins)
+                               method=args.method, bins=args.bins, offset_seqs=offset_seqs)
     print(f"{args.out or args.checkpoint}: calibrated, {describe(cal)}")
     return 0

@@ -6,7 +6,9 @@ runs every consecutive pair of each sequence, chains the relative poses from the
 writes
 
 - ``PRED_DIR/NN.txt``: KITTI poses (12 numbers a line, one line per frame); in the cam0 frame
-  for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame;
+  for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame; for a
+  checkpoint whose calibration holds a gyro-bias estimate (:mod:`transfusionodom.bias`: models with
+  both priors) the relative rotations are chained with the running bias estimate removed;
 - ``PRED_DIR/NN_sigma.txt``: one line per pair i (frames i -> i+1), the six predicted standard
   deviations of x, y, z (m) and roll, pitch, yaw (rad) of the relative pose, LiDAR frame, after
   a ``#`` header naming the columns: **calibrated**, the raw ``exp(s_a / 2)`` through the
@@ -20,7 +22,8 @@ writes
 :class:`Predictor` is the streaming API: ``step(scan, imu, time)`` with one scan (N, 4) and the
 IMU samples (K, 7) ``[t, ax, ay, az, wx, wy, wz]`` received since the previous scan returns the
 current pose (4x4, LiDAR frame of the first scan), the six (calibrated) sigmas of the last
-relative pose and the propagated 6x6 covariance of the pose.
+relative pose and the propagated 6x6 covariance of the pose, with the same bias estimate run
+causally (the batch one uses only earlier pairs too, so both give the same poses).
 """
 
 from __future__ import annotations
