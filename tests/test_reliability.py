@@ -271,6 +271,8 @@ def test_a_bug_is_one_line_naming_the_traceback_file(tmp_path, monkeypatch, caps
 @pytest.mark.parametrize("err, text", [
     (PermissionError(errno.EACCES, "Permission denied", "/ro/out"), "/ro/out: permission denied"),
     (OSError(errno.ENOSPC, "No space left on device", "/full"), "/full: no space left on the device"),
+    (OSError("122176 requested and 98304 written"),     # numpy's short write on a full disk: no errno
+     'a write stopped short ("122176 requested and 98304 written"): the disk is probably full'),
 ])
 def test_permission_and_disk_full_are_one_line_exit_2(monkeypatch, capsys, err, text):
     import transfusionodom.evaluate as ev

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 
 
 class UserError(Exception):
@@ -50,9 +51,16 @@ _USER_ERRNOS = {errno.EACCES: "permission denied", errno.EPERM: "operation not p
                 errno.EDQUOT: "disk quota exceeded"}
 
 
+# numpy's tofile / array writes report a short write this way, without an errno (seen on a full disk)
+_SHORT_WRITE = re.compile(r"\d+ requested and \d+ written")
+
+
 def os_error_line(exc: OSError) -> str | None:
     """The one-line message for an OSError the user can fix (permissions, full disk), else None."""
     what = _USER_ERRNOS.get(exc.errno)
+    if what is None and exc.errno is None and _SHORT_WRITE.fullmatch(str(exc)):
+        what = "a write stopped short (\"" + str(exc) + "\"): the disk is probably full"
+        return what + " (choose another --out or --cache, or free space)"
     if what is None:
         return None
     path = exc.filename
