@@ -211,3 +211,31 @@ def test_inspect_shows_frames_path_imu_and_provenance(tmp_path, capsys):
     assert "IMU: 11 samples, 10.0 Hz" in out and "1 holes, 1/10 pairs not covered" in out
     assert "scans: 50..50 points" in out and "from: kitti-raw" in out and "no OXTS record" in out
     assert main(["inspect", str(tmp_path / "nothing")]) == 2
+
+
+def test_the_icp_prior_follows_the_real_drive(real_drive, tmp_path):
+    """The LiDAR prior's projective ICP (model.lidar_prior) on the real HDL-64 scans at the small
+    config's 32 x 256 images, against the OXTS ground truth: 21 pairs, up to 0.96 m a pair. Measured:
+    forward error RMS 0.053 m a pair (KISS-ICP on the full clouds: 0.059 m RMSE a frame; zero motion
+    0.81 m), lateral 0.006 m, rotations 0.5-1.0 mrad."""
+    from torch.utils.data import DataLoader
+
+    from transfusionodom.bias import small_angle
+    from transfusionodom.config import load_config
+    from transfusionodom.data.windows import collate_windows
+    from transfusionodom.model.lidar_prior import projective_icp
+    from transfusionodom.predict import sequence_pairs
+    from transfusionodom.train.module import flatten_inputs
+
+    import_kitti_raw(real_drive, tmp_path / "ds", progress=False)
+    cfg = load_config("small.yaml")
+    pairs = sequence_pairs(cfg, {}, tmp_path / "ds", ["00"], None, 1, False, False)["00"]
+    batch = next(iter(DataLoader(pairs, batch_size=len(pairs), collate_fn=collate_windows)))
+    x = flatten_inputs(batch["inputs"])
+    gt = batch["f2f"].flatten(0, 1).double().numpy()
+    motion = projective_icp(x["vertex"], x["normal"], cfg.preprocess.fov_up, cfg.preprocess.fov_down).double().numpy()
+    rms = lambda e: np.sqrt((e ** 2).mean(0))          # noqa: E731
+    t_err, r_err = rms(motion[:, :3] - gt[:, :3, 3]), rms(motion[:, 3:] - small_angle(gt[:, :3, :3]))
+    assert len(gt) == 21 and np.linalg.norm(gt[:, :3, 3], axis=1).mean() > 0.7
+    assert t_err[0] < 0.08 and t_err[1] < 0.02 and t_err[2] < 0.03, t_err
+    assert np.all(r_err < 2e-3), r_err
