@@ -75,6 +75,7 @@ def test_the_bias_travels_in_the_calibration_dict_and_bad_entries_are_refused():
     assert back.rotation_bias.axes == [0, 1] and back.rotation_bias.warmup == 40
     assert np.allclose(back.rotation_bias.lidar_offset, ICP_OFFSET)
     assert not back.is_identity and not Calibration(rotation_bias=RotationBias([2])).is_identity
+    assert not Calibration(icp_weights=[[0.0, 1.0, 0.0]] * 6).is_identity       # the map reads the ICP's sigma
     assert "rotation_bias" not in Calibration().to_dict() and Calibration.from_dict({}).is_identity
     rel = np.tile(np.eye(4), (3, 1, 1))
     assert back.correct(rel, None) is rel                               # ONNX / no prior: unchanged

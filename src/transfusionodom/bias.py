@@ -97,7 +97,8 @@ class RotationBias:
         bad = [a for a in names if a not in ROTATION_AXES]
         c = np.asarray(d.get("lidar_offset", [0, 0, 0]), dtype=np.float64)
         if bad or c.shape != (3,) or not np.all(np.isfinite(c)):
-            raise ValueError(f"rotation_bias needs axes among {', '.join(ROTATION_AXES)} and 3 finite lidar_offset values")
+            raise ValueError(f"rotation_bias needs axes among {', '.join(ROTATION_AXES)} "
+                             "and 3 finite lidar_offset values")
         return cls([ROTATION_AXES.index(a) for a in names], c, int(d.get("warmup", WARMUP)))
 
 

@@ -208,7 +208,7 @@ class Calibration:
     @property
     def is_identity(self) -> bool:
         return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0)) \
-            and not self.rotation_bias.active
+            and not self.rotation_bias.active and self.icp_weights is None
 
     def correct(self, rel: np.ndarray, theta_lidar: Optional[np.ndarray]) -> np.ndarray:
         """One sequence's relative poses (N, 4, 4) in order, with the gyro-bias estimate removed
@@ -321,7 +321,8 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
-                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray]]:
+                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None
+                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray]]:
     """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
     estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior) and the
     ICP's Gauss-Newton sigmas (N, 6) (None without the prior). ``lidar_offset``: the ICP's rotation
@@ -358,9 +359,9 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     return pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"]
 
 
-def bias_axes_of(module) -> list[str]:
-    """``calibration.bias_axes`` for a model with both priors (LiDAR ICP and gyro), else none."""
-    mcfg, ccfg = module.cfg.model, module.cfg.calibration
+def bias_axes_of(cfg) -> list[str]:
+    """``calibration.bias_axes`` of a config whose model has both priors (LiDAR ICP and gyro), else none."""
+    mcfg, ccfg = cfg.model, cfg.calibration
     both = getattr(mcfg, "lidar_prior", "none") != "none" and getattr(mcfg, "imu_prior", "none") == "gyro"
     return list(getattr(ccfg, "bias_axes", [])) if both else []
 
@@ -395,7 +396,7 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
-    e, sig, bias, icp = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module),
+    e, sig, bias, icp = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
                                                lidar_offset=lidar_offset)
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
@@ -438,7 +439,7 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
                                progress=progress)
     offset = None
-    if offset_seqs and bias_axes_of(module):
+    if offset_seqs and bias_axes_of(module.cfg):
         offset, _ = icp_rotation_offset(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov)
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
                            method=method, bins=bins, lidar_offset=offset)

@@ -164,7 +164,7 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     # (transfusionodom.bias.icp_rotation_offset), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
     train = getattr(data, "train_pairs", None)
-    icp_pairs = (len(train) if train is not None else 0) + n_pairs if calibrated and validations and icp else 0
+    icp_pairs = ((len(train) if train is not None else 0) + n_pairs) if calibrated and validations and icp else 0
     return (forwards / 3.0 + ICP_PASS_STEPS * icp_pairs) * step_s / max(1, pairs_per_step)
 
 
@@ -182,7 +182,6 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     ``cfg`` when not given).
     """
     import shutil
-    from types import SimpleNamespace
 
     from transfusionodom.calibration import bias_axes_of
     from transfusionodom.train.trainer import fit
@@ -198,7 +197,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
     pairs_per_step = int(cfg.optim.batch_size) * int(cfg.data.window)
-    icp = bool(bias_axes_of(SimpleNamespace(cfg=cfg)))     # the calibration measures the ICP's offset
+    icp = bool(bias_axes_of(cfg))     # the calibration measures the ICP's offset
     fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp)
     steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s

@@ -29,9 +29,9 @@ from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion
 from transfusionodom.model.heads import PoseHead
 from transfusionodom.model.imu_prior import IMU_PRIORS, GyroPrior
 from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
+from transfusionodom.model.pair_encoding import encode_pairs
 
 PRIOR_KEYS = ("lidar_prior", "gyro_prior")      # what the head adds, in its prior_axes order
-from transfusionodom.model.pair_encoding import encode_pairs
 
 # group name -> its members in token order, and which block counts its backbone uses
 GROUPS: tuple[tuple[str, tuple[str, ...], str], ...] = (
@@ -184,7 +184,7 @@ class TransFusionOdom(nn.Module):
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
         priors = self.motion_priors(inputs)
-        lidar_sigma = priors.pop("lidar_prior_sigma", None)
+        head_priors = [priors[k] for k in PRIOR_KEYS if k in priors]
         inputs = encode_pairs(self.pair_input, inputs)
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
@@ -205,10 +205,8 @@ class TransFusionOdom(nn.Module):
                 tokens.append(info["token_counts"])
             if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
-        out = self.head(maps, torch.cat(list(priors.values()), dim=1) if priors else None)
-        out.update(priors)
-        if lidar_sigma is not None:
-            out["lidar_prior_sigma"] = lidar_sigma     # the ICP's Gauss-Newton sigmas (calibration only)
+        out = self.head(maps, torch.cat(head_priors, dim=1) if head_priors else None)
+        out.update(priors)             # with the ICP's Gauss-Newton sigmas (calibration only)
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
         if return_attention:
@@ -225,12 +223,10 @@ class TransFusionOdom(nn.Module):
         sigma calibration does)."""
         priors: dict[str, torch.Tensor] = {}
         if self.lidar_prior != "none":
-            priors["lidar_prior"], sigma = projective_icp(inputs["vertex"], inputs["normal"], *self.fov,
-                                                          with_sigma=True)
+            priors["lidar_prior"], priors["lidar_prior_sigma"] = projective_icp(
+                inputs["vertex"], inputs["normal"], *self.fov, with_sigma=True)
         if self.gyro is not None:
             priors["gyro_prior"] = self.gyro(inputs["imu"])
-        if self.lidar_prior != "none":
-            priors["lidar_prior_sigma"] = sigma
         return priors
 
     def describe(self) -> dict:

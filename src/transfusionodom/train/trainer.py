@@ -215,7 +215,8 @@ def offset_pairs(data):
     :func:`transfusionodom.bias.icp_rotation_offset`, which no learned weight enters)."""
     from torch.utils.data import ConcatDataset
 
-    parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None)) if d is not None and len(d)]
+    parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None))
+             if d is not None and len(d)]
     return ConcatDataset(parts) if parts else None
 
 
@@ -233,7 +234,7 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> di
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
             module = load_module(path)
-            if offset is None and offset_pairs is not None and bias_axes_of(module):
+            if offset is None and offset_pairs is not None and bias_axes_of(module.cfg):
                 offset, _ = icp_rotation_offset(offset_pairs, module.model.fov)
             cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset)
             write_calibrated(path, cal)
