@@ -15,7 +15,15 @@ motion of a pair: a plane facing the direction of travel is off by the whole ste
 first version) the ICP stalled near zero forward motion on 4.9 % of the pairs of the development
 worlds (fastest pair 1.42 m, 14 m/s), with forward errors above 0.1 m, and that was the heavy tail of
 the fused model's forward error (issue 17). 3.0 m covers 30 m/s at 10 Hz (KITTI's highway drives run
-at about 25 m/s); the thresholds then halve down to 0.3 m.
+at about 25 m/s); the thresholds then halve down to 0.05 m (2.5 times the simulated range noise).
+
+The ICP must also converge: with 6 iterations down to 0.3 m (the second version) its rotation kept
+an offset per world, the same sign in both directions of registration, and as large as the gyro's
+bias (yaw mean error per world -72 to +160 urad on the development worlds 16-20, 358 urad RMS a pair).
+With 8 iterations down to 0.05 m: yaw -23 to +13 urad per world on worlds 00, 03, 05, 16-20 (standard
+deviation of the world means 79 -> 12 urad), ~100 urad RMS a pair, forward RMS 0.0087 -> 0.0042 m,
+ICP alone on worlds 16-20 0.77-2.17 -> 0.21-0.58 % t_rel, for 1.36 times the ICP's time (issue 17).
+10 iterations, or 14 down to 0.1 m, gave the same; 8 down to 0.1 m left 25 urad between worlds.
 
 One iteration, for frame i's maps (a, n_a) and frame i+1's points p under the current estimate
 (R, t): each q = R p + t is projected into frame i's image with the pre-processing's spherical
@@ -34,8 +42,8 @@ import math
 import torch
 
 LIDAR_PRIORS = ("none", "point_to_plane")
-ITERATIONS = 6
-MAX_RESIDUAL_M = (3.0, 1.5, 0.75, 0.4, 0.3)   # per iteration; the last value repeats
+ITERATIONS = 8
+MAX_RESIDUAL_M = (3.0, 1.5, 0.75, 0.4, 0.2, 0.1, 0.05)   # per iteration; the last value repeats
 MOMENT_SCALE_M = 10.0                   # q x n is in metres: scaled to ~ n for the solve
 DAMPING = 1e-3                          # times the identity, on the mean normal matrix
 POINT_STRIDE = 2                        # frame i+1 points used: every 2nd column
