@@ -103,7 +103,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"])).eval()
     pairs = sequence_pairs(both.cfg, {}, sim_data, ["00"], None, 1, False, False)["00"]
     cal = calibrate_module(both, pairs, ["00"])
-    assert cal.rotation_bias.axes == [0, 1]                     # calibration.bias_axes' default
+    assert cal.rotation_bias.axes == [0, 1, 2]                  # calibration.bias_axes' default
     rel, _, lidar = predict_pairs(pairs, model_pair_fn(both), progress=False, with_lidar=True)
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
     assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)

@@ -138,7 +138,7 @@ def test_config_validates_the_calibration_keys():
     from transfusionodom.errors import UserError
 
     assert load_config(TINY).calibration.method == "isotonic"
-    assert load_config(TINY).calibration.bias_axes == ["roll", "pitch"]
+    assert load_config(TINY).calibration.bias_axes == ["roll", "pitch", "yaw"]
     assert load_config(TINY, ["calibration.bias_axes=[]"]).calibration.bias_axes == []
     for bad in ("calibration.method=platt", "calibration.fit_on=test", "calibration.bins=0",
                 "calibration.bias_axes=[heading]", "calibration.bias_axes=[roll,roll]"):

@@ -9,8 +9,8 @@ narrow for one world and too wide for the next. A LiDAR-inertial filter estimate
 state; this is the simplest such estimate.
 
 The model's own ICP (``model.lidar_prior``) measures each pair's rotation without the gyro, noisy
-(150-330 urad RMS a pair on roll and pitch) but with a small, steady offset of its own. For pair k of
-a sequence the bias estimate is
+(80-210 urad RMS a pair on yaw) but with a small, steady offset of its own. For pair k of a sequence
+the bias estimate is
 
     b_k = mean_{j<k} (theta(rel_j) - theta_icp_j) + c        (0 for the first ``warmup`` pairs)
 
@@ -18,12 +18,17 @@ with ``theta`` the small-angle rotation vector of the predicted relative rotatio
 convention, vee of the antisymmetric part), ``c`` the ICP's mean rotation error on the fit pairs
 (``theta_icp - theta_true``), and only the pairs before k (the estimate is causal, as a streaming
 filter's). The corrected relative pose is ``rel_k`` with its rotation times ``exp(-b_k)`` on the
-chosen axes (``calibration.bias_axes``; roll and pitch by default: the ICP's yaw error has a
-per-world mean as large as the gyro's bias, measured below).
+chosen axes (``calibration.bias_axes``; all three by default).
+
+What limits it is the ICP's own offset per world, which ``c`` (one number per axis) cannot know. With the
+ICP of 6 iterations down to 0.3 m, yaw's ranged from -72 to +160 urad between worlds, as large as the
+gyro's bias, and yaw was left out (correcting it took dev world 19's yaw error from 87 to 160 urad RMS);
+the converged ICP of 8 iterations down to 0.05 m (``lidar_prior``) spreads 12 urad between worlds.
 
 Measured on the dev worlds 17-20 (seed 5151) with the demo's fused model (300 steps), ``c`` from
-the 16 training worlds: roll error RMS per world 86/73/67/38 -> 44/41/45/39 urad, pitch 117/72/78/130
--> 59/41/50/67; correcting yaw as well took world 19's yaw from 87 to 160 urad.
+the 17 training and validation worlds, error mean / RMS per world (urad): roll +61/73, +51/61, +53/63,
++12/35 -> +2/45, +1/38, +19/41, -3/33; pitch -63/77, -35/53, +53/68, +75/83 -> -21/48, -9/42, +8/45,
++9/45; yaw +12/70, -2/53, +8/56, -16/123 -> +8/70, +7/53, +3/56, -5/121.
 """
 
 from __future__ import annotations

@@ -164,7 +164,7 @@ class CalibrationConfig:
     bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
     # models with both priors: rotation axes whose gyro bias is estimated from the ICP along each
     # sequence and removed (transfusionodom.bias); [] turns it off
-    bias_axes: list = field(default_factory=lambda: ["roll", "pitch"])
+    bias_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])
     # models with the LiDAR prior: the map reads a + b log sigma + c log sigma_icp (the ICP's Gauss-Newton
     # sigma of the pair, large where the scene leaves an axis unconstrained) instead of the raw sigma
     icp_feature: bool = True

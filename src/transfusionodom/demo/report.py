@@ -266,8 +266,8 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md). An axis whose mean "
                "error is near +-1 of its RMS errs by an offset that stays through the world (for rotations: the "
                "gyro's bias over the scan interval; the prediction removes a running estimate of it, from the "
-               "model's own ICP, on the axes of `calibration.bias_axes`, roll and pitch by default, and not on "
-               "yaw, where the ICP's own offset varies as much between worlds); a per-pair sigma cannot "
+               "model's own ICP, on the axes of `calibration.bias_axes`, all three by default; what is left of "
+               "an offset is the ICP's own, per world); a per-pair sigma cannot "
                "cover offsets that differ between worlds, and the drift envelope, which treats the pairs as "
                "independent, grows as the square root of their number where an offset's drift grows linearly.")
         body = "\n".join(lines) + why

@@ -145,7 +145,8 @@ SETUP_S = 10.0
 """Lightning's set-up, the head's start at the prior and the final checkpoint (s)."""
 
 
-ICP_PASS_STEPS = 0.15      # the ICP alone on one pair, in training steps of one pair (measured 0.11)
+ICP_PASS_STEPS = 0.2       # the ICP alone on one pair, in training steps of one pair (measured 0.11 at 6
+#                            iterations, so ~0.15 at the 8 of lidar_prior.ITERATIONS)
 
 
 def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2,
