@@ -104,7 +104,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     pairs = sequence_pairs(both.cfg, {}, sim_data, ["00"], None, 1, False, False)["00"]
     cal = calibrate_module(both, pairs, ["00"])
     assert cal.rotation_bias.axes == [0, 1, 2]                  # calibration.bias_axes' default
-    rel, _, lidar = predict_pairs(pairs, model_pair_fn(both), progress=False, with_lidar=True)
+    rel, s_raw, lidar = predict_pairs(pairs, model_pair_fn(both), progress=False, with_lidar=True)
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
     assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
     # the trainer measures the ICP's offset without the network, on every pair: the same numbers
@@ -120,6 +120,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
         cal.apply_log_var(np.zeros((2, 6)))
     # tfodom predict removes the estimate: the written trajectory is the corrected chain
     cal.rotation_bias.warmup = 3
+    cal.warmup_scale = [2.0, 3.0, 4.0]                  # the first 3 pairs' rotation sigmas (fitted: 1-ish here)
     both.calibration = cal
     out = predict_dataset(both.cfg, {}, sim_data, ["00"], tmp_path / "p", model_pair_fn(both), progress=False,
                           calibration=cal)
@@ -133,6 +134,11 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     written = np.einsum("nji,njk->nik", velo[:-1], velo[1:])        # R^T of pose k times pose k+1
     written[:, :3, 3] = np.einsum("nji,nj->ni", velo[:-1, :3, :3], velo[1:, :3, 3] - velo[:-1, :3, 3])
     assert np.abs(written[:, :3, :3] - expect[:, :3, :3]).max() < 1e-5
+    # ... and the sigmas of the pairs before the estimate starts carry the warm-up factor
+    from transfusionodom.predict import read_sigmas
+
+    ratio = read_sigmas(tmp_path / "p" / "00_sigma.txt") / np.exp(0.5 * cal.apply_log_var(s_raw, lidar["sigma"]))
+    assert np.allclose(ratio[:3], [1, 1, 1, 2, 3, 4], rtol=1e-4) and np.allclose(ratio[3:], 1, rtol=1e-4)
     # the streaming Predictor applies the same estimate pair by pair
     from transfusionodom.io.sources import open_sequence
 
@@ -145,6 +151,17 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
         if i:
             rels.append(r.relative)
     assert p._bias.count == len(rels)
+    # the streaming sigmas: the warm-up factor on the first 3 pairs only (a map without the ICP's sigma)
+    p = Predictor(both, precision="fp32")
+    p.calibration = Calibration(rotation_bias=cal.rotation_bias, warmup_scale=[2.0, 3.0, 4.0])
+    p.reset()
+    ratios = []
+    for i in range(6):
+        t_prev = seq.times[i - 1] if i else -np.inf
+        r = p.step(seq.scan(i), seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])], seq.times[i])
+        if i:
+            ratios.append(r.sigma / r.sigma_raw)
+    assert np.allclose(ratios[:3], [1, 1, 1, 2, 3, 4], rtol=1e-5) and np.allclose(ratios[3:], 1, rtol=1e-5)
     # the causal IMU filter differs slightly from the offline one at the window ends (test_predict)
     assert np.abs(np.stack(rels)[:, :3, :3] - expect[:, :3, :3]).max() < 0.05
     # a model with the LiDAR prior alone gets no bias estimate

@@ -134,6 +134,37 @@ def test_isotonic_dict_round_trip_and_bad_entries():
         Calibration.from_dict({"method": "platt"})
 
 
+def test_the_pairs_before_the_bias_estimate_get_their_own_rotation_factor():
+    """The first pairs of a sequence keep the gyro's bias (rotation errors 3x wider on roll and
+    pitch here): the map is fitted without them on the estimate's axes, and they get a factor."""
+    from transfusionodom.bias import RotationBias
+
+    rng = np.random.default_rng(12)
+    sig = np.exp(rng.normal(0, 0.3, size=(4000, 6))) * np.array([0.2, 0.01, 0.01, 1e-3, 1e-3, 2e-3])
+    warm = np.zeros(len(sig), bool)
+    warm[::8] = True                                              # 12.5 %, as 50 of a 400-pair world
+    e = rng.normal(size=sig.shape) * sig
+    e[warm, 3:5] *= 3.0
+    together = fit_calibration(e, sig, "variance_scale")
+    apart = fit_calibration(e, sig, "variance_scale", warm=warm, warm_axes=[0, 1])
+    assert together.warmup_scale is None and apart.pairs == len(e)
+    assert np.all(together.variance_scale[3:5] > 1.8)             # 1 + 8 / 8 = 2: too wide for the rest
+    assert np.allclose(apart.variance_scale, 1.0, atol=0.1)         # the rest alone: about right
+    assert np.allclose(apart.warmup_scale, [3.0, 3.0, 1.0], atol=[0.3, 0.3, 0.0])   # yaw: not an estimate axis
+    apart.rotation_bias = RotationBias([0, 1], np.zeros(3), warmup=5)
+    assert apart.warm_rows(7).tolist() == [True] * 5 + [False] * 2 and together.warm_rows(7) is None
+    s = np.log(sig[:7] ** 2)
+    d = apart.apply_log_var(s, warm=apart.warm_rows(7)) - apart.apply_log_var(s)
+    assert np.allclose(d[:5, 3:], 2 * np.log(apart.warmup_scale)) and np.allclose(d[:5, :3], 0) and np.allclose(d[5:], 0)
+    t = apart.apply_log_var(torch.as_tensor(s), warm=apart.warm_rows(7))       # torch in, torch out
+    assert torch.allclose(t, torch.as_tensor(apart.apply_log_var(s, warm=apart.warm_rows(7))))
+    back = Calibration.from_dict(apart.to_dict())
+    assert back.warmup_scale == apart.warmup_scale and not Calibration(warmup_scale=[1, 1, 1]).is_identity
+    for bad in ([1, 2], [1, 0, 1], [1, float("inf"), 1]):
+        with pytest.raises(ValueError, match="warmup_scale"):
+            Calibration.from_dict(dict(apart.to_dict(), warmup_scale=bad))
+
+
 def test_config_validates_the_calibration_keys():
     from transfusionodom.errors import UserError
 

@@ -40,7 +40,10 @@ For a model with both priors (``model.lidar_prior`` and ``model.imu_prior=gyro``
 also holds the gyro-bias estimate (:mod:`transfusionodom.bias`, ``calibration.bias_axes``;
 ``"rotation_bias": {"axes": ["roll", "pitch"], "lidar_offset": [c_roll, c_pitch, c_yaw], "warmup": 50}``):
 the ICP's mean rotation error on the fit pairs. Prediction removes the estimate from each
-sequence's rotations, and the sigma map is fitted to the errors left after it.
+sequence's rotations, and the sigma map is fitted to the errors left after it. The first ``warmup``
+pairs of a sequence, which the estimate has not reached, keep the bias: on the estimate's axes the map
+is fitted without them, and they get a factor of their own, ``"warmup_scale": [k_roll, k_pitch, k_yaw]``
+(>= 1; :func:`fit_calibration`).
 """
 
 from __future__ import annotations
@@ -204,11 +207,21 @@ class Calibration:
     log_sigma: Optional[list] = None          # isotonic: 6 lists, same lengths
     rotation_bias: RotationBias = field(default_factory=RotationBias)   # the gyro-bias estimate (bias.py)
     icp_weights: Optional[list] = None        # 6 x (a, b, c): the map reads a + b log sigma + c log sigma_icp
+    warmup_scale: Optional[list] = None       # roll, pitch, yaw: sigma factor of a sequence's first pairs
+    #                                           (before the bias estimate starts; rotation_bias.warmup)
 
     @property
     def is_identity(self) -> bool:
         return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0)) \
-            and not self.rotation_bias.active and self.icp_weights is None
+            and not self.rotation_bias.active and self.icp_weights is None and self.warmup_scale is None
+
+    def warm_rows(self, n: int) -> Optional[np.ndarray]:
+        """(n,) True for the pairs of one sequence (in order) that the bias estimate has not reached
+        (the first ``rotation_bias.warmup`` pairs, at least the first), whose rotations keep the gyro's
+        bias and get :attr:`warmup_scale`; None when the calibration has no such scale."""
+        if self.warmup_scale is None or not self.rotation_bias.active:
+            return None
+        return np.arange(int(n)) < max(int(self.rotation_bias.warmup), 1)
 
     def correct(self, rel: np.ndarray, theta_lidar: Optional[np.ndarray]) -> np.ndarray:
         """One sequence's relative poses (N, 4, 4) in order, with the gyro-bias estimate removed
@@ -241,21 +254,30 @@ class Calibration:
         g = np.log(np.maximum(np.asarray(icp_sigma, dtype=np.float64), 1e-300))
         return 2.0 * icp_score_log_sigma(self.icp_weights, 0.5 * s, g)
 
-    def apply_log_var(self, s, icp_sigma=None):
+    def _warm(self, out: np.ndarray, warm) -> np.ndarray:
+        if warm is None or self.warmup_scale is None:
+            return out
+        w = np.asarray(warm, dtype=bool)
+        out = out.copy()
+        out[..., 3:] += np.where(w[..., None], 2.0 * np.log(np.asarray(self.warmup_scale, dtype=np.float64)), 0.0)
+        return out
+
+    def apply_log_var(self, s, icp_sigma=None, warm=None):
         """Raw (bounded) log-variances (..., 6) (numpy or torch) -> calibrated ones, same type.
         ``icp_sigma`` (..., 6): the ICP's Gauss-Newton sigmas of the same pairs, needed when
-        :attr:`needs_icp`."""
+        :attr:`needs_icp`. ``warm`` (...,) bool: the pairs the bias estimate has not reached
+        (:meth:`warm_rows`), whose rotation sigmas get :attr:`warmup_scale`."""
         if icp_sigma is not None and not isinstance(icp_sigma, np.ndarray):
             icp_sigma = icp_sigma.detach().cpu().double().numpy()
         try:
             import torch
 
             if isinstance(s, torch.Tensor):
-                return torch.as_tensor(self._apply_np(self._score(s.detach().cpu().double().numpy(), icp_sigma)),
-                                       dtype=s.dtype, device=s.device)
+                out = self._warm(self._apply_np(self._score(s.detach().cpu().double().numpy(), icp_sigma)), warm)
+                return torch.as_tensor(out, dtype=s.dtype, device=s.device)
         except ImportError:  # pragma: no cover
             pass
-        return self._apply_np(self._score(s, icp_sigma))
+        return self._warm(self._apply_np(self._score(s, icp_sigma)), warm)
 
     def factors(self) -> list[tuple[float, float]]:
         """Per axis the smallest and largest factor ``sigma' / sigma`` (equal for variance_scale)."""
@@ -277,6 +299,8 @@ class Calibration:
             d["rotation_bias"] = self.rotation_bias.to_dict()
         if self.icp_weights is not None:
             d["icp_weights"] = [[float(v) for v in w] for w in self.icp_weights]
+        if self.warmup_scale is not None:
+            d["warmup_scale"] = [float(v) for v in self.warmup_scale]
         return d
 
     @classmethod
@@ -291,8 +315,15 @@ class Calibration:
             if W.shape != (6, 3) or not np.all(np.isfinite(W)):
                 raise ValueError(f"calibration icp_weights must be 6 x 3 finite numbers, got {icp!r}")
             icp = W.tolist()
+        warm = d.get("warmup_scale")
+        if warm is not None:
+            k = np.asarray(warm, dtype=np.float64)
+            if k.shape != (3,) or not np.all(np.isfinite(k) & (k > 0)):
+                raise ValueError(f"calibration warmup_scale must be 3 positive numbers (roll, pitch, yaw), got {warm!r}")
+            warm = k.tolist()
         common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method,
-                      rotation_bias=RotationBias.from_dict(d.get("rotation_bias")), icp_weights=icp)
+                      rotation_bias=RotationBias.from_dict(d.get("rotation_bias")), icp_weights=icp,
+                      warmup_scale=warm)
         if method == "variance_scale":
             k = np.asarray(d["variance_scale"], dtype=np.float64)
             if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
@@ -322,10 +353,11 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
                            bias_axes=(), lidar_offset: Optional[np.ndarray] = None
-                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray]]:
+                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray]:
     """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
-    estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior) and the
-    ICP's Gauss-Newton sigmas (N, 6) (None without the prior). ``lidar_offset``: the ICP's rotation
+    estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior), the
+    ICP's Gauss-Newton sigmas (N, 6) (None without the prior) and (N,) True for the pairs the bias
+    estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate). ``lidar_offset``: the ICP's rotation
     offset measured elsewhere (:func:`transfusionodom.bias.icp_rotation_offset`), else from these pairs.
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
@@ -337,7 +369,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     from transfusionodom.predict import model_pair_fn, predict_pairs
 
     if not len(pairs):
-        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None
+        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None, np.zeros(0, bool)
     fn = model_pair_fn(module.eval().to(device), device)
     truth, keys = [], []
 
@@ -351,12 +383,15 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     T, s, lidar = predict_pairs(pairs, with_truth, batch_size=batch_size, progress=False, with_lidar=True)
     gt = np.concatenate(truth)
     bias = RotationBias()
+    warm = np.zeros(len(T), bool)
     if bias_axes and lidar is not None:
         bias = fit_rotation_bias(lidar["theta"], gt, bias_axes, lidar_offset=lidar_offset)
         for seq in dict.fromkeys(k[0] for k in keys):      # each sequence in its own order
             idx = np.array(sorted((i for i, k in enumerate(keys) if k[0] == seq), key=lambda i: keys[i][1]))
             T[idx] = bias.correct(T[idx], lidar["theta"][idx])
-    return pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"]
+            warm[idx[:max(bias.warmup, 1)]] = True
+    return (pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"],
+            warm)
 
 
 def bias_axes_of(cfg) -> list[str]:
@@ -367,11 +402,35 @@ def bias_axes_of(cfg) -> list[str]:
 
 
 def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
-                    bins: int = 8, sequences=(), icp_sigmas: Optional[np.ndarray] = None) -> Calibration:
+                    bins: int = 8, sequences=(), icp_sigmas: Optional[np.ndarray] = None,
+                    warm: Optional[np.ndarray] = None, warm_axes=()) -> Calibration:
     """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``; with
-    ``icp_sigmas`` (N, 6) the map reads the score of :func:`fit_icp_score` instead of the raw sigma."""
+    ``icp_sigmas`` (N, 6) the map reads the score of :func:`fit_icp_score` instead of the raw sigma.
+
+    ``warm`` (N,) bool and ``warm_axes`` (rotation indices 0-2, the bias estimate's axes): the pairs
+    before the bias estimate starts. Their rotation errors keep the gyro's bias, so on those axes the
+    map is fitted without them, and their own factor (``warmup_scale``, at least 1) is the RMS of their
+    error over the mapped sigma. (One world of 400 pairs has 50 such pairs, 12 %; a test world of 1300
+    has 4 %: fitted together, the map was too wide for the rest.)"""
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
+    w = None if warm is None else np.asarray(warm, dtype=bool)
+    if w is not None and len(warm_axes) and w.any():
+        cols = [3 + int(a) for a in warm_axes]
+        rest = np.array(errors, dtype=np.float64)
+        rest[np.ix_(w, cols)] = np.nan                       # _ok_rows drops them from the map's fit
+        cal = fit_calibration(rest, sigmas, method, family, bins, sequences, icp_sigmas)
+        mapped = np.exp(0.5 * cal.apply_log_var(2.0 * np.log(np.asarray(sigmas, dtype=np.float64)[w]),
+                                                None if icp_sigmas is None else np.asarray(icp_sigmas)[w]))
+        z = np.asarray(errors, dtype=np.float64)[w] / mapped
+        k = np.ones(3)
+        for a in warm_axes:
+            zj = z[:, 3 + int(a)]
+            zj = zj[np.isfinite(zj)]
+            k[int(a)] = max(1.0, float(np.sqrt(np.mean(zj ** 2)))) if len(zj) else 1.0
+        cal.warmup_scale = k.tolist()
+        cal.pairs = len(errors)
+        return cal
     common = dict(pairs=len(errors), sequences=[str(s) for s in sequences])
     if icp_sigmas is not None:
         W = fit_icp_score(errors, sigmas, icp_sigmas)
@@ -396,12 +455,12 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
-    e, sig, bias, icp = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
-                                               lidar_offset=lidar_offset)
+    e, sig, bias, icp, warm = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
+                                                     lidar_offset=lidar_offset)
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
     cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
-                          icp if getattr(ccfg, "icp_feature", False) else None)
+                          icp if getattr(ccfg, "icp_feature", False) else None, warm, bias.axes)
     cal.rotation_bias = bias
     return cal
 
@@ -457,6 +516,9 @@ def describe(cal: Calibration) -> str:
     if b.active:
         line += ("; gyro bias estimated from the ICP on " + ", ".join(ROTATION_AXES[a] for a in b.axes)
                  + " (ICP offset " + ", ".join(f"{1e6 * b.lidar_offset[a]:+.0f}" for a in b.axes) + " urad)")
+    if cal.warmup_scale is not None:
+        line += (f"; the first {b.warmup} pairs of a sequence: sigma x "
+                 + ", ".join(f"{ROTATION_AXES[a]} {cal.warmup_scale[a]:.3g}" for a in range(3)))
     return line
 
 

@@ -159,7 +159,9 @@ def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=
     from transfusionodom.calibration import IDENTITY
 
     cal = calibration or IDENTITY
-    s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64), icp_sigma)
+    # the pairs the bias estimate has not reached (only where it ran: the ICP's output is there)
+    warm = cal.warm_rows(len(rel)) if icp_sigma is not None else None
+    s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64), icp_sigma, warm)
     var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
     P = covariance.propagate(rel, var)                    # (M+1, 6, 6)
     poses = geometry.chain(rel) if len(rel) else np.eye(4)[None]
@@ -401,10 +403,13 @@ class Predictor:
 
         rel = T[0].double().numpy()
         icp = lidar[0] if lidar else None
+        warm = None
         if icp is not None:
+            rows = self.calibration.warm_rows(self._bias.count + 1)   # this pair is number count
+            warm = None if rows is None else bool(rows[-1])
             rel = self._bias.correct(rel, icp["theta"][0].double().numpy())
         s_raw = s[0].double().numpy()
-        s_cal = self.calibration.apply_log_var(s_raw, None if icp is None else icp["sigma"][0].double().numpy())
+        s_cal = self.calibration.apply_log_var(s_raw, None if icp is None else icp["sigma"][0].double().numpy(), warm)
         self.covariance = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance)[-1]
         self.pose = self.pose @ rel
         self._prev, self._prev_time = cur, time
