@@ -198,3 +198,25 @@ def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_da
     one, _ = icp_rotation_offset(pairs["00"], module.model.fov)
     assert np.allclose(cal.rotation_bias.lidar_offset, both) and not np.allclose(both, one)
     assert cal.sequences == ["00"] and cal.pairs == len(pairs["00"])
+    assert cal.sequence_var is None                  # two offset sequences: no spread between sequences
+
+
+def test_the_shared_error_of_a_sequence_is_estimated_from_the_sequence_means():
+    """Per-sequence mean errors drawn around a common offset: the spread between sequences less the
+    means' sampling noise; about 0 where nothing removes the offset, about the pooled mean on the
+    bias estimate's axes."""
+    from transfusionodom.bias import rotation_offset, shared_error_var
+
+    rng = np.random.default_rng(3)
+    mu, tau, noise, n = np.array([-2e-3, 0, 0, 1e-5, 0, 0]), np.array([8e-4, 3e-4, 1e-4, 1e-5, 1.4e-5, 1e-5]), \
+        np.array([4e-3, 2e-3, 4e-4, 4e-5, 4e-5, 8e-5]), 400
+    stats = {}
+    for q in range(300):
+        e = mu + tau * rng.normal(size=6) + noise * rng.normal(size=(n, 6))
+        stats[f"{q:03d}"] = (n, e.sum(0), (e ** 2).sum(0))
+    about_zero = shared_error_var(stats)
+    assert np.allclose(about_zero, mu ** 2 + tau ** 2, rtol=0.2)
+    removed = shared_error_var(stats, removed=[0, 1, 2])
+    assert np.allclose(removed[3:], tau[3:] ** 2, rtol=0.2) and np.allclose(removed[:3], about_zero[:3])
+    assert np.allclose(rotation_offset(stats)[0], mu[3:], atol=2e-6) and rotation_offset(stats)[1] == 300 * n
+    assert np.all(shared_error_var(dict(list(stats.items())[:2])) == 0)      # two sequences say nothing

@@ -243,6 +243,37 @@ def test_propagation_matches_monte_carlo_sampling_of_the_chain():
     assert np.isclose(ps[3], np.sqrt((ps[:3] ** 2).sum()))
 
 
+def test_propagation_with_a_constant_error_per_sequence_matches_monte_carlo():
+    """Every pair's error is its own noise plus one draw shared by the whole chain: the sampled
+    drift grows linearly in the pairs, and the bias-aware propagation follows it."""
+    from transfusionodom.interpret.uncertainty import pose_components
+
+    rng = np.random.default_rng(5)
+    n, samples = 30, 4000
+    rel = _random_rel(rng, n)
+    var = np.tile([4e-4, 1e-4, 1e-4, 1e-5, 1e-5, 4e-5], (n, 1))
+    bias = np.array([2e-4, 5e-5, 5e-5, 4e-6, 4e-6, 1e-5])             # variances of the shared draw
+    P = covariance.propagate(rel, var, bias_cov=bias)
+    c = pose_components(rel)
+    noisy = c[None] + rng.normal(size=(samples, n, 6)) * np.sqrt(var)[None] \
+        + rng.normal(size=(samples, 1, 6)) * np.sqrt(bias)[None, None]
+    chains = geometry.chain(covariance.pose_from_components(noisy))
+    mean = geometry.chain(rel)
+    xi = geometry.se3_log(torch.as_tensor(np.linalg.inv(mean[-1])[None] @ chains[:, -1])).numpy()
+    emp = np.cov(xi.T)
+    assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(P[-1])), rtol=0.08)
+    pos = chains[:, -1, :3, 3]
+    assert np.allclose(pos.std(0), covariance.position_sigmas(mean, P)[-1, :3], rtol=0.08)
+    alone = covariance.propagate(rel, var)                  # independent pairs: far too small here
+    assert np.all(np.sqrt(np.diag(alone[-1]))[:3] < 0.75 * np.sqrt(np.diag(emp))[:3])
+    # a stream, pair by pair, carrying S: the same as the batch
+    Pk, Sk = np.zeros((6, 6)), np.zeros((6, 6))
+    for k in range(n):
+        step, Sk = covariance.propagate(rel[k:k + 1], var[k:k + 1], Pk, bias, Sk, return_cross=True)
+        Pk = step[-1]
+    assert np.allclose(Pk, P[-1], rtol=1e-10, atol=1e-18)
+
+
 def test_covariance_files_round_trip(tmp_path):
     rng = np.random.default_rng(5)
     rel = _random_rel(rng, 7)

@@ -147,11 +147,10 @@ def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmu
     return RotationBias(idx, c, int(warmup))
 
 
-def icp_rotation_offset(pairs, fov: tuple[float, float], batch_size: int = 64) -> tuple[np.ndarray, int]:
-    """The ICP's mean rotation error ``mean(theta_icp - theta_true)`` (3,) (rad) over a dataset of
-    window-of-1 pairs with ``inputs`` and ``f2f``, and the number of pairs. The ICP has no learned
-    weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
-    training and validation pair. ``fov``: (fov_up, fov_down) of the range images (the model's)."""
+def icp_errors_by_sequence(pairs, fov: tuple[float, float], batch_size: int = 64) -> dict[str, tuple]:
+    """The ICP alone on a dataset of window-of-1 pairs with ``inputs``, ``f2f`` (and ``seq``): per
+    sequence ``(n, sum, sum of squares)`` of its component error ``[t_icp - t_true, theta_icp -
+    theta_true]`` (6,) (m, rad). ``fov``: (fov_up, fov_down) of the range images (the model's)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -159,12 +158,48 @@ def icp_rotation_offset(pairs, fov: tuple[float, float], batch_size: int = 64) -
     from transfusionodom.model.lidar_prior import projective_icp
     from transfusionodom.train.module import flatten_inputs
 
-    total, n = np.zeros(3), 0
+    out: dict[str, tuple] = {}
     with torch.no_grad():
         for batch in DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows):
             x = flatten_inputs(batch["inputs"])
-            theta = projective_icp(x["vertex"], x["normal"], *fov)[:, 3:].double().numpy()
-            true = small_angle(batch["f2f"].flatten(0, 1).double().numpy()[:, :3, :3])
-            total += (theta - true).sum(0)
-            n += len(theta)
-    return (total / max(n, 1)), n
+            motion = projective_icp(x["vertex"], x["normal"], *fov).double().numpy()
+            T = batch["f2f"].flatten(0, 1).double().numpy()
+            err = np.concatenate([motion[:, :3] - T[:, :3, 3], motion[:, 3:] - small_angle(T[:, :3, :3])], 1)
+            seqs = [str(v) for v in batch["seq"]] if "seq" in batch else [""] * len(err)
+            for q in dict.fromkeys(seqs):
+                e = err[[i for i, v in enumerate(seqs) if v == q]]
+                n, s1, s2 = out.get(q, (0, np.zeros(6), np.zeros(6)))
+                out[q] = (n + len(e), s1 + e.sum(0), s2 + (e ** 2).sum(0))
+    return out
+
+
+def icp_rotation_offset(pairs, fov: tuple[float, float], batch_size: int = 64) -> tuple[np.ndarray, int]:
+    """The ICP's mean rotation error ``mean(theta_icp - theta_true)`` (3,) (rad) over a dataset of
+    window-of-1 pairs (:func:`icp_errors_by_sequence`), and the number of pairs. The ICP has no learned
+    weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
+    training and validation pair."""
+    return rotation_offset(icp_errors_by_sequence(pairs, fov, batch_size))
+
+
+def rotation_offset(stats: dict[str, tuple]) -> tuple[np.ndarray, int]:
+    """The pooled mean rotation error (3,) and the number of pairs of :func:`icp_errors_by_sequence`'s sums."""
+    n = sum(v[0] for v in stats.values())
+    total = sum((v[1] for v in stats.values()), np.zeros(6))
+    return total[3:] / max(n, 1), n
+
+
+def shared_error_var(stats: dict[str, tuple], removed=()) -> np.ndarray:
+    """(6,) the second moment of a sequence's mean error per component, less what the sampling noise
+    of each mean explains (at least 0), from :func:`icp_errors_by_sequence`'s sums: the variance of an
+    error shared by all pairs of an unseen sequence. About 0 (the pooled mean counts: nothing removes
+    it), except on the rotation axes in ``removed`` (indices 0-2, the bias estimate's, whose pooled mean
+    ``c`` is removed), where it is the variance between the sequences. Zeros with fewer than 3."""
+    rows = [(n, s1 / n, s2 / n - (s1 / n) ** 2) for n, s1, s2 in stats.values() if n > 1]
+    if len(rows) < 3:
+        return np.zeros(6)
+    means = np.stack([r[1] for r in rows])
+    noise = np.mean([r[2] / r[0] for r in rows], 0)
+    centred = np.zeros(6, bool)
+    centred[[3 + int(a) for a in removed]] = True
+    moment = np.where(centred, means.var(0, ddof=1), (means ** 2).mean(0))
+    return np.maximum(moment - noise, 0.0)

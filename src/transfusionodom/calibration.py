@@ -209,11 +209,14 @@ class Calibration:
     icp_weights: Optional[list] = None        # 6 x (a, b, c): the map reads a + b log sigma + c log sigma_icp
     warmup_scale: Optional[list] = None       # roll, pitch, yaw: sigma factor of a sequence's first pairs
     #                                           (before the bias estimate starts; rotation_bias.warmup)
+    sequence_var: Optional[list] = None       # x .. yaw: variance of an error shared by a sequence's pairs
+    #                                           (the drift envelope's; covariance.propagate's bias_cov)
 
     @property
     def is_identity(self) -> bool:
         return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0)) \
-            and not self.rotation_bias.active and self.icp_weights is None and self.warmup_scale is None
+            and not self.rotation_bias.active and self.icp_weights is None and self.warmup_scale is None \
+            and self.sequence_var is None
 
     def warm_rows(self, n: int) -> Optional[np.ndarray]:
         """(n,) True for the pairs of one sequence (in order) that the bias estimate has not reached
@@ -301,6 +304,8 @@ class Calibration:
             d["icp_weights"] = [[float(v) for v in w] for w in self.icp_weights]
         if self.warmup_scale is not None:
             d["warmup_scale"] = [float(v) for v in self.warmup_scale]
+        if self.sequence_var is not None:
+            d["sequence_var"] = [float(v) for v in self.sequence_var]
         return d
 
     @classmethod
@@ -321,9 +326,15 @@ class Calibration:
             if k.shape != (3,) or not np.all(np.isfinite(k) & (k > 0)):
                 raise ValueError(f"calibration warmup_scale must be 3 positive numbers (roll, pitch, yaw), got {warm!r}")
             warm = k.tolist()
+        seq_var = d.get("sequence_var")
+        if seq_var is not None:
+            v = np.asarray(seq_var, dtype=np.float64)
+            if v.shape != (6,) or not np.all(np.isfinite(v) & (v >= 0)):
+                raise ValueError(f"calibration sequence_var must be 6 variances >= 0 (x .. yaw), got {seq_var!r}")
+            seq_var = v.tolist()
         common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method,
                       rotation_bias=RotationBias.from_dict(d.get("rotation_bias")), icp_weights=icp,
-                      warmup_scale=warm)
+                      warmup_scale=warm, sequence_var=seq_var)
         if method == "variance_scale":
             k = np.asarray(d["variance_scale"], dtype=np.float64)
             if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
@@ -394,6 +405,20 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
             warm)
 
 
+def icp_offsets(pairs, fov, bias_axes=()) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """The ICP alone over ``pairs``: its mean rotation error (3,) (the bias estimate's ``c``) and the
+    variance of an error shared by a sequence's pairs (6,) (:func:`transfusionodom.bias.shared_error_var`,
+    with ``c`` removed on ``bias_axes``; None with fewer than 3 sequences): the drift envelope's
+    :attr:`Calibration.sequence_var`. It stands for the model's: a fused model that adds the ICP at its
+    head keeps the ICP's per-sequence translation offsets (dev worlds 17-20: mean x error a pair -1.3 /
+    -1.5 / -1.9 / -4.8 mm, the ICP's -1.2 / -1.3 / -1.4 / -4.2 mm; docs/interpretability.md)."""
+    from transfusionodom.bias import ROTATION_AXES, icp_errors_by_sequence, rotation_offset, shared_error_var
+
+    stats = icp_errors_by_sequence(pairs, fov)
+    removed = [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in bias_axes]
+    return rotation_offset(stats)[0], (shared_error_var(stats, removed) if len(stats) >= 3 else None)
+
+
 def bias_axes_of(cfg) -> list[str]:
     """``calibration.bias_axes`` of a config whose model has both priors (LiDAR ICP and gyro), else none."""
     mcfg, ccfg = cfg.model, cfg.calibration
@@ -447,7 +472,8 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
 
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
                      method: Optional[str] = None, bins: Optional[int] = None,
-                     lidar_offset: Optional[np.ndarray] = None) -> Calibration:
+                     lidar_offset: Optional[np.ndarray] = None,
+                     sequence_var: Optional[np.ndarray] = None) -> Calibration:
     """Fit a :class:`Calibration` of ``module`` on ``pairs`` (see :func:`pair_errors_and_sigmas`).
 
     ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
@@ -462,6 +488,8 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
                           icp if getattr(ccfg, "icp_feature", False) else None, warm, bias.axes)
     cal.rotation_bias = bias
+    if sequence_var is not None:
+        cal.sequence_var = [float(v) for v in sequence_var]
     return cal
 
 
@@ -490,18 +518,18 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given)."""
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.bias import icp_rotation_offset
     from transfusionodom.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)
     extra = [s for s in (offset_seqs or []) if s not in seqs]
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
                                progress=progress)
-    offset = None
+    offset = spread = None
     if offset_seqs and bias_axes_of(module.cfg):
-        offset, _ = icp_rotation_offset(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov)
+        offset, spread = icp_offsets(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov,
+                                     bias_axes_of(module.cfg))
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
-                           method=method, bins=bins, lidar_offset=offset)
+                           method=method, bins=bins, lidar_offset=offset, sequence_var=spread)
     write_calibrated(checkpoint, cal, out)
     return cal
 
@@ -519,6 +547,9 @@ def describe(cal: Calibration) -> str:
     if cal.warmup_scale is not None:
         line += (f"; the first {b.warmup} pairs of a sequence: sigma x "
                  + ", ".join(f"{ROTATION_AXES[a]} {cal.warmup_scale[a]:.3g}" for a in range(3)))
+    if cal.sequence_var is not None:
+        line += "; error shared by a sequence's pairs (sd) " + ", ".join(
+            f"{a} {np.sqrt(v):.2g}" for a, v in zip(AXES, cal.sequence_var))
     return line
 
 

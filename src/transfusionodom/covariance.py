@@ -15,6 +15,12 @@ Conventions (docs/interpretability.md, "Covariances"):
   ``P_{k+1} = Ad(T_rel^-1) P_k Ad(T_rel^-1)^T + Sigma_xi,rel``, ``P_0 = 0``
   (:func:`propagate`), where ``Ad(T) = [[R, hat(t) R], [0, R]]`` for ``[rho, phi]``
   (:func:`adjoint`). ``P_k`` is the covariance of pose k in its own (body) frame.
+- **A constant error per sequence** (``bias_cov``): where each pair's component error is
+  ``n_i + beta`` with ``beta ~ N(0, Sigma_beta)`` the same for every pair of a sequence, the pairs
+  are not independent and a drift from ``beta`` grows linearly with the number of pairs, not as its
+  square root. ``beta`` is carried as a constant state: with ``S_k = Cov(xi_k, beta)``, ``S_0 = 0``,
+  ``P_{k+1} = A P_k A^T + J Sigma_c J^T + A S_k J^T + J S_k^T A^T + J Sigma_beta J^T`` and
+  ``S_{k+1} = A S_k + J Sigma_beta`` (``A = Ad(T_rel^-1)``, ``J`` the pair's Jacobian).
 - **Position in the frame of the first scan**: ``p = t_bar + R_bar rho`` to first order, so
   ``Sigma_p,k = R_k P_k[:3, :3] R_k^T`` (:func:`position_covariance`).
 
@@ -109,7 +115,8 @@ def diag_cov(var: np.ndarray) -> np.ndarray:
     return var[..., :, None] * np.eye(var.shape[-1])
 
 
-def propagate(rel: np.ndarray, cov_c: np.ndarray, P0: np.ndarray | None = None) -> np.ndarray:
+def propagate(rel: np.ndarray, cov_c: np.ndarray, P0: np.ndarray | None = None,
+              bias_cov: np.ndarray | None = None, S0: np.ndarray | None = None, return_cross: bool = False):
     """First-order covariance of the chained poses.
 
     Args:
@@ -117,10 +124,14 @@ def propagate(rel: np.ndarray, cov_c: np.ndarray, P0: np.ndarray | None = None) 
         cov_c: their covariances in components ``[x, y, z, roll, pitch, yaw]``: (N, 6) variances
             or (N, 6, 6) matrices (m^2, rad^2).
         P0: (6, 6) covariance of the first pose (default 0).
+        bias_cov: (6,) variances or (6, 6) covariance of an error shared by every pair of the
+            sequence, in components (module docstring); None: independent pairs.
+        S0: (6, 6) ``Cov(xi_0, beta)`` to start from (a stream's previous step; default 0).
+        return_cross: also return ``S_N`` (for the next step of a stream).
 
     Returns:
         (N+1, 6, 6): ``P_k`` of poses 0..N (``P_0`` first), right perturbation ``[rho, phi]`` in the
-        body frame of pose k (module docstring).
+        body frame of pose k (module docstring); with ``return_cross`` also ``S_N`` (6, 6).
     """
     rel = np.asarray(rel, dtype=np.float64)
     cov_c = np.asarray(cov_c, dtype=np.float64)
@@ -134,9 +145,20 @@ def propagate(rel: np.ndarray, cov_c: np.ndarray, P0: np.ndarray | None = None) 
     P = np.zeros((len(rel) + 1, 6, 6))
     if P0 is not None:
         P[0] = P0
+    S = np.zeros((6, 6)) if S0 is None else np.array(S0, dtype=np.float64)
+    if bias_cov is None:
+        for k in range(len(rel)):
+            P[k + 1] = A[k] @ P[k] @ A[k].T + Q[k]
+        return (P, S) if return_cross else P
+    B = np.asarray(bias_cov, dtype=np.float64)
+    B = diag_cov(B) if B.ndim == 1 else B
+    if B.shape != (6, 6):
+        raise ValueError(f"bias_cov {B.shape} must be 6 variances or a 6 x 6 covariance")
     for k in range(len(rel)):
-        P[k + 1] = A[k] @ P[k] @ A[k].T + Q[k]
-    return P
+        AS_J = A[k] @ S @ J[k].T
+        P[k + 1] = A[k] @ P[k] @ A[k].T + Q[k] + AS_J + AS_J.T + J[k] @ B @ J[k].T
+        S = A[k] @ S + J[k] @ B
+    return (P, S) if return_cross else P
 
 
 def position_covariance(poses: np.ndarray, P: np.ndarray) -> np.ndarray:

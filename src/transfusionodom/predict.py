@@ -163,7 +163,7 @@ def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=
     warm = cal.warm_rows(len(rel)) if icp_sigma is not None else None
     s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64), icp_sigma, warm)
     var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
-    P = covariance.propagate(rel, var)                    # (M+1, 6, 6)
+    P = covariance.propagate(rel, var, bias_cov=cal.sequence_var)   # (M+1, 6, 6)
     poses = geometry.chain(rel) if len(rel) else np.eye(4)[None]
     factors = " ".join(f"{a} {lo:.4g}" if lo == hi else f"{a} {lo:.4g}..{hi:.4g}"
                        for a, (lo, hi) in zip(AXES, cal.factors()))
@@ -341,6 +341,7 @@ class Predictor:
         self._imu = np.zeros((0, 7))
         self.pose = np.eye(4)
         self.covariance = np.zeros((6, 6))
+        self._cross = np.zeros((6, 6))      # Cov(pose, the sequence's shared error): covariance.propagate
         from transfusionodom.bias import StreamingBias
 
         self._bias = StreamingBias(self.calibration.rotation_bias)   # the gyro-bias estimate, restarted
@@ -410,7 +411,9 @@ class Predictor:
             rel = self._bias.correct(rel, icp["theta"][0].double().numpy())
         s_raw = s[0].double().numpy()
         s_cal = self.calibration.apply_log_var(s_raw, None if icp is None else icp["sigma"][0].double().numpy(), warm)
-        self.covariance = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance)[-1]
+        P, self._cross = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance,
+                                              self.calibration.sequence_var, self._cross, return_cross=True)
+        self.covariance = P[-1]
         self.pose = self.pose @ rel
         self._prev, self._prev_time = cur, time
         # keep the samples that can still reach into the next interval

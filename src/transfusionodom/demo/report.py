@@ -268,8 +268,11 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                "gyro's bias over the scan interval; the prediction removes a running estimate of it, from the "
                "model's own ICP, on the axes of `calibration.bias_axes`, all three by default; what is left of "
                "an offset is the ICP's own, per world); a per-pair sigma cannot "
-               "cover offsets that differ between worlds, and the drift envelope, which treats the pairs as "
-               "independent, grows as the square root of their number where an offset's drift grows linearly.")
+               "cover offsets that differ between worlds. The drift envelope propagates the pair covariances "
+               "and, where the calibration has one (`sequence_var`, a model with both priors), an error shared "
+               "by all pairs of a world, whose drift grows linearly with the pairs where independent errors' "
+               "grows as the square root; its size is the ICP's offsets between the training and validation "
+               "worlds.")
         body = "\n".join(lines) + why
         if table:
             body += ("\n\nPer axis, pooled over the test worlds (computed):\n\n" + table + "\n"

@@ -233,9 +233,9 @@ def _read_times(gt_dir: Path, seq: str, n: int) -> np.ndarray:
 def error_offset(errors: np.ndarray) -> dict[str, float]:
     """Per axis, the mean of a sequence's f2f errors as a fraction of their RMS (-1..1; 0 for errors
     that change sign at random, +-1 for a constant offset such as an uncorrected gyro bias x the scan
-    interval). A per-pair sigma cannot cover an offset that differs between sequences, and the chained
-    drift envelope, which treats the pairs as independent, grows as the square root of their number
-    where an offset's drift grows linearly."""
+    interval). A per-pair sigma cannot cover an offset that differs between sequences; the chained
+    drift envelope covers it only where the calibration carries a shared error per sequence
+    (``sequence_var``, :func:`transfusionodom.covariance.propagate`'s ``bias_cov``)."""
     e = np.asarray(errors, dtype=np.float64)
     rms = np.sqrt(np.nanmean(e ** 2, axis=0))
     mean = np.nanmean(e, axis=0)

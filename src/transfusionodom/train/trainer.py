@@ -225,18 +225,17 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> di
     ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
     returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
     rotation offset is measured for a model with both priors (default: ``val_pairs``)."""
-    from transfusionodom.bias import icp_rotation_offset
-    from transfusionodom.calibration import bias_axes_of, calibrate_module, write_calibrated
+    from transfusionodom.calibration import bias_axes_of, calibrate_module, icp_offsets, write_calibrated
     from transfusionodom.predict import load_module
 
-    done, offset = {}, None
+    done, offset, spread = {}, None, None
     for name in ("best.ckpt", "last.ckpt"):
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
             module = load_module(path)
             if offset is None and offset_pairs is not None and bias_axes_of(module.cfg):
-                offset, _ = icp_rotation_offset(offset_pairs, module.model.fov)
-            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset)
+                offset, spread = icp_offsets(offset_pairs, module.model.fov, bias_axes_of(module.cfg))
+            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset, sequence_var=spread)
             write_calibrated(path, cal)
             done[name] = cal.to_dict()
     return done
