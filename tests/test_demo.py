@@ -269,7 +269,7 @@ def test_the_reliance_table_thins_its_pairs_to_the_time_left():
 def test_validation_epochs_are_paid_from_the_training_time():
     from types import SimpleNamespace
 
-    from transfusionodom.experiments.cases import validation_cost_s
+    from transfusionodom.experiments.cases import ICP_PASS_STEPS, validation_cost_s
 
     data = SimpleNamespace(val_pairs=[0] * 399)
     data.val = type("W", (list,), {"window": 8})([0] * 49)
@@ -281,5 +281,5 @@ def test_validation_epochs_are_paid_from_the_training_time():
     # a model with both priors: one ICP pass over every training and validation pair
     data.train_pairs = [0] * 4784
     with_icp = validation_cost_s(data, 1.2, 32, 4, calibrated=2, icp=True)
-    assert with_icp == pytest.approx(4 * one + 2 * 399 * 1.2 / 96 + 0.15 * (4784 + 399) * 1.2 / 32)
+    assert with_icp == pytest.approx(4 * one + 2 * 399 * 1.2 / 96 + ICP_PASS_STEPS * (4784 + 399) * 1.2 / 32)
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, icp=True) == pytest.approx(4 * one)
