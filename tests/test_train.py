@@ -395,35 +395,6 @@ def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypa
     assert torch.all((gain >= 0) & (gain <= 3))
 
 
-def test_a_prior_with_a_scale_error_and_stalled_pairs_gets_its_gain_and_offset(monkeypatch):
-    """An ICP that sees 0.95 of every step, and stalls at zero motion on one pair in 13: the refit
-    without the stalled pairs gives gain 1 / 0.95 and the offset that a fit about the mean needs, so
-    the untrained head reproduces the motion on the other pairs (without the offset: (1 - gain) mean)."""
-    from transfusionodom.train.module import start_head_at_prior
-
-    cfg = tiny_cfg("model.lidar_prior=point_to_plane")
-    module = OdometryModule(cfg)
-    train = SyntheticWindows(cfg, n_pairs=60)
-    stalls = {"n": 0}
-
-    def estimate(y, mean):
-        g = 0.95 * y
-        rows = torch.arange(stalls["n"], stalls["n"] + len(y))
-        stalls["n"] += len(y)
-        g[rows % 13 == 0] = 0.0
-        return {"lidar_prior": g}
-
-    _patch_priors(monkeypatch, module, cfg, estimate)
-    assert start_head_at_prior(module, train)
-    head = module.model.head
-    torch.testing.assert_close(head.prior_gain[0], torch.tensor(1 / 0.95), atol=2e-3, rtol=0)
-    mean = head.t_mean[0]
-    torch.testing.assert_close(head.prior_offset[0], (1 / 0.95) * 0.05 * mean, atol=2e-3 * mean.abs() + 1e-6, rtol=0)
-    x = torch.linspace(0.5, 1.5, 5) * mean
-    out = mean + head.prior_gain[0] * (0.95 * x - mean) + head.prior_offset[0]
-    torch.testing.assert_close(out, x, atol=3e-3 * mean.abs(), rtol=0)
-
-
 def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     """With the ICP and the gyro both on the rotation axes, an exact gyro and an ICP rotation that
     is pure noise: the gyro's yaw gain goes to 1, the ICP's to 0, the ICP's forward gain stays 1

@@ -20,13 +20,9 @@ were seen to collapse to a constant prediction.
 LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior_axes=(0, ..., 5)``
 the head also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
 (``lidar_prior.projective_icp``). Its standardised value joins the pooled features at the
-decoders' input, and ``alpha * (g - mean) + beta`` (one gain per prior column and one offset per
-output axis, fitted before training and then fixed) is added to the translation and rotation outputs,
-so an untrained model predicts the geometric step itself and the decoders learn its correction.
-The offset is there because the fit is about the motion's mean: the ICP underestimates the forward
-step by about 0.2 % (a scale; dev worlds 16-17 of seed 5151, slope of its error on the motion -1.6e-3
-to -2.0e-3, intercept 0.0-0.1 mm), and ``alpha (g - mean)`` alone turns a scale into a constant error
-of ``(1 - alpha) mean`` (the fused model kept the ICP's -1.3 to -4.8 mm a pair).
+decoders' input, and ``alpha * (g - mean)`` (one gain per prior column, fitted before training and
+then fixed) is added to the translation and rotation outputs, so an untrained model predicts the
+geometric step itself and the decoders learn its correction.
 
 Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation from the gyroscope
 (``imu_prior.GyroPrior``) joins the same way, as three more prior columns on the rotation axes.
@@ -81,7 +77,6 @@ class PoseHead(nn.Module):
             # fitted (train.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
             # is a rotation error of lr x the pair's rotation, more than the gyro's own error
             self.register_buffer("prior_gain", 1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
-            self.register_buffer("prior_offset", torch.zeros(6))      # per output axis, fitted with the gains
         self.multi_task = multi_task
         decoders = [self.translation, self.rotation]
         if multi_task:
@@ -146,8 +141,6 @@ class PoseHead(nn.Module):
         for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale"):
             state_dict.setdefault(prefix + name, getattr(self, name).new_full(
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
-        if self.prior:   # written before the prior's offset: none
-            state_dict.setdefault(prefix + "prior_offset", self.prior_offset.new_zeros(6))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, maps: list[torch.Tensor], prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -166,7 +159,7 @@ class PoseHead(nn.Module):
             offset = prior.float() - mean                                # (N, P), P = len(prior_axes)
             h = torch.cat([h, (offset / scale).to(h.dtype)], dim=1)
             # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
-            gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1) + self.prior_offset
+            gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
             c = self.correction_scale
             out = {"translation": self.t_mean + self.t_scale * c[:3] * self.translation(h).float() + gained[:, :3],
                    "rotation": self.r_mean + self.r_scale * c[3:] * self.rotation(h).float() + gained[:, 3:]}

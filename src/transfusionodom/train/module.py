@@ -273,18 +273,15 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
 
 
 CORRECTION_MIN = 0.01     # smallest correction scale (a prior that explains 99.99 % of the variance)
-TRIM_MADS = 5.0           # the gains' refit drops pairs this many robust sigmas (1.4826 MAD) off the first fit
 PRIOR_GAIN_WINDOWS = 96     # training windows the LiDAR prior's gains are fitted on (768 pairs of ICP at
                             # 0.14 s per 32 pairs on one loaded core: ~3.4 s)
 
 
 @torch.no_grad()
 def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_GAIN_WINDOWS) -> torch.Tensor:
-    """``model.lidar_prior`` / ``model.imu_prior``: start the gains and offsets at the least-squares fit
-    of the training motion on the prior columns of each output axis, about the head's mean
-    (``y_a - mean_a ~ sum_j alpha_j (g_j - mean_a) + beta_a`` over the columns j of axis a, without the
-    pairs more than :data:`TRIM_MADS` robust sigmas off the start gains' prediction and then off the
-    first fit's: an ICP that stalled), so the untrained
+    """``model.lidar_prior`` / ``model.imu_prior``: start the gains at the least-squares fit of the
+    training motion on the prior columns of each output axis, about the head's mean
+    (``y_a - mean_a ~ sum_j alpha_j (g_j - mean_a)`` over the columns j of axis a), so the untrained
     model predicts the best linear combination of the estimates: about 1 for the ICP alone with the
     default iterations (one iteration underestimates the motion: slopes 0.4-0.7); for a rotation axis
     with both the ICP and the gyro, the mix that explains the training motion best. Clamped to [0, 3]."""
@@ -305,27 +302,16 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     axes = torch.tensor(head.prior_axes)
     mean = torch.cat([head.t_mean, head.r_mean[-3:]]).double()
     gain = torch.zeros(len(axes), dtype=torch.float64)
-    offset = torch.zeros(6, dtype=torch.float64)
     for a in axes.unique().tolist():
         cols = (axes == a).nonzero()[:, 0]
-        X = torch.cat([g[:, cols] - mean[a], torch.ones(len(g), 1, dtype=g.dtype)], dim=1)   # gains, offset
-        dy = y[:, a] - mean[a]
-        # from the estimates taken at their word (the start gains, 1 / columns, no offset), drop the
-        # pairs far off (an ICP that stalled), fit by least squares, and once more from that fit
-        w = torch.cat([head.prior_gain[cols].double(), torch.zeros(1, dtype=X.dtype)])
-        for _ in range(2):
-            r = dy - X @ w
-            keep = r.abs() <= TRIM_MADS * 1.4826 * r.abs().median().clamp_min(1e-12)
-            Xk = X[keep]
-            A = Xk.T @ Xk + 1e-12 * torch.eye(X.shape[1], dtype=X.dtype) * len(Xk)
-            w = torch.linalg.solve(A, Xk.T @ dy[keep])
-        gain[cols], offset[a] = w[:-1], w[-1]
+        X, dy = g[:, cols] - mean[a], y[:, a] - mean[a]
+        A = X.T @ X + 1e-12 * torch.eye(len(cols), dtype=X.dtype) * len(X)
+        gain[cols] = torch.linalg.solve(A, X.T @ dy)
     gain = gain.clamp(0.0, 3.0)
     head.prior_gain.copy_(gain.float())
-    head.prior_offset.copy_(offset.float())
     # the decoders' correction in units of what the prior leaves: residual RMS / the motion's spread
     onehot = head.prior_onehot.double()                                               # (P, 6) column -> axis
-    residual = (y - mean) - ((g - mean[axes]) * gain) @ onehot - offset              # (N, 6)
+    residual = (y - mean) - ((g - mean[axes]) * gain) @ onehot                       # (N, 6)
     spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
     has = onehot.sum(0) > 0
     ratio = (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
