@@ -18,6 +18,14 @@ give ``sum_hw v_h u_k,w image_hw`` = the standardised mean rate of channel k (ex
 least squares otherwise). De-standardised and times :data:`NOMINAL_INTERVAL_S` it is the rotation
 vector of the pair in the IMU frame; the head's fitted per-axis gain absorbs the true scan interval
 and the sign of an axis, and its decoders correct the rest (IMU-to-LiDAR rotation, bias).
+
+Measured (issue 17, dev worlds 16-20 of seed 5151): the simulator's scans, like KITTI's, come every
+~0.1035 s, so this prior reads 3.5 % less rotation than the pair's (slope of its yaw error on the true
+yaw -3.46 to -3.57 % on every world; the ICP's -0.17 to +0.45 %). With the ICP on the same axis the
+fitted mix absorbs most of it, not all: the fused model's yaw error has a slope of -0.09 to -0.29 % on
+the true yaw, and on world 17's sharp turns (|yaw| > 20 mrad a pair, 39 pairs) its error is -93 urad
+against the turn, 124 urad RMS against 63 on the other pairs. Those turns are where yaw's 3-sigma misses
+of demo run 28 sit. Not fixed yet: the network does not see a pair's duration.
 """
 
 from __future__ import annotations
