@@ -24,8 +24,8 @@ Measured (issue 17, dev worlds 16-20 of seed 5151): the simulator's scans, like 
 yaw -3.46 to -3.57 % on every world; the ICP's -0.17 to +0.45 %). With the ICP on the same axis the
 fitted mix absorbs most of it, not all: the fused model's yaw error has a slope of -0.09 to -0.29 % on
 the true yaw, and on world 17's sharp turns (|yaw| > 20 mrad a pair, 39 pairs) its error is -93 urad
-against the turn, 124 urad RMS against 63 on the other pairs. Those turns are where yaw's 3-sigma misses
-of demo run 28 sit. Not fixed yet: the network does not see a pair's duration.
+against the turn, 124 urad RMS against 63 on the other pairs; 9 of that world's 12 yaw errors beyond 3
+calibrated sigmas are in two such turns. Not fixed yet: the network does not see a pair's duration.
 """
 
 from __future__ import annotations
