@@ -558,33 +558,6 @@ def test_gyro_weights_read_the_trapezoid_mean_rate_off_the_resized_imu_image():
     assert got.abs().max() < 1e-5
 
 
-def test_gyro_prior_multiplies_by_the_scan_interval_of_the_training_data():
-    """KITTI's and the simulator's scans come every ~0.1035 s: the prior with the nominal 0.1 s read
-    3.5 % less rotation than the pair's. The interval is the training sequences' median, and a
-    checkpoint written before it loads with the 0.1 s it was trained with."""
-    from types import SimpleNamespace
-
-    import numpy as np
-
-    from transfusionodom.model.imu_prior import NOMINAL_INTERVAL_S, GyroPrior
-    from transfusionodom.train.module import scan_interval
-
-    times = {"00": SimpleNamespace(times=np.cumsum(np.r_[0.0, np.full(50, 0.1035)])),
-             "01": SimpleNamespace(times=np.cumsum(np.r_[0.0, np.full(30, 0.1035), 0.3]))}   # one long gap
-    assert scan_interval(times) == pytest.approx(0.1035) and scan_interval({}) is None
-    assert scan_interval({"00": SimpleNamespace(times=np.zeros(1))}) is None
-    g = GyroPrior(10, 32, 256)
-    img = torch.randn(2, 1, 32, 256)
-    nominal = g(img)
-    g.set_interval(0.1035)
-    torch.testing.assert_close(g(img), nominal * (0.1035 / NOMINAL_INTERVAL_S))
-    old = {k: v for k, v in g.state_dict().items() if k != "interval_s"}
-    back = GyroPrior(10, 32, 256)
-    back.interval_s.fill_(0.5)
-    back.load_state_dict(old)
-    assert float(back.interval_s) == pytest.approx(NOMINAL_INTERVAL_S)
-
-
 def test_gyro_prior_model_adds_the_integrated_rotation_and_needs_the_imu():
     cfg = load_config("tiny.yaml", ["model.imu_prior=gyro"])
     model = model_from_config(cfg).eval()

@@ -15,10 +15,9 @@ mean of a gyro channel over the interval is a fixed linear functional of the ima
 (H x gamma) and ``B`` (W x 6) the resize operators along time and channels, weights ``v`` (H) with
 ``A^T v = tau`` (``tau`` the trapezoid weights, summing to 1) and ``u_k`` (W) with ``B^T u_k = e_k``
 give ``sum_hw v_h u_k,w image_hw`` = the standardised mean rate of channel k (exact when H >= gamma;
-least squares otherwise). De-standardised and times the scan interval (``interval_s``, the training
-sequences' median, set with the IMU statistics; :data:`NOMINAL_INTERVAL_S` before) it is the rotation
-vector of the pair in the IMU frame; the head's fitted per-axis gain absorbs the sign of an axis, and
-its decoders correct the rest (IMU-to-LiDAR rotation, bias).
+least squares otherwise). De-standardised and times :data:`NOMINAL_INTERVAL_S` it is the rotation
+vector of the pair in the IMU frame; the head's fitted per-axis gain absorbs the true scan interval
+and the sign of an axis, and its decoders correct the rest (IMU-to-LiDAR rotation, bias).
 
 Measured (issue 17, dev worlds 16-20 of seed 5151): the simulator's scans, like KITTI's, come every
 ~0.1035 s, so this prior reads 3.5 % less rotation than the pair's (slope of its yaw error on the true
@@ -26,8 +25,7 @@ yaw -3.46 to -3.57 % on every world; the ICP's -0.17 to +0.45 %). With the ICP o
 fitted mix absorbs most of it, not all: the fused model's yaw error has a slope of -0.09 to -0.29 % on
 the true yaw, and on world 17's sharp turns (|yaw| > 20 mrad a pair, 39 pairs) its error is -93 urad
 against the turn, 124 urad RMS against 63 on the other pairs; 9 of that world's 12 yaw errors beyond 3
-calibrated sigmas are in two such turns. So the interval is now the training data's (``set_interval``):
-one number, not each pair's own duration, which the network does not see.
+calibrated sigmas are in two such turns. Not fixed yet: the network does not see a pair's duration.
 """
 
 from __future__ import annotations
@@ -37,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 IMU_PRIORS = ("none", "gyro")
-NOMINAL_INTERVAL_S = 0.1      # 10 Hz scans: the interval of a checkpoint written before interval_s
+NOMINAL_INTERVAL_S = 0.1      # KITTI's and the simulator's 10 Hz scans
 GYRO = (3, 4, 5)              # wx, wy, wz among the six IMU channels
 
 
@@ -72,25 +70,14 @@ class GyroPrior(nn.Module):
         self.register_buffer("weights", gyro_weights(gamma, height, width))
         self.register_buffer("imu_mean", torch.zeros(6))
         self.register_buffer("imu_std", torch.ones(6))
-        self.register_buffer("interval_s", torch.tensor(NOMINAL_INTERVAL_S))
 
     @torch.no_grad()
     def set_normalizer(self, mean, std) -> None:
         self.imu_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
         self.imu_std.copy_(torch.as_tensor(std, dtype=torch.float32))
 
-    @torch.no_grad()
-    def set_interval(self, seconds: float) -> None:
-        """The scan interval the mean rate is multiplied by (s; the training sequences' median)."""
-        self.interval_s.fill_(float(seconds))
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # written before the interval was a buffer: the nominal 0.1 s it was trained with
-        state_dict.setdefault(prefix + "interval_s", torch.tensor(NOMINAL_INTERVAL_S))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         with torch.no_grad(), torch.autocast(imu.device.type, enabled=False):
             z = torch.einsum("nhw,khw->nk", imu[:, 0].float(), self.weights)      # (N, 3) standardised
             rate = z * self.imu_std[list(GYRO)] + self.imu_mean[list(GYRO)]      # rad/s
-            return rate * self.interval_s
+            return rate * NOMINAL_INTERVAL_S

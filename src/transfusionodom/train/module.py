@@ -267,23 +267,9 @@ def start_head_at_prior(module: OdometryModule, train: Optional[Dataset]) -> boo
     gyro = getattr(module.model, "gyro", None)
     if gyro is not None and getattr(train, "normalizer", None) is not None:   # the IMU input's statistics
         gyro.set_normalizer(train.normalizer.mean, train.normalizer.std)
-    interval = scan_interval(getattr(train, "seqs", None))
-    if gyro is not None and interval is not None:     # and the scans' interval (KITTI: ~0.1036 s, not 0.1)
-        gyro.set_interval(interval)
     if getattr(module.model.head, "prior", False):
         fit_prior_gain(module, train)
     return True
-
-
-def scan_interval(seqs) -> Optional[float]:
-    """The median time between consecutive scans over cached sequences (``{name: CachedSequence}``),
-    None without any pair."""
-    if not seqs:
-        return None
-    dts = [np.diff(np.asarray(s.times, dtype=np.float64)) for s in seqs.values() if len(getattr(s, "times", ())) > 1]
-    dts = np.concatenate(dts) if dts else np.zeros(0)
-    dts = dts[np.isfinite(dts) & (dts > 0)]
-    return float(np.median(dts)) if len(dts) else None
 
 
 CORRECTION_MIN = 0.01     # smallest correction scale (a prior that explains 99.99 % of the variance)
