@@ -25,7 +25,10 @@ yaw -3.46 to -3.57 % on every world; the ICP's -0.17 to +0.45 %). With the ICP o
 fitted mix absorbs most of it, not all: the fused model's yaw error has a slope of -0.09 to -0.29 % on
 the true yaw, and on world 17's sharp turns (|yaw| > 20 mrad a pair, 39 pairs) its error is -93 urad
 against the turn, 124 urad RMS against 63 on the other pairs; 9 of that world's 12 yaw errors beyond 3
-calibrated sigmas are in two such turns. Not fixed yet: the network does not see a pair's duration.
+calibrated sigmas are in two such turns. But the shortfall is not their cause: multiplying by the
+training sequences' median interval (0.1036 s) instead, the retrained model's error on those turns was
+-113 urad against them, 153 RMS (one retrain, 300 steps; dev t_rel 0.70 % against 0.67), so that change
+was not kept.
 """
 
 from __future__ import annotations
