@@ -108,9 +108,9 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
     assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
     # the trainer measures the ICP's offset without the network, on every pair: the same numbers
-    from transfusionodom.bias import icp_rotation_offset
+    from transfusionodom.bias import icp_errors_by_sequence, rotation_offset
 
-    c, n = icp_rotation_offset(pairs, both.model.fov)
+    c, n = rotation_offset(icp_errors_by_sequence(pairs, both.model.fov))
     assert n == len(pairs) and np.allclose(c, cal.rotation_bias.lidar_offset, atol=1e-7)
     moved = calibrate_module(both, pairs, ["00"], lidar_offset=c + 1e-3)
     assert np.allclose(moved.rotation_bias.lidar_offset, c + 1e-3)
@@ -179,7 +179,7 @@ def _tr(data):
 def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_data, tmp_path, capsys):
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.bias import icp_rotation_offset
+    from transfusionodom.bias import icp_offsets
     from transfusionodom.cli import main
     from transfusionodom.config import load_config
     from transfusionodom.predict import load_module, sequence_pairs
@@ -194,8 +194,8 @@ def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_da
     assert "gyro bias estimated from the ICP on roll, pitch" in capsys.readouterr().out
     cal = load_module(tmp_path / "c.ckpt").calibration
     pairs = sequence_pairs(module.cfg, {}, sim_data, ["00", "01"], None, 1, False, False)
-    both, _ = icp_rotation_offset(ConcatDataset([pairs["00"], pairs["01"]]), module.model.fov)
-    one, _ = icp_rotation_offset(pairs["00"], module.model.fov)
+    both, _ = icp_offsets(ConcatDataset([pairs["00"], pairs["01"]]), module.model.fov)
+    one, _ = icp_offsets(pairs["00"], module.model.fov)
     assert np.allclose(cal.rotation_bias.lidar_offset, both) and not np.allclose(both, one)
     assert cal.sequences == ["00"] and cal.pairs == len(pairs["00"])
     assert cal.sequence_var is None                  # two offset sequences: no spread between sequences

@@ -65,6 +65,11 @@ class RotationBias:
     def active(self) -> bool:
         return bool(self.axes)
 
+    def warm_rows(self, n: int) -> np.ndarray:
+        """(n,) True for the pairs of one sequence (in order) that the estimate has not reached: the
+        first ``warmup`` (at least the first, which has no earlier pair)."""
+        return np.arange(int(n)) < max(int(self.warmup), 1)
+
     def estimates(self, rel: np.ndarray, theta_lidar: np.ndarray) -> np.ndarray:
         """Relative poses (N, 4, 4) and the ICP's rotations (N, 3) of one sequence in order ->
         (N, 3) the bias estimate b_k used for pair k (zero on the axes not corrected)."""
@@ -137,9 +142,9 @@ class StreamingBias:
 def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmup: int = WARMUP,
                       lidar_offset: Optional[np.ndarray] = None) -> RotationBias:
     """The ICP's mean rotation error ``c`` on fit pairs ((N, 3) ICP rotations, (N, 4, 4) true relative
-    poses), or ``lidar_offset`` when given (:func:`icp_rotation_offset`), and the axes to correct
+    poses), or ``lidar_offset`` when given (:func:`icp_offsets`), and the axes to correct
     (names or indices)."""
-    idx = [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in axes]
+    idx = axis_indices(axes)
     if lidar_offset is not None:
         return RotationBias(idx, np.asarray(lidar_offset, dtype=np.float64), int(warmup))
     err = np.asarray(theta_lidar, dtype=np.float64) - small_angle(np.asarray(rel_true)[:, :3, :3])
@@ -173,12 +178,23 @@ def icp_errors_by_sequence(pairs, fov: tuple[float, float], batch_size: int = 64
     return out
 
 
-def icp_rotation_offset(pairs, fov: tuple[float, float], batch_size: int = 64) -> tuple[np.ndarray, int]:
-    """The ICP's mean rotation error ``mean(theta_icp - theta_true)`` (3,) (rad) over a dataset of
-    window-of-1 pairs (:func:`icp_errors_by_sequence`), and the number of pairs. The ICP has no learned
-    weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
-    training and validation pair."""
-    return rotation_offset(icp_errors_by_sequence(pairs, fov, batch_size))
+def icp_offsets(pairs, fov: tuple[float, float], bias_axes=()) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """The ICP alone over a dataset of window-of-1 pairs: its mean rotation error
+    ``mean(theta_icp - theta_true)`` (3,) (rad; the estimate's ``c``) and the variance of an error
+    shared by a sequence's pairs (6,) (:func:`shared_error_var`, with ``c`` removed on ``bias_axes``;
+    None with fewer than 3 sequences): the drift envelope's ``Calibration.sequence_var``. The ICP has no
+    learned weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
+    training and validation pair. The spread stands for the model's: a fused model that adds the ICP at
+    its head keeps the ICP's per-sequence translation offsets (dev worlds 17-20: mean x error a pair -1.3
+    / -1.5 / -1.9 / -4.8 mm, the ICP's -1.2 / -1.3 / -1.4 / -4.2 mm; docs/interpretability.md)."""
+    stats = icp_errors_by_sequence(pairs, fov)
+    spread = shared_error_var(stats, axis_indices(bias_axes)) if len(stats) >= 3 else None
+    return rotation_offset(stats)[0], spread
+
+
+def axis_indices(axes) -> list[int]:
+    """Rotation axes as names (roll, pitch, yaw) or indices -> indices 0-2."""
+    return [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in axes]
 
 
 def rotation_offset(stats: dict[str, tuple]) -> tuple[np.ndarray, int]:

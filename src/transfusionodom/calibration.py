@@ -224,7 +224,7 @@ class Calibration:
         bias and get :attr:`warmup_scale`; None when the calibration has no such scale."""
         if self.warmup_scale is None or not self.rotation_bias.active:
             return None
-        return np.arange(int(n)) < max(int(self.rotation_bias.warmup), 1)
+        return self.rotation_bias.warm_rows(n)
 
     def correct(self, rel: np.ndarray, theta_lidar: Optional[np.ndarray]) -> np.ndarray:
         """One sequence's relative poses (N, 4, 4) in order, with the gyro-bias estimate removed
@@ -369,7 +369,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior), the
     ICP's Gauss-Newton sigmas (N, 6) (None without the prior) and (N,) True for the pairs the bias
     estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate). ``lidar_offset``: the ICP's rotation
-    offset measured elsewhere (:func:`transfusionodom.bias.icp_rotation_offset`), else from these pairs.
+    offset measured elsewhere (:func:`transfusionodom.bias.icp_offsets`), else from these pairs.
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
     :class:`~transfusionodom.data.windows.SequencePairs`, a concatenation of them, or the trainer's
@@ -400,23 +400,9 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
         for seq in dict.fromkeys(k[0] for k in keys):      # each sequence in its own order
             idx = np.array(sorted((i for i, k in enumerate(keys) if k[0] == seq), key=lambda i: keys[i][1]))
             T[idx] = bias.correct(T[idx], lidar["theta"][idx])
-            warm[idx[:max(bias.warmup, 1)]] = True
+            warm[idx] = bias.warm_rows(len(idx))
     return (pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"],
             warm)
-
-
-def icp_offsets(pairs, fov, bias_axes=()) -> tuple[np.ndarray, Optional[np.ndarray]]:
-    """The ICP alone over ``pairs``: its mean rotation error (3,) (the bias estimate's ``c``) and the
-    variance of an error shared by a sequence's pairs (6,) (:func:`transfusionodom.bias.shared_error_var`,
-    with ``c`` removed on ``bias_axes``; None with fewer than 3 sequences): the drift envelope's
-    :attr:`Calibration.sequence_var`. It stands for the model's: a fused model that adds the ICP at its
-    head keeps the ICP's per-sequence translation offsets (dev worlds 17-20: mean x error a pair -1.3 /
-    -1.5 / -1.9 / -4.8 mm, the ICP's -1.2 / -1.3 / -1.4 / -4.2 mm; docs/interpretability.md)."""
-    from transfusionodom.bias import ROTATION_AXES, icp_errors_by_sequence, rotation_offset, shared_error_var
-
-    stats = icp_errors_by_sequence(pairs, fov)
-    removed = [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in bias_axes]
-    return rotation_offset(stats)[0], (shared_error_var(stats, removed) if len(stats) >= 3 else None)
 
 
 def bias_axes_of(cfg) -> list[str]:
@@ -454,7 +440,6 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
             zj = zj[np.isfinite(zj)]
             k[int(a)] = max(1.0, float(np.sqrt(np.mean(zj ** 2)))) if len(zj) else 1.0
         cal.warmup_scale = k.tolist()
-        cal.pairs = len(errors)
         return cal
     common = dict(pairs=len(errors), sequences=[str(s) for s in sequences])
     if icp_sigmas is not None:
@@ -518,6 +503,7 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given)."""
     from torch.utils.data import ConcatDataset
 
+    from transfusionodom.bias import icp_offsets
     from transfusionodom.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)

@@ -146,11 +146,7 @@ def propagate(rel: np.ndarray, cov_c: np.ndarray, P0: np.ndarray | None = None,
     if P0 is not None:
         P[0] = P0
     S = np.zeros((6, 6)) if S0 is None else np.array(S0, dtype=np.float64)
-    if bias_cov is None:
-        for k in range(len(rel)):
-            P[k + 1] = A[k] @ P[k] @ A[k].T + Q[k]
-        return (P, S) if return_cross else P
-    B = np.asarray(bias_cov, dtype=np.float64)
+    B = np.zeros((6, 6)) if bias_cov is None else np.asarray(bias_cov, dtype=np.float64)
     B = diag_cov(B) if B.ndim == 1 else B
     if B.shape != (6, 6):
         raise ValueError(f"bias_cov {B.shape} must be 6 variances or a 6 x 6 covariance")

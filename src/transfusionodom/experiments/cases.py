@@ -162,7 +162,7 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     n_pairs = len(pairs) if pairs is not None else 0
     forwards = validations * (n_win + n_pairs) + (calibrated * n_pairs if validations else 0)
     # a model with both priors: the ICP's rotation offset over every training and validation pair
-    # (transfusionodom.bias.icp_rotation_offset), once: 17.5 s for 5183 pairs on one loaded thread
+    # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
     train = getattr(data, "train_pairs", None)
     icp_pairs = ((len(train) if train is not None else 0) + n_pairs) if calibrated and validations and icp else 0

@@ -212,7 +212,7 @@ def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
 
 def offset_pairs(data):
     """Every training and validation pair (the ICP's rotation offset of the gyro-bias estimate,
-    :func:`transfusionodom.bias.icp_rotation_offset`, which no learned weight enters)."""
+    :func:`transfusionodom.bias.icp_offsets`, which no learned weight enters)."""
     from torch.utils.data import ConcatDataset
 
     parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None))
@@ -225,7 +225,8 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> di
     ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
     returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
     rotation offset is measured for a model with both priors (default: ``val_pairs``)."""
-    from transfusionodom.calibration import bias_axes_of, calibrate_module, icp_offsets, write_calibrated
+    from transfusionodom.bias import icp_offsets
+    from transfusionodom.calibration import bias_axes_of, calibrate_module, write_calibrated
     from transfusionodom.predict import load_module
 
     done, offset, spread = {}, None, None
