@@ -220,3 +220,58 @@ def test_the_shared_error_of_a_sequence_is_estimated_from_the_sequence_means():
     assert np.allclose(removed[3:], tau[3:] ** 2, rtol=0.2) and np.allclose(removed[:3], about_zero[:3])
     assert np.allclose(rotation_offset(stats)[0], mu[3:], atol=2e-6) and rotation_offset(stats)[1] == 300 * n
     assert np.all(shared_error_var(dict(list(stats.items())[:2])) == 0)      # two sequences say nothing
+
+
+def test_calibrate_module_fits_the_turn_term_on_the_turn_pairs_and_predict_applies_it(sim_data, tmp_path):
+    """The turn term's kappa is the fit of the turn pairs' errors against the first map, the map is refitted
+    with the term's variance taken out, and tfodom predict and the streaming Predictor add (kappa psi)^2
+    with the pair's predicted yaw."""
+    from transfusionodom.calibration import calibrate_module, fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.predict import Predictor, predict_dataset, read_sigmas, sequence_pairs
+    from transfusionodom.predict import model_pair_fn, predict_pairs
+    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.config import load_config
+    from transfusionodom.turn_rate import fit_turn_scale, pair_yaw, turn_var
+
+    torch.manual_seed(1)
+    both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
+                                             "calibration.bins=2"])).eval()
+    pairs = sequence_pairs(both.cfg, {}, sim_data, ["00", "01"], None, 1, False, False)
+    cal = calibrate_module(both, pairs["00"], ["00"], turn_pairs=pairs["01"])
+    e, sig, bias, icp, warm, yaw = pair_errors_and_sigmas(both, pairs["00"], bias_axes=[0, 1, 2])
+    first = fit_calibration(e, sig, "isotonic", bins=2, icp_sigmas=icp, warm=warm, warm_axes=bias.axes)
+    et, st, _, it, wt, yt = pair_errors_and_sigmas(both, pairs["01"], bias_axes=[0, 1, 2],
+                                                   lidar_offset=cal.rotation_bias.lidar_offset)
+    kappa = fit_turn_scale(et, np.exp(first.apply_log_var(2 * np.log(st), it, wt)), yt, [3, 4, 5])
+    assert kappa[:3].tolist() == [0.0, 0.0, 0.0]
+    if not np.any(kappa > 0):   # an untrained model's errors need not grow with the yaw: no term then
+        assert cal.turn_scale is None
+        cal.turn_scale = [0.0, 0.0, 0.0, 0.0, 0.0, 0.3]                  # check the application below anyway
+    else:
+        assert np.allclose(cal.turn_scale, kappa)
+        again = fit_calibration(e, sig, "isotonic", bins=2, icp_sigmas=icp, warm=warm, warm_axes=bias.axes,
+                                explained=turn_var(kappa, yaw))
+        assert np.allclose(np.concatenate(cal.log_sigma), np.concatenate(again.log_sigma))
+    both.calibration = cal
+    predict_dataset(both.cfg, {}, sim_data, ["00"], tmp_path / "p", model_pair_fn(both), progress=False,
+                    calibration=cal)
+    rel, s_raw, lidar = predict_pairs(pairs["00"], model_pair_fn(both), progress=False, with_lidar=True)
+    rel = cal.correct(rel, lidar["theta"])
+    expect = np.exp(0.5 * cal.apply_log_var(s_raw, lidar["sigma"], cal.warm_rows(len(rel)), pair_yaw(rel)))
+    assert np.allclose(read_sigmas(tmp_path / "p" / "00_sigma.txt"), expect, rtol=1e-4)
+    assert np.all(expect[:, 5] ** 2 >= np.exp(cal.apply_log_var(s_raw, lidar["sigma"], cal.warm_rows(len(rel)),
+                                                               np.zeros(len(rel))))[:, 5] * (1 - 1e-9))
+    # the streaming Predictor: sigma^2 = (map, warm-up) + (kappa psi)^2 with the corrected pair's yaw
+    from transfusionodom.calibration import Calibration
+    from transfusionodom.io.sources import open_sequence
+
+    seq = open_sequence("kitti", sim_data, "00")
+    p = Predictor(both, precision="fp32")
+    p.calibration = Calibration(rotation_bias=cal.rotation_bias, turn_scale=[0.0, 0.0, 0.0, 0.0, 0.1, 0.5])
+    p.reset()
+    for i in range(5):
+        t_prev = seq.times[i - 1] if i else -np.inf
+        r = p.step(seq.scan(i), seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])], seq.times[i])
+        if i:
+            k = np.array([0.0, 0.0, 0.0, 0.0, 0.1, 0.5])
+            assert np.allclose(r.sigma ** 2, r.sigma_raw ** 2 + (k * pair_yaw(r.relative)) ** 2, rtol=1e-6)

@@ -332,7 +332,7 @@ def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
         assert raw["calibration"]["pairs"] == len(data.val_pairs)
         assert raw["calibration"]["method"] == "variance_scale"
         m = load_module(tmp_path / "run" / "checkpoints" / name)
-        e, sig, _, _, _ = pair_errors_and_sigmas(m, data.val_pairs)
+        e, sig, _, _, _, _ = pair_errors_and_sigmas(m, data.val_pairs)
         cal_sig = np.exp(0.5 * m.calibration.apply_log_var(np.log(sig**2)))
         assert np.allclose(np.mean(e**2 / cal_sig**2, 0), 1.0, rtol=1e-3)
         assert calibration(e, cal_sig)["nll"]["all"] <= calibration(e, sig)["nll"]["all"] + 1e-9

@@ -44,6 +44,12 @@ sequence's rotations, and the sigma map is fitted to the errors left after it. T
 pairs of a sequence, which the estimate has not reached, keep the bias: on the estimate's axes the map
 is fitted without them, and they get a factor of their own, ``"warmup_scale": [k_roll, k_pitch, k_yaw]``
 (>= 1; :func:`fit_calibration`).
+
+The turn term (:mod:`transfusionodom.turn_rate`, ``calibration.turn_axes``): rotation errors grow with
+the pair's yaw, which neither the raw sigma nor the ICP's sees, so the calibrated variance also gets
+``(kappa_a psi)^2`` (``"turn_scale": [k_x, ..., k_yaw]``, ``psi`` the pair's predicted yaw in rad),
+``kappa`` fitted on the training sequences that turn most. :meth:`Calibration.apply_log_var` then needs
+the predicted yaw (``yaw=``).
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ import numpy as np
 
 from transfusionodom.bias import ROTATION_AXES, RotationBias, fit_rotation_bias
 from transfusionodom.errors import UserError
+from transfusionodom.turn_rate import check_scale, fit_turn_scale, pair_yaw, turn_var
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 FAMILIES = ("gaussian", "laplace")
@@ -99,13 +106,17 @@ def fit_variance_scales(errors: np.ndarray, sigmas: np.ndarray, family: str = "g
     return np.maximum(k, 1e-12)
 
 
-def fit_icp_score(errors: np.ndarray, sigmas: np.ndarray, icp_sigmas: np.ndarray) -> list[list[float]]:
+def fit_icp_score(errors: np.ndarray, sigmas: np.ndarray, icp_sigmas: np.ndarray,
+                  explained: Optional[np.ndarray] = None) -> list[list[float]]:
     """Per axis ``w = (a, b, c)`` of the score ``log sigma_s = a + b log sigma_raw + c log sigma_icp``
     by Gaussian maximum likelihood of ``errors`` (N, 6) (BFGS from ``(log RMS e, 0, 0)``, a small ridge
-    on b and c). ``icp_sigmas``: the ICP's Gauss-Newton sigmas of the same pairs (``lidar_prior``)."""
+    on b and c). ``icp_sigmas``: the ICP's Gauss-Newton sigmas of the same pairs (``lidar_prior``).
+    ``explained`` (N, 6): a variance of each pair accounted for elsewhere (the turn term), added to
+    the score's in the likelihood."""
     from scipy.optimize import minimize
 
     e, s, g = (np.asarray(x, dtype=np.float64) for x in (errors, sigmas, icp_sigmas))
+    u_all = np.zeros_like(e) if explained is None else np.asarray(explained, dtype=np.float64)
     if not (e.shape == s.shape == g.shape and e.ndim == 2):
         raise ValueError(f"errors {e.shape}, sigmas {s.shape}, icp sigmas {g.shape} must all be (N, D)")
     W = []
@@ -118,14 +129,15 @@ def fit_icp_score(errors: np.ndarray, sigmas: np.ndarray, icp_sigmas: np.ndarray
         F0 = F.mean(0)
         F0[0] = 0.0
         Fc = F - F0                                    # centred features: a well-conditioned fit
-        e2 = e[ok, j] ** 2
+        e2, u = e[ok, j] ** 2, u_all[ok, j]
 
         def nll(w):
-            ls = Fc @ w
-            q = e2 * np.exp(-2.0 * ls)
-            return np.mean(ls + 0.5 * q) + 1e-4 * (w[1] ** 2 + w[2] ** 2), \
-                np.r_[np.mean(1.0 - q), np.mean(Fc[:, 1] * (1 - q)), np.mean(Fc[:, 2] * (1 - q))] \
-                + 2e-4 * np.r_[0.0, w[1], w[2]]
+            v0 = np.exp(2.0 * (Fc @ w))
+            var = v0 + u
+            q = e2 / var
+            dl = (1.0 - q) * v0 / var                  # d(0.5 log var + 0.5 q) / d(Fc @ w)
+            return np.mean(0.5 * np.log(var) + 0.5 * q) + 1e-4 * (w[1] ** 2 + w[2] ** 2), \
+                np.r_[np.mean(dl), np.mean(Fc[:, 1] * dl), np.mean(Fc[:, 2] * dl)] + 2e-4 * np.r_[0.0, w[1], w[2]]
 
         w0 = np.array([0.5 * np.log(max(e2.mean(), 1e-300)), 0.0, 0.0])
         w = minimize(nll, w0, jac=True, method="BFGS").x
@@ -143,8 +155,8 @@ def _ok_rows(e: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.isfinite(e) & np.isfinite(s) & (s > 0)
 
 
-def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8,
-                 min_per_bin: int = 30) -> tuple[list[list[float]], list[list[float]]]:
+def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8, min_per_bin: int = 30,
+                 explained: Optional[np.ndarray] = None) -> tuple[list[list[float]], list[list[float]]]:
     """A nondecreasing map raw sigma -> calibrated sigma per axis, as knots in log-log.
 
     Per axis the usable pairs (finite, sigma > 0) are sorted by sigma and split into
@@ -152,6 +164,9 @@ def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8,
     ``x = mean(log sigma)`` and its variance ``mean(e^2)``; the variances are made
     nondecreasing in ``x`` by isotonic regression (weighted by the bin sizes) and
     ``y = 0.5 log(variance)``. Bins with the same ``x`` (a constant raw sigma) merge.
+
+    ``explained`` (N, 6): a variance of each pair accounted for elsewhere (the turn term), taken out of
+    each bin's variance (which keeps at least 1 % of its own).
 
     Returns ``(x, y)``: for each axis the knots' ``log sigma_raw`` (increasing) and
     ``log sigma_calibrated``; an axis with no usable pair gets the identity knot ``([0], [0])``.
@@ -162,17 +177,18 @@ def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8,
     s = np.asarray(sigmas, dtype=np.float64)
     if e.ndim != 2 or e.shape != s.shape:
         raise ValueError(f"errors {e.shape} and sigmas {s.shape} must both be (N, D)")
+    u_all = np.zeros_like(e) if explained is None else np.asarray(explained, dtype=np.float64)
     xs, ys = [], []
     for j in range(e.shape[1]):
         ok = _ok_rows(e[:, j], s[:, j])
-        ej, lj = e[ok, j], np.log(s[ok, j])
+        ej, lj, uj = e[ok, j], np.log(s[ok, j]), u_all[ok, j]
         if not len(ej):
             xs.append([0.0]), ys.append([0.0])
             continue
         parts = np.array_split(np.argsort(lj, kind="stable"), max(1, min(int(bins), len(ej) // min_per_bin)))
         x = np.array([lj[p].mean() for p in parts])
         n = np.array([len(p) for p in parts], dtype=np.float64)
-        v = np.array([np.mean(ej[p] ** 2) for p in parts])
+        v = np.array([max(np.mean(ej[p] ** 2 - uj[p]), 0.01 * np.mean(ej[p] ** 2)) for p in parts])
         keep = np.r_[True, np.diff(x) > 1e-9 * np.maximum(1.0, np.abs(x[1:]))]
         grp = np.cumsum(keep) - 1                                    # merge knots with the same x
         n_g = np.bincount(grp, n)
@@ -211,12 +227,13 @@ class Calibration:
     #                                           (before the bias estimate starts; rotation_bias.warmup)
     sequence_var: Optional[list] = None       # x .. yaw: variance of an error shared by a sequence's pairs
     #                                           (the drift envelope's; covariance.propagate's bias_cov)
+    turn_scale: Optional[list] = None         # x .. yaw: kappa of the turn term (kappa psi)^2 (turn_rate.py)
 
     @property
     def is_identity(self) -> bool:
         return self.method == "variance_scale" and bool(np.all(self.variance_scale == 1.0)) \
             and not self.rotation_bias.active and self.icp_weights is None and self.warmup_scale is None \
-            and self.sequence_var is None
+            and self.sequence_var is None and self.turn_scale is None
 
     def warm_rows(self, n: int) -> Optional[np.ndarray]:
         """(n,) True for the pairs of one sequence (in order) that the bias estimate has not reached
@@ -265,22 +282,38 @@ class Calibration:
         out[..., 3:] += np.where(w[..., None], 2.0 * np.log(np.asarray(self.warmup_scale, dtype=np.float64)), 0.0)
         return out
 
-    def apply_log_var(self, s, icp_sigma=None, warm=None):
+    @property
+    def needs_yaw(self) -> bool:
+        """The turn term reads the pairs' predicted yaw (``apply_log_var(..., yaw=)``)."""
+        return self.turn_scale is not None
+
+    def _turn(self, out: np.ndarray, yaw) -> np.ndarray:
+        if self.turn_scale is None:
+            return out
+        if yaw is None:
+            raise ValueError("this calibration has a turn term (turn_scale): give the pairs' predicted yaw")
+        return np.log(np.exp(out) + turn_var(self.turn_scale, yaw))
+
+    def apply_log_var(self, s, icp_sigma=None, warm=None, yaw=None):
         """Raw (bounded) log-variances (..., 6) (numpy or torch) -> calibrated ones, same type.
         ``icp_sigma`` (..., 6): the ICP's Gauss-Newton sigmas of the same pairs, needed when
         :attr:`needs_icp`. ``warm`` (...,) bool: the pairs the bias estimate has not reached
-        (:meth:`warm_rows`), whose rotation sigmas get :attr:`warmup_scale`."""
+        (:meth:`warm_rows`), whose rotation sigmas get :attr:`warmup_scale`. ``yaw`` (...,): the pairs'
+        predicted yaw (rad, :func:`~transfusionodom.turn_rate.pair_yaw`), needed when :attr:`needs_yaw`."""
         if icp_sigma is not None and not isinstance(icp_sigma, np.ndarray):
             icp_sigma = icp_sigma.detach().cpu().double().numpy()
+        if yaw is not None and not isinstance(yaw, np.ndarray):
+            yaw = np.asarray(yaw.detach().cpu().double().numpy() if hasattr(yaw, "detach") else yaw, dtype=np.float64)
         try:
             import torch
 
             if isinstance(s, torch.Tensor):
-                out = self._warm(self._apply_np(self._score(s.detach().cpu().double().numpy(), icp_sigma)), warm)
+                out = self._turn(self._warm(self._apply_np(self._score(s.detach().cpu().double().numpy(), icp_sigma)),
+                                            warm), yaw)
                 return torch.as_tensor(out, dtype=s.dtype, device=s.device)
         except ImportError:  # pragma: no cover
             pass
-        return self._warm(self._apply_np(self._score(s, icp_sigma)), warm)
+        return self._turn(self._warm(self._apply_np(self._score(s, icp_sigma)), warm), yaw)
 
     def factors(self) -> list[tuple[float, float]]:
         """Per axis the smallest and largest factor ``sigma' / sigma`` (equal for variance_scale)."""
@@ -306,6 +339,8 @@ class Calibration:
             d["warmup_scale"] = [float(v) for v in self.warmup_scale]
         if self.sequence_var is not None:
             d["sequence_var"] = [float(v) for v in self.sequence_var]
+        if self.turn_scale is not None:
+            d["turn_scale"] = [float(v) for v in self.turn_scale]
         return d
 
     @classmethod
@@ -334,7 +369,7 @@ class Calibration:
             seq_var = v.tolist()
         common = dict(pairs=int(d.get("pairs", 0)), sequences=list(d.get("sequences", [])), method=method,
                       rotation_bias=RotationBias.from_dict(d.get("rotation_bias")), icp_weights=icp,
-                      warmup_scale=warm, sequence_var=seq_var)
+                      warmup_scale=warm, sequence_var=seq_var, turn_scale=check_scale(d.get("turn_scale")))
         if method == "variance_scale":
             k = np.asarray(d["variance_scale"], dtype=np.float64)
             if k.shape != (6,) or not np.all(np.isfinite(k) & (k > 0)):
@@ -364,11 +399,13 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
                            bias_axes=(), lidar_offset: Optional[np.ndarray] = None
-                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray]:
+                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray,
+                                      np.ndarray]:
     """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
     estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior), the
-    ICP's Gauss-Newton sigmas (N, 6) (None without the prior) and (N,) True for the pairs the bias
-    estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate). ``lidar_offset``: the ICP's rotation
+    ICP's Gauss-Newton sigmas (N, 6) (None without the prior), (N,) True for the pairs the bias
+    estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate)
+    and (N,) the predicted yaw (rad; the turn term's feature). ``lidar_offset``: the ICP's rotation
     offset measured elsewhere (:func:`transfusionodom.bias.icp_offsets`), else from these pairs.
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
@@ -380,7 +417,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     from transfusionodom.predict import model_pair_fn, predict_pairs
 
     if not len(pairs):
-        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None, np.zeros(0, bool)
+        return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None, np.zeros(0, bool), np.zeros(0)
     fn = model_pair_fn(module.eval().to(device), device)
     truth, keys = [], []
 
@@ -402,7 +439,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
             T[idx] = bias.correct(T[idx], lidar["theta"][idx])
             warm[idx] = bias.warm_rows(len(idx))
     return (pair_errors(T, gt), np.exp(0.5 * s.astype(np.float64)), bias, None if lidar is None else lidar["sigma"],
-            warm)
+            warm, pair_yaw(T))
 
 
 def bias_axes_of(cfg) -> list[str]:
@@ -414,7 +451,8 @@ def bias_axes_of(cfg) -> list[str]:
 
 def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
                     bins: int = 8, sequences=(), icp_sigmas: Optional[np.ndarray] = None,
-                    warm: Optional[np.ndarray] = None, warm_axes=()) -> Calibration:
+                    warm: Optional[np.ndarray] = None, warm_axes=(),
+                    explained: Optional[np.ndarray] = None) -> Calibration:
     """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``; with
     ``icp_sigmas`` (N, 6) the map reads the score of :func:`fit_icp_score` instead of the raw sigma.
 
@@ -422,7 +460,11 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
     before the bias estimate starts. Their rotation errors keep the gyro's bias, so on those axes the
     map is fitted without them, and their own factor (``warmup_scale``, at least 1) is the RMS of their
     error over the mapped sigma. (One world of 400 pairs has 50 such pairs, 12 %; a test world of 1300
-    has 4 %: fitted together, the map was too wide for the rest.)"""
+    has 4 %: fitted together, the map was too wide for the rest.)
+
+    ``explained`` (N, 6): a variance of each pair that another term accounts for (the turn term's
+    ``(kappa psi)^2``): the isotonic map and the ICP score are fitted to what is left, and the warm-up
+    factor compares the errors with the map and the term together. (``variance_scale`` ignores it.)"""
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
     w = None if warm is None else np.asarray(warm, dtype=bool)
@@ -430,9 +472,10 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
         cols = [3 + int(a) for a in warm_axes]
         rest = np.array(errors, dtype=np.float64)
         rest[np.ix_(w, cols)] = np.nan                       # _ok_rows drops them from the map's fit
-        cal = fit_calibration(rest, sigmas, method, family, bins, sequences, icp_sigmas)
-        mapped = np.exp(0.5 * cal.apply_log_var(2.0 * np.log(np.asarray(sigmas, dtype=np.float64)[w]),
-                                                None if icp_sigmas is None else np.asarray(icp_sigmas)[w]))
+        cal = fit_calibration(rest, sigmas, method, family, bins, sequences, icp_sigmas, explained=explained)
+        mapped = np.exp(cal.apply_log_var(2.0 * np.log(np.asarray(sigmas, dtype=np.float64)[w]),
+                                          None if icp_sigmas is None else np.asarray(icp_sigmas)[w]))
+        mapped = np.sqrt(mapped + (0.0 if explained is None else np.asarray(explained, dtype=np.float64)[w]))
         z = np.asarray(errors, dtype=np.float64)[w] / mapped
         k = np.ones(3)
         for a in warm_axes:
@@ -443,35 +486,58 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
         return cal
     common = dict(pairs=len(errors), sequences=[str(s) for s in sequences])
     if icp_sigmas is not None:
-        W = fit_icp_score(errors, sigmas, icp_sigmas)
+        W = fit_icp_score(errors, sigmas, icp_sigmas, explained)
         score = np.exp(icp_score_log_sigma(W, np.log(np.maximum(sigmas, 1e-300)),
                                            np.log(np.maximum(icp_sigmas, 1e-300))))
-        cal = fit_calibration(errors, score, method, family, bins, sequences)
+        cal = fit_calibration(errors, score, method, family, bins, sequences, explained=explained)
         cal.icp_weights = W
         return cal
     if method == "variance_scale":
         return Calibration(fit_variance_scales(errors, sigmas, family), family, method=method, **common)
-    xs, ys = fit_isotonic(errors, sigmas, bins)
+    xs, ys = fit_isotonic(errors, sigmas, bins, explained=explained)
     return Calibration(method=method, log_sigma_raw=xs, log_sigma=ys, **common)
+
+
+def turn_axes_of(cfg) -> list[int]:
+    """``calibration.turn_axes`` as indices 0-5 (x .. yaw)."""
+    return [AXES.index(a) for a in getattr(cfg.calibration, "turn_axes", [])]
 
 
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
                      method: Optional[str] = None, bins: Optional[int] = None,
                      lidar_offset: Optional[np.ndarray] = None,
-                     sequence_var: Optional[np.ndarray] = None) -> Calibration:
+                     sequence_var: Optional[np.ndarray] = None, turn_pairs=None) -> Calibration:
     """Fit a :class:`Calibration` of ``module`` on ``pairs`` (see :func:`pair_errors_and_sigmas`).
 
     ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
-    ``family`` (variance_scale) to the loss' distance: ``gaussian`` for ``l2``, ``laplace`` for ``l1``."""
+    ``family`` (variance_scale) to the loss' distance: ``gaussian`` for ``l2``, ``laplace`` for ``l1``.
+    ``turn_pairs``: pairs with turns (the trainer's :func:`~transfusionodom.turn_rate.turning_sequences`
+    of the training pairs) on which the turn term's ``kappa`` of ``calibration.turn_axes`` is fitted
+    against a first map; the map is then refitted with the term's variance taken out. None or empty:
+    no turn term."""
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
-    e, sig, bias, icp, warm = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
-                                                     lidar_offset=lidar_offset)
+    e, sig, bias, icp, warm, yaw = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
+                                                          lidar_offset=lidar_offset)
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
-    cal = fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
-                          icp if getattr(ccfg, "icp_feature", False) else None, warm, bias.axes)
+    icp_used = getattr(ccfg, "icp_feature", False)
+
+    def fit(explained=None):
+        return fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
+                               icp if icp_used else None, warm, bias.axes, explained)
+
+    cal = fit()
+    axes = turn_axes_of(module.cfg)
+    if axes and turn_pairs is not None and len(turn_pairs):
+        et, st, _, it, wt, yt = pair_errors_and_sigmas(module, turn_pairs, batch_size,
+                                                       bias_axes=bias_axes_of(module.cfg), lidar_offset=lidar_offset)
+        map_var = np.exp(cal.apply_log_var(2.0 * np.log(st), it if icp_used else None, wt))
+        kappa = fit_turn_scale(et, map_var, yt, axes)
+        if np.any(kappa > 0):
+            cal = fit(turn_var(kappa, yaw))
+            cal.turn_scale = kappa.tolist()
     cal.rotation_bias = bias
     if sequence_var is not None:
         cal.sequence_var = [float(v) for v in sequence_var]
@@ -497,25 +563,32 @@ def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str |
 def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[str], out: str | Path | None = None,
                          cache: str | None = None, family: Optional[str] = None, progress: bool = True,
                          method: Optional[str] = None, bins: Optional[int] = None,
-                         offset_seqs: Optional[list[str]] = None) -> Calibration:
+                         offset_seqs: Optional[list[str]] = None, turn_seqs: Optional[list[str]] = None) -> Calibration:
     """``tfodom calibrate``: fit on ``seqs`` of dataset ``data`` and write the calibrated checkpoint.
     ``offset_seqs``: where the ICP's rotation offset of the gyro-bias estimate is measured (a model with
-    both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given)."""
+    both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given).
+    ``turn_seqs``: sequences with turns (training ones will do) on which the turn term of
+    ``calibration.turn_axes`` is fitted, the ``calibration.turn_pairs`` that turn most; none: no turn term."""
     from torch.utils.data import ConcatDataset
 
     from transfusionodom.bias import icp_offsets
     from transfusionodom.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)
-    extra = [s for s in (offset_seqs or []) if s not in seqs]
+    from transfusionodom.turn_rate import turning_sequences
+
+    extra = [s for s in dict.fromkeys((offset_seqs or []) + (turn_seqs or [])) if s not in seqs]
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
                                progress=progress)
     offset = spread = None
     if offset_seqs and bias_axes_of(module.cfg):
         offset, spread = icp_offsets(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov,
                                      bias_axes_of(module.cfg))
+    turn = turning_sequences(ConcatDataset([all_pairs[s] for s in turn_seqs]),
+                             int(module.cfg.calibration.turn_pairs)) if turn_seqs else []
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
-                           method=method, bins=bins, lidar_offset=offset, sequence_var=spread)
+                           method=method, bins=bins, lidar_offset=offset, sequence_var=spread,
+                           turn_pairs=ConcatDataset(turn) if turn else None)
     write_calibrated(checkpoint, cal, out)
     return cal
 
@@ -536,6 +609,9 @@ def describe(cal: Calibration) -> str:
     if cal.sequence_var is not None:
         line += "; error shared by a sequence's pairs (sd) " + ", ".join(
             f"{a} {np.sqrt(v):.2g}" for a, v in zip(AXES, cal.sequence_var))
+    if cal.turn_scale is not None:
+        line += "; turn term: sigma grows by " + ", ".join(
+            f"{a} {100 * k:.3g} %" for a, k in zip(AXES, cal.turn_scale) if k > 0) + " of the pair's yaw"
     return line
 
 
@@ -558,6 +634,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--offset-seqs", nargs="+", default=None,
                    help="a model with both priors: sequences on which the ICP's rotation offset of the gyro-bias "
                         "estimate is measured (default --seqs; tfodom train uses every training and validation one)")
+    p.add_argument("--turn-seqs", nargs="+", default=None,
+                   help="sequences with turns (training ones will do) on which the turn term is fitted: the "
+                        "rotation sigmas' growth with the pair's yaw (default: none, no turn term; tfodom train "
+                        "uses the training sequences that turn most)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -565,7 +645,8 @@ def run(args: argparse.Namespace) -> int:
     if args.bins is not None and args.bins < 1:
         raise UserError("--bins must be >= 1", "tfodom calibrate")
     offset_seqs = [s.zfill(2) if s.isdigit() else s for s in args.offset_seqs] if args.offset_seqs else None
+    turn_seqs = [s.zfill(2) if s.isdigit() else s for s in args.turn_seqs] if args.turn_seqs else None
     cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family,
-                               method=args.method, bins=args.bins, offset_seqs=offset_seqs)
+                               method=args.method, bins=args.bins, offset_seqs=offset_seqs, turn_seqs=turn_seqs)
     print(f"{args.out or args.checkpoint}: calibrated, {describe(cal)}")
     return 0

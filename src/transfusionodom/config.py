@@ -168,6 +168,11 @@ class CalibrationConfig:
     # models with the LiDAR prior: the map reads a + b log sigma + c log sigma_icp (the ICP's Gauss-Newton
     # sigma of the pair, large where the scene leaves an axis unconstrained) instead of the raw sigma
     icp_feature: bool = True
+    # the turn term (transfusionodom.turn_rate): on these axes the calibrated variance also grows as
+    # (kappa psi)^2 with the pair's predicted yaw psi, kappa fitted on the training sequences that turn
+    # most, turn_pairs pairs of them (predicted once more per calibrated checkpoint); [] or 0 turns it off
+    turn_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])
+    turn_pairs: int = 800
 
 
 @dataclass
@@ -282,6 +287,9 @@ def validate(cfg: Config, where: str = "config") -> None:
     axes = list(cfg.calibration.bias_axes)
     if any(a not in ("roll", "pitch", "yaw") for a in axes) or len(set(axes)) != len(axes):
         raise UserError(f"calibration.bias_axes={axes} must be distinct names among roll, pitch, yaw", where)
+    axes = list(cfg.calibration.turn_axes)
+    if any(a not in ("x", "y", "z", "roll", "pitch", "yaw") for a in axes) or len(set(axes)) != len(axes):
+        raise UserError(f"calibration.turn_axes={axes} must be distinct names among x, y, z, roll, pitch, yaw", where)
     if len(cfg.model.token_grids) != 4 or any(len(g) != 2 for g in cfg.model.token_grids):
         raise UserError("model.token_grids must be four [h, w] pairs", where)
     if cfg.model.widths and len(cfg.model.widths) != 4:

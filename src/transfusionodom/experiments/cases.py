@@ -150,17 +150,18 @@ ICP_PASS_STEPS = 0.2       # the ICP alone on one pair, in training steps of one
 
 
 def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2,
-                      icp: bool = False) -> float:
+                      icp: bool = False, turn_pairs: int = 0) -> float:
     """Seconds ``validations`` validation epochs of ``data`` (its validation windows and pairs) and the
     calibration of ``calibrated`` checkpoints on the validation pairs take, at a forward pass of a
     third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
     EPYC (1.09 s a 32-pair step): 7.5-9.5 s an epoch over 49 windows of 8 + 399 pairs (this gives
-    8.9), 10.8 s to calibrate two checkpoints (9.0)."""
+    8.9), 10.8 s to calibrate two checkpoints (9.0). ``turn_pairs``: the training pairs each calibration
+    also predicts for its turn term (:func:`transfusionodom.train.trainer.turn_pairs_of`)."""
     val = getattr(data, "val", None)
     pairs = getattr(data, "val_pairs", None)
     n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
     n_pairs = len(pairs) if pairs is not None else 0
-    forwards = validations * (n_win + n_pairs) + (calibrated * n_pairs if validations else 0)
+    forwards = validations * (n_win + n_pairs) + (calibrated * (n_pairs + int(turn_pairs)) if validations else 0)
     # a model with both priors: the ICP's rotation offset over every training and validation pair
     # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
@@ -185,7 +186,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     import shutil
 
     from transfusionodom.calibration import bias_axes_of
-    from transfusionodom.train.trainer import fit
+    from transfusionodom.train.trainer import fit, turn_pairs_of
 
     t0 = time.perf_counter()
     timer = StepTimer()
@@ -199,7 +200,9 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     left = float(seconds) - (time.perf_counter() - t0)
     pairs_per_step = int(cfg.optim.batch_size) * int(cfg.data.window)
     icp = bool(bias_axes_of(cfg))     # the calibration measures the ICP's offset
-    fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp)
+    turn = turn_pairs_of(cfg, data) if data is not None else None
+    fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp,
+                                                          len(turn) if turn is not None else 0)
     steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 

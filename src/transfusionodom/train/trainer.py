@@ -155,7 +155,7 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
             trainer.save_checkpoint(str(last))
         if trainer.is_global_zero:
             pairs, seqs = calibration_pairs(cfg, data)
-            calibrate_run(run_dir, pairs, seqs, offset_pairs(data))
+            calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data))
     return module, trainer
 
 
@@ -220,11 +220,27 @@ def offset_pairs(data):
     return ConcatDataset(parts) if parts else None
 
 
-def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> dict[str, dict]:
+def turn_pairs_of(cfg: Config, data):
+    """The training pairs the calibration's turn term is fitted on: the training sequences that turn
+    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.turn_rate.turning_sequences`);
+    None without a turn term or training pairs."""
+    from torch.utils.data import ConcatDataset
+
+    from transfusionodom.turn_rate import turning_sequences
+
+    train = getattr(data, "train_pairs", None)
+    if not cfg.calibration.turn_axes or train is None or not len(train):
+        return None
+    chosen = turning_sequences(train, int(cfg.calibration.turn_pairs))
+    return ConcatDataset(chosen) if chosen else None
+
+
+def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_pairs=None) -> dict[str, dict]:
     """Fit and store the sigma calibration (the checkpoint's ``calibration.method``) of
     ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
     returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
-    rotation offset is measured for a model with both priors (default: ``val_pairs``)."""
+    rotation offset is measured for a model with both priors (default: ``val_pairs``); ``turn_pairs``:
+    where the turn term is fitted (:func:`turn_pairs_of`; None: no turn term)."""
     from transfusionodom.bias import icp_offsets
     from transfusionodom.calibration import bias_axes_of, calibrate_module, write_calibrated
     from transfusionodom.predict import load_module
@@ -236,7 +252,8 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None) -> di
             module = load_module(path)
             if offset is None and offset_pairs is not None and bias_axes_of(module.cfg):
                 offset, spread = icp_offsets(offset_pairs, module.model.fov, bias_axes_of(module.cfg))
-            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset, sequence_var=spread)
+            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset, sequence_var=spread,
+                                   turn_pairs=turn_pairs)
             write_calibrated(path, cal)
             done[name] = cal.to_dict()
     return done
