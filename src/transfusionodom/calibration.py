@@ -531,8 +531,9 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     cal = fit()
     axes = turn_axes_of(module.cfg)
     if axes and turn_pairs is not None and len(turn_pairs):
+        c = bias.lidar_offset if bias.active else lidar_offset          # the same estimate as on ``pairs``
         et, st, _, it, wt, yt = pair_errors_and_sigmas(module, turn_pairs, batch_size,
-                                                       bias_axes=bias_axes_of(module.cfg), lidar_offset=lidar_offset)
+                                                       bias_axes=bias_axes_of(module.cfg), lidar_offset=c)
         map_var = np.exp(cal.apply_log_var(2.0 * np.log(st), it if icp_used else None, wt))
         kappa = fit_turn_scale(et, map_var, yt, axes)
         if np.any(kappa > 0):
