@@ -576,7 +576,7 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     from transfusionodom.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)
-    from transfusionodom.turn_rate import turning_sequences
+    from transfusionodom.turn_rate import turning_pairs
 
     extra = [s for s in dict.fromkeys((offset_seqs or []) + (turn_seqs or [])) if s not in seqs]
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
@@ -585,11 +585,10 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     if offset_seqs and bias_axes_of(module.cfg):
         offset, spread = icp_offsets(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov,
                                      bias_axes_of(module.cfg))
-    turn = turning_sequences(ConcatDataset([all_pairs[s] for s in turn_seqs]),
-                             int(module.cfg.calibration.turn_pairs)) if turn_seqs else []
+    turn = turning_pairs(ConcatDataset([all_pairs[s] for s in turn_seqs]),
+                         int(module.cfg.calibration.turn_pairs)) if turn_seqs else None
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
-                           method=method, bins=bins, lidar_offset=offset, sequence_var=spread,
-                           turn_pairs=ConcatDataset(turn) if turn else None)
+                           method=method, bins=bins, lidar_offset=offset, sequence_var=spread, turn_pairs=turn)
     write_calibrated(checkpoint, cal, out)
     return cal
 

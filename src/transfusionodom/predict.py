@@ -162,7 +162,7 @@ def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=
     cal = calibration or IDENTITY
     # the pairs the bias estimate has not reached (only where it ran: the ICP's output is there)
     warm = cal.warm_rows(len(rel)) if icp_sigma is not None else None
-    yaw = pair_yaw(rel) if len(rel) else np.zeros(0)       # the turn term's feature
+    yaw = pair_yaw(rel) if cal.needs_yaw else None        # the turn term's feature
     s_cal = cal.apply_log_var(np.asarray(s_raw, dtype=np.float64), icp_sigma, warm, yaw)
     var = np.exp(s_cal)                                   # (M, 6) m^2, rad^2
     P = covariance.propagate(rel, var, bias_cov=cal.sequence_var)   # (M+1, 6, 6)
@@ -413,7 +413,7 @@ class Predictor:
             rel = self._bias.correct(rel, icp["theta"][0].double().numpy())
         s_raw = s[0].double().numpy()
         s_cal = self.calibration.apply_log_var(s_raw, None if icp is None else icp["sigma"][0].double().numpy(), warm,
-                                               pair_yaw(rel))
+                                               pair_yaw(rel) if self.calibration.needs_yaw else None)
         P, self._cross = covariance.propagate(rel[None], np.exp(s_cal)[None], self.covariance,
                                               self.calibration.sequence_var, self._cross, return_cross=True)
         self.covariance = P[-1]

@@ -83,15 +83,15 @@ def turning_sequences(pairs, max_pairs: int) -> list:
     ``train_pairs``), the sequences' datasets that turn most (sum of the squared true yaw a pair, from
     their poses), in that order, until ``max_pairs`` pairs are reached (at least one; none without
     poses or for ``max_pairs`` 0)."""
+    from transfusionodom.interpret.uncertainty import relative_poses
+
     parts = list(getattr(pairs, "datasets", [pairs])) if pairs is not None else []
     scored = []
     for ds in parts:
         seqs = list(getattr(ds, "seqs", {}).values())
         if len(seqs) != 1 or seqs[0].poses is None or len(ds) == 0:
             continue
-        P = np.asarray(seqs[0].poses, dtype=np.float64)
-        rel = np.linalg.inv(P[:-1]) @ P[1:]
-        scored.append((float(np.sum(pair_yaw(rel) ** 2)), ds))
+        scored.append((float(np.sum(pair_yaw(relative_poses(seqs[0].poses)) ** 2)), ds))
     if max_pairs <= 0:
         return []
     chosen, n = [], 0
@@ -101,6 +101,15 @@ def turning_sequences(pairs, max_pairs: int) -> list:
         chosen.append(ds)
         n += len(ds)
     return chosen
+
+
+def turning_pairs(pairs, max_pairs: int):
+    """:func:`turning_sequences` as one dataset (a ``ConcatDataset``), or None when none is chosen:
+    the ``turn_pairs`` of :func:`transfusionodom.calibration.calibrate_module`."""
+    from torch.utils.data import ConcatDataset
+
+    chosen = turning_sequences(pairs, max_pairs)
+    return ConcatDataset(chosen) if chosen else None
 
 
 def check_scale(scale) -> Optional[list]:

@@ -222,17 +222,14 @@ def offset_pairs(data):
 
 def turn_pairs_of(cfg: Config, data):
     """The training pairs the calibration's turn term is fitted on: the training sequences that turn
-    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.turn_rate.turning_sequences`);
+    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.turn_rate.turning_pairs`);
     None without a turn term or training pairs."""
-    from torch.utils.data import ConcatDataset
-
-    from transfusionodom.turn_rate import turning_sequences
+    from transfusionodom.turn_rate import turning_pairs
 
     train = getattr(data, "train_pairs", None)
     if not cfg.calibration.turn_axes or train is None or not len(train):
         return None
-    chosen = turning_sequences(train, int(cfg.calibration.turn_pairs))
-    return ConcatDataset(chosen) if chosen else None
+    return turning_pairs(train, int(cfg.calibration.turn_pairs))
 
 
 def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_pairs=None) -> dict[str, dict]:
