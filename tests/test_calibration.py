@@ -116,6 +116,42 @@ def test_isotonic_map_is_monotone_and_extrapolates_by_a_constant_ratio():
     assert np.allclose(_sig(one, np.ones((1, 6)))[0], np.sqrt(np.mean(e**2, 0)))
 
 
+def test_isotonic_by_a_quantile_recovers_the_sigma_and_ignores_a_few_pairs_far_out():
+    from transfusionodom.calibration import fit_isotonic
+
+    rng = np.random.default_rng(11)
+    n = 40000
+    sig = np.exp(rng.normal(0, 0.5, size=(n, 6))) * np.array([0.2, 0.01, 0.01, 1e-3, 1e-3, 2e-3])
+    e = rng.normal(size=sig.shape) * sig
+    # a Gaussian input: the 95.45 % quantile over 2 is its sigma, bin by bin, as the mean square is
+    cal = fit_calibration(e, sig, "isotonic", quantile=0.9545)
+    lo, hi = np.quantile(sig, [0.1, 0.9], axis=0)
+    inner = (sig >= lo) & (sig <= hi)
+    assert np.all(np.abs((_sig(cal, sig) / sig)[inner] - 1.0) < 0.1)
+    # 1.5 % of the pairs 30 sigma out (a world where the model fails): the mean square widens every
+    # bin about 4x, the quantile by the few percent the shifted quantile costs
+    bad = rng.random(n) < 0.015
+    e_bad = np.where(bad[:, None], 30.0 * sig * np.sign(e), e)
+    rms = _sig(fit_calibration(e_bad, sig, "isotonic"), sig) / sig
+    qnt = _sig(fit_calibration(e_bad, sig, "isotonic", quantile=0.9545), sig) / sig
+    assert np.median(rms) > 3.0 and 1.0 < np.median(qnt) < 1.15
+    # on the other pairs: inside the bands (a little wide: the quantile sits at 96.9 % of them),
+    # where the mean square puts nearly every one inside 1 sigma
+    s_q = score(e[~bad], (qnt * sig)[~bad])["inside"]["all"]
+    s_r = score(e[~bad], (rms * sig)[~bad])["inside"]["all"]
+    assert 0.68 < s_q["1"] < 0.76 and 0.95 < s_q["2"] < 0.98 and s_r["1"] > 0.99
+    # the explained variance comes off the quantile's variance as off the mean square's
+    flat = np.ones_like(sig) * sig[0]                              # one knot an axis
+    e_flat = rng.normal(size=sig.shape) * flat
+    y_q = fit_isotonic(e_flat, flat, 4, quantile=0.9545, explained=0.5 * flat**2)[1]
+    y_0 = fit_isotonic(e_flat, flat, 4, quantile=0.9545)[1]
+    assert np.allclose(np.array(y_q) - np.array(y_0), 0.5 * np.log(0.5), atol=0.02)
+    assert np.allclose(np.exp(np.array(y_0))[:, 0], sig[0], rtol=0.03)
+    for q in (-0.1, 1.0, 1.5):
+        with pytest.raises(ValueError, match="quantile"):
+            fit_isotonic(e, sig, 4, quantile=q)
+
+
 def test_isotonic_dict_round_trip_and_bad_entries():
     rng = np.random.default_rng(10)
     e, raw = _heteroscedastic(rng, 2000)
@@ -294,3 +330,11 @@ def test_covariance_files_round_trip(tmp_path):
 def test_cli_calibrate_refuses_a_missing_checkpoint(tmp_path, capsys):
     rc = main(["calibrate", "--checkpoint", str(tmp_path / "no.ckpt"), "--data", str(tmp_path), "--seqs", "00"])
     assert rc == 2 and "checkpoint not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("q", ["1.0", "-0.2"])
+def test_cli_calibrate_refuses_a_bin_quantile_outside_0_1(tmp_path, capsys, q):
+    rc = main(["calibrate", "--checkpoint", str(tmp_path / "no.ckpt"), "--data", str(tmp_path), "--seqs", "00",
+               "--bin-quantile", q])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--bin-quantile" in err and len(err.strip().splitlines()) == 1

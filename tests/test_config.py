@@ -26,6 +26,10 @@ def test_overrides_are_typed_and_quaternion_sets_rotation_dim():
     ("model.nonsense=1", "nonsense"),
     ("loss.distance=l3", "loss.distance"),
     ("noequals", "key=value"),
+    ("calibration.bin_quantile=1.0", "calibration.bin_quantile"),
+    ("calibration.bin_quantile=-0.5", "calibration.bin_quantile"),
+    ("calibration.checkpoints=[best,newest]", "calibration.checkpoints"),
+    ("calibration.checkpoints=[last,last]", "calibration.checkpoints"),
 ])
 def test_bad_overrides_are_refused_with_the_key(override, fragment):
     with pytest.raises(UserError, match=fragment):

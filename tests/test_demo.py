@@ -283,3 +283,25 @@ def test_validation_epochs_are_paid_from_the_training_time():
     with_icp = validation_cost_s(data, 1.2, 32, 4, calibrated=2, icp=True)
     assert with_icp == pytest.approx(4 * one + 2 * 399 * 1.2 / 96 + ICP_PASS_STEPS * (4784 + 399) * 1.2 / 32)
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, icp=True) == pytest.approx(4 * one)
+    # calibration.fit_on=train+val: each calibrated checkpoint also predicts every training pair
+    with_train = validation_cost_s(data, 1.2, 32, 4, calibrated=1, with_training=True)
+    assert with_train == pytest.approx(4 * one + (399 + 4784) * 1.2 / 96)
+    assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, with_training=True) == pytest.approx(4 * one)
+
+
+def test_the_demo_calibrates_its_predicted_checkpoint_on_the_training_worlds_too():
+    from transfusionodom.config import load_config
+    from transfusionodom.demo.plan import CHECKPOINT, recipe
+
+    for name in ("fused", "lidar_only", "imu_only"):
+        cal = load_config("small.yaml", list(recipe(name))).calibration
+        assert cal.fit_on == "train+val" and cal.checkpoints == [CHECKPOINT] and 0 < cal.bin_quantile < 1
+
+
+def test_the_report_says_where_the_calibration_was_fitted():
+    from transfusionodom.demo.plan import DEMO_OVERRIDES
+    from transfusionodom.demo.report import calibration_fit_text
+
+    assert "train+val" in calibration_fit_text(DEMO_OVERRIDES) and "95.45 % quantile" in calibration_fit_text(DEMO_OVERRIDES)
+    plain = calibration_fit_text(["optim.lr=1e-3"])
+    assert "validation world's pairs" in plain and "RMS" in plain and "quantile" not in plain

@@ -359,6 +359,26 @@ def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
     assert len(calibration_pairs(cfg, data)[0]) == len(data.val_pairs)
 
 
+def test_fit_calibrates_only_the_configured_checkpoints_with_the_bins_quantile(tmp_path):
+    cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4", "calibration.bins=2",
+                   "calibration.checkpoints=[last]", "calibration.bin_quantile=0.9545")
+    data = data_for(cfg, n_train=5, val=True)
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    ck = tmp_path / "run" / "checkpoints"
+    last = torch.load(ck / "last.ckpt", weights_only=True)
+    assert last["calibration"]["method"] == "isotonic"
+    if (ck / "best.ckpt").is_file():
+        assert "calibration" not in torch.load(ck / "best.ckpt", weights_only=True)
+    # the stored map is the quantile's: refit the same pairs both ways and compare
+    from transfusionodom.calibration import fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.predict import load_module
+
+    m = load_module(ck / "last.ckpt")
+    e, sig = pair_errors_and_sigmas(m, data.val_pairs)[:2]
+    q = fit_calibration(e, sig, "isotonic", bins=2, quantile=0.9545)
+    assert np.allclose(np.concatenate(last["calibration"]["log_sigma"]), np.concatenate(q.log_sigma))
+
+
 def _patch_priors(monkeypatch, module, cfg, estimate):
     """Make the model's motion priors ``estimate(true motion (W, 6), mean (6,))`` of each window."""
     motion = {}                                   # vertex tensor id -> its window's true motion

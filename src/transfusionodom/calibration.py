@@ -156,7 +156,8 @@ def _ok_rows(e: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8, min_per_bin: int = 30,
-                 explained: Optional[np.ndarray] = None) -> tuple[list[list[float]], list[list[float]]]:
+                 explained: Optional[np.ndarray] = None,
+                 quantile: float = 0.0) -> tuple[list[list[float]], list[list[float]]]:
     """A nondecreasing map raw sigma -> calibrated sigma per axis, as knots in log-log.
 
     Per axis the usable pairs (finite, sigma > 0) are sorted by sigma and split into
@@ -168,11 +169,18 @@ def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8, min_per_
     ``explained`` (N, 6): a variance of each pair accounted for elsewhere (the turn term), taken out of
     each bin's variance (which keeps at least 1 % of its own).
 
+    ``quantile`` q in (0, 1): a bin's variance is ``(Q_q(|e|) / z_q)^2`` instead of ``mean(e^2)``, with
+    ``Q_q`` the bin's q-quantile of ``|e|`` and ``z_q`` a Gaussian's (q = 0.9545: z = 2), so the bin's
+    coverage at ``z_q`` sigma is right whatever its tail; a few pairs far out (a world where the model
+    fails) no longer widen the bin for the rest. The same for Gaussian errors; it needs bins of some
+    hundred pairs (``calibration.bin_quantile``, with ``fit_on=train+val``). 0: ``mean(e^2)``.
+
     Returns ``(x, y)``: for each axis the knots' ``log sigma_raw`` (increasing) and
     ``log sigma_calibrated``; an axis with no usable pair gets the identity knot ``([0], [0])``.
     """
     from scipy.optimize import isotonic_regression
 
+    check_quantile(quantile)
     e = np.asarray(errors, dtype=np.float64)
     s = np.asarray(sigmas, dtype=np.float64)
     if e.ndim != 2 or e.shape != s.shape:
@@ -188,7 +196,8 @@ def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8, min_per_
         parts = np.array_split(np.argsort(lj, kind="stable"), max(1, min(int(bins), len(ej) // min_per_bin)))
         x = np.array([lj[p].mean() for p in parts])
         n = np.array([len(p) for p in parts], dtype=np.float64)
-        v = np.array([max(np.mean(ej[p] ** 2 - uj[p]), 0.01 * np.mean(ej[p] ** 2)) for p in parts])
+        m2 = np.array([bin_second_moment(ej[p], quantile) for p in parts])
+        v = np.array([max(m - np.mean(uj[p]), 0.01 * m) for m, p in zip(m2, parts)])
         keep = np.r_[True, np.diff(x) > 1e-9 * np.maximum(1.0, np.abs(x[1:]))]
         grp = np.cumsum(keep) - 1                                    # merge knots with the same x
         n_g = np.bincount(grp, n)
@@ -196,6 +205,22 @@ def fit_isotonic(errors: np.ndarray, sigmas: np.ndarray, bins: int = 8, min_per_
         v = np.maximum(isotonic_regression(v, weights=n_g).x, 1e-300)
         xs.append([float(t) for t in x]), ys.append([float(t) for t in 0.5 * np.log(v)])
     return xs, ys
+
+
+def check_quantile(q: float) -> None:
+    """``calibration.bin_quantile``: 0 or a number in (0, 1); raises ValueError otherwise."""
+    if not (q == 0 or 0 < q < 1):
+        raise ValueError(f"the isotonic bins' quantile must be 0 (mean square) or in (0, 1), got {q!r}")
+
+
+def bin_second_moment(e: np.ndarray, quantile: float = 0.0) -> float:
+    """A bin's Gaussian variance from its errors ``e``: ``mean(e^2)`` (``quantile`` 0), else
+    ``(Q_q(|e|) / z_q)^2`` (:func:`fit_isotonic`)."""
+    if quantile == 0:
+        return float(np.mean(e ** 2))
+    from scipy.stats import norm
+
+    return float((np.quantile(np.abs(e), quantile) / norm.ppf(0.5 + 0.5 * quantile)) ** 2)
 
 
 def isotonic_log_sigma(log_sigma: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -452,7 +477,7 @@ def bias_axes_of(cfg) -> list[str]:
 def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isotonic", family: str = "gaussian",
                     bins: int = 8, sequences=(), icp_sigmas: Optional[np.ndarray] = None,
                     warm: Optional[np.ndarray] = None, warm_axes=(),
-                    explained: Optional[np.ndarray] = None) -> Calibration:
+                    explained: Optional[np.ndarray] = None, quantile: float = 0.0) -> Calibration:
     """A :class:`Calibration` of raw ``sigmas`` (N, 6) for ``errors`` (N, 6) by ``method``; with
     ``icp_sigmas`` (N, 6) the map reads the score of :func:`fit_icp_score` instead of the raw sigma.
 
@@ -464,7 +489,8 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
 
     ``explained`` (N, 6): a variance of each pair that another term accounts for (the turn term's
     ``(kappa psi)^2``): the isotonic map and the ICP score are fitted to what is left, and the warm-up
-    factor compares the errors with the map and the term together. (``variance_scale`` ignores it.)"""
+    factor compares the errors with the map and the term together. (``variance_scale`` ignores it.)
+    ``quantile``: the isotonic bins' statistic (:func:`fit_isotonic`; 0: the mean square)."""
     if method not in METHODS:
         raise ValueError(f"calibration method must be one of {METHODS}, got {method!r}")
     w = None if warm is None else np.asarray(warm, dtype=bool)
@@ -472,7 +498,8 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
         cols = [3 + int(a) for a in warm_axes]
         rest = np.array(errors, dtype=np.float64)
         rest[np.ix_(w, cols)] = np.nan                       # _ok_rows drops them from the map's fit
-        cal = fit_calibration(rest, sigmas, method, family, bins, sequences, icp_sigmas, explained=explained)
+        cal = fit_calibration(rest, sigmas, method, family, bins, sequences, icp_sigmas, explained=explained,
+                              quantile=quantile)
         mapped = np.exp(cal.apply_log_var(2.0 * np.log(np.asarray(sigmas, dtype=np.float64)[w]),
                                           None if icp_sigmas is None else np.asarray(icp_sigmas)[w]))
         mapped = np.sqrt(mapped + (0.0 if explained is None else np.asarray(explained, dtype=np.float64)[w]))
@@ -489,12 +516,12 @@ def fit_calibration(errors: np.ndarray, sigmas: np.ndarray, method: str = "isoto
         W = fit_icp_score(errors, sigmas, icp_sigmas, explained)
         score = np.exp(icp_score_log_sigma(W, np.log(np.maximum(sigmas, 1e-300)),
                                            np.log(np.maximum(icp_sigmas, 1e-300))))
-        cal = fit_calibration(errors, score, method, family, bins, sequences, explained=explained)
+        cal = fit_calibration(errors, score, method, family, bins, sequences, explained=explained, quantile=quantile)
         cal.icp_weights = W
         return cal
     if method == "variance_scale":
         return Calibration(fit_variance_scales(errors, sigmas, family), family, method=method, **common)
-    xs, ys = fit_isotonic(errors, sigmas, bins, explained=explained)
+    xs, ys = fit_isotonic(errors, sigmas, bins, explained=explained, quantile=quantile)
     return Calibration(method=method, log_sigma_raw=xs, log_sigma=ys, **common)
 
 
@@ -526,7 +553,8 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
 
     def fit(explained=None):
         return fit_calibration(e, sig, method or ccfg.method, family, int(bins or ccfg.bins), sequences,
-                               icp if icp_used else None, warm, bias.axes, explained)
+                               icp if icp_used else None, warm, bias.axes, explained,
+                               quantile=float(getattr(ccfg, "bin_quantile", 0.0)))
 
     cal = fit()
     axes = turn_axes_of(module.cfg)
@@ -564,12 +592,14 @@ def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str |
 def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[str], out: str | Path | None = None,
                          cache: str | None = None, family: Optional[str] = None, progress: bool = True,
                          method: Optional[str] = None, bins: Optional[int] = None,
-                         offset_seqs: Optional[list[str]] = None, turn_seqs: Optional[list[str]] = None) -> Calibration:
+                         offset_seqs: Optional[list[str]] = None, turn_seqs: Optional[list[str]] = None,
+                         bin_quantile: Optional[float] = None) -> Calibration:
     """``tfodom calibrate``: fit on ``seqs`` of dataset ``data`` and write the calibrated checkpoint.
     ``offset_seqs``: where the ICP's rotation offset of the gyro-bias estimate is measured (a model with
     both priors; default ``seqs``; the ICP has no learned weight, so training sequences may be given).
     ``turn_seqs``: sequences with turns (training ones will do) on which the turn term of
-    ``calibration.turn_axes`` is fitted, the ``calibration.turn_pairs`` that turn most; none: no turn term."""
+    ``calibration.turn_axes`` is fitted, the ``calibration.turn_pairs`` that turn most; none: no turn term.
+    ``bin_quantile``: the isotonic bins' quantile (default the checkpoint's ``calibration.bin_quantile``)."""
     from torch.utils.data import ConcatDataset
 
     from transfusionodom.bias import icp_offsets
@@ -577,6 +607,9 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
 
     module = load_module(checkpoint)
     from transfusionodom.turn_rate import turning_pairs
+
+    if bin_quantile is not None:
+        module.cfg.calibration.bin_quantile = float(bin_quantile)
 
     extra = [s for s in dict.fromkeys((offset_seqs or []) + (turn_seqs or [])) if s not in seqs]
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
@@ -628,6 +661,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "axis); default: the checkpoint's calibration.method")
     p.add_argument("--bins", type=int, default=None, help="isotonic: raw-sigma bins per axis (default: "
                                                            "the checkpoint's calibration.bins)")
+    p.add_argument("--bin-quantile", type=float, default=None,
+                   help="isotonic: set each bin's sigma from this quantile of |error| (0.9545: half of it) instead "
+                        "of its RMS; 0 = the RMS (default: the checkpoint's calibration.bin_quantile). Wants bins "
+                        "of some hundred pairs: --seqs with the training sequences too")
     p.add_argument("--family", choices=FAMILIES, default=None,
                    help="variance_scale: error distribution (default: gaussian for loss.distance=l2, laplace for l1)")
     p.add_argument("--cache", default=None, help="pre-processing cache folder (default DATA/cache/<key>)")
@@ -644,9 +681,12 @@ def run(args: argparse.Namespace) -> int:
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     if args.bins is not None and args.bins < 1:
         raise UserError("--bins must be >= 1", "tfodom calibrate")
+    if args.bin_quantile is not None and not (args.bin_quantile == 0 or 0 < args.bin_quantile < 1):
+        raise UserError(f"--bin-quantile {args.bin_quantile} must be 0 or in (0, 1)", "tfodom calibrate")
     offset_seqs = [s.zfill(2) if s.isdigit() else s for s in args.offset_seqs] if args.offset_seqs else None
     turn_seqs = [s.zfill(2) if s.isdigit() else s for s in args.turn_seqs] if args.turn_seqs else None
     cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family,
-                               method=args.method, bins=args.bins, offset_seqs=offset_seqs, turn_seqs=turn_seqs)
+                               method=args.method, bins=args.bins, offset_seqs=offset_seqs, turn_seqs=turn_seqs,
+                               bin_quantile=args.bin_quantile)
     print(f"{args.out or args.checkpoint}: calibrated, {describe(cal)}")
     return 0

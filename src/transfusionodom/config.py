@@ -162,6 +162,11 @@ class CalibrationConfig:
     method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
     fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
     bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
+    # isotonic: a bin's sigma from its q-quantile of |error| (q = 0.9545: half of it), not its RMS, so a few
+    # pairs far out do not widen the bin; 0 = the RMS. Needs bins of some hundred pairs (fit_on=train+val)
+    bin_quantile: float = 0.0
+    # the checkpoints the end of training calibrates (each predicts its calibration pairs once more)
+    checkpoints: list = field(default_factory=lambda: ["best", "last"])
     # models with both priors: rotation axes whose gyro bias is estimated from the ICP along each
     # sequence and removed (transfusionodom.bias); [] turns it off
     bias_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])
@@ -287,6 +292,10 @@ def validate(cfg: Config, where: str = "config") -> None:
     axes = list(cfg.calibration.bias_axes)
     if any(a not in ("roll", "pitch", "yaw") for a in axes) or len(set(axes)) != len(axes):
         raise UserError(f"calibration.bias_axes={axes} must be distinct names among roll, pitch, yaw", where)
+    names = [str(n) for n in cfg.calibration.checkpoints]
+    if any(n not in ("best", "last") for n in names) or len(set(names)) != len(names):
+        raise UserError(f"calibration.checkpoints={names} must be distinct names among best, last", where)
+    cfg.calibration.checkpoints = names
     axes = list(cfg.calibration.turn_axes)
     if any(a not in ("x", "y", "z", "roll", "pitch", "yaw") for a in axes) or len(set(axes)) != len(axes):
         raise UserError(f"calibration.turn_axes={axes} must be distinct names among x, y, z, roll, pitch, yaw", where)

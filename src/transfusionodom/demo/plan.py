@@ -131,15 +131,23 @@ def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> f
 # 5.7 deg/100 m (beta 1), 26.3 / 7.5 (beta 0.5), 33.5 / 17.6 (beta 0: the model gave the sharp
 # turns a large sigma instead of fitting them). An EMA of the weights (optim.ema_decay 0.99)
 # did not help there (36-40 %).
-DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0")
+DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0",
+                  "calibration.fit_on=train+val", "calibration.bin_quantile=0.9545", "calibration.checkpoints=[last]")
+# The calibration: fitted on the 16 training worlds and the validation world (5,200 pairs) rather than
+# the validation world alone, each bin's sigma from its 95.45 % quantile of |error| (half of it), and
+# only the checkpoint the demo predicts with (last, :data:`CHECKPOINT`). On the development worlds of seed 5151
+# (a 300-step fused model, calibration world one of 16-20; docs/interpretability.md "Fitted on the
+# training worlds too"): every band of every axis held on a pair of unseen 500-frame worlds in 17 of 30
+# cases (10 of 30 with the validation world and the RMS), and on two 1300-frame worlds of another seed
+# (6363, as the demo's test split) in 5 of 5 (1 of 5); x's 1 sigma went from 59-64 % to 64-67 % there.
+# The model fits its training worlds little better than new ones at this length (x RMS error 2.8-4.5 mm
+# a pair on the training worlds, 3.2-3.6 on the dev worlds); a long training need not.
 LIDAR_OVERRIDES = ("model.lidar_prior=point_to_plane",)
 """For the models with a LiDAR (fused, LiDAR-only): the pose head adds and reads a projective
 point-to-plane ICP estimate of each pair (``model/lidar_prior.py``; not in the paper, and off in
 ``paper.yaml``). docs/training.md "The LiDAR prior" has the measured learning curves with and
-without it. (``calibration.fit_on=train+val`` calibrates the sigmas better than the one validation
-world, docs/interpretability.md, but it predicts the 4,800 training pairs for two checkpoints after
-every training: in demo run 11 the 4-step probe, which then calibrated like a training run, took 93 s
-instead of 6 s (with a first, 3x slower ICP), which the demo's 15 minutes do not have.)"""
+without it. (The demo calibrates on the training worlds too, :data:`DEMO_OVERRIDES`: 4,800 more pairs
+predicted once, for the last checkpoint only; the 4-step probe does not calibrate.)"""
 
 
 IMU_OVERRIDES = ("model.imu_prior=gyro",)

@@ -202,6 +202,18 @@ def _rel(p: Path, base: Path) -> str:
         return str(p)
 
 
+def calibration_fit_text(overrides) -> str:
+    """Where the demo's calibration was fitted and how its bins are set, from its ``calibration.*`` overrides."""
+    kv = dict(o.split("=", 1) for o in overrides if str(o).startswith("calibration.") and "=" in str(o))
+    q = float(kv.get("calibration.bin_quantile", 0.0))
+    where = ("every pair of the training and validation worlds (`calibration.fit_on=train+val`)"
+             if kv.get("calibration.fit_on") == "train+val" else "the validation world's pairs")
+    how = (f"each bin of the map set by its {100 * q:.2f} % quantile of |error| (`calibration.bin_quantile`), so "
+           "that the few pairs where the model fails do not widen it for the rest" if q > 0
+           else "each bin of the map set by its RMS error")
+    return f", here on {where}, {how}."
+
+
 def build_report(out: Path, state: dict) -> tuple[Path, Path]:
     """Write ``out/report.md`` and ``out/report.html`` from ``state``: the ``demo.json`` document
     with the evaluation (``eval/metrics.json``) under ``"evaluation"`` (:func:`load_results`)."""
@@ -263,13 +275,14 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                "error and its window-accumulated f2g error together (paper eq. 19-21), so the raw exp(s) estimates "
                "their sum and is wider than the f2f error alone. The calibrated sigmas map it per axis through the "
                "checkpoint's calibration, fitted after training (`calibration.method`, default a monotone map from "
-               "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md). An axis whose mean "
+               "the raw to the calibrated sigma; `tfodom calibrate`, docs/interpretability.md)"
+               + calibration_fit_text(state.get("overrides") or []) + " An axis whose mean "
                "error is near +-1 of its RMS errs by an offset that stays through the world (for rotations: the "
                "gyro's bias over the scan interval; the prediction removes a running estimate of it, from the "
                "model's own ICP, on the axes of `calibration.bias_axes`, all three by default; what is left of "
                "an offset is the ICP's own, per world); a per-pair sigma cannot "
-               "cover offsets that differ between worlds. Rotation errors grow in sharp turns, which neither "
-               "the raw sigma nor the validation world (it has no sharp corner) shows, so the calibrated "
+               "cover offsets that differ between worlds. Rotation errors grow in sharp turns, which the raw "
+               "sigma does not show, so the calibrated "
                "variances of `calibration.turn_axes` (roll, pitch, yaw) also grow with the pair's predicted "
                "yaw, as (kappa yaw)^2 with kappa fitted on the training worlds that turn most. The drift envelope propagates the pair covariances "
                "and, where the calibration has one (`sequence_var`, a model with both priors), an error shared "

@@ -150,29 +150,31 @@ ICP_PASS_STEPS = 0.2       # the ICP alone on one pair, in training steps of one
 
 
 def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2,
-                      icp: bool = False, turn_pairs: int = 0) -> float:
+                      icp: bool = False, turn_pairs: int = 0, with_training: bool = False) -> float:
     """Seconds ``validations`` validation epochs of ``data`` (its validation windows and pairs) and the
     calibration of ``calibrated`` checkpoints on the validation pairs take, at a forward pass of a
     third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
     EPYC (1.09 s a 32-pair step): 7.5-9.5 s an epoch over 49 windows of 8 + 399 pairs (this gives
     8.9), 10.8 s to calibrate two checkpoints (9.0). ``turn_pairs``: the training pairs each calibration
-    also predicts for its turn term (:func:`transfusionodom.train.trainer.turn_pairs_of`)."""
+    also predicts for its turn term (:func:`transfusionodom.train.trainer.turn_pairs_of`);
+    ``with_training``: the calibration is also fitted on every training pair (``calibration.fit_on=train+val``)."""
     val = getattr(data, "val", None)
     pairs = getattr(data, "val_pairs", None)
     n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
     n_pairs = len(pairs) if pairs is not None else 0
-    forwards = validations * (n_win + n_pairs) + (calibrated * (n_pairs + int(turn_pairs)) if validations else 0)
+    train = getattr(data, "train_pairs", None)
+    n_cal = n_pairs + int(turn_pairs) + (len(train) if with_training and train is not None else 0)
+    forwards = validations * (n_win + n_pairs) + (calibrated * n_cal if validations else 0)
     # a model with both priors: the ICP's rotation offset over every training and validation pair
     # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
-    train = getattr(data, "train_pairs", None)
     icp_pairs = ((len(train) if train is not None else 0) + n_pairs) if calibrated and validations and icp else 0
     return (forwards / 3.0 + ICP_PASS_STEPS * icp_pairs) * step_s / max(1, pairs_per_step)
 
 
 def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
                   data=None, norm_stats: Optional[dict] = None, validations: int = VALIDATIONS,
-                  calibrated: int = 2) -> tuple[Budget, float]:
+                  calibrated: Optional[int] = None) -> tuple[Budget, float]:
     """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
 
     The cosine schedule of train/module.py needs the run's step count; a bare Lightning ``max_time``
@@ -201,8 +203,11 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     pairs_per_step = int(cfg.optim.batch_size) * int(cfg.data.window)
     icp = bool(bias_axes_of(cfg))     # the calibration measures the ICP's offset
     turn = turn_pairs_of(cfg, data) if data is not None else None
+    if calibrated is None:
+        calibrated = len(cfg.calibration.checkpoints)
     fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp,
-                                                          len(turn) if turn is not None else 0)
+                                                          len(turn) if turn is not None else 0,
+                                                          cfg.calibration.fit_on == "train+val")
     steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
 

@@ -155,7 +155,8 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
             trainer.save_checkpoint(str(last))
         if trainer.is_global_zero:
             pairs, seqs = calibration_pairs(cfg, data)
-            calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data))
+            calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data),
+                          names=[f"{n}.ckpt" for n in cfg.calibration.checkpoints])
     return module, trainer
 
 
@@ -232,9 +233,11 @@ def turn_pairs_of(cfg: Config, data):
     return turning_pairs(train, int(cfg.calibration.turn_pairs))
 
 
-def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_pairs=None) -> dict[str, dict]:
+def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_pairs=None,
+                  names=("best.ckpt", "last.ckpt")) -> dict[str, dict]:
     """Fit and store the sigma calibration (the checkpoint's ``calibration.method``) of
-    ``run_dir/checkpoints/{best,last}.ckpt`` (each with its own weights) on ``val_pairs``;
+    ``run_dir/checkpoints/{best,last}.ckpt`` (``names``: those of ``calibration.checkpoints``; each
+    with its own weights) on ``val_pairs``;
     returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
     rotation offset is measured for a model with both priors (default: ``val_pairs``); ``turn_pairs``:
     where the turn term is fitted (:func:`turn_pairs_of`; None: no turn term)."""
@@ -243,7 +246,7 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_
     from transfusionodom.predict import load_module
 
     done, offset, spread = {}, None, None
-    for name in ("best.ckpt", "last.ckpt"):
+    for name in names:
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
             module = load_module(path)
