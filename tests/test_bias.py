@@ -275,3 +275,35 @@ def test_calibrate_module_fits_the_turn_term_on_the_turn_pairs_and_predict_appli
         if i:
             k = np.array([0.0, 0.0, 0.0, 0.0, 0.1, 0.5])
             assert np.allclose(r.sigma ** 2, r.sigma_raw ** 2 + (k * pair_yaw(r.relative)) ** 2, rtol=1e-6)
+
+
+def test_turn_pairs_among_the_calibration_pairs_are_read_from_them_not_predicted_again(sim_data, monkeypatch):
+    """fit_on=train+val: the turn pairs (training sequences) are rows of the calibration pairs, and the
+    calibration is the one fitted with them predicted apart, with one prediction pass fewer."""
+    from torch.utils.data import ConcatDataset
+
+    import transfusionodom.calibration as C
+    from transfusionodom.config import load_config
+    from transfusionodom.predict import sequence_pairs
+    from transfusionodom.train.module import OdometryModule
+
+    torch.manual_seed(2)
+    both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
+                                             "calibration.bins=2"])).eval()
+    pairs = sequence_pairs(both.cfg, {}, sim_data, ["00", "01"], None, 1, False, False)
+    pooled = ConcatDataset([ConcatDataset([pairs["01"]]), pairs["00"]])
+    assert C.rows_within(pooled, pairs["01"]).tolist() == list(range(len(pairs["01"])))
+    assert C.rows_within(pooled, ConcatDataset([pairs["00"]])).tolist() == list(range(len(pairs["01"]), len(pooled)))
+    assert C.rows_within(pairs["00"], pairs["01"]) is None
+    offset = np.array([1e-5, -2e-5, 0.0])
+    calls = []
+    real = C.pair_errors_and_sigmas
+    monkeypatch.setattr(C, "pair_errors_and_sigmas", lambda *a, **k: calls.append(1) or real(*a, **k))
+    apart = C.calibrate_module(both, pooled, ["01", "00"], lidar_offset=offset,
+                               turn_pairs=ConcatDataset([pairs["01"]]))
+    assert len(calls) == 1
+    monkeypatch.setattr(C, "rows_within", lambda p, s: None)                  # the old path: predicted apart
+    old = C.calibrate_module(both, pooled, ["01", "00"], lidar_offset=offset, turn_pairs=ConcatDataset([pairs["01"]]))
+    assert len(calls) == 3
+    assert apart.turn_scale == old.turn_scale
+    assert np.allclose(np.concatenate(apart.log_sigma), np.concatenate(old.log_sigma))

@@ -284,8 +284,10 @@ def test_validation_epochs_are_paid_from_the_training_time():
     assert with_icp == pytest.approx(4 * one + 2 * 399 * 1.2 / 96 + ICP_PASS_STEPS * (4784 + 399) * 1.2 / 32)
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, icp=True) == pytest.approx(4 * one)
     # calibration.fit_on=train+val: each calibrated checkpoint also predicts every training pair
-    with_train = validation_cost_s(data, 1.2, 32, 4, calibrated=1, with_training=True)
-    assert with_train == pytest.approx(4 * one + (399 + 4784) * 1.2 / 96)
+    with_train = validation_cost_s(data, 1.2, 32, 4, calibrated=1, turn_pairs=800, with_training=True)
+    assert with_train == pytest.approx(4 * one + (399 + 4784) * 1.2 / 96)     # the turn pairs are among them
+    assert validation_cost_s(data, 1.2, 32, 4, calibrated=1, turn_pairs=800) == pytest.approx(
+        4 * one + (399 + 800) * 1.2 / 96)
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, with_training=True) == pytest.approx(4 * one)
 
 

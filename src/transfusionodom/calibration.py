@@ -530,6 +530,28 @@ def turn_axes_of(cfg) -> list[int]:
     return [AXES.index(a) for a in getattr(cfg.calibration, "turn_axes", [])]
 
 
+def _leaves(ds) -> list:
+    """The datasets a (nested) ``ConcatDataset`` concatenates, in order; ``[ds]`` for any other."""
+    parts = getattr(ds, "datasets", None)
+    return [leaf for d in parts for leaf in _leaves(d)] if parts is not None else [ds]
+
+
+def rows_within(pairs, subset) -> Optional[np.ndarray]:
+    """The row indices of ``subset``'s pairs among ``pairs`` (both datasets of sequences, nested
+    ``ConcatDataset`` s of the same sequence datasets), in ``subset``'s order; None unless each of
+    ``subset``'s datasets is one of ``pairs``'."""
+    starts, at = {}, 0
+    for leaf in _leaves(pairs):
+        starts.setdefault(id(leaf), at)
+        at += len(leaf)
+    rows = []
+    for leaf in _leaves(subset):
+        if id(leaf) not in starts:
+            return None
+        rows.append(starts[id(leaf)] + np.arange(len(leaf)))
+    return np.concatenate(rows) if rows else None
+
+
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
                      method: Optional[str] = None, bins: Optional[int] = None,
                      lidar_offset: Optional[np.ndarray] = None,
@@ -560,8 +582,12 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     axes = turn_axes_of(module.cfg)
     if axes and turn_pairs is not None and len(turn_pairs):
         c = bias.lidar_offset if bias.active else lidar_offset          # the same estimate as on ``pairs``
-        et, st, _, it, wt, yt = pair_errors_and_sigmas(module, turn_pairs, batch_size,
-                                                       bias_axes=bias_axes_of(module.cfg), lidar_offset=c)
+        rows = rows_within(pairs, turn_pairs)
+        if rows is not None:            # fit_on=train+val: the turn pairs were among those just predicted
+            et, st, it, wt, yt = e[rows], sig[rows], None if icp is None else icp[rows], warm[rows], yaw[rows]
+        else:
+            et, st, _, it, wt, yt = pair_errors_and_sigmas(module, turn_pairs, batch_size,
+                                                           bias_axes=bias_axes_of(module.cfg), lidar_offset=c)
         map_var = np.exp(cal.apply_log_var(2.0 * np.log(st), it if icp_used else None, wt))
         kappa = fit_turn_scale(et, map_var, yt, axes)
         if np.any(kappa > 0):

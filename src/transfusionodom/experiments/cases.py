@@ -163,7 +163,8 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
     n_pairs = len(pairs) if pairs is not None else 0
     train = getattr(data, "train_pairs", None)
-    n_cal = n_pairs + int(turn_pairs) + (len(train) if with_training and train is not None else 0)
+    # with the training pairs the turn term's are among them (calibration.rows_within), else predicted apart
+    n_cal = n_pairs + (len(train) if with_training and train is not None else int(turn_pairs))
     forwards = validations * (n_win + n_pairs) + (calibrated * n_cal if validations else 0)
     # a model with both priors: the ICP's rotation offset over every training and validation pair
     # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
