@@ -307,3 +307,49 @@ def test_turn_pairs_among_the_calibration_pairs_are_read_from_them_not_predicted
     assert len(calls) == 3
     assert apart.turn_scale == old.turn_scale
     assert np.allclose(np.concatenate(apart.log_sigma), np.concatenate(old.log_sigma))
+
+
+def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_data, tmp_path, monkeypatch):
+    """calibrate_run with the offset pairs inside the calibration pairs: no icp_offsets pass, and the
+    stored offset, sequence_var and map are the ones of the separate pass; the second checkpoint reuses them."""
+    from torch.utils.data import ConcatDataset
+
+    import transfusionodom.bias as B
+    from transfusionodom.calibration import calibrate_module
+    from transfusionodom.config import load_config
+    from transfusionodom.predict import sequence_pairs
+    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.train.trainer import calibrate_run
+
+    torch.manual_seed(3)
+    both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
+                                             "calibration.bins=2", "calibration.turn_axes=[]"])).eval()
+    seqs = ["00", "01"]
+    pairs = sequence_pairs(both.cfg, {}, sim_data, seqs, None, 1, False, False)
+    pooled = ConcatDataset([pairs[s] for s in seqs])
+    c, spread = B.icp_offsets(pooled, both.model.fov, ["roll", "pitch", "yaw"])
+    # the ICP the model runs gives icp_errors_by_sequence's sums, translation and rotation
+    from transfusionodom.calibration import pair_errors_and_sigmas
+
+    stats = {}
+    pair_errors_and_sigmas(both, pooled, icp_stats=stats)
+    ref = B.icp_errors_by_sequence(pooled, both.model.fov)
+    assert sorted(stats) == sorted(ref) == seqs
+    for q in seqs:
+        assert stats[q][0] == ref[q][0]
+        assert np.allclose(stats[q][1], ref[q][1], rtol=1e-4, atol=1e-7)
+        assert np.allclose(stats[q][2], ref[q][2], rtol=1e-3, atol=1e-12)
+    apart = calibrate_module(both, pooled, seqs, lidar_offset=c, sequence_var=spread)
+    ck = tmp_path / "run" / "checkpoints"
+    ck.mkdir(parents=True)
+    for name in ("best.ckpt", "last.ckpt"):
+        torch.save({"state_dict": both.state_dict(), "hyper_parameters": dict(both.hparams)}, ck / name)
+    from transfusionodom import predict
+    monkeypatch.setattr(predict, "load_module", lambda path: both)
+    monkeypatch.setattr(B, "icp_offsets", lambda *a, **k: pytest.fail("a second ICP pass"))
+    done = calibrate_run(tmp_path / "run", pooled, seqs, offset_pairs=pooled)
+    for name in ("best.ckpt", "last.ckpt"):
+        got = done[name]
+        assert np.allclose(got["rotation_bias"]["lidar_offset"], c, rtol=1e-4, atol=1e-9)
+        assert spread is None and "sequence_var" not in got        # two sequences: no spread either way
+        assert np.allclose(np.concatenate(got["log_sigma"]), np.concatenate(apart.log_sigma), atol=1e-6)

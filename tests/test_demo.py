@@ -289,6 +289,8 @@ def test_validation_epochs_are_paid_from_the_training_time():
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=1, turn_pairs=800) == pytest.approx(
         4 * one + (399 + 800) * 1.2 / 96)
     assert validation_cost_s(data, 1.2, 32, 4, calibrated=0, with_training=True) == pytest.approx(4 * one)
+    # ... and its own pass measures the ICP's offsets: no separate ICP pass then
+    assert validation_cost_s(data, 1.2, 32, 4, calibrated=1, icp=True, with_training=True) == pytest.approx(with_train)
 
 
 def test_the_demo_calibrates_its_predicted_checkpoint_on_the_training_worlds_too():

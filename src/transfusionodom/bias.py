@@ -169,12 +169,22 @@ def icp_errors_by_sequence(pairs, fov: tuple[float, float], batch_size: int = 64
             x = flatten_inputs(batch["inputs"])
             motion = projective_icp(x["vertex"], x["normal"], *fov).double().numpy()
             T = batch["f2f"].flatten(0, 1).double().numpy()
-            err = np.concatenate([motion[:, :3] - T[:, :3, 3], motion[:, 3:] - small_angle(T[:, :3, :3])], 1)
-            seqs = [str(v) for v in batch["seq"]] if "seq" in batch else [""] * len(err)
-            for q in dict.fromkeys(seqs):
-                e = err[[i for i, v in enumerate(seqs) if v == q]]
-                n, s1, s2 = out.get(q, (0, np.zeros(6), np.zeros(6)))
-                out[q] = (n + len(e), s1 + e.sum(0), s2 + (e ** 2).sum(0))
+            seqs = [str(v) for v in batch["seq"]] if "seq" in batch else [""] * len(T)
+            add_icp_errors(out, motion, T, seqs)
+    return out
+
+
+def add_icp_errors(out: dict, motion: np.ndarray, rel_true: np.ndarray, seqs) -> dict:
+    """Add pairs to :func:`icp_errors_by_sequence`'s per-sequence sums ``out`` (changed in place and
+    returned): ``motion`` (N, 6) the ICP's ``[t, theta]``, ``rel_true`` (N, 4, 4), ``seqs`` N names."""
+    T = np.asarray(rel_true, dtype=np.float64)
+    m = np.asarray(motion, dtype=np.float64)
+    err = np.concatenate([m[:, :3] - T[:, :3, 3], m[:, 3:] - small_angle(T[:, :3, :3])], 1)
+    seqs = [str(v) for v in seqs]
+    for q in dict.fromkeys(seqs):
+        e = err[[i for i, v in enumerate(seqs) if v == q]]
+        n, s1, s2 = out.get(q, (0, np.zeros(6), np.zeros(6)))
+        out[q] = (n + len(e), s1 + e.sum(0), s2 + (e ** 2).sum(0))
     return out
 
 

@@ -61,7 +61,7 @@ from typing import Optional
 
 import numpy as np
 
-from transfusionodom.bias import ROTATION_AXES, RotationBias, fit_rotation_bias
+from transfusionodom.bias import ROTATION_AXES, RotationBias, add_icp_errors, fit_rotation_bias
 from transfusionodom.errors import UserError
 from transfusionodom.turn_rate import check_scale, fit_turn_scale, pair_yaw, turn_var
 
@@ -423,8 +423,8 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
-                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None
-                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray,
+                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None,
+                           icp_stats: Optional[dict] = None) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray,
                                       np.ndarray]:
     """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
     estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior), the
@@ -432,6 +432,8 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate)
     and (N,) the predicted yaw (rad; the turn term's feature). ``lidar_offset``: the ICP's rotation
     offset measured elsewhere (:func:`transfusionodom.bias.icp_offsets`), else from these pairs.
+    ``icp_stats``: a dict that receives the ICP's per-sequence error sums of these pairs
+    (:func:`transfusionodom.bias.icp_errors_by_sequence`'s, from the ICP the model ran: no second pass).
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
     :class:`~transfusionodom.data.windows.SequencePairs`, a concatenation of them, or the trainer's
@@ -455,6 +457,8 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
 
     T, s, lidar = predict_pairs(pairs, with_truth, batch_size=batch_size, progress=False, with_lidar=True)
     gt = np.concatenate(truth)
+    if icp_stats is not None and lidar is not None:
+        add_icp_errors(icp_stats, np.concatenate([lidar["t"], lidar["theta"]], 1), gt, [k[0] for k in keys])
     bias = RotationBias()
     warm = np.zeros(len(T), bool)
     if bias_axes and lidar is not None:
@@ -555,7 +559,8 @@ def rows_within(pairs, subset) -> Optional[np.ndarray]:
 def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, batch_size: int = 32,
                      method: Optional[str] = None, bins: Optional[int] = None,
                      lidar_offset: Optional[np.ndarray] = None,
-                     sequence_var: Optional[np.ndarray] = None, turn_pairs=None) -> Calibration:
+                     sequence_var: Optional[np.ndarray] = None, turn_pairs=None,
+                     offsets_from_pairs: bool = False) -> Calibration:
     """Fit a :class:`Calibration` of ``module`` on ``pairs`` (see :func:`pair_errors_and_sigmas`).
 
     ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
@@ -563,12 +568,21 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     ``turn_pairs``: pairs with turns (the trainer's :func:`~transfusionodom.turn_rate.turning_sequences`
     of the training pairs) on which the turn term's ``kappa`` of ``calibration.turn_axes`` is fitted
     against a first map; the map is then refitted with the term's variance taken out. None or empty:
-    no turn term."""
+    no turn term. ``offsets_from_pairs``: ``pairs`` are every pair the ICP's offsets are measured on
+    (``fit_on=train+val``): the rotation offset of the gyro-bias estimate and ``sequence_var`` come from
+    the ICP the model runs on them (as :func:`transfusionodom.bias.icp_offsets` would give, without its
+    second pass); ``lidar_offset`` and ``sequence_var`` are then ignored."""
     ccfg = module.cfg.calibration
     if family is None:
         family = "laplace" if module.cfg.loss.distance == "l1" else "gaussian"
+    stats = {} if offsets_from_pairs else None
     e, sig, bias, icp, warm, yaw = pair_errors_and_sigmas(module, pairs, batch_size, bias_axes=bias_axes_of(module.cfg),
-                                                          lidar_offset=lidar_offset)
+                                                          lidar_offset=None if offsets_from_pairs else lidar_offset,
+                                                          icp_stats=stats)
+    if stats:
+        from transfusionodom.bias import axis_indices, shared_error_var
+
+        sequence_var = shared_error_var(stats, axis_indices(bias.axes)) if len(stats) >= 3 else None
     if not len(e):
         raise UserError("no pairs to calibrate on", ", ".join(map(str, sequences)) or "validation")
     icp_used = getattr(ccfg, "icp_feature", False)

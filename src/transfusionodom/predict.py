@@ -78,7 +78,8 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     ``"auto"``: bf16 where the device runs it natively, fp16 on older GPUs, else fp32
     (:func:`transfusionodom.precision.inference_precision`). ``compile`` wraps that network in
     ``torch.compile`` (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
-    The third output is the ICP prior's ``{"theta": rotation (B, 3), "sigma": Gauss-Newton sigmas (B, 6)}``
+    The third output is the ICP prior's ``{"theta": rotation (B, 3), "t": translation (B, 3), "sigma":
+    Gauss-Newton sigmas (B, 6)}``
     (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
     (:mod:`transfusionodom.bias`) and a feature of the sigma calibration.
     """
@@ -104,7 +105,7 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
             out = net(inputs)
         T, s = module.pairs_from_output(out)
         lidar = out.get("lidar_prior")
-        icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(),
+        icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(), "t": lidar[:, :3].float().cpu(),
                                           "sigma": out["lidar_prior_sigma"].float().cpu()}
         return T.cpu(), s.cpu(), icp
 

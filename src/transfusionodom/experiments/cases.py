@@ -169,7 +169,9 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     # a model with both priors: the ICP's rotation offset over every training and validation pair
     # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
-    icp_pairs = ((len(train) if train is not None else 0) + n_pairs) if calibrated and validations and icp else 0
+    # (with the training pairs in the calibration, its own pass measures them: no separate ICP pass)
+    icp_pairs = ((len(train) if train is not None else 0) + n_pairs) \
+        if calibrated and validations and icp and not with_training else 0
     return (forwards / 3.0 + ICP_PASS_STEPS * icp_pairs) * step_s / max(1, pairs_per_step)
 
 

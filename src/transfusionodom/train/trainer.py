@@ -242,18 +242,25 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_
     rotation offset is measured for a model with both priors (default: ``val_pairs``); ``turn_pairs``:
     where the turn term is fitted (:func:`turn_pairs_of`; None: no turn term)."""
     from transfusionodom.bias import icp_offsets
-    from transfusionodom.calibration import bias_axes_of, calibrate_module, write_calibrated
+    from transfusionodom.calibration import bias_axes_of, calibrate_module, rows_within, write_calibrated
     from transfusionodom.predict import load_module
 
     done, offset, spread = {}, None, None
+    # fit_on=train+val: the calibration pairs hold every offset pair, and the first calibration's own
+    # pass measures the ICP's offsets (the ICP has no learned weight: the next checkpoint reuses them)
+    inside = offset_pairs is not None and rows_within(val_pairs, offset_pairs) is not None
     for name in names:
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
             module = load_module(path)
-            if offset is None and offset_pairs is not None and bias_axes_of(module.cfg):
+            first = offset is None and offset_pairs is not None and bool(bias_axes_of(module.cfg))
+            if first and not inside:
                 offset, spread = icp_offsets(offset_pairs, module.model.fov, bias_axes_of(module.cfg))
             cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset, sequence_var=spread,
-                                   turn_pairs=turn_pairs)
+                                   turn_pairs=turn_pairs, offsets_from_pairs=first and inside)
+            if first and inside and cal.rotation_bias.active:
+                offset = cal.rotation_bias.lidar_offset
+                spread = cal.sequence_var
             write_calibrated(path, cal)
             done[name] = cal.to_dict()
     return done
