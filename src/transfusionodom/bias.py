@@ -194,7 +194,8 @@ def icp_offsets(pairs, fov: tuple[float, float], bias_axes=()) -> tuple[np.ndarr
     shared by a sequence's pairs (6,) (:func:`shared_error_var`, with ``c`` removed on ``bias_axes``;
     None with fewer than 3 sequences): the drift envelope's ``Calibration.sequence_var``. The ICP has no
     learned weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
-    training and validation pair. The spread stands for the model's: a fused model that adds the ICP at
+    training and validation pair (with ``calibration.fit_on=train+val`` from its calibration pass instead,
+    :func:`add_icp_errors`). The spread stands for the model's: a fused model that adds the ICP at
     its head keeps the ICP's per-sequence translation offsets (dev worlds 17-20: mean x error a pair -1.3
     / -1.5 / -1.9 / -4.8 mm, the ICP's -1.2 / -1.3 / -1.4 / -4.2 mm; docs/interpretability.md)."""
     stats = icp_errors_by_sequence(pairs, fov)
