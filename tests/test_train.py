@@ -367,8 +367,7 @@ def test_fit_calibrates_only_the_configured_checkpoints_with_the_bins_quantile(t
     ck = tmp_path / "run" / "checkpoints"
     last = torch.load(ck / "last.ckpt", weights_only=True)
     assert last["calibration"]["method"] == "isotonic"
-    if (ck / "best.ckpt").is_file():
-        assert "calibration" not in torch.load(ck / "best.ckpt", weights_only=True)
+    assert "calibration" not in torch.load(ck / "best.ckpt", weights_only=True)     # written, not calibrated
     # the stored map is the quantile's: refit the same pairs both ways and compare
     from transfusionodom.calibration import fit_calibration, pair_errors_and_sigmas
     from transfusionodom.predict import load_module

@@ -423,8 +423,8 @@ def checkpoint_calibration(ckpt: dict) -> Calibration:
 
 
 def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "cpu",
-                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None,
-                           icp_stats: Optional[dict] = None) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray,
+                           bias_axes=(), lidar_offset: Optional[np.ndarray] = None, icp_stats: Optional[dict] = None
+                           ) -> tuple[np.ndarray, np.ndarray, RotationBias, Optional[np.ndarray], np.ndarray,
                                       np.ndarray]:
     """Raw f2f errors (N, 6), raw sigmas (N, 6) of a model on a dataset of pairs, the gyro-bias
     estimate fitted on them (inactive unless ``bias_axes`` and the model has a LiDAR prior), the
@@ -595,11 +595,11 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
     cal = fit()
     axes = turn_axes_of(module.cfg)
     if axes and turn_pairs is not None and len(turn_pairs):
-        c = bias.lidar_offset if bias.active else lidar_offset          # the same estimate as on ``pairs``
         rows = rows_within(pairs, turn_pairs)
         if rows is not None:            # fit_on=train+val: the turn pairs were among those just predicted
             et, st, it, wt, yt = e[rows], sig[rows], None if icp is None else icp[rows], warm[rows], yaw[rows]
         else:
+            c = bias.lidar_offset if bias.active else lidar_offset      # the same estimate as on ``pairs``
             et, st, _, it, wt, yt = pair_errors_and_sigmas(module, turn_pairs, batch_size,
                                                            bias_axes=bias_axes_of(module.cfg), lidar_offset=c)
         map_var = np.exp(cal.apply_log_var(2.0 * np.log(st), it if icp_used else None, wt))
@@ -721,8 +721,11 @@ def run(args: argparse.Namespace) -> int:
     seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
     if args.bins is not None and args.bins < 1:
         raise UserError("--bins must be >= 1", "tfodom calibrate")
-    if args.bin_quantile is not None and not (args.bin_quantile == 0 or 0 < args.bin_quantile < 1):
-        raise UserError(f"--bin-quantile {args.bin_quantile} must be 0 or in (0, 1)", "tfodom calibrate")
+    if args.bin_quantile is not None:
+        try:
+            check_quantile(args.bin_quantile)
+        except ValueError:
+            raise UserError(f"--bin-quantile {args.bin_quantile} must be 0 or in (0, 1)", "tfodom calibrate") from None
     offset_seqs = [s.zfill(2) if s.isdigit() else s for s in args.offset_seqs] if args.offset_seqs else None
     turn_seqs = [s.zfill(2) if s.isdigit() else s for s in args.turn_seqs] if args.turn_seqs else None
     cal = calibrate_checkpoint(args.checkpoint, args.data, seqs, args.out, args.cache, args.family,

@@ -137,9 +137,9 @@ DEMO_OVERRIDES = ("trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_
 # the validation world alone, each bin's sigma from its 95.45 % quantile of |error| (half of it), and
 # only the checkpoint the demo predicts with (last, :data:`CHECKPOINT`). On the development worlds of seed 5151
 # (a 300-step fused model, calibration world one of 16-20; docs/interpretability.md "Fitted on the
-# training worlds too"): every band of every axis held on a pair of unseen 500-frame worlds in 17 of 30
-# cases (10 of 30 with the validation world and the RMS), and on two 1300-frame worlds of another seed
-# (6363, as the demo's test split) in 5 of 5 (1 of 5); x's 1 sigma went from 59-64 % to 64-67 % there.
+# training worlds too"): every band of every axis held on a pair of unseen 500-frame worlds in 22 of 30
+# cases (16 of 30 with the validation world and the RMS), and on two 1300-frame worlds of another seed
+# (6363, as the demo's test split) in 4 of 5 (1 of 5); x's 1 sigma went from 59-64 % to 64-67 % there.
 # The model fits its training worlds little better than new ones at this length (x RMS error 2.8-4.5 mm
 # a pair on the training worlds, 3.2-3.6 on the dev worlds); a long training need not.
 LIDAR_OVERRIDES = ("model.lidar_prior=point_to_plane",)

@@ -246,9 +246,10 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_
     from transfusionodom.predict import load_module
 
     done, offset, spread = {}, None, None
-    # fit_on=train+val: the calibration pairs hold every offset pair, and the first calibration's own
-    # pass measures the ICP's offsets (the ICP has no learned weight: the next checkpoint reuses them)
-    inside = offset_pairs is not None and rows_within(val_pairs, offset_pairs) is not None
+    # fit_on=train+val: the calibration pairs are the offset pairs, and the first calibration's own pass
+    # measures the ICP's offsets (the ICP has no learned weight: the next checkpoint reuses them)
+    inside = offset_pairs is not None and len(offset_pairs) == len(val_pairs) \
+        and rows_within(val_pairs, offset_pairs) is not None
     for name in names:
         path = Path(run_dir) / "checkpoints" / name
         if path.is_file():
