@@ -46,7 +46,7 @@ def tiny_checkpoint(tmp_path):
     from test_baselines import _write_dataset
 
     from transfusionodom.config import load_config
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.training.module import OdometryModule
 
     root = tmp_path / "data"
     _write_dataset(root)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from transfusionodom import baselines as B
+from transfusionodom.evaluation import baselines as B
 
 
 G = np.array([0.0, 0.0, -B.GRAVITY])
@@ -175,7 +175,7 @@ def dataset(tmp_path_factory):
 @pytest.mark.parametrize("name", ["zero", "constant-velocity", "imu", "kiss-icp"])
 def test_baseline_command_writes_kitti_poses_that_evaluate_reads(dataset, tmp_path, name):
     from transfusionodom.cli import main
-    from transfusionodom.evaluate import evaluate_dirs
+    from transfusionodom.evaluation.evaluate import evaluate_dirs
     from transfusionodom.geometry import velo_from_cam
     from transfusionodom.io.formats import read_poses
 

@@ -1,4 +1,4 @@
-"""The gyro-bias estimate from the LiDAR (transfusionodom.bias): a known bias is found and removed,
+"""The gyro-bias estimate from the LiDAR (transfusionodom.uncertainty.bias): a known bias is found and removed,
 the streaming form equals the batch one, it travels in the checkpoint's calibration, and
 calibrate_module fits it for a model with both priors only."""
 
@@ -11,8 +11,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from transfusionodom.bias import RotationBias, StreamingBias, fit_rotation_bias, small_angle
-from transfusionodom.calibration import Calibration
+from transfusionodom.uncertainty.bias import RotationBias, StreamingBias, fit_rotation_bias, small_angle
+from transfusionodom.uncertainty.calibration import Calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -94,10 +94,10 @@ def sim_data(tmp_path_factory):
 
 
 def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(sim_data, tmp_path):
-    from transfusionodom.calibration import calibrate_module
+    from transfusionodom.uncertainty.calibration import calibrate_module
     from transfusionodom.config import load_config
-    from transfusionodom.predict import Predictor, model_pair_fn, predict_dataset, predict_pairs, sequence_pairs
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.inference.predict import Predictor, model_pair_fn, predict_dataset, predict_pairs, sequence_pairs
+    from transfusionodom.training.module import OdometryModule
 
     torch.manual_seed(0)
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"])).eval()
@@ -108,7 +108,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
     assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
     # the trainer measures the ICP's offset without the network, on every pair: the same numbers
-    from transfusionodom.bias import icp_errors_by_sequence, rotation_offset
+    from transfusionodom.uncertainty.bias import icp_errors_by_sequence, rotation_offset
 
     c, n = rotation_offset(icp_errors_by_sequence(pairs, both.model.fov))
     assert n == len(pairs) and np.allclose(c, cal.rotation_bias.lidar_offset, atol=1e-7)
@@ -135,7 +135,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     written[:, :3, 3] = np.einsum("nji,nj->ni", velo[:-1, :3, :3], velo[1:, :3, 3] - velo[:-1, :3, 3])
     assert np.abs(written[:, :3, :3] - expect[:, :3, :3]).max() < 1e-5
     # ... and the sigmas of the pairs before the estimate starts carry the warm-up factor
-    from transfusionodom.predict import read_sigmas
+    from transfusionodom.inference.predict import read_sigmas
 
     ratio = read_sigmas(tmp_path / "p" / "00_sigma.txt") / np.exp(0.5 * cal.apply_log_var(s_raw, lidar["sigma"]))
     assert np.allclose(ratio[:3], [1, 1, 1, 2, 3, 4], rtol=1e-4) and np.allclose(ratio[3:], 1, rtol=1e-4)
@@ -171,7 +171,7 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
 
 
 def _tr(data):
-    from transfusionodom.predict import _calib_tr
+    from transfusionodom.inference.predict import _calib_tr
 
     return _calib_tr(data, "00")
 
@@ -179,11 +179,11 @@ def _tr(data):
 def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_data, tmp_path, capsys):
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.bias import icp_offsets
+    from transfusionodom.uncertainty.bias import icp_offsets
     from transfusionodom.cli import main
     from transfusionodom.config import load_config
-    from transfusionodom.predict import load_module, sequence_pairs
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.inference.predict import load_module, sequence_pairs
+    from transfusionodom.training.module import OdometryModule
 
     torch.manual_seed(0)
     module = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"]))
@@ -205,7 +205,7 @@ def test_the_shared_error_of_a_sequence_is_estimated_from_the_sequence_means():
     """Per-sequence mean errors drawn around a common offset: the spread between sequences less the
     means' sampling noise; about 0 where nothing removes the offset, about the pooled mean on the
     bias estimate's axes."""
-    from transfusionodom.bias import rotation_offset, shared_error_var
+    from transfusionodom.uncertainty.bias import rotation_offset, shared_error_var
 
     rng = np.random.default_rng(3)
     mu, tau, noise, n = np.array([-2e-3, 0, 0, 1e-5, 0, 0]), np.array([8e-4, 3e-4, 1e-4, 1e-5, 1.4e-5, 1e-5]), \
@@ -226,12 +226,12 @@ def test_calibrate_module_fits_the_turn_term_on_the_turn_pairs_and_predict_appli
     """The turn term's kappa is the fit of the turn pairs' errors against the first map, the map is refitted
     with the term's variance taken out, and tfodom predict and the streaming Predictor add (kappa psi)^2
     with the pair's predicted yaw."""
-    from transfusionodom.calibration import calibrate_module, fit_calibration, pair_errors_and_sigmas
-    from transfusionodom.predict import Predictor, predict_dataset, read_sigmas, sequence_pairs
-    from transfusionodom.predict import model_pair_fn, predict_pairs
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.uncertainty.calibration import calibrate_module, fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.inference.predict import Predictor, predict_dataset, read_sigmas, sequence_pairs
+    from transfusionodom.inference.predict import model_pair_fn, predict_pairs
+    from transfusionodom.training.module import OdometryModule
     from transfusionodom.config import load_config
-    from transfusionodom.turn_rate import fit_turn_scale, pair_yaw, turn_var
+    from transfusionodom.uncertainty.turn_rate import fit_turn_scale, pair_yaw, turn_var
 
     torch.manual_seed(1)
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
@@ -262,7 +262,7 @@ def test_calibrate_module_fits_the_turn_term_on_the_turn_pairs_and_predict_appli
     assert np.all(expect[:, 5] ** 2 >= np.exp(cal.apply_log_var(s_raw, lidar["sigma"], cal.warm_rows(len(rel)),
                                                                np.zeros(len(rel))))[:, 5] * (1 - 1e-9))
     # the streaming Predictor: sigma^2 = (map, warm-up) + (kappa psi)^2 with the corrected pair's yaw
-    from transfusionodom.calibration import Calibration
+    from transfusionodom.uncertainty.calibration import Calibration
     from transfusionodom.io.sources import open_sequence
 
     seq = open_sequence("kitti", sim_data, "00")
@@ -282,10 +282,10 @@ def test_turn_pairs_among_the_calibration_pairs_are_read_from_them_not_predicted
     calibration is the one fitted with them predicted apart, with one prediction pass fewer."""
     from torch.utils.data import ConcatDataset
 
-    import transfusionodom.calibration as C
+    import transfusionodom.uncertainty.calibration as C
     from transfusionodom.config import load_config
-    from transfusionodom.predict import sequence_pairs
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.inference.predict import sequence_pairs
+    from transfusionodom.training.module import OdometryModule
 
     torch.manual_seed(2)
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
@@ -314,12 +314,12 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     stored offset, sequence_var and map are the ones of the separate pass; the second checkpoint reuses them."""
     from torch.utils.data import ConcatDataset
 
-    import transfusionodom.bias as B
-    from transfusionodom.calibration import calibrate_module
+    import transfusionodom.uncertainty.bias as B
+    from transfusionodom.uncertainty.calibration import calibrate_module
     from transfusionodom.config import load_config
-    from transfusionodom.predict import sequence_pairs
-    from transfusionodom.train.module import OdometryModule
-    from transfusionodom.train.trainer import calibrate_run
+    from transfusionodom.inference.predict import sequence_pairs
+    from transfusionodom.training.module import OdometryModule
+    from transfusionodom.training.trainer import calibrate_run
 
     torch.manual_seed(3)
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
@@ -329,7 +329,7 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     pooled = ConcatDataset([pairs[s] for s in seqs])
     c, spread = B.icp_offsets(pooled, both.model.fov, ["roll", "pitch", "yaw"])
     # the ICP the model runs gives icp_errors_by_sequence's sums, translation and rotation
-    from transfusionodom.calibration import pair_errors_and_sigmas
+    from transfusionodom.uncertainty.calibration import pair_errors_and_sigmas
 
     stats = {}
     pair_errors_and_sigmas(both, pooled, icp_stats=stats)
@@ -344,7 +344,7 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     ck.mkdir(parents=True)
     for name in ("best.ckpt", "last.ckpt"):
         torch.save({"state_dict": both.state_dict(), "hyper_parameters": dict(both.hparams)}, ck / name)
-    from transfusionodom import predict
+    from transfusionodom.inference import predict
     monkeypatch.setattr(predict, "load_module", lambda path: both)
     monkeypatch.setattr(B, "icp_offsets", lambda *a, **k: pytest.fail("a second ICP pass"))
     done = calibrate_run(tmp_path / "run", pooled, seqs, offset_pairs=pooled)

@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from transfusionodom import covariance, geometry
-from transfusionodom.calibration import (Calibration, checkpoint_calibration, fit_calibration, fit_variance_scales,
+from transfusionodom import geometry
+
+from transfusionodom.uncertainty import covariance
+from transfusionodom.uncertainty.calibration import (Calibration, checkpoint_calibration, fit_calibration, fit_variance_scales,
                                          write_calibrated)
 from transfusionodom.interpret.uncertainty import calibration as score
 from transfusionodom.cli import main
 from transfusionodom.config import load_config
-from transfusionodom.train.module import OdometryModule
+from transfusionodom.training.module import OdometryModule
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -117,7 +119,7 @@ def test_isotonic_map_is_monotone_and_extrapolates_by_a_constant_ratio():
 
 
 def test_isotonic_by_a_quantile_recovers_the_sigma_and_ignores_a_few_pairs_far_out():
-    from transfusionodom.calibration import fit_isotonic
+    from transfusionodom.uncertainty.calibration import fit_isotonic
 
     rng = np.random.default_rng(11)
     n = 40000
@@ -173,7 +175,7 @@ def test_isotonic_dict_round_trip_and_bad_entries():
 def test_the_pairs_before_the_bias_estimate_get_their_own_rotation_factor():
     """The first pairs of a sequence keep the gyro's bias (rotation errors 3x wider on roll and
     pitch here): the map is fitted without them on the estimate's axes, and they get a factor."""
-    from transfusionodom.bias import RotationBias
+    from transfusionodom.uncertainty.bias import RotationBias
 
     rng = np.random.default_rng(12)
     sig = np.exp(rng.normal(0, 0.3, size=(4000, 6))) * np.array([0.2, 0.01, 0.01, 1e-3, 1e-3, 2e-3])
@@ -220,7 +222,7 @@ def _ckpt(tmp_path, module):
 
 
 def test_old_checkpoint_loads_uncalibrated_and_calibrated_one_loads_weights_only(tmp_path):
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     path = _ckpt(tmp_path, OdometryModule(load_config(TINY)))
     assert load_module(path).calibration.is_identity

@@ -12,7 +12,7 @@ import pytest
 from transfusionodom.cli import main
 from transfusionodom.demo import pipeline, plan, report
 from transfusionodom.experiments import simulate
-from transfusionodom.report import is_png
+from transfusionodom.evaluation.report import is_png
 
 from test_experiments import TINY_SPEC, tiny_dataset  # the session's one tiny simulation
 
@@ -94,7 +94,7 @@ def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
     import numpy as np
 
     from transfusionodom.experiments.simulate import TEST_SEED_OFFSET
-    from transfusionodom.metrics import KITTI_LENGTHS, path_distances
+    from transfusionodom.evaluation.metrics import KITTI_LENGTHS, path_distances
     from transfusionodom.sim.simulate import ground_truth
 
     spec = plan.default_spec()
@@ -203,7 +203,7 @@ def _fake_run(out):
     short straight trajectories (too short for a KITTI segment: t_rel NaN, null in the JSON)."""
     import numpy as np
 
-    from transfusionodom.evaluate import evaluate_poses
+    from transfusionodom.evaluation.evaluate import evaluate_poses
 
     gt = np.tile(np.eye(4), (30, 1, 1))
     gt[:, 2, 3] = np.arange(30) * 1.0

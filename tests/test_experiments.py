@@ -14,7 +14,7 @@ import pytest
 from transfusionodom.cli import main
 from transfusionodom.errors import UserError
 from transfusionodom.experiments import ablation, cases, modalities, rotation, run_context, simulate, splits
-from transfusionodom.report import PNG_MAGIC, Section, is_png, markdown_table, write_report
+from transfusionodom.evaluation.report import PNG_MAGIC, Section, is_png, markdown_table, write_report
 
 # A tiny dataset: 1 training + 1 validation world, 2 test worlds (other seed), camera on
 # (for the modalities experiment), 256 LiDAR columns.

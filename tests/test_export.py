@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip 
 
 from transfusionodom.cli import main  # noqa: E402
 from transfusionodom.io.formats import read_poses  # noqa: E402
-from transfusionodom.predict import read_sigmas  # noqa: E402
+from transfusionodom.inference.predict import read_sigmas  # noqa: E402
 
 
 @pytest.fixture
@@ -26,9 +26,9 @@ def exported(tiny_checkpoint, tmp_path):
 
 
 def test_export_writes_onnx_that_matches_pytorch_within_1e4(exported):
-    from transfusionodom.export import OnnxModel
+    from transfusionodom.inference.export import OnnxModel
     from transfusionodom.model.info import example_inputs
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     root, ckpt, out = exported
     info = json.loads((out / "export.json").read_text())
@@ -67,7 +67,7 @@ def test_predict_onnx_gives_the_pytorch_trajectory(exported, tmp_path):
 
 def test_streaming_predictor_runs_the_onnx_model(exported):
     from transfusionodom.io.sources import open_sequence
-    from transfusionodom.predict import Predictor, load_module
+    from transfusionodom.inference.predict import Predictor, load_module
 
     root, ckpt, out = exported
     module = load_module(ckpt)
@@ -109,10 +109,10 @@ def test_export_user_errors_exit_2_name_the_file_and_write_nothing(tiny_checkpoi
 def test_the_motion_priors_export_and_match_pytorch():
     """The LiDAR prior (a written-out Cholesky, gathers) and the gyro prior (a fixed functional of the
     IMU input, with its statistics) trace to ONNX and give PyTorch's outputs."""
-    from transfusionodom import export
+    from transfusionodom.inference import export
     from transfusionodom.config import load_config
     from transfusionodom.model.info import example_inputs
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.training.module import OdometryModule
 
     cfg = load_config("tiny.yaml", ["model.imu_prior=gyro", "model.lidar_prior=point_to_plane"])
     module = OdometryModule(cfg).eval()

@@ -61,7 +61,7 @@ def _weights(run: Path) -> dict:
 
 
 def _checkpoint_steps(run: Path) -> dict[str, int]:
-    from transfusionodom.train.checkpoints import read_checkpoint
+    from transfusionodom.training.checkpoints import read_checkpoint
 
     return {p.name: int(read_checkpoint(p)["global_step"]) for p in sorted((run / "checkpoints").glob("[!.]*.ckpt"))}
 

@@ -293,8 +293,8 @@ _BASE = None
 def _base_checkpoint() -> dict:
     global _BASE
     if _BASE is None:
-        from transfusionodom.train.checkpoints import DIGEST_KEY, weights_digest
-        from transfusionodom.train.module import OdometryModule
+        from transfusionodom.training.checkpoints import DIGEST_KEY, weights_digest
+        from transfusionodom.training.module import OdometryModule
 
         torch.manual_seed(0)
         m = OdometryModule(load_config("tiny.yaml"))
@@ -340,7 +340,7 @@ def checkpoints(draw):
 
 
 def _checkpoint(data):
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     ends_well(load_module, write("m.ckpt", data))
 

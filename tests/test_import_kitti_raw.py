@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from conftest import SHARED
 from transfusionodom.cli import main
-from transfusionodom.importers.kitti_raw import import_kitti_raw
+from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.kitti_calib import _TR_BY_DATE
 from transfusionodom.io.sources import open_sequence
 from transfusionodom.sim.writer import mercator_latlon
@@ -221,12 +221,12 @@ def test_the_icp_prior_follows_the_real_drive(real_drive, tmp_path):
     0.3 m: 0.053 m, 0.006 m, 0.5-1.0 mrad)."""
     from torch.utils.data import DataLoader
 
-    from transfusionodom.bias import small_angle
+    from transfusionodom.uncertainty.bias import small_angle
     from transfusionodom.config import load_config
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.model.lidar_prior import projective_icp
-    from transfusionodom.predict import sequence_pairs
-    from transfusionodom.train.module import flatten_inputs
+    from transfusionodom.model.priors.icp import projective_icp
+    from transfusionodom.inference.predict import sequence_pairs
+    from transfusionodom.training.module import flatten_inputs
 
     import_kitti_raw(real_drive, tmp_path / "ds", progress=False)
     cfg = load_config("small.yaml")

@@ -10,7 +10,7 @@ import torch
 
 from transfusionodom import geometry
 from transfusionodom.config import LossConfig
-from transfusionodom.loss import (AXES, NonFiniteLossError, OdometryLoss, bound_log_var, check_finite,
+from transfusionodom.training.loss import (AXES, NonFiniteLossError, OdometryLoss, bound_log_var, check_finite,
                                   compose_window)
 
 REPS = geometry.REPRESENTATIONS
@@ -164,7 +164,7 @@ def test_non_finite_loss_raises_with_step_and_batch():
 
 @pytest.mark.parametrize("rep", ["euler", "axis_angle", "quaternion", "se3"])
 def test_prior_is_the_mean_motion_and_the_optimal_log_variance(rep):
-    from transfusionodom.loss import unbound_log_var
+    from transfusionodom.training.loss import unbound_log_var
 
     torch.manual_seed(0)
     cfg = LossConfig(f2f_rotation=rep)
@@ -264,7 +264,7 @@ def test_beta_nll_at_one_fits_the_mean_like_standardised_l2_and_keeps_the_optima
     assert torch.allclose(t.grad, e_t / scale[:3] ** 2 / n, rtol=2e-3, atol=1e-6)
     # the gradient on s still vanishes where exp(s) is the squared error
     d = torch.cat([e_t, (r - r_gt.float()).detach()], 1) ** 2
-    from transfusionodom.loss import unbound_log_var
+    from transfusionodom.training.loss import unbound_log_var
 
     def s_grad(shift):
         s2 = unbound_log_var(torch.log(d) + shift, -30.0, 30.0).clone().requires_grad_(True)
@@ -301,7 +301,7 @@ def test_nll_term_is_eq_19_21_unweighted_and_falls_as_sigma_shrinks_while_beta_n
 
 
 def test_training_curves_plot_the_nll_where_it_was_logged():
-    from transfusionodom.report import loss_series
+    from transfusionodom.evaluation.report import loss_series
 
     sc = {"train/loss_step": [(1, -50.0), (2, -40.0)], "train/nll_step": [(1, -3.0), (2, -4.0)],
           "val/loss": [(2, -30.0)], "val/nll": [(2, -3.5)]}

@@ -355,7 +355,7 @@ def test_paper_parameter_count_follows_the_table():
 
 
 def test_bench_model_runs_on_tiny_config():
-    from transfusionodom.model_bench import bench_model_config, calibrate_batchnorm_
+    from transfusionodom.bench.model import bench_model_config, calibrate_batchnorm_
 
     lines = []
     res = bench_model_config("tiny.yaml", batches=(2,), train_batch=2, repeats=1, log=lines.append, precision="all")
@@ -413,7 +413,7 @@ def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
 
 
 def test_solve_spd_equals_torch_solve():
-    from transfusionodom.model.lidar_prior import solve_spd
+    from transfusionodom.model.priors.icp import solve_spd
 
     g = torch.Generator().manual_seed(1)
     M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
@@ -453,7 +453,7 @@ def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=
 
 def test_projective_icp_recovers_a_known_motion_in_a_room_and_zero_for_a_still_pair():
     from transfusionodom import geometry
-    from transfusionodom.model.lidar_prior import projective_icp
+    from transfusionodom.model.priors.icp import projective_icp
 
     theta = torch.tensor([0.002, -0.003, 0.012], dtype=torch.float64)
     t = torch.tensor([0.8, 0.06, -0.02], dtype=torch.float64)
@@ -475,7 +475,7 @@ def test_projective_icp_follows_a_fast_pair_whose_step_exceeds_a_small_first_thr
     off by the whole step at zero motion, so the first iteration's threshold must admit them; with
     the first version's 1.0 m the ICP stalls short of the motion."""
     from transfusionodom import geometry
-    from transfusionodom.model import lidar_prior
+    from transfusionodom.model.priors import icp as lidar_prior
 
     theta = torch.tensor([0.001, 0.002, -0.01], dtype=torch.float64)
     t = torch.tensor([2.5, -0.1, 0.02], dtype=torch.float64)
@@ -494,7 +494,7 @@ def test_icp_gauss_newton_sigma_grows_on_the_axis_a_corridor_leaves_free():
     """In the room every axis is pinned; in a corridor whose end walls are out of range (120 m) the
     forward axis is not (the ICP misses the 0.8 m step), and the ICP's Gauss-Newton sigma on x,
     against the lateral one, says so."""
-    from transfusionodom.model.lidar_prior import projective_icp
+    from transfusionodom.model.priors.icp import projective_icp
 
     t = torch.tensor([0.8, 0.05, 0.0], dtype=torch.float64)
     eye = torch.eye(3, dtype=torch.float64)
@@ -538,7 +538,7 @@ def test_gyro_weights_read_the_trapezoid_mean_rate_off_the_resized_imu_image():
     of the (gamma, 6) window, for an enlarging resize and for the identity (imu_enlarge=learned)."""
     import numpy as np
 
-    from transfusionodom.model.imu_prior import gyro_weights
+    from transfusionodom.model.priors.gyro import gyro_weights
     from transfusionodom.preprocess.imu_image import imu_image
 
     rng = np.random.default_rng(3)

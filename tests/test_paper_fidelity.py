@@ -136,7 +136,7 @@ def test_default_keeps_the_interpolated_imu_image_and_no_learned_layer():
 
 @pytest.mark.parametrize("world,per", [(1, 16), (2, 8), (4, 4), (16, 1)])
 def test_global_batch_splits_over_the_world(world, per):
-    from transfusionodom.train.loaders import WindowData, per_device_batch
+    from transfusionodom.data.loaders import WindowData, per_device_batch
 
     assert per_device_batch(16, world) == per
 
@@ -150,14 +150,14 @@ def test_global_batch_splits_over_the_world(world, per):
 
 @pytest.mark.parametrize("world", [3, 5, 32])
 def test_global_batch_that_does_not_split_is_refused(world):
-    from transfusionodom.train.loaders import per_device_batch
+    from transfusionodom.data.loaders import per_device_batch
 
     with pytest.raises(UserError, match="optim.batch_size=16 .* multiple of"):
         per_device_batch(16, world)
 
 
 def test_train_line_names_global_batch_and_learning_rate():
-    from transfusionodom.train.trainer import batch_line
+    from transfusionodom.training.trainer import batch_line
 
     line = batch_line(load_config("paper.yaml"), 4, 4)
     assert line.startswith("batch: 16 windows (128 pairs) a step globally = 4 per process x 4")
@@ -168,7 +168,7 @@ def test_fit_prints_the_batch_line_and_refuses_an_uneven_split_before_writing(tm
     import lightning as L
 
     from test_train import data_for, tiny_cfg
-    from transfusionodom.train.trainer import fit
+    from transfusionodom.training.trainer import fit
 
     cfg = tiny_cfg("trainer.max_steps=1", "trainer.precision=32-true")          # global batch 2
     lines: list[str] = []

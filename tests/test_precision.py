@@ -80,7 +80,7 @@ def test_explicit_precision_wins_and_emulated_bf16_warns_once(machine):
 
 
 def test_one_line_says_what_auto_chose_and_why(machine, capsys):
-    from transfusionodom.train.trainer import resolve_precision
+    from transfusionodom.training.trainer import resolve_precision
 
     machine(AVX2)
     assert resolve_precision("auto", "auto") == "32-true"
@@ -91,7 +91,7 @@ def test_one_line_says_what_auto_chose_and_why(machine, capsys):
 
 
 def test_configs_default_to_auto_and_validation_accepts_it(machine, tmp_path):
-    from transfusionodom.train.trainer import build_trainer
+    from transfusionodom.training.trainer import build_trainer
 
     assert load_config("paper.yaml").trainer.precision == "auto"
     assert load_config("ablation/case1.yaml").trainer.precision == "auto"
@@ -107,7 +107,7 @@ def test_configs_default_to_auto_and_validation_accepts_it(machine, tmp_path):
 
 
 def test_predict_auto_takes_the_bf16_path_only_where_native(machine, tiny_checkpoint, capsys):
-    from transfusionodom.predict import Predictor, load_module, model_pair_fn
+    from transfusionodom.inference.predict import Predictor, load_module, model_pair_fn
 
     _, ckpt = tiny_checkpoint
     module = load_module(ckpt)
@@ -131,7 +131,7 @@ def test_predict_auto_takes_the_bf16_path_only_where_native(machine, tiny_checkp
 
 
 def test_bench_skips_modes_the_cpu_only_emulates(machine):
-    from transfusionodom.model_bench import bench_model_config, percent_of, timed_dtypes
+    from transfusionodom.bench.model import bench_model_config, percent_of, timed_dtypes
 
     matmul = {"gflops": {"fp32": 100.0, "bf16": 1.0}, "size": {"fp32": 4096, "bf16": 512}}
     machine(AVX2)
@@ -164,7 +164,7 @@ def test_gpu_check_parts_that_run_on_a_cpu(tmp_path):
     from torch.utils.tensorboard import SummaryWriter
 
     from transfusionodom import geometry
-    from transfusionodom.gpucheck import forward_backward, pose_difference, step_seconds, train_command, within
+    from transfusionodom.bench.gpu import forward_backward, pose_difference, step_seconds, train_command, within
     from transfusionodom.model.network import model_from_config
 
     cmd = train_command(tmp_path / "sim", tmp_path / "run", devices=4, steps=50)
@@ -200,7 +200,7 @@ def test_cpu_info_reads_flags(monkeypatch):
 def test_bench_command_names_the_cpu_and_its_instruction_sets(machine, monkeypatch, tmp_path, capsys):
     import json
 
-    from transfusionodom import model_bench
+    from transfusionodom.bench.suite import model as model_bench
 
     matmul = {"gflops": {"fp32": 180.0, "bf16": 0.9}, "size": {"fp32": 4096, "bf16": 512}}
     monkeypatch.setattr(model_bench, "matmul_figures", lambda repeats=5: matmul)

@@ -12,9 +12,9 @@ from transfusionodom import geometry
 from transfusionodom.cli import main
 from transfusionodom.config import load_config
 from transfusionodom.io.formats import read_poses
-from transfusionodom.metrics import evaluate_sequence
-from transfusionodom.predict import (Predictor, model_pair_fn, predict_dataset, read_sigmas)
-from transfusionodom.train.module import OdometryModule
+from transfusionodom.evaluation.metrics import evaluate_sequence
+from transfusionodom.inference.predict import (Predictor, model_pair_fn, predict_dataset, read_sigmas)
+from transfusionodom.training.module import OdometryModule
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -108,7 +108,7 @@ def test_streaming_predictor_matches_batched_prediction(sim_data, tmp_path):
 
 
 def test_bench_checkpoint_measures_bf16_against_fp32_on_real_pairs(sim_data, tmp_path, capsys):
-    from transfusionodom.model_bench import bf16_accuracy
+    from transfusionodom.bench.model import bf16_accuracy
 
     torch.manual_seed(0)
     module = OdometryModule(tiny())
@@ -150,8 +150,8 @@ def test_bf16_fast_path_predicts_the_fp32_trajectory(sim_data, tmp_path):
 
 
 def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_data, tmp_path, capsys):
-    from transfusionodom import covariance
-    from transfusionodom.calibration import Calibration, write_calibrated
+    from transfusionodom.uncertainty import covariance
+    from transfusionodom.uncertainty.calibration import Calibration, write_calibrated
 
     torch.manual_seed(0)
     module = OdometryModule(tiny())

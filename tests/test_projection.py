@@ -12,7 +12,7 @@ from transfusionodom.cli import main
 from transfusionodom.errors import UserError
 from transfusionodom.io.formats import read_bin, write_bin
 from transfusionodom.preprocess import PRESETS, ProjectionParams, normals, project, scan_maps
-from transfusionodom.preprocess.benchmark import bench_preprocess, synthetic_scan
+from transfusionodom.bench.preprocess import bench_preprocess, synthetic_scan
 
 SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti" / "scans" / "000000.bin"
 H, W, UP, DOWN = 64, 720, 3.0, -25.0

@@ -22,8 +22,8 @@ from transfusionodom.config import from_dict, load_config, to_dict
 from transfusionodom.errors import UserError
 from transfusionodom.preprocess.cache import preprocess
 from transfusionodom.preprocess.manifest import read_manifest
-from transfusionodom.train.checkpoints import DIGEST_KEY, newest_checkpoint, read_checkpoint
-from transfusionodom.train.trainer import fit
+from transfusionodom.training.checkpoints import DIGEST_KEY, newest_checkpoint, read_checkpoint
+from transfusionodom.training.trainer import fit
 
 
 def one_line(exc_info) -> str:
@@ -92,7 +92,7 @@ def test_last_ckpt_is_written_after_validation_and_holds_a_weights_digest(saved)
 
 
 def test_malformed_checkpoints_end_in_one_line(saved, tmp_path):
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     _, run = saved
     good = run / "checkpoints" / "last.ckpt"
@@ -257,7 +257,7 @@ def test_a_second_writer_of_a_folder_is_refused(tmp_path):
 
 
 def test_a_bug_is_one_line_naming_the_traceback_file(tmp_path, monkeypatch, capsys):
-    import transfusionodom.evaluate as ev
+    import transfusionodom.evaluation.evaluate as ev
 
     monkeypatch.setenv("TFODOM_LOG_DIR", str(tmp_path / "logs"))
     monkeypatch.setattr(ev, "run", lambda args: 1 / 0)
@@ -275,7 +275,7 @@ def test_a_bug_is_one_line_naming_the_traceback_file(tmp_path, monkeypatch, caps
      'a write stopped short ("122176 requested and 98304 written"): the disk is probably full'),
 ])
 def test_permission_and_disk_full_are_one_line_exit_2(monkeypatch, capsys, err, text):
-    import transfusionodom.evaluate as ev
+    import transfusionodom.evaluation.evaluate as ev
 
     def fail(args):
         raise err

@@ -17,10 +17,10 @@ from torch.utils.data import Dataset
 from transfusionodom import geometry
 from transfusionodom.config import load_config, to_dict
 from transfusionodom.errors import UserError
-from transfusionodom.train.checkpoints import check_same_config, read_checkpoint
-from transfusionodom.train.loaders import EpochSampler, WindowData
-from transfusionodom.train.module import OdometryModule, trajectory_metrics
-from transfusionodom.train.trainer import fit
+from transfusionodom.training.checkpoints import check_same_config, read_checkpoint
+from transfusionodom.data.loaders import EpochSampler, WindowData
+from transfusionodom.training.module import OdometryModule, trajectory_metrics
+from transfusionodom.training.trainer import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -197,7 +197,7 @@ DDP_SCRIPT = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, {tests!r})
     from test_train import SyntheticWindows, tiny_cfg, data_for
-    from transfusionodom.train.trainer import fit
+    from transfusionodom.training.trainer import fit
     if __name__ == "__main__":
         out = sys.argv[1]
         cfg = tiny_cfg("trainer.max_steps=2", "trainer.strategy=ddp", "trainer.devices=2", "trainer.max_epochs=5",
@@ -240,7 +240,7 @@ def test_config_key_added_after_checkpoint_is_accepted_at_its_default():
 
 
 def test_lr_schedule_warms_up_decays_and_stays_constant_without_a_step_bound():
-    from transfusionodom.train.module import lr_factor
+    from transfusionodom.training.module import lr_factor
 
     assert lr_factor(0, 10, 100) == pytest.approx(0.1) and lr_factor(9, 10, 100) == pytest.approx(1.0)
     assert lr_factor(10, 10, 100) == pytest.approx(1.0)
@@ -262,7 +262,7 @@ def test_ema_checkpoints_hold_the_averaged_weights(tmp_path):
     assert not torch.equal(avg[key], raw[key])
     assert torch.isfinite(avg[key]).all()
     # ... and they are what prediction loads
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     loaded = load_module(tmp_path / "run" / "checkpoints" / "last.ckpt")
     assert torch.equal(loaded.state_dict()[key], avg[key])
@@ -295,7 +295,7 @@ def test_imu_dropout_zeroes_whole_pairs_at_its_rate_and_only_in_training():
 
 def test_separate_f2g_log_var_trains_a_step_and_predicts_with_the_f2f_head(tmp_path):
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     cfg = tiny_cfg("loss.separate_f2g_log_var=true", "trainer.max_steps=2", "trainer.max_epochs=10",
                    "optim.batch_size=4")
@@ -320,8 +320,8 @@ def test_separate_f2g_log_var_trains_a_step_and_predicts_with_the_f2f_head(tmp_p
 
 def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
     from transfusionodom.interpret.uncertainty import calibration
-    from transfusionodom.calibration import pair_errors_and_sigmas
-    from transfusionodom.predict import load_module
+    from transfusionodom.uncertainty.calibration import pair_errors_and_sigmas
+    from transfusionodom.inference.predict import load_module
 
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
                    "calibration.method=variance_scale")
@@ -341,7 +341,7 @@ def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
 def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.train.trainer import calibration_pairs
+    from transfusionodom.training.trainer import calibration_pairs
 
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
                    "calibration.fit_on=train+val", "calibration.bins=2")
@@ -369,8 +369,8 @@ def test_fit_calibrates_only_the_configured_checkpoints_with_the_bins_quantile(t
     assert last["calibration"]["method"] == "isotonic"
     assert "calibration" not in torch.load(ck / "best.ckpt", weights_only=True)     # written, not calibrated
     # the stored map is the quantile's: refit the same pairs both ways and compare
-    from transfusionodom.calibration import fit_calibration, pair_errors_and_sigmas
-    from transfusionodom.predict import load_module
+    from transfusionodom.uncertainty.calibration import fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.inference.predict import load_module
 
     m = load_module(ck / "last.ckpt")
     e, sig = pair_errors_and_sigmas(m, data.val_pairs)[:2]
@@ -402,7 +402,7 @@ def _patch_priors(monkeypatch, module, cfg, estimate):
 
 def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
     """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
-    from transfusionodom.train.module import start_head_at_prior
+    from transfusionodom.training.module import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane")
     module = OdometryModule(cfg)
@@ -418,7 +418,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     """With the ICP and the gyro both on the rotation axes, an exact gyro and an ICP rotation that
     is pure noise: the gyro's yaw gain goes to 1, the ICP's to 0, the ICP's forward gain stays 1
     (the synthetic motion moves only x and yaw)."""
-    from transfusionodom.train.module import start_head_at_prior
+    from transfusionodom.training.module import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane", "model.imu_prior=gyro")
     module = OdometryModule(cfg)
@@ -437,7 +437,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     torch.testing.assert_close(gain[[0, 8]], torch.ones(2), atol=0.02, rtol=0)
     assert gain[5].abs() < 0.05
     # x and yaw are explained exactly: their corrections get the smallest scale
-    from transfusionodom.train.module import CORRECTION_MIN
+    from transfusionodom.training.module import CORRECTION_MIN
     c = module.model.head.correction_scale
     torch.testing.assert_close(c[[0, 5]], torch.full((2,), CORRECTION_MIN), atol=2e-3, rtol=0)
 
@@ -445,7 +445,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
 def test_correction_scale_is_the_residual_spread_after_the_prior(monkeypatch):
     """An ICP whose x is the motion plus noise of 0.3 x the motion's spread: x's correction scale is
     0.3 (the decoder's output is in units of what the prior leaves), yaw's exact prior gets the floor."""
-    from transfusionodom.train.module import start_head_at_prior
+    from transfusionodom.training.module import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane")
     module = OdometryModule(cfg)

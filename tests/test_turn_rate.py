@@ -1,4 +1,4 @@
-"""The calibration's turn term: rotation sigmas that grow with the pair's yaw (transfusionodom.turn_rate)."""
+"""The calibration's turn term: rotation sigmas that grow with the pair's yaw (transfusionodom.uncertainty.turn_rate)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from transfusionodom.calibration import Calibration, fit_calibration
+from transfusionodom.uncertainty.calibration import Calibration, fit_calibration
 from transfusionodom.config import load_config
-from transfusionodom.turn_rate import fit_turn_scale, pair_yaw, turn_var, turning_sequences
+from transfusionodom.uncertainty.turn_rate import fit_turn_scale, pair_yaw, turn_var, turning_sequences
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "tiny.yaml"
@@ -99,7 +99,7 @@ def test_pair_yaw_and_the_most_turning_sequences_are_chosen():
 
 def test_predict_writes_sigmas_with_the_turn_term():
     from transfusionodom.interpret.uncertainty import read_sigmas
-    from transfusionodom.predict import uncertainty_texts
+    from transfusionodom.inference.predict import uncertainty_texts
 
     P = _yaw_poses([0.0, 0.04, -0.02])
     rel = np.linalg.inv(P[:-1]) @ P[1:]

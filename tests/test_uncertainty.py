@@ -129,7 +129,7 @@ def test_uncertainty_command_refuses_missing_sigma_file(tmp_path):
 
 
 def test_reads_the_sigma_files_predict_writes(tmp_path):
-    from transfusionodom.predict import sigma_text
+    from transfusionodom.inference.predict import sigma_text
 
     s = np.log(np.array([[0.1, 0.2, 0.3, 0.01, 0.02, 0.03]]) ** 2).repeat(4, axis=0)   # log-variances
     (tmp_path / "00_sigma.txt").write_text(sigma_text(s))

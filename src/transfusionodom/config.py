@@ -158,7 +158,7 @@ class TrainerConfig:
 @dataclass
 class CalibrationConfig:
     """The post-hoc sigma calibration fitted at the end of training (not in the paper; issue 17,
-    :mod:`transfusionodom.calibration`)."""
+    :mod:`transfusionodom.uncertainty.calibration`)."""
     method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
     fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
     bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
@@ -168,12 +168,12 @@ class CalibrationConfig:
     # the checkpoints the end of training calibrates (each predicts its calibration pairs once more)
     checkpoints: list = field(default_factory=lambda: ["best", "last"])
     # models with both priors: rotation axes whose gyro bias is estimated from the ICP along each
-    # sequence and removed (transfusionodom.bias); [] turns it off
+    # sequence and removed (transfusionodom.uncertainty.bias); [] turns it off
     bias_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])
     # models with the LiDAR prior: the map reads a + b log sigma + c log sigma_icp (the ICP's Gauss-Newton
     # sigma of the pair, large where the scene leaves an axis unconstrained) instead of the raw sigma
     icp_feature: bool = True
-    # the turn term (transfusionodom.turn_rate): on these axes the calibrated variance also grows as
+    # the turn term (transfusionodom.uncertainty.turn_rate): on these axes the calibrated variance also grows as
     # (kappa psi)^2 with the pair's predicted yaw psi, kappa fitted on the training sequences that turn
     # most, turn_pairs pairs of them (predicted once more per calibrated checkpoint); [] or 0 turns it off
     turn_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])

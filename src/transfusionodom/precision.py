@@ -1,7 +1,7 @@
 """Which number format to compute in, chosen by the hardware the run lands on.
 
 ``precision: auto`` (the default of ``trainer.precision``, ``tfodom predict --precision``,
-``tfodom bench --precision`` and :class:`~transfusionodom.predict.Predictor`) picks
+``tfodom bench --precision`` and :class:`~transfusionodom.inference.predict.Predictor`) picks
 
 - bfloat16 where the device runs it natively: a CPU with AMX or AVX512-BF16, a CUDA GPU with
   bf16 support (Ampere and later),

@@ -25,7 +25,7 @@ def __getattr__(name):
 
         return getattr(datamodule, name)
     if name == "bench_loader":
-        from transfusionodom.data.bench import bench_loader
+        from transfusionodom.bench.loader import bench_loader
 
         return bench_loader
     raise AttributeError(name)

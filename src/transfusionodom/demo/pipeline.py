@@ -20,12 +20,12 @@ from transfusionodom.experiments import cases, run_context
 from transfusionodom.experiments.simulate import SimSpec, simulate_dataset, test_seed
 from transfusionodom.experiments.splits import usable_split
 from transfusionodom.fsutil import write_text
-from transfusionodom.report import plot_curves, read_scalars
+from transfusionodom.evaluation.report import plot_curves, read_scalars
 
 
 def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
     """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded."""
-    from transfusionodom.baselines import write_baseline
+    from transfusionodom.evaluation.baselines import write_baseline
 
     info = {}
     for name in names:
@@ -156,7 +156,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
 
     # evaluation and figures
     if pred_dirs:
-        from transfusionodom.evaluate import evaluate_dirs
+        from transfusionodom.evaluation.evaluate import evaluate_dirs
 
         res = st.run("evaluate", evaluate_dirs, Path(data) / "poses", pred_dirs, split.test, out / "eval")
         state["evaluation"] = res

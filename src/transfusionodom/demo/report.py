@@ -19,7 +19,7 @@ import numpy as np
 from transfusionodom.demo.plan import LABELS
 from transfusionodom.errors import UserError
 from transfusionodom.experiments.run_context import machine_line
-from transfusionodom.report import Section, fmt, markdown_table, write_report
+from transfusionodom.evaluation.report import Section, fmt, markdown_table, write_report
 
 
 def mean_ate(result: dict, name: str) -> float:

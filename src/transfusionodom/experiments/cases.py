@@ -156,7 +156,7 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
     EPYC (1.09 s a 32-pair step): 7.5-9.5 s an epoch over 49 windows of 8 + 399 pairs (this gives
     8.9), 10.8 s to calibrate two checkpoints (9.0). ``turn_pairs``: the training pairs each calibration
-    also predicts for its turn term (:func:`transfusionodom.train.trainer.turn_pairs_of`);
+    also predicts for its turn term (:func:`transfusionodom.training.trainer.turn_pairs_of`);
     ``with_training``: the calibration is also fitted on every training pair (``calibration.fit_on=train+val``)."""
     val = getattr(data, "val", None)
     pairs = getattr(data, "val_pairs", None)
@@ -167,7 +167,7 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     n_cal = n_pairs + (len(train) if with_training and train is not None else int(turn_pairs))
     forwards = validations * (n_win + n_pairs) + (calibrated * n_cal if validations else 0)
     # a model with both priors: the ICP's rotation offset over every training and validation pair
-    # (transfusionodom.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
+    # (transfusionodom.uncertainty.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
     # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
     # (with the training pairs in the calibration, its own pass measures them: no separate ICP pass)
     icp_pairs = ((len(train) if train is not None else 0) + n_pairs) \
@@ -190,8 +190,8 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     """
     import shutil
 
-    from transfusionodom.calibration import bias_axes_of
-    from transfusionodom.train.trainer import fit, turn_pairs_of
+    from transfusionodom.uncertainty.calibration import bias_axes_of
+    from transfusionodom.training.trainer import fit, turn_pairs_of
 
     t0 = time.perf_counter()
     timer = StepTimer()
@@ -226,7 +226,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
     ``norm_stats``: an already built data module to train with (built from ``cfg`` when not given).
     """
-    from transfusionodom.train.trainer import fit
+    from transfusionodom.training.trainer import fit
 
     if checkpoint not in ("best", "last"):
         raise ValueError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
@@ -260,7 +260,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
 
 def _build_data(cfg):
     """(data module, IMU normalisation stats) for ``cfg`` (``train.loaders.build_data``; builds the cache if needed)."""
-    from transfusionodom.train.loaders import build_data
+    from transfusionodom.data.loaders import build_data
 
     data, norm_stats = build_data(cfg)[:2]
     return data, norm_stats
@@ -271,7 +271,7 @@ def _build_data(cfg):
 
 def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
     """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and covariance files."""
-    from transfusionodom import predict
+    from transfusionodom.inference import predict
 
     module = predict.load_module(checkpoint)
     predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
@@ -336,7 +336,7 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
         if keep_frames:
             rec["rot_err_deg"] = per_frame_rotation_error_deg({s: gts[s] for s in split.test},
                                                               {s: preds[s] for s in split.test}).tolist()
-        from transfusionodom.report import read_scalars
+        from transfusionodom.evaluation.report import read_scalars
 
         sc = read_scalars(run_dir)
         rec["curves"] = {k: sc[k] for k in ("train/loss_step", "train/loss_epoch", "val/loss", "val/loss_epoch",

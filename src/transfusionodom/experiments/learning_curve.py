@@ -100,8 +100,8 @@ def score(module, pairs: dict) -> dict:
     import torch
 
     from transfusionodom.interpret import reliance
-    from transfusionodom.predict import model_pair_fn, predict_pairs
-    from transfusionodom.train.module import trajectory_metrics
+    from transfusionodom.inference.predict import model_pair_fn, predict_pairs
+    from transfusionodom.training.module import trajectory_metrics
 
     fn = model_pair_fn(module)
     per_world, recorded = {}, {}
@@ -128,8 +128,8 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
     from transfusionodom.demo.lanes import learned_config
     from transfusionodom.experiments.cases import ensure_cache, time_to_steps
     from transfusionodom.experiments.splits import Split
-    from transfusionodom.train.loaders import build_data
-    from transfusionodom.train.trainer import fit
+    from transfusionodom.data.loaders import build_data
+    from transfusionodom.training.trainer import fit
 
     name = MODALITIES[modality]
     val_split = Split(split.train, list(split.test), [])     # the scored worlds as validation pairs

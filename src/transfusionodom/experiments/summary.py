@@ -7,7 +7,7 @@ import math
 from pathlib import Path
 
 from transfusionodom.fsutil import write_text
-from transfusionodom.report import Section, fmt, markdown_table, write_report
+from transfusionodom.evaluation.report import Section, fmt, markdown_table, write_report
 
 
 def _safe(x):

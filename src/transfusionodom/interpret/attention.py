@@ -308,7 +308,7 @@ def parse_frames(spec: str | None, n_pairs: int) -> range:
 
 def load_model(checkpoint: Path):
     """(model in eval mode, Config, IMU normalisation statistics) from a tfodom train checkpoint (predict.load_module)."""
-    from transfusionodom.predict import load_module
+    from transfusionodom.inference.predict import load_module
 
     module = load_module(checkpoint)
     return module.model, module.cfg, dict(module.hparams.get("norm_stats") or {})
@@ -321,7 +321,7 @@ def open_pairs(cfg, norm_stats: dict, data: Path, seq: str, cache: Path | None =
     (re)built for this sequence with ``tfodom preprocess``'s code. IMU normalisation: the
     checkpoint's statistics (the training split's).
     """
-    from transfusionodom import predict
+    from transfusionodom.inference import predict
 
     ds = predict.sequence_pairs(cfg, norm_stats, data, [seq], str(cache) if cache else None, progress=False)[seq]
     return ds, ds.seqs[seq]

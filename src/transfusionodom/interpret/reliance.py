@@ -87,7 +87,7 @@ def fit(pred: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, float]]:
 def predict_variant(fn, pairs, change: Callable | None, batch_size: int = 64) -> np.ndarray:
     """Predicted relative poses (N, 4, 4) of one SequencePairs by ``fn`` (``predict.model_pair_fn``)
     with ``change`` applied to every batch's inputs."""
-    from transfusionodom.predict import predict_pairs
+    from transfusionodom.inference.predict import predict_pairs
 
     changed = fn if change is None else (lambda batch: fn(dict(batch, inputs=change(batch["inputs"]))))
     return predict_pairs(pairs, changed, batch_size=batch_size, progress=False)[0]
@@ -108,7 +108,7 @@ def analyse(module, pairs_by_seq: dict, batch_size: int = 64, recorded: dict | N
     every k-th pair of each sequence (1: all)."""
     from torch.utils.data import Subset
 
-    from transfusionodom.predict import model_pair_fn
+    from transfusionodom.inference.predict import model_pair_fn
 
     if every < 1:
         raise UserError(f"--every {every}: must be >= 1 (1 = every pair)")
@@ -176,7 +176,7 @@ def recorded_from_predictions(pred_dir: Path, data: Path, seqs) -> dict:
     undone): the as-recorded row without predicting the pairs again."""
     from transfusionodom import geometry
     from transfusionodom.io.formats import read_poses
-    from transfusionodom.predict import _calib_tr
+    from transfusionodom.inference.predict import _calib_tr
 
     out = {}
     for seq in seqs:
@@ -195,7 +195,7 @@ def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path |
     analysis. ``recorded_dir``: the checkpoint's own ``tfodom predict`` output, read for the
     as-recorded row (the demo: one pass of the model over the test worlds fewer, ~30 s of its budget
     with the LiDAR prior)."""
-    from transfusionodom import predict
+    from transfusionodom.inference import predict
 
     module = predict.load_module(checkpoint)
     pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),

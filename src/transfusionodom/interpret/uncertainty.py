@@ -27,7 +27,7 @@ Outputs in DIR:
   ``raw`` (the same for ``NN_sigma_raw.txt``, when present) and ``drift`` (:func:`drift_summary`).
 
 ``NN_sigma.txt`` holds the calibrated sigmas when the checkpoint was calibrated
-(:mod:`transfusionodom.calibration`); prediction folders written before that have no
+(:mod:`transfusionodom.uncertainty.calibration`); prediction folders written before that have no
 ``NN_sigma_raw.txt``, and their sigmas are evaluated as they are.
 """
 
@@ -235,7 +235,7 @@ def error_offset(errors: np.ndarray) -> dict[str, float]:
     that change sign at random, +-1 for a constant offset such as an uncorrected gyro bias x the scan
     interval). A per-pair sigma cannot cover an offset that differs between sequences; the chained
     drift envelope covers it only where the calibration carries a shared error per sequence
-    (``sequence_var``, :func:`transfusionodom.covariance.propagate`'s ``bias_cov``)."""
+    (``sequence_var``, :func:`transfusionodom.uncertainty.covariance.propagate`'s ``bias_cov``)."""
     e = np.asarray(errors, dtype=np.float64)
     rms = np.sqrt(np.nanmean(e ** 2, axis=0))
     mean = np.nanmean(e, axis=0)
@@ -271,7 +271,7 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
     traj_path = pred_dir / f"{seq}_traj_sigma.txt"
     cal["drift"] = None
     if traj_path.is_file():
-        from transfusionodom.covariance import read_traj_sigma
+        from transfusionodom.uncertainty.covariance import read_traj_sigma
 
         ts = read_traj_sigma(traj_path)
         if len(ts) != len(gt_cam):

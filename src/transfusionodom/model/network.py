@@ -27,8 +27,8 @@ from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resne
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
-from transfusionodom.model.imu_prior import IMU_PRIORS, GyroPrior
-from transfusionodom.model.lidar_prior import LIDAR_PRIORS, projective_icp
+from transfusionodom.model.priors.gyro import IMU_PRIORS, GyroPrior
+from transfusionodom.model.priors.icp import LIDAR_PRIORS, projective_icp
 from transfusionodom.model.pair_encoding import encode_pairs
 
 PRIOR_KEYS = ("lidar_prior", "gyro_prior")      # what the head adds, in its prior_axes order

@@ -57,7 +57,7 @@ def scan_maps(points: np.ndarray, params: ProjectionParams | None = None) -> Sca
 
 def bench_preprocess(*args, **kwargs) -> dict:
     """Timings (ms, medians) of projection, normals and the IMU image; see :mod:`.benchmark`."""
-    from transfusionodom.preprocess.benchmark import bench_preprocess as _bench
+    from transfusionodom.bench.preprocess import bench_preprocess as _bench
 
     return _bench(*args, **kwargs)
 

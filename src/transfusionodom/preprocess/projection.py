@@ -16,7 +16,7 @@ ranges the first in the scan).
 
 The angles are computed in float32 with NumPy (vectorised) and the scatter into
 the image is one pass of a small numba kernel: ~2 ms for a 124k-point HDL-64
-scan on one core (see :func:`transfusionodom.preprocess.benchmark.bench_preprocess`).
+scan on one core (see :func:`transfusionodom.bench.preprocess.bench_preprocess`).
 Pixels whose float32 column/row falls within a rounding error of a pixel border
 can differ by one from a float64 evaluation (2 of 36,665 on the real KITTI scan).
 """

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
-from transfusionodom.importers.layout import oxts_lines_from_imu, stamp_line, staged
+from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
 
 # sensor_msgs/PointField datatype -> numpy kind and size
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}

@@ -1,6 +1,6 @@
 """The science of training: :class:`OdometryModule`, a LightningModule.
 
-The network (``model_from_config``), the multi-task loss (:mod:`transfusionodom.loss`), AdamW
+The network (``model_from_config``), the multi-task loss (:mod:`transfusionodom.training.loss`), AdamW
 with a warm-up + cosine schedule (:func:`lr_factor`), one step function for training and
 validation (:meth:`OdometryModule.shared_step`), and the trajectory validation: every validation
 sequence is predicted pair by pair, chained from the identity and scored with the project's KITTI
@@ -22,9 +22,9 @@ from torch.utils.data import Dataset
 from transfusionodom import config as config_mod
 from transfusionodom.config import Config
 from transfusionodom.errors import UserError
-from transfusionodom.loss import OdometryLoss, check_finite
-from transfusionodom.train.checkpoints import check_same_config
-from transfusionodom.train.loaders import WindowData, get_rng_state, set_rng_state
+from transfusionodom.training.loss import OdometryLoss, check_finite
+from transfusionodom.training.checkpoints import check_same_config
+from transfusionodom.data.loaders import WindowData, get_rng_state, set_rng_state
 
 
 def _to_list(x):
@@ -76,10 +76,10 @@ class OdometryModule(L.LightningModule):
 
         self.model = model_from_config(self.cfg)
         self.criterion = OdometryLoss(self.cfg.loss)
-        from transfusionodom.calibration import Calibration
+        from transfusionodom.uncertainty.calibration import Calibration
 
         # the per-axis sigma calibration (identity while training; predict.load_module sets the
-        # checkpoint's; transfusionodom.calibration)
+        # checkpoint's; transfusionodom.uncertainty.calibration)
         self.calibration = Calibration()
         self._val_pairs: list[tuple[torch.Tensor, ...]] = []
         self._rng_to_restore: Optional[dict] = None
@@ -228,7 +228,7 @@ def trajectory_metrics(seq: np.ndarray, idx: np.ndarray, T: np.ndarray, G: np.nd
     and ``r_rel`` the end rotation error per 100 m.
     """
     from transfusionodom import geometry
-    from transfusionodom.metrics import KITTI_LENGTHS, evaluate_sequence
+    from transfusionodom.evaluation.metrics import KITTI_LENGTHS, evaluate_sequence
 
     out: dict[int, dict] = {}
     for sid in np.unique(seq):

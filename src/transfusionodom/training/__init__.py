@@ -7,6 +7,6 @@
 """
 
 # The documented Python entry points (docs/training.md), kept here for user scripts:
-from transfusionodom.train.loaders import build_data  # noqa: F401  (user scripts: train.build_data(cfg))
-from transfusionodom.train.module import OdometryModule  # noqa: F401  (user scripts load checkpoints with it)
-from transfusionodom.train.trainer import fit  # noqa: F401  (user scripts: train.fit(cfg, run_dir, data, ...))
+from transfusionodom.data.loaders import build_data  # noqa: F401  (user scripts: train.build_data(cfg))
+from transfusionodom.training.module import OdometryModule  # noqa: F401  (user scripts load checkpoints with it)
+from transfusionodom.training.trainer import fit  # noqa: F401  (user scripts: train.fit(cfg, run_dir, data, ...))

@@ -283,7 +283,8 @@ def bf16_accuracy(checkpoint: str, data: str, seqs: list[str], pairs: int = 256,
     sum angle(R_fp32)`` for rotation, and, for scale, the fp32 model's own error against ground
     truth measured the same way.
     """
-    from transfusionodom import geometry, predict
+    from transfusionodom import geometry
+    from transfusionodom.inference import predict
     from transfusionodom.data.windows import collate_windows
 
     module = predict.load_module(checkpoint)

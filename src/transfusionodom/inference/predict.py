@@ -7,17 +7,17 @@ writes
 
 - ``PRED_DIR/NN.txt``: KITTI poses (12 numbers a line, one line per frame); in the cam0 frame
   for KITTI-layout data (``Tr`` of ``DIR/sequences/NN/calib.txt``), else in the LiDAR frame; for a
-  checkpoint whose calibration holds a gyro-bias estimate (:mod:`transfusionodom.bias`: models with
+  checkpoint whose calibration holds a gyro-bias estimate (:mod:`transfusionodom.uncertainty.bias`: models with
   both priors) the relative rotations are chained with the running bias estimate removed;
 - ``PRED_DIR/NN_sigma.txt``: one line per pair i (frames i -> i+1), the six predicted standard
   deviations of x, y, z (m) and roll, pitch, yaw (rad) of the relative pose, LiDAR frame, after
   a ``#`` header naming the columns: **calibrated**, the raw ``exp(s_a / 2)`` through the
-  checkpoint's per-axis map (:mod:`transfusionodom.calibration`: isotonic or a variance scale;
+  checkpoint's per-axis map (:mod:`transfusionodom.uncertainty.calibration`: isotonic or a variance scale;
   the identity for an uncalibrated checkpoint or an ONNX model);
 - ``PRED_DIR/NN_sigma_raw.txt``: the same for the raw network sigmas ``exp(s / 2)``;
 - ``PRED_DIR/NN_cov.txt``, ``NN_traj_cov.txt``, ``NN_traj_sigma.txt``: the per-pair diagonal
   covariances (calibrated), the chained trajectory covariances and position sigmas
-  (:mod:`transfusionodom.covariance` defines the formats and conventions).
+  (:mod:`transfusionodom.uncertainty.covariance` defines the formats and conventions).
 
 :class:`Predictor` is the streaming API: ``step(scan, imu, time)`` with one scan (N, 4) and the
 IMU samples (K, 7) ``[t, ax, ay, az, wx, wy, wz]`` received since the previous scan returns the
@@ -38,8 +38,8 @@ import torch
 
 from transfusionodom import config as config_mod
 from transfusionodom.errors import UserError
-from transfusionodom.loss import AXES
-from transfusionodom.turn_rate import pair_yaw
+from transfusionodom.training.loss import AXES
+from transfusionodom.uncertainty.turn_rate import pair_yaw
 
 SIGMA_HEADER = ("# predicted standard deviations of each relative pose (pair i: frame i -> i+1), LiDAR frame\n"
                 "# sigma_x[m] sigma_y[m] sigma_z[m] sigma_roll[rad] sigma_pitch[rad] sigma_yaw[rad]\n")
@@ -53,9 +53,9 @@ PairFn = Callable[[dict], tuple]
 
 def load_module(checkpoint: str | Path, device: str | torch.device = "cpu"):
     """OdometryModule from a checkpoint (weights_only load), in eval mode on ``device``."""
-    from transfusionodom.calibration import checkpoint_calibration
-    from transfusionodom.train.checkpoints import load_weights, read_checkpoint
-    from transfusionodom.train.module import OdometryModule
+    from transfusionodom.uncertainty.calibration import checkpoint_calibration
+    from transfusionodom.training.checkpoints import load_weights, read_checkpoint
+    from transfusionodom.training.module import OdometryModule
 
     ckpt = read_checkpoint(checkpoint)
     hp = ckpt["hyper_parameters"]
@@ -81,11 +81,11 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     The third output is the ICP prior's ``{"theta": rotation (B, 3), "t": translation (B, 3), "sigma":
     Gauss-Newton sigmas (B, 6)}``
     (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
-    (:mod:`transfusionodom.bias`) and a feature of the sigma calibration.
+    (:mod:`transfusionodom.uncertainty.bias`) and a feature of the sigma calibration.
     """
     from transfusionodom.model.network import optimize_for_inference
     from transfusionodom.precision import announce, inference_precision
-    from transfusionodom.train.module import flatten_inputs
+    from transfusionodom.training.module import flatten_inputs
 
     dev = torch.device(device)
     if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
@@ -154,11 +154,12 @@ def uncertainty_texts(seq: str, rel: np.ndarray, s_raw: np.ndarray, calibration=
     Args:
         rel: predicted relative poses (M, 4, 4), LiDAR frame.
         s_raw: raw (bounded) log-variances (M, 6).
-        calibration: a :class:`~transfusionodom.calibration.Calibration` (None: identity).
+        calibration: a :class:`~transfusionodom.uncertainty.calibration.Calibration` (None: identity).
         icp_sigma: (M, 6) the ICP's Gauss-Newton sigmas, for a calibration that reads them.
     """
-    from transfusionodom import covariance, geometry
-    from transfusionodom.calibration import IDENTITY
+    from transfusionodom import geometry
+    from transfusionodom.uncertainty import covariance
+    from transfusionodom.uncertainty.calibration import IDENTITY
 
     cal = calibration or IDENTITY
     # the pairs the bias estimate has not reached (only where it ran: the ICP's output is there)
@@ -229,7 +230,7 @@ def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], ou
                     progress: bool = True, calibration=None, rebuild_cache: bool = False) -> dict[str, Path]:
     """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt, the sigma and
     the covariance files (module docstring) into ``out``; ``calibration`` scales the sigmas
-    (a :class:`~transfusionodom.calibration.Calibration`; None: raw).
+    (a :class:`~transfusionodom.uncertainty.calibration.Calibration`; None: raw).
 
     Returns ``{seq: path of NN.txt}``. One writer at a time per ``out`` (a lock beside it).
     """
@@ -254,7 +255,7 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
         for seq in seqs:
             rel, s, lidar = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress,
                                           with_lidar=True)
-            if calibration is not None:   # the gyro-bias estimate (transfusionodom.bias)
+            if calibration is not None:   # the gyro-bias estimate (transfusionodom.uncertainty.bias)
                 rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
             poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
             Tr = _calib_tr(data, seq)
@@ -308,7 +309,7 @@ class Predictor:
     """
 
     def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64, precision: str = "auto"):
-        from transfusionodom.export import OnnxModel
+        from transfusionodom.inference.export import OnnxModel
         from transfusionodom.preprocess.imu_image import ImuNormalizer
         from transfusionodom.preprocess.projection import ProjectionParams
 
@@ -321,7 +322,7 @@ class Predictor:
         self.params = ProjectionParams.from_config(self.cfg.preprocess)
         self.imu_history = int(imu_history)
         self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision)
-        from transfusionodom.calibration import IDENTITY
+        from transfusionodom.uncertainty.calibration import IDENTITY
 
         self.calibration = getattr(module, "calibration", None) or IDENTITY   # ONNX models: uncalibrated
         self.reset()
@@ -333,7 +334,7 @@ class Predictor:
     @classmethod
     def from_onnx(cls, path: str | Path, **kw) -> "Predictor":
         """A model written by ``tfodom export`` (ONNX Runtime, CPU, float32)."""
-        from transfusionodom.export import OnnxModel
+        from transfusionodom.inference.export import OnnxModel
 
         return cls(OnnxModel(path), "cpu", **kw)
 
@@ -345,7 +346,7 @@ class Predictor:
         self.pose = np.eye(4)
         self.covariance = np.zeros((6, 6))
         self._cross = np.zeros((6, 6))      # Cov(pose, the sequence's shared error): covariance.propagate
-        from transfusionodom.bias import StreamingBias
+        from transfusionodom.uncertainty.bias import StreamingBias
 
         self._bias = StreamingBias(self.calibration.rotation_bias)   # the gyro-bias estimate, restarted
 
@@ -403,7 +404,7 @@ class Predictor:
             raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
         win, ok = self._imu_window(self._prev_time, time)
         T, s, *lidar = self._fn({"inputs": self._inputs(cur, win)})
-        from transfusionodom import covariance
+        from transfusionodom.uncertainty import covariance
 
         rel = T[0].double().numpy()
         icp = lidar[0] if lidar else None
@@ -461,7 +462,7 @@ def run(args: argparse.Namespace) -> int:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {args.device}: no CUDA device here", "tfodom predict")
     if args.onnx:
-        from transfusionodom.export import OnnxModel
+        from transfusionodom.inference.export import OnnxModel
 
         if args.device != "cpu":
             raise UserError(f"--device {args.device}: --onnx runs on the CPU", args.onnx)

@@ -156,9 +156,9 @@ class OnnxModel:
 
     def pair_fn(self):
         """(batch) -> relative poses (B, 4, 4) float64, bounded log-variances (B, 6), as
-        :func:`transfusionodom.predict.model_pair_fn` does for a PyTorch model."""
-        from transfusionodom.loss import OdometryLoss
-        from transfusionodom.train.module import flatten_inputs
+        :func:`transfusionodom.inference.predict.model_pair_fn` does for a PyTorch model."""
+        from transfusionodom.training.loss import OdometryLoss
+        from transfusionodom.training.module import flatten_inputs
 
         criterion = OdometryLoss(self.cfg.loss)
 
@@ -209,7 +209,7 @@ def speed_in_matmul_terms(cfg, pairs_per_s: dict[str, float]) -> dict:
 
 def _pair_batches(pairs, n_pairs: int, batch_size: int) -> list[dict[str, torch.Tensor]]:
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.train.module import flatten_inputs
+    from transfusionodom.training.module import flatten_inputs
 
     n = min(n_pairs, len(pairs))
     return [flatten_inputs(collate_windows(pairs.__getitems__(list(range(s, min(s + batch_size, n)))))["inputs"])
@@ -246,7 +246,7 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
            n_pairs: int = 32, batch_size: int = 8, frames: int = 12, log=print) -> dict:
     """``tfodom export``: write ``out/model.onnx`` and ``out/export.json``; returns the JSON content."""
     from transfusionodom.fsutil import atomic_path, write_text
-    from transfusionodom.predict import load_module, sequence_pairs
+    from transfusionodom.inference.predict import load_module, sequence_pairs
 
     out = Path(out)
     _check_out_dir(out)

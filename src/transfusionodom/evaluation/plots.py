@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.metrics import RAD2DEG, SequenceErrors, relative_summary
+from transfusionodom.evaluation.metrics import RAD2DEG, SequenceErrors, relative_summary
 
 
 def write_plots(plot_dir: Path, gts: dict, loaded: dict, errors: dict) -> list[Path]:

@@ -1,6 +1,6 @@
 """``tfodom bench --what model|preprocess|simulator|loader|evaluate|all``: measured speed.
 
-The model part (:mod:`transfusionodom.model_bench`) times, per config (paper and small by default):
+The model part (:mod:`transfusionodom.bench.model`) times, per config (paper and small by default):
 
 - forward pairs/s at batch 1, 8 and 16 (eval mode; one "pair" = one network input),
 - training pairs/s (forward + backward + AdamW step, train mode),
@@ -38,7 +38,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
-from transfusionodom.model_bench import bench_model, bf16_accuracy, timed_dtypes  # noqa: E402
+from transfusionodom.bench.model import bench_model, bf16_accuracy, timed_dtypes  # noqa: E402
 
 WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu")
 BENCH_PRECISIONS = ("auto", "all", "fp32", "bf16")
@@ -73,12 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 OTHERS: dict[str, tuple[tuple[str, str], ...]] = {
     "preprocess": (("transfusionodom.preprocess", "bench_preprocess"),
                    ("transfusionodom.preprocess.projection", "bench_preprocess"),
-                   ("transfusionodom.preprocess.benchmark", "bench_preprocess")),
+                   ("transfusionodom.bench.preprocess", "bench_preprocess")),
     "simulator": (("transfusionodom.sim", "bench_simulator"), ("transfusionodom.sim.bench", "bench_simulator"),
                   ("transfusionodom.sim.writer", "bench_simulator")),
-    "loader": (("transfusionodom.data.windows", "bench_loader"), ("transfusionodom.data.bench", "bench_loader"),
+    "loader": (("transfusionodom.data.windows", "bench_loader"), ("transfusionodom.bench.loader", "bench_loader"),
                ("transfusionodom.data", "bench_loader")),
-    "evaluate": (("transfusionodom.evaluate", "bench_evaluate"),),
+    "evaluate": (("transfusionodom.evaluation.evaluate", "bench_evaluate"),),
 }
 
 
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.data or not args.seqs:
             raise UserError("--checkpoint needs --data DIR and --seqs NN ...", args.checkpoint)
     if args.what == "gpu":
-        from transfusionodom.gpucheck import gpu_check
+        from transfusionodom.bench.gpu import gpu_check
 
         return gpu_check(out=args.out or None)
     from transfusionodom.precision import cpu_info

@@ -139,7 +139,7 @@ def compare_devices(checkpoint: Path, data: Path, seq: str, pairs: int = 32, bat
     with ``precision=auto``."""
     from torch.utils.data import Subset
 
-    from transfusionodom import predict
+    from transfusionodom.inference import predict
 
     cpu_module = predict.load_module(checkpoint)
     ds = predict.sequence_pairs(cpu_module.cfg, cpu_module.hparams.get("norm_stats") or {}, data, [seq],

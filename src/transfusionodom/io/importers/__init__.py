@@ -30,8 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the drive folder, e.g. 2011_09_26/2011_09_26_drive_0048_sync (calib_*.txt beside it)")
     k.add_argument("--copy", action="store_true", help="copy the scans (default: symbolic links to them)")
     _common(k)
-    from transfusionodom.importers.bag import add_bag_arguments
-    from transfusionodom.importers.clouds import add_clouds_arguments
+    from transfusionodom.io.importers.bag import add_bag_arguments
+    from transfusionodom.io.importers.clouds import add_clouds_arguments
 
     add_bag_arguments(sub.add_parser("bag", help="a ROS 1 .bag or a ROS 2 bag folder (.db3 / .mcap)"))
     _common(sub.choices["bag"])
@@ -41,16 +41,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.kind == "kitti-raw":
-        from transfusionodom.importers.kitti_raw import import_kitti_raw
+        from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 
         prov = import_kitti_raw(args.drive, args.out, seq=args.seq, copy=args.copy, force=args.force,
                                 progress=not args.no_progress)
     elif args.kind == "bag":
-        from transfusionodom.importers.bag import run_bag
+        from transfusionodom.io.importers.bag import run_bag
 
         prov = run_bag(args)
     else:
-        from transfusionodom.importers.clouds import run_clouds
+        from transfusionodom.io.importers.clouds import run_clouds
 
         prov = run_clouds(args)
     for note in prov.get("notes", []):

@@ -4,11 +4,11 @@
 
 - :func:`build_trainer`: devices, DDP, precision, TensorBoard, ``last.ckpt`` every
   ``trainer.checkpoint_every_n_steps`` steps, ``best.ckpt`` by ``val/t_rel``, atomic checkpoint
-  writes (:class:`~transfusionodom.train.checkpoints.AtomicCheckpointIO`).
+  writes (:class:`~transfusionodom.training.checkpoints.AtomicCheckpointIO`).
 - :func:`fit`: train a config on a data module into a run directory (resolved config, IMU
   normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``. At the
   end, ``best.ckpt`` and ``last.ckpt`` are calibrated on the validation pairs (and the training
-  pairs for ``calibration.fit_on: train+val``; :func:`calibrate_run`, :mod:`transfusionodom.calibration`).
+  pairs for ``calibration.fit_on: train+val``; :func:`calibrate_run`, :mod:`transfusionodom.uncertainty.calibration`).
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ from transfusionodom import config as config_mod
 from transfusionodom.config import Config
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
-from transfusionodom.loss import NonFiniteLossError
-from transfusionodom.train.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
+from transfusionodom.training.loss import NonFiniteLossError
+from transfusionodom.training.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
                                                newest_checkpoint, read_checkpoint, remove_partial_writes)
-from transfusionodom.train.loaders import LoaderPosition, build_data, per_device_batch
-from transfusionodom.train.module import OdometryModule, start_head_at_prior
+from transfusionodom.data.loaders import LoaderPosition, build_data, per_device_batch
+from transfusionodom.training.module import OdometryModule, start_head_at_prior
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:
@@ -45,7 +45,7 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
     """The Lightning Trainer for ``cfg.trainer``, writing into ``run_dir``.
 
     ``run_dir/checkpoints/last.ckpt`` every ``trainer.checkpoint_every_n_steps`` optimiser steps and
-    after every validation (:class:`~transfusionodom.train.checkpoints.LastCheckpoint`),
+    after every validation (:class:`~transfusionodom.training.checkpoints.LastCheckpoint`),
     ``run_dir/checkpoints/best.ckpt`` (lowest ``val/t_rel``), ``run_dir/tensorboard/``.
     """
     t = cfg.trainer
@@ -91,7 +91,7 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
     """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints).
 
     ``optim.batch_size`` is the global batch, split over the trainer's processes
-    (:func:`~transfusionodom.train.loaders.per_device_batch`; refused before anything is written
+    (:func:`~transfusionodom.data.loaders.per_device_batch`; refused before anything is written
     when it does not split evenly); ``log`` (e.g. ``print``) gets one line with the global batch,
     the per-device batch and the learning rate. ``calibrate``: when the data module has validation
     pairs, fit the per-axis sigma calibration of ``best.ckpt`` and ``last.ckpt`` on them after
@@ -201,7 +201,7 @@ def _undo_failed_start(run_dir: Path, files: list[Path], resume: bool) -> None:
 def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
     """The pairs the end-of-training calibration is fitted on (``calibration.fit_on``) and their
     sequences: the validation pairs, and for ``train+val`` also every pair of the training
-    sequences (``data.train_pairs``, set by :func:`~transfusionodom.train.loaders.build_data`)."""
+    sequences (``data.train_pairs``, set by :func:`~transfusionodom.data.loaders.build_data`)."""
     from torch.utils.data import ConcatDataset
 
     seqs = list(cfg.data.val_seqs)
@@ -213,7 +213,7 @@ def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
 
 def offset_pairs(data):
     """Every training and validation pair (the ICP's rotation offset of the gyro-bias estimate,
-    :func:`transfusionodom.bias.icp_offsets`, which no learned weight enters)."""
+    :func:`transfusionodom.uncertainty.bias.icp_offsets`, which no learned weight enters)."""
     from torch.utils.data import ConcatDataset
 
     parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None))
@@ -223,9 +223,9 @@ def offset_pairs(data):
 
 def turn_pairs_of(cfg: Config, data):
     """The training pairs the calibration's turn term is fitted on: the training sequences that turn
-    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.turn_rate.turning_pairs`);
+    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.uncertainty.turn_rate.turning_pairs`);
     None without a turn term or training pairs."""
-    from transfusionodom.turn_rate import turning_pairs
+    from transfusionodom.uncertainty.turn_rate import turning_pairs
 
     train = getattr(data, "train_pairs", None)
     if not cfg.calibration.turn_axes or train is None or not len(train):
@@ -241,9 +241,9 @@ def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_
     returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
     rotation offset is measured for a model with both priors (default: ``val_pairs``); ``turn_pairs``:
     where the turn term is fitted (:func:`turn_pairs_of`; None: no turn term)."""
-    from transfusionodom.bias import icp_offsets
-    from transfusionodom.calibration import bias_axes_of, calibrate_module, rows_within, write_calibrated
-    from transfusionodom.predict import load_module
+    from transfusionodom.uncertainty.bias import icp_offsets
+    from transfusionodom.uncertainty.calibration import bias_axes_of, calibrate_module, rows_within, write_calibrated
+    from transfusionodom.inference.predict import load_module
 
     done, offset, spread = {}, None, None
     # fit_on=train+val: the calibration pairs are the offset pairs, and the first calibration's own pass

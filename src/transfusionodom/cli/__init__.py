@@ -14,24 +14,24 @@ import sys
 
 # name -> (module, one-line help). Order is the order of the data flow.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "import": ("transfusionodom.importers", "bring real recordings in: a KITTI raw drive, a ROS bag, a point-cloud folder"),
-    "inspect": ("transfusionodom.inspect", "one screen on a dataset: frames, duration, path, scans, IMU, ground truth"),
-    "simulate": ("transfusionodom.sim.cli", "simulate LiDAR/IMU/camera sequences in KITTI layout"),
-    "scan": ("transfusionodom.preprocess.cli_scan", "project one scan (.bin, .pcd, .ply) to vertex/range/normal maps"),
-    "preprocess": ("transfusionodom.preprocess.cli_preprocess", "pre-process a dataset into a cache"),
+    "import": ("transfusionodom.io.importers", "bring real recordings in: a KITTI raw drive, a ROS bag, a point-cloud folder"),
+    "inspect": ("transfusionodom.io.dataset_info", "one screen on a dataset: frames, duration, path, scans, IMU, ground truth"),
+    "simulate": ("transfusionodom.cli.simulate", "simulate LiDAR/IMU/camera sequences in KITTI layout"),
+    "scan": ("transfusionodom.cli.scan", "project one scan (.bin, .pcd, .ply) to vertex/range/normal maps"),
+    "preprocess": ("transfusionodom.cli.preprocess", "pre-process a dataset into a cache"),
     "model-info": ("transfusionodom.model.info", "parameters, FLOPs, shapes and tokens of a config"),
-    "train": ("transfusionodom.train.trainer", "train a model from a config"),
-    "calibrate": ("transfusionodom.calibration", "fit a checkpoint's per-axis sigma calibration on held-out sequences"),
-    "predict": ("transfusionodom.predict", "predict trajectories (KITTI format) with sigmas and covariances"),
-    "export": ("transfusionodom.export", "export a checkpoint to ONNX (model.onnx + accuracy/speed vs PyTorch)"),
-    "baseline": ("transfusionodom.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
-    "evaluate": ("transfusionodom.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),
+    "train": ("transfusionodom.training.trainer", "train a model from a config"),
+    "calibrate": ("transfusionodom.uncertainty.calibration", "fit a checkpoint's per-axis sigma calibration on held-out sequences"),
+    "predict": ("transfusionodom.inference.predict", "predict trajectories (KITTI format) with sigmas and covariances"),
+    "export": ("transfusionodom.inference.export", "export a checkpoint to ONNX (model.onnx + accuracy/speed vs PyTorch)"),
+    "baseline": ("transfusionodom.evaluation.baselines", "run a baseline (kiss-icp, imu, zero, constant-velocity)"),
+    "evaluate": ("transfusionodom.evaluation.evaluate", "KITTI odometry metrics, ATE, RPE and plots"),
     "attention": ("transfusionodom.interpret.attention", "attention matrices, cross-attention stats, overlays, SMAF"),
     "reliance": ("transfusionodom.interpret.reliance", "which input each predicted axis follows (LiDAR held still, IMU at its mean)"),
     "uncertainty": ("transfusionodom.interpret.uncertainty", "per-axis error vs predicted sigma and calibration"),
     "experiment": ("transfusionodom.experiments", "the paper's experiments (ablation, rotation, modalities) and learning-curve"),
-    "demo": ("transfusionodom.demo.cli", "the end-to-end demo: simulate, train, predict, evaluate, report"),
-    "bench": ("transfusionodom.bench", "speed benchmarks (model, preprocess, simulator, loader)"),
+    "demo": ("transfusionodom.cli.demo", "the end-to-end demo: simulate, train, predict, evaluate, report"),
+    "bench": ("transfusionodom.bench.suite", "speed benchmarks (model, preprocess, simulator, loader)"),
 }
 
 

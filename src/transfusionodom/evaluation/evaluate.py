@@ -3,13 +3,13 @@
     tfodom evaluate --gt GT_DIR --pred NAME=PRED_DIR [--pred ...] [--seqs 09 10] --out OUT_DIR
 
 Files are ``GT_DIR/NN.txt`` and ``PRED_DIR/NN.txt`` in KITTI format (12 numbers a line, or 13
-with a leading frame index). The metrics themselves live in :mod:`transfusionodom.metrics`;
+with a leading frame index). The metrics themselves live in :mod:`transfusionodom.evaluation.metrics`;
 this module reads and checks the files, and writes ``metrics.json``, ``metrics.md`` and the
-plots (:mod:`transfusionodom.trajectory_plots`) into OUT_DIR atomically (a refused or failed run writes nothing).
+plots (:mod:`transfusionodom.evaluation.plots`) into OUT_DIR atomically (a refused or failed run writes nothing).
 
 Python API (used by training validation, the demo and the experiments):
 
-- :func:`transfusionodom.metrics.evaluate_sequence` (re-exported here) for arrays;
+- :func:`transfusionodom.evaluation.metrics.evaluate_sequence` (re-exported here) for arrays;
 - :func:`evaluate_dirs` for folders and :func:`evaluate_poses` for in-memory trajectories of
   several sequences and methods (both optionally write the report);
 - :func:`perturb_poses` to make a drifting copy of a trajectory (docs, tests, benchmarks);
@@ -30,9 +30,9 @@ import numpy as np
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_dir
 from transfusionodom.io.formats import read_poses
-from transfusionodom.metrics import (KITTI_LENGTHS, KITTI_STEP, SequenceErrors, evaluate_sequence,
+from transfusionodom.evaluation.metrics import (KITTI_LENGTHS, KITTI_STEP, SequenceErrors, evaluate_sequence,
                                      relative_summary, rpe_summary, sequence_errors, summarize_sequence)
-from transfusionodom.trajectory_plots import write_plots
+from transfusionodom.evaluation.plots import write_plots
 
 __all__ = ["evaluate_sequence", "evaluate_dirs", "evaluate_poses", "perturb_poses", "bench_evaluate",
            "add_arguments", "run"]

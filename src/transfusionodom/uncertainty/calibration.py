@@ -25,7 +25,7 @@ Where it lives: ``checkpoint["calibration"]`` (a top-level key of plain Python n
     {"method": "variance_scale", "family": "gaussian", "axes": [...], "variance_scale": [k_x, ..., k_yaw], ...}
 
 A checkpoint without the key is uncalibrated (:data:`IDENTITY`); one without ``method`` is a
-variance scale (the first format). It is written by :func:`transfusionodom.train.trainer.fit` at
+variance scale (the first format). It is written by :func:`transfusionodom.training.trainer.fit` at
 the end of training into ``best.ckpt`` and ``last.ckpt`` (each fitted with its own weights) with
 the configured method on the validation pairs (``calibration.fit_on: train+val``: also on every
 training pair), and by ``tfodom calibrate`` for any checkpoint::
@@ -37,7 +37,7 @@ only the map is stored). Checkpoints Lightning writes during training carry no c
 a calibration is valid for the weights it was fitted with only.
 
 For a model with both priors (``model.lidar_prior`` and ``model.imu_prior=gyro``) the calibration
-also holds the gyro-bias estimate (:mod:`transfusionodom.bias`, ``calibration.bias_axes``;
+also holds the gyro-bias estimate (:mod:`transfusionodom.uncertainty.bias`, ``calibration.bias_axes``;
 ``"rotation_bias": {"axes": ["roll", "pitch"], "lidar_offset": [c_roll, c_pitch, c_yaw], "warmup": 50}``):
 the ICP's mean rotation error on the fit pairs. Prediction removes the estimate from each
 sequence's rotations, and the sigma map is fitted to the errors left after it. The first ``warmup``
@@ -45,7 +45,7 @@ pairs of a sequence, which the estimate has not reached, keep the bias: on the e
 is fitted without them, and they get a factor of their own, ``"warmup_scale": [k_roll, k_pitch, k_yaw]``
 (>= 1; :func:`fit_calibration`).
 
-The turn term (:mod:`transfusionodom.turn_rate`, ``calibration.turn_axes``): rotation errors grow with
+The turn term (:mod:`transfusionodom.uncertainty.turn_rate`, ``calibration.turn_axes``): rotation errors grow with
 the pair's yaw, which neither the raw sigma nor the ICP's sees, so the calibrated variance also gets
 ``(kappa_a psi)^2`` (``"turn_scale": [k_x, ..., k_yaw]``, ``psi`` the pair's predicted yaw in rad),
 ``kappa`` fitted on the training sequences that turn most. :meth:`Calibration.apply_log_var` then needs
@@ -61,9 +61,9 @@ from typing import Optional
 
 import numpy as np
 
-from transfusionodom.bias import ROTATION_AXES, RotationBias, add_icp_errors, fit_rotation_bias
+from transfusionodom.uncertainty.bias import ROTATION_AXES, RotationBias, add_icp_errors, fit_rotation_bias
 from transfusionodom.errors import UserError
-from transfusionodom.turn_rate import check_scale, fit_turn_scale, pair_yaw, turn_var
+from transfusionodom.uncertainty.turn_rate import check_scale, fit_turn_scale, pair_yaw, turn_var
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 FAMILIES = ("gaussian", "laplace")
@@ -270,7 +270,7 @@ class Calibration:
 
     def correct(self, rel: np.ndarray, theta_lidar: Optional[np.ndarray]) -> np.ndarray:
         """One sequence's relative poses (N, 4, 4) in order, with the gyro-bias estimate removed
-        (:mod:`transfusionodom.bias`) when the calibration has one and the LiDAR prior's rotations
+        (:mod:`transfusionodom.uncertainty.bias`) when the calibration has one and the LiDAR prior's rotations
         (N, 3) are given (None: an ONNX model or no prior; ``rel`` unchanged)."""
         if theta_lidar is None or not self.rotation_bias.active:
             return rel
@@ -324,7 +324,7 @@ class Calibration:
         ``icp_sigma`` (..., 6): the ICP's Gauss-Newton sigmas of the same pairs, needed when
         :attr:`needs_icp`. ``warm`` (...,) bool: the pairs the bias estimate has not reached
         (:meth:`warm_rows`), whose rotation sigmas get :attr:`warmup_scale`. ``yaw`` (...,): the pairs'
-        predicted yaw (rad, :func:`~transfusionodom.turn_rate.pair_yaw`), needed when :attr:`needs_yaw`."""
+        predicted yaw (rad, :func:`~transfusionodom.uncertainty.turn_rate.pair_yaw`), needed when :attr:`needs_yaw`."""
         if icp_sigma is not None and not isinstance(icp_sigma, np.ndarray):
             icp_sigma = icp_sigma.detach().cpu().double().numpy()
         if yaw is not None and not isinstance(yaw, np.ndarray):
@@ -431,9 +431,9 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     ICP's Gauss-Newton sigmas (N, 6) (None without the prior), (N,) True for the pairs the bias
     estimate has not reached (the first ``warmup`` of each sequence; all False without an estimate)
     and (N,) the predicted yaw (rad; the turn term's feature). ``lidar_offset``: the ICP's rotation
-    offset measured elsewhere (:func:`transfusionodom.bias.icp_offsets`), else from these pairs.
+    offset measured elsewhere (:func:`transfusionodom.uncertainty.bias.icp_offsets`), else from these pairs.
     ``icp_stats``: a dict that receives the ICP's per-sequence error sums of these pairs
-    (:func:`transfusionodom.bias.icp_errors_by_sequence`'s, from the ICP the model ran: no second pass).
+    (:func:`transfusionodom.uncertainty.bias.icp_errors_by_sequence`'s, from the ICP the model ran: no second pass).
 
     ``pairs``: a dataset of window-of-1 dicts with ``inputs``, ``f2f``, ``seq`` and ``start`` (a
     :class:`~transfusionodom.data.windows.SequencePairs`, a concatenation of them, or the trainer's
@@ -441,7 +441,7 @@ def pair_errors_and_sigmas(module, pairs, batch_size: int = 32, device: str = "c
     LiDAR frame), after the bias estimate, which runs along each sequence in order.
     """
     from transfusionodom.interpret.uncertainty import pair_errors
-    from transfusionodom.predict import model_pair_fn, predict_pairs
+    from transfusionodom.inference.predict import model_pair_fn, predict_pairs
 
     if not len(pairs):
         return np.zeros((0, 6)), np.zeros((0, 6)), RotationBias(), None, np.zeros(0, bool), np.zeros(0)
@@ -565,12 +565,12 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
 
     ``method`` / ``bins`` default to the module's ``calibration.method`` / ``calibration.bins``;
     ``family`` (variance_scale) to the loss' distance: ``gaussian`` for ``l2``, ``laplace`` for ``l1``.
-    ``turn_pairs``: pairs with turns (the trainer's :func:`~transfusionodom.turn_rate.turning_sequences`
+    ``turn_pairs``: pairs with turns (the trainer's :func:`~transfusionodom.uncertainty.turn_rate.turning_sequences`
     of the training pairs) on which the turn term's ``kappa`` of ``calibration.turn_axes`` is fitted
     against a first map; the map is then refitted with the term's variance taken out. None or empty:
     no turn term. ``offsets_from_pairs``: ``pairs`` are every pair the ICP's offsets are measured on
     (``fit_on=train+val``): the rotation offset of the gyro-bias estimate and ``sequence_var`` come from
-    the ICP the model runs on them (as :func:`transfusionodom.bias.icp_offsets` would give, without its
+    the ICP the model runs on them (as :func:`transfusionodom.uncertainty.bias.icp_offsets` would give, without its
     second pass); ``lidar_offset`` and ``sequence_var`` are then ignored."""
     ccfg = module.cfg.calibration
     if family is None:
@@ -580,7 +580,7 @@ def calibrate_module(module, pairs, sequences=(), family: Optional[str] = None, 
                                                           lidar_offset=None if offsets_from_pairs else lidar_offset,
                                                           icp_stats=stats)
     if stats:
-        from transfusionodom.bias import axis_indices, shared_error_var
+        from transfusionodom.uncertainty.bias import axis_indices, shared_error_var
 
         sequence_var = shared_error_var(stats, axis_indices(bias.axes)) if len(stats) >= 3 else None
     if not len(e):
@@ -619,7 +619,7 @@ def write_calibrated(ckpt_path: str | Path, calibration: Calibration, out: str |
     import torch
 
     from transfusionodom.fsutil import atomic_path
-    from transfusionodom.train.checkpoints import read_checkpoint
+    from transfusionodom.training.checkpoints import read_checkpoint
 
     ckpt = read_checkpoint(ckpt_path)
     ckpt["calibration"] = calibration.to_dict()
@@ -642,11 +642,11 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     ``bin_quantile``: the isotonic bins' quantile (default the checkpoint's ``calibration.bin_quantile``)."""
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.bias import icp_offsets
-    from transfusionodom.predict import load_module, sequence_pairs
+    from transfusionodom.uncertainty.bias import icp_offsets
+    from transfusionodom.inference.predict import load_module, sequence_pairs
 
     module = load_module(checkpoint)
-    from transfusionodom.turn_rate import turning_pairs
+    from transfusionodom.uncertainty.turn_rate import turning_pairs
 
     if bin_quantile is not None:
         module.cfg.calibration.bin_quantile = float(bin_quantile)

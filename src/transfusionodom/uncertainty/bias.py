@@ -160,8 +160,8 @@ def icp_errors_by_sequence(pairs, fov: tuple[float, float], batch_size: int = 64
     from torch.utils.data import DataLoader
 
     from transfusionodom.data.windows import collate_windows
-    from transfusionodom.model.lidar_prior import projective_icp
-    from transfusionodom.train.module import flatten_inputs
+    from transfusionodom.model.priors.icp import projective_icp
+    from transfusionodom.training.module import flatten_inputs
 
     out: dict[str, tuple] = {}
     with torch.no_grad():

@@ -109,7 +109,7 @@ def projective_icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fo
     ``with_sigma``: also (N, 6) the Gauss-Newton standard deviations of the last iteration, the
     square roots of the diagonal of ``var(r) (sum_p J J^T)^-1`` over its inlier pixels (m, rad):
     large where the scene leaves an axis unconstrained. They feed the sigma calibration
-    (:mod:`transfusionodom.calibration`), not the head."""
+    (:mod:`transfusionodom.uncertainty.calibration`), not the head."""
     with torch.no_grad(), torch.autocast(vertex.device.type, enabled=False):
         motion, sigma = _icp(vertex.float(), normal.float(), fov_up, fov_down, iterations)
     return (motion, sigma) if with_sigma else motion

@@ -13,7 +13,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from transfusionodom.importers.layout import staged
+from transfusionodom.io.importers.layout import staged
 from transfusionodom.io.clouds import read_txt
 from transfusionodom.io.kitti_raw import cam0_poses, read_raw_drive
 

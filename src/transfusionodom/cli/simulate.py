@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .simulate import simulate
+    from transfusionodom.sim.simulate import simulate
 
     meta = simulate(args.out, seqs=args.seqs, frames=args.frames, seed=args.seed, preset=args.preset,
                     lidar=args.lidar, camera=args.camera, workers=args.workers, overwrite=args.overwrite,

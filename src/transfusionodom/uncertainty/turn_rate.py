@@ -1,6 +1,6 @@
 """The calibration's turn term: rotation errors that grow with the pair's yaw (issue 17).
 
-A sigma map fitted on held-out pairs (:mod:`transfusionodom.calibration`) reads the raw sigma (and the
+A sigma map fitted on held-out pairs (:mod:`transfusionodom.uncertainty.calibration`) reads the raw sigma (and the
 ICP's), and neither grows in a sharp turn, while the rotation errors do. Measured on the fused model of
 dev seed 5151 (300 steps; map fitted on world 16, z = error / calibrated sigma): z's RMS on yaw is
 0.93-1.08 on the pairs turning by less than 20 mrad, 2.01 at 30-50 mrad a pair and 2.33 beyond (its 16
@@ -21,7 +21,7 @@ pair, the ICP's rotation in a turn). ``kappa`` is fitted by maximum likelihood w
 (:func:`turning_sequences`, ``calibration.turn_pairs`` of them): they have the turns, and the ratio of
 the errors in a turn to the others transfers (yaw's z RMS beyond 30 mrad: 2.01 on the training worlds,
 2.20 on unseen ones) while their level does not (``c`` takes it). The map is then fitted on the
-validation pairs with the term's variance taken out (``explained`` in :func:`~transfusionodom.calibration.fit_calibration`),
+validation pairs with the term's variance taken out (``explained`` in :func:`~transfusionodom.uncertainty.calibration.fit_calibration`),
 so a validation set with turns does not count them twice.
 """
 
@@ -105,7 +105,7 @@ def turning_sequences(pairs, max_pairs: int) -> list:
 
 def turning_pairs(pairs, max_pairs: int):
     """:func:`turning_sequences` as one dataset (a ``ConcatDataset``), or None when none is chosen:
-    the ``turn_pairs`` of :func:`transfusionodom.calibration.calibrate_module`."""
+    the ``turn_pairs`` of :func:`transfusionodom.uncertainty.calibration.calibrate_module`."""
     from torch.utils.data import ConcatDataset
 
     chosen = turning_sequences(pairs, max_pairs)

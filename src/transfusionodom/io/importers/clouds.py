@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
-from transfusionodom.importers.layout import oxts_lines_from_imu, stamp_line, staged
+from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
 from transfusionodom.io.clouds import SCAN_SUFFIXES, read_scan
 
 IMU_COLUMNS = ("t", "ax", "ay", "az", "wx", "wy", "wz")
