@@ -310,3 +310,36 @@ def cam_from_velo(T_velo: np.ndarray, Tr: np.ndarray) -> np.ndarray:
     T_velo = np.asarray(T_velo, dtype=np.float64)
     Tr = np.asarray(Tr, dtype=np.float64)
     return Tr @ T_velo @ np.linalg.inv(Tr)
+
+
+# --------------------------------------------------------------------------- NumPy (float64)
+# The data, evaluation and uncertainty code works in NumPy; these wrap the torch functions above
+# so that there is one implementation of each formula.
+
+
+def np_hat(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> skew matrices (..., 3, 3), float64 (:func:`hat`)."""
+    return hat(torch.as_tensor(np.asarray(v, dtype=np.float64))).numpy()
+
+
+def np_so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) -> rotation matrices (..., 3, 3), float64 (:func:`so3_exp`)."""
+    return so3_exp(torch.as_tensor(np.asarray(phi, dtype=np.float64))).numpy()
+
+
+def np_se3_log(T: np.ndarray) -> np.ndarray:
+    """Transforms (..., 4, 4) -> twists ``[rho, phi]`` (..., 6), float64 (:func:`se3_log`)."""
+    return se3_log(torch.as_tensor(np.asarray(T, dtype=np.float64))).numpy()
+
+
+def np_pose_from_euler(c: np.ndarray) -> np.ndarray:
+    """``[x, y, z, roll, pitch, yaw]`` (..., 6) -> transforms (..., 4, 4), float64."""
+    c = torch.as_tensor(np.asarray(c, dtype=np.float64))
+    return pose_from_representation(c[..., :3], c[..., 3:], "euler").numpy()
+
+
+def small_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3): the vee of the antisymmetric part, ``0.5 (R - R^T)^vee``
+    (the rotation vector to first order; exact direction, sin(theta) magnitude)."""
+    R = np.asarray(R)
+    return 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
