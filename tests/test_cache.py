@@ -15,7 +15,8 @@ from transfusionodom.config import load_config
 from transfusionodom.errors import UserError
 from transfusionodom.io import formats
 from transfusionodom.io.sources import DataWarning, open_sequence
-from transfusionodom.preprocess.cache import imu_windows, load_cache, preprocess
+from transfusionodom.preprocess.cache import load_cache, preprocess
+from transfusionodom.preprocess.frames import imu_windows
 from transfusionodom.preprocess.manifest import MANIFEST, read_manifest
 from transfusionodom.preprocess.imu_image import resample_imu, savgol_filter_stream
 from transfusionodom.preprocess.normals import normals

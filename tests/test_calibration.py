@@ -243,7 +243,7 @@ def test_old_checkpoint_loads_uncalibrated_and_calibrated_one_loads_weights_only
 
 def _random_rel(rng, n):
     c = np.concatenate([rng.normal([1.0, 0.05, 0.0], 0.1, size=(n, 3)), rng.normal(0, 0.05, size=(n, 3))], 1)
-    return covariance.pose_from_components(c)
+    return geometry.np_pose_from_euler(c)
 
 
 def test_adjoint_moves_a_right_perturbation_across_a_pose():
@@ -265,7 +265,7 @@ def test_propagation_matches_monte_carlo_sampling_of_the_chain():
     P = covariance.propagate(rel, var)
     c = pose_components(rel)                                   # (n, 6)
     noisy = c[None] + rng.normal(size=(samples, n, 6)) * np.sqrt(var)[None]
-    chains = geometry.chain(covariance.pose_from_components(noisy))       # (S, n+1, 4, 4)
+    chains = geometry.chain(geometry.np_pose_from_euler(noisy))       # (S, n+1, 4, 4)
     mean = geometry.chain(rel)
     xi = geometry.se3_log(torch.as_tensor(np.linalg.inv(mean[-1])[None] @ chains[:, -1])).numpy()
     emp = np.cov(xi.T)
@@ -295,7 +295,7 @@ def test_propagation_with_a_constant_error_per_sequence_matches_monte_carlo():
     c = pose_components(rel)
     noisy = c[None] + rng.normal(size=(samples, n, 6)) * np.sqrt(var)[None] \
         + rng.normal(size=(samples, 1, 6)) * np.sqrt(bias)[None, None]
-    chains = geometry.chain(covariance.pose_from_components(noisy))
+    chains = geometry.chain(geometry.np_pose_from_euler(noisy))
     mean = geometry.chain(rel)
     xi = geometry.se3_log(torch.as_tensor(np.linalg.inv(mean[-1])[None] @ chains[:, -1])).numpy()
     emp = np.cov(xi.T)

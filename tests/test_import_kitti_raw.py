@@ -14,7 +14,7 @@ from transfusionodom.cli import main
 from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.kitti_calib import _TR_BY_DATE
 from transfusionodom.io.sources import open_sequence
-from transfusionodom.sim.writer import mercator_latlon
+from transfusionodom.io.writers import mercator_latlon
 
 REAL = SHARED / "data" / "kitti-raw" / "2011_09_26" / "2011_09_26_drive_0048_sync"
 DATE = "2011_09_26"

@@ -167,43 +167,45 @@ def test_missing_modality_and_ground_truth_are_refused(data, tmp_path):
 
 def test_normaliser_is_fitted_on_the_training_split_only(data):
     cfg, c = data
-    from transfusionodom.data import TFOdomDataModule
+    from transfusionodom.data import CacheSplits, build_data
 
-    dm = TFOdomDataModule(cfg)
+    dm = CacheSplits(cfg)
     dm.setup()
     want = fit_normalizer([c["00"], c["01"]])
     np.testing.assert_allclose(dm.normalization_stats["mean"], want.mean)
     np.testing.assert_allclose(dm.normalization_stats["std"], want.std)
     other = fit_normalizer([c["02"]])
     assert not np.allclose(other.mean, want.mean)
-    batch = next(iter(dm.train_dataloader()))
+    data, stats = build_data(cfg)
+    assert stats == dm.normalization_stats
+    batch = next(iter(data.train_dataloader()))
     assert batch["inputs"]["vertex"].shape == (2, 3, 6, 8, 48)
     assert batch["inputs"]["imu"].shape == (2, 3, 1, 8, 48)
     assert batch["valid"].all()                                  # invalid windows left out of training
     assert set(dm.train_seqs) == {"00", "01"} and dm.val_set.stride == 3
-    val = next(iter(dm.val_dataloader()))
+    val = next(iter(data.val_dataloader()[0]))
     assert set(val["seq"]) == {"02"}
     # given stats (from a checkpoint) win over fitting
-    dm2 = TFOdomDataModule(cfg, normalization_stats=other.to_dict())
+    dm2 = CacheSplits(cfg, normalization_stats=other.to_dict())
     dm2.setup()
     np.testing.assert_allclose(dm2.normalization_stats["mean"], other.mean)
     # the stats travel in the data module's state
-    dm3 = TFOdomDataModule(cfg)
+    dm3 = CacheSplits(cfg)
     dm3.load_state_dict(dm2.state_dict())
     dm3.setup()
     np.testing.assert_allclose(dm3.normalization_stats["std"], other.std)
-    pl = dm.predict_dataloader()
-    assert len(pl) == 1 and len(pl[0].dataset) == 11
+    pl = [dm.pairs_dataset(s) for s in dm.val_seqs]
+    assert len(pl) == 1 and len(pl[0]) == 11
 
 
 def test_data_module_refuses_a_stale_cache(data):
     cfg, _ = data
-    from transfusionodom.data import TFOdomDataModule
+    from transfusionodom.data import CacheSplits
 
     stale = load_config(None, [f"data.root={cfg.data.root}", f"data.cache={cfg.data.cache}",
                                "preprocess.height=16", "preprocess.width=48"])
     with pytest.raises(UserError, match="re-run `tfodom preprocess`"):
-        TFOdomDataModule(stale).setup()
+        CacheSplits(stale).setup()
 
 
 def test_ensure_cache_builds_a_missing_cache(tmp_path):
@@ -218,7 +220,7 @@ def test_ensure_cache_builds_a_missing_cache(tmp_path):
 
 
 def test_bench_loader_reports_pairs_per_second(data):
-    from transfusionodom.data import bench_loader
+    from transfusionodom.bench.loader import bench_loader
 
     cfg, _ = data
     rate = bench_loader(cfg.data.cache, window=3, batch_size=2, seconds=0.5, max_batches=5)

@@ -10,33 +10,31 @@ trained checkpoint on real pairs.
 
 from __future__ import annotations
 
+import copy
 import os
 import time
 from typing import Callable
 
 import torch
 
+from transfusionodom import geometry
+from transfusionodom.bench.timing import time_calls, upper_median
+from transfusionodom.config import load_config
+from transfusionodom.data.windows import collate_windows
+from transfusionodom.inference import predict
+from transfusionodom.model.info import example_inputs, model_info
+from transfusionodom.model.network import model_from_config, optimize_for_inference
+from transfusionodom.precision import cpu_info, matmul_gflops
+
+
 def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1, budget_s: float = 15.0) -> float:
-    """Median seconds of ``repeats`` calls after ``warmup``; stops repeating once the timed calls
-    took ``budget_s`` (so that a slow mode on a slow machine cannot take minutes)."""
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-        if sum(ts) >= budget_s:
-            break
-    ts.sort()
-    return ts[len(ts) // 2]
+    """Median seconds of ``repeats`` calls after ``warmup``, at most ``budget_s`` of them (:func:`time_calls`)."""
+    return upper_median(time_calls(fn, repeats, warmup, budget_s))
 
 
 def matmul_figures(repeats: int = 5) -> dict[str, dict]:
     """GFLOP/s of a matrix product in float32 (4096^2) and bfloat16 (4096^2 where the CPU runs it
     natively, else 512^2 with one repetition: an emulated 4096^2 product takes minutes)."""
-    from transfusionodom.precision import cpu_info, matmul_gflops
-
     n_bf16, r_bf16 = (4096, repeats) if cpu_info().native_bf16 else (512, 1)
     return {"gflops": {"fp32": round(matmul_gflops(torch.float32, 4096, repeats), 1),
                        "bf16": round(matmul_gflops(torch.bfloat16, n_bf16, r_bf16), 1)},
@@ -45,8 +43,6 @@ def matmul_figures(repeats: int = 5) -> dict[str, dict]:
 
 def timed_dtypes(precision: str = "auto") -> tuple[tuple[str, ...], dict[str, str]]:
     """``--precision`` -> (number formats to time, {format: why it is skipped})."""
-    from transfusionodom.precision import cpu_info
-
     if precision == "all":
         return ("fp32", "bf16"), {}
     if precision in ("fp32", "bf16"):
@@ -79,8 +75,6 @@ def _autocast(enabled: bool):
 
 
 def _inputs(cfg, batch: int, channels_last: bool) -> dict[str, torch.Tensor]:
-    from transfusionodom.model.info import example_inputs
-
     return example_inputs(cfg, batch=batch, channels_last=channels_last)
 
 
@@ -129,10 +123,6 @@ def bench_model_config(name: str, batches=(1, 8, 16), train_batch: int = 0, comp
                        matmul: dict | None = None) -> dict:
     """All model timings for one config (see the module docstring). ``precision``: as ``--precision``;
     ``matmul``: :func:`matmul_figures` of this run (measured here when not given)."""
-    from transfusionodom.config import load_config
-    from transfusionodom.model.info import model_info
-    from transfusionodom.model.network import model_from_config, optimize_for_inference
-
     cfg = load_config(name)
     dtypes, skipped = timed_dtypes(precision)
     matmul = matmul or matmul_figures()
@@ -226,8 +216,6 @@ def _bench_forward(model, cfg, mode: dict, batches, repeats: int, timing: dict) 
 
 
 def _bench_train(cfg, base, mode: dict, batch: int, repeats: int, timing: dict) -> dict:
-    import copy
-
     gflop, log, name = timing["gflop"], timing["log"], timing["name"]
     model = copy.deepcopy(base).train()
     if mode["channels_last"]:
@@ -283,10 +271,6 @@ def bf16_accuracy(checkpoint: str, data: str, seqs: list[str], pairs: int = 256,
     sum angle(R_fp32)`` for rotation, and, for scale, the fp32 model's own error against ground
     truth measured the same way.
     """
-    from transfusionodom import geometry
-    from transfusionodom.inference import predict
-    from transfusionodom.data.windows import collate_windows
-
     module = predict.load_module(checkpoint)
     fp32, bf16 = predict.model_pair_fn(module), predict.model_pair_fn(module, precision="bf16")
     sets = predict.sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs),

@@ -14,7 +14,7 @@ import sys
 
 # name -> (module, one-line help). Order is the order of the data flow.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "import": ("transfusionodom.io.importers", "bring real recordings in: a KITTI raw drive, a ROS bag, a point-cloud folder"),
+    "import": ("transfusionodom.cli.import_recordings", "bring real recordings in: a KITTI raw drive, a ROS bag, a point-cloud folder"),
     "inspect": ("transfusionodom.io.dataset_info", "one screen on a dataset: frames, duration, path, scans, IMU, ground truth"),
     "simulate": ("transfusionodom.cli.simulate", "simulate LiDAR/IMU/camera sequences in KITTI layout"),
     "scan": ("transfusionodom.cli.scan", "project one scan (.bin, .pcd, .ply) to vertex/range/normal maps"),

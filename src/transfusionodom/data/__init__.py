@@ -5,8 +5,8 @@
     collate_windows(items)                  the batch dict (also passes pre-batched dicts through)
     relative_targets(poses, start, window)  f2f, f2g of a window
     fit_normalizer(seqs)                    IMU statistics of the training split
-    TFOdomDataModule(cfg)                   Lightning data module; ensure_cache(cfg) builds the cache
-    bench_loader(cache_dir)                 pairs/s from the cache
+    CacheSplits(cfg)                        train / val datasets of the cache; ensure_cache(cfg) builds the cache
+    WindowData / build_data(cfg)            the Lightning data module (data.loaders)
 """
 
 from transfusionodom.data.windows import (
@@ -19,17 +19,17 @@ from transfusionodom.data.windows import (
 
 
 def __getattr__(name):
-    # the data module pulls in lightning: import it only when asked for
-    if name in ("TFOdomDataModule", "ensure_cache"):
+    # the cache splits and the data module pull in the pre-processing: import them only when asked for
+    if name in ("CacheSplits", "ensure_cache"):
         from transfusionodom.data import datamodule
 
         return getattr(datamodule, name)
-    if name == "bench_loader":
-        from transfusionodom.bench.loader import bench_loader
+    if name in ("WindowData", "build_data"):
+        from transfusionodom.data import loaders
 
-        return bench_loader
+        return getattr(loaders, name)
     raise AttributeError(name)
 
 
-__all__ = ["SequencePairs", "TFOdomDataModule", "WindowDataset", "bench_loader", "collate_windows",
+__all__ = ["CacheSplits", "SequencePairs", "WindowData", "WindowDataset", "build_data", "collate_windows",
            "ensure_cache", "fit_normalizer", "relative_targets"]

@@ -1,64 +1,42 @@
-"""The Lightning data module: cache -> train / val window loaders, with the IMU normaliser of the train split.
+"""The cached train / val splits of a config, with the IMU normaliser of the train split.
 
-    dm = TFOdomDataModule(cfg)            # reads only the cache (cfg.data.cache or the default key folder)
-    dm.setup()
-    dm.normalization_stats                # {"mean": [6], "std": [6], "channels": [...]}: store it with the model
-    dm.train_dataloader(); dm.val_dataloader(); dm.predict_dataloader()   # one SequencePairs loader per val seq
+    splits = CacheSplits(cfg)             # reads only the cache (cfg.data.cache or the default key folder)
+    splits.setup()
+    splits.train_set, splits.val_set      # WindowDatasets (training stride cfg.data.stride; val stride = window)
+    splits.normalization_stats            # {"mean": [6], "std": [6], "channels": [...]}: store it with the model
+    splits.pairs_dataset(seq)             # every pair of one cached sequence (prediction)
 
-The cache is never built implicitly; :func:`ensure_cache` does that on request.
+The one Lightning data module over these datasets is :class:`~transfusionodom.data.loaders.WindowData`
+(:func:`~transfusionodom.data.loaders.build_data`). The cache is never built implicitly; :func:`ensure_cache`
+does that on request.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import lightning as L
-import torch
-from torch.utils.data import DataLoader
-
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
-from transfusionodom.preprocess.cache import load_cache, preprocess
-from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh, read_manifest
-from transfusionodom.preprocess.imu_image import ImuNormalizer
-from transfusionodom.data.windows import (SequencePairs, WindowDataset, collate_windows, fit_normalizer,
-                                          tune_malloc, worker_init)
+from transfusionodom.preprocess.cache import ensure_cache as ensure_seqs_cache
+from transfusionodom.preprocess.cache import load_cache
+from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_input_size
+from transfusionodom.preprocess.manifest import cache_dir_for, read_manifest
+from transfusionodom.data.windows import SequencePairs, WindowDataset, fit_normalizer, tune_malloc
 
 
 def ensure_cache(cfg, workers: int = 1, progress: bool = True, rebuild: bool = False) -> Path:
-    """Build (or complete) the cache of ``cfg`` for its train + val sequences; returns its folder.
-    A stale cache is refused unless ``rebuild`` (:func:`~transfusionodom.preprocess.cache.preprocess`)."""
-    out = cache_dir_for(cfg)
-    seqs = list(dict.fromkeys([*cfg.data.train_seqs, *cfg.data.val_seqs]))
-    if not is_fresh(out, cfg, _present(out, seqs)) or not set(seqs) <= _known(out):
-        preprocess(cfg, out, seqs, workers=workers, progress=progress, rebuild=rebuild)
-    return out
-
-
-def _known(out: Path) -> set[str]:
-    try:
-        m = read_manifest(out)
-    except UserError:
-        return set()
-    return set(m["sequences"]) | set(m.get("skipped", []))
-
-
-def _present(out: Path, seqs) -> list[str]:
-    try:
-        have = read_manifest(out)["sequences"]
-    except UserError:
-        return list(seqs)
-    return [s for s in seqs if s in have]
+    """Build (or complete) the cache of ``cfg`` for its train + val sequences; returns its folder
+    (:func:`transfusionodom.preprocess.cache.ensure_cache`)."""
+    return ensure_seqs_cache(cfg, [*cfg.data.train_seqs, *cfg.data.val_seqs], workers=workers, progress=progress,
+                             rebuild=rebuild)
 
 
 def imu_image_size(cfg) -> tuple[int, int]:
     """(H, W) of the IMU input the network reads (preprocess.imu_image.imu_input_size)."""
-    from transfusionodom.preprocess.imu_image import imu_input_size
-
     return imu_input_size(cfg)
 
 
-class TFOdomDataModule(L.LightningDataModule):
+class CacheSplits:
     """Windows of ``cfg.data.window`` pairs from the cache; training windows every ``cfg.data.stride`` pairs.
 
     Validation windows do not overlap (stride = window). Windows with a pair the IMU
@@ -75,7 +53,6 @@ class TFOdomDataModule(L.LightningDataModule):
 
     def __init__(self, cfg, normalization_stats: dict | None = None, cache_dir: str | Path | None = None,
                  check_sources: bool = True):
-        super().__init__()
         self.cfg = cfg
         self.cache_dir = Path(cache_dir) if cache_dir else cache_dir_for(cfg)
         self.check_sources = check_sources
@@ -84,8 +61,6 @@ class TFOdomDataModule(L.LightningDataModule):
         self.train_set: WindowDataset | None = None
         self.val_set: WindowDataset | None = None
         self.cached = {}
-
-    # ------------------------------------------------------------------ setup
 
     def _split(self, names, skipped) -> list[str]:
         out = []
@@ -143,25 +118,6 @@ class TFOdomDataModule(L.LightningDataModule):
             self._stats = state["normalization_stats"]
             self.normalizer = ImuNormalizer.from_dict(self._stats)
 
-    # ------------------------------------------------------------------ loaders
-
-    def _loader(self, ds, shuffle: bool, drop_last: bool = False, batch_size: int | None = None) -> DataLoader:
-        nw = int(self.cfg.data.num_workers)
-        return DataLoader(ds, batch_size=batch_size or int(self.cfg.optim.batch_size), shuffle=shuffle,
-                          num_workers=nw, collate_fn=collate_windows, drop_last=drop_last,
-                          worker_init_fn=worker_init if nw else None,
-                          persistent_workers=nw > 0, pin_memory=torch.cuda.is_available())
-
-    def train_dataloader(self) -> DataLoader:
-        self.setup()
-        if self.train_set is None:
-            raise UserError("no training sequences (data.train_seqs)")
-        return self._loader(self.train_set, shuffle=True, drop_last=len(self.train_set) > int(self.cfg.optim.batch_size))
-
-    def val_dataloader(self) -> DataLoader | list:
-        self.setup()
-        return [] if self.val_set is None else self._loader(self.val_set, shuffle=False)
-
     def pairs_dataset(self, seq: str) -> SequencePairs:
         """Every pair of one cached sequence (W = 1 samples), for prediction."""
         self.setup()
@@ -171,8 +127,3 @@ class TFOdomDataModule(L.LightningDataModule):
                              normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
                              imu_channels=int(self.cfg.preprocess.imu_channels),
                              batched=int(self.cfg.data.num_workers) == 0)
-
-    def predict_dataloader(self) -> list[DataLoader]:
-        """One in-order loader of every pair per validation sequence (``self.val_seqs``)."""
-        self.setup()
-        return [self._loader(self.pairs_dataset(s), shuffle=False) for s in self.val_seqs]

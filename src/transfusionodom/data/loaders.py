@@ -6,7 +6,8 @@ continues mid-epoch with the very next batch.
 - :class:`ResumableLoader`: a DataLoader with that sampler and ``state_dict`` / ``load_state_dict``.
 - :class:`LoaderPosition`: the callback that keeps the loader's position current.
 - :func:`get_rng_state` / :func:`set_rng_state`: torch, NumPy and Python RNG as plain containers.
-- :class:`WindowData` / :func:`build_data`: the LightningDataModule over the project's cache.
+- :class:`WindowData`: the one LightningDataModule (resumable, rank-sharded loaders over given datasets);
+  :func:`build_data` makes it from the project's cache (:class:`~transfusionodom.data.datamodule.CacheSplits`).
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from transfusionodom.config import Config
+from transfusionodom.data.datamodule import CacheSplits, ensure_cache
+from transfusionodom.data.windows import collate_windows
 from transfusionodom.errors import UserError
 
 
@@ -222,24 +225,20 @@ def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1,
     """The project's cache and datasets for ``cfg`` -> (:class:`WindowData`, IMU normalisation stats).
 
     Builds (or refreshes) the pre-processing cache of the train + val sequences first
-    (:func:`transfusionodom.data.ensure_cache`). ``norm_stats`` (from a checkpoint) replaces the
+    (:func:`transfusionodom.data.datamodule.ensure_cache`); the datasets are those of
+    :class:`~transfusionodom.data.datamodule.CacheSplits`. ``norm_stats`` (from a checkpoint) replaces the
     statistics fitted on the training split. A cache made with another config or from changed inputs
     is refused unless ``rebuild_cache``.
     """
-    from torch.utils.data import ConcatDataset
-
-    from transfusionodom.data.datamodule import TFOdomDataModule, ensure_cache
-    from transfusionodom.data.windows import collate_windows
-
     cache = ensure_cache(cfg, workers=workers, rebuild=rebuild_cache)
-    dm = TFOdomDataModule(cfg, normalization_stats=norm_stats, cache_dir=cache)
+    dm = CacheSplits(cfg, normalization_stats=norm_stats, cache_dir=cache)
     dm.setup()
     if dm.train_set is None:
         raise UserError("no training sequences left (data.train_seqs)", cache)
     pairs = [dm.pairs_dataset(s) for s in dm.val_seqs]
     val_pairs = ConcatDataset(pairs) if pairs else None
     # every training pair (views of the cached arrays): calibration.fit_on=train+val, and the ICP's
-    # rotation offset of the gyro-bias estimate (train.trainer.offset_pairs)
+    # rotation offset of the gyro-bias estimate (training.trainer.offset_pairs)
     train_pairs = ConcatDataset([dm.pairs_dataset(s) for s in dm.train_seqs]) if dm.train_seqs else None
     data = WindowData(dm.train_set, dm.val_set, val_pairs, batch_size=int(cfg.optim.batch_size), seed=cfg.seed,
                       num_workers=int(cfg.data.num_workers), collate_fn=collate_windows,

@@ -17,12 +17,12 @@ the LiDAR frame with the sequence's ``Tr``, the same as ``tfodom predict``) and
 ``PRED_DIR/NN_time.txt`` (one line per frame: seconds spent on that frame), and a summary
 ``PRED_DIR/baseline_NAME.json`` (options, per-sequence frame count and timing).
 
-All functions below work on arrays in the LiDAR frame; only :func:`run` touches files.
+All functions below work on arrays in the LiDAR frame; only :func:`write_baseline` touches files.
+The command's options live in :mod:`transfusionodom.cli.baseline`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -31,6 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import write_text
+from transfusionodom.geometry import cam_from_velo, np_so3_exp
+from transfusionodom.io.formats import write_poses
+from transfusionodom.io.kitti import _drive_table, _find_drive, read_datetimes
+from transfusionodom.io.sources import list_sequences, open_sequence
 
 BASELINES = ("kiss-icp", "imu", "zero", "constant-velocity")
 GRAVITY = 9.81                                       # m/s^2
@@ -53,14 +58,6 @@ def constant_velocity(first_f2f: np.ndarray, n: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- IMU strapdown
-def _so3_exp(phi: np.ndarray) -> np.ndarray:
-    import torch
-
-    from transfusionodom.geometry import so3_exp
-
-    return so3_exp(torch.as_tensor(np.asarray(phi, dtype=np.float64))).numpy()
-
-
 def strapdown(t: np.ndarray, f: np.ndarray, w: np.ndarray, R0: np.ndarray, p0: np.ndarray,
               v0: np.ndarray, gravity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integrate specific force and angular rate (body frame) into world orientation, velocity, position.
@@ -80,7 +77,7 @@ def strapdown(t: np.ndarray, f: np.ndarray, w: np.ndarray, R0: np.ndarray, p0: n
     """
     t = np.asarray(t, dtype=np.float64)
     dt = np.diff(t)                                              # (K-1,)
-    dR = _so3_exp(0.5 * (w[:-1] + w[1:]) * dt[:, None])          # (K-1, 3, 3)
+    dR = np_so3_exp(0.5 * (w[:-1] + w[1:]) * dt[:, None])          # (K-1, 3, 3)
     R = np.empty((len(t), 3, 3))
     R[0] = R0
     for k in range(len(dt)):
@@ -160,8 +157,6 @@ def oxts_attitude_at_first_scan(imu_root: Path, seq: str) -> tuple[float, float]
     ``velodyne_points/timestamps.txt`` for the first scan's time). Both the simulator and
     KITTI raw write it.
     """
-    from transfusionodom.io.kitti import _drive_table, _find_drive, read_datetimes
-
     try:
         table = _drive_table(imu_root)
     except UserError:
@@ -252,9 +247,6 @@ def detect_sensor(data: Path) -> str:
     return "hdl64"
 
 
-_detect_sensor = detect_sensor   # old name, kept for callers
-
-
 def run_baseline(name: str, seq, opts: KissOptions | None = None,
                  gravity=(0.0, 0.0, -GRAVITY)) -> tuple[np.ndarray, np.ndarray]:
     """Poses (N, 4, 4) in the LiDAR frame of frame 0 and per-frame seconds (N,) for one Sequence."""
@@ -283,26 +275,6 @@ def run_baseline(name: str, seq, opts: KissOptions | None = None,
     return poses, secs
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("name", choices=BASELINES, help="which baseline")
-    p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout, e.g. tfodom simulate output)")
-    p.add_argument("--seqs", nargs="*", default=None, help="sequences (default: all under --data)")
-    p.add_argument("--out", required=True, type=Path, help="prediction folder (NN.txt, NN_time.txt)")
-    p.add_argument("--source", default="kitti", help="data source (kitti | gazebo)")
-    p.add_argument("--sensor", default="auto", choices=("auto", *SENSOR_RANGES),
-                   help="LiDAR model for KISS-ICP's range limits (auto: from DIR/dataset.json, else hdl64)")
-    p.add_argument("--min-range", type=float, default=None, help="KISS-ICP min range, m (default per sensor)")
-    p.add_argument("--max-range", type=float, default=None, help="KISS-ICP max range, m (default per sensor)")
-    p.add_argument("--voxel-size", type=float, default=None, help="KISS-ICP voxel size, m (default max_range/100)")
-    p.add_argument("--threads", type=int, default=0, help="KISS-ICP registration threads (0: all)")
-    p.add_argument("--imu-source", default="oxts", choices=("oxts", "mat"),
-                   help="where the imu baseline reads the IMU (kitti source): raw OXTS (DIR/raw) or NN.mat (DIR/imu)")
-    p.add_argument("--gravity", default="oxts", choices=("oxts", "z"),
-                   help="imu baseline: gravity direction in the first LiDAR frame from the OXTS roll/pitch at the "
-                        "first scan (when raw OXTS is there), or straight down -z")
-    p.add_argument("--imu-root", default=None, help="folder of the OXTS drives or NN.mat files (default under DIR)")
-
-
 def source_options(name: str, source: str, imu_source: str = "oxts", imu_root: str | None = None) -> dict:
     """Options for io.sources.open_sequence: only the imu baseline reads the IMU."""
     if source == "kitti":
@@ -325,11 +297,6 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
 
     Every sequence is opened before anything is written (a bad one fails the whole call).
     """
-    from transfusionodom.fsutil import write_text
-    from transfusionodom.geometry import cam_from_velo
-    from transfusionodom.io.formats import write_poses
-    from transfusionodom.io.sources import list_sequences, open_sequence
-
     if name not in BASELINES:
         raise UserError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
     data, out = Path(data), Path(out)
@@ -369,10 +336,3 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
             log(f"{name} {s}: {len(seq)} frames, {1e3 * secs.mean():.2f} ms/frame -> {out / (s + '.txt')}")
     write_text(out / f"baseline_{name}.json", json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def run(args: argparse.Namespace) -> int:
-    write_baseline(args.name, args.data, args.seqs, args.out, source=args.source, sensor=args.sensor,
-                   min_range=args.min_range, max_range=args.max_range, voxel_size=args.voxel_size,
-                   threads=args.threads, imu_source=args.imu_source, imu_root=args.imu_root, gravity=args.gravity)
-    return 0

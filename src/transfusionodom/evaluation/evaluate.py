@@ -13,29 +13,29 @@ Python API (used by training validation, the demo and the experiments):
 - :func:`evaluate_dirs` for folders and :func:`evaluate_poses` for in-memory trajectories of
   several sequences and methods (both optionally write the report);
 - :func:`perturb_poses` to make a drifting copy of a trajectory (docs, tests, benchmarks);
-- :func:`bench_evaluate` for ``tfodom bench``.
+- :func:`format_markdown` (``metrics.md``) and :func:`fmt_value` (a metric for a table or a line).
+
+The command's options live in :mod:`transfusionodom.cli.evaluate`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import re
-import time
 from pathlib import Path
 
 import numpy as np
 
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import atomic_dir
-from transfusionodom.io.formats import read_poses
 from transfusionodom.evaluation.metrics import (KITTI_LENGTHS, KITTI_STEP, SequenceErrors, evaluate_sequence,
-                                     relative_summary, rpe_summary, sequence_errors, summarize_sequence)
+                                                relative_summary, rpe_summary, sequence_errors, summarize_sequence)
 from transfusionodom.evaluation.plots import write_plots
+from transfusionodom.fsutil import atomic_dir
+from transfusionodom.geometry import chain
+from transfusionodom.io.formats import read_poses
 
-__all__ = ["evaluate_sequence", "evaluate_dirs", "evaluate_poses", "perturb_poses", "bench_evaluate",
-           "add_arguments", "run"]
+__all__ = ["evaluate_sequence", "evaluate_dirs", "evaluate_poses", "perturb_poses", "format_markdown", "fmt_value"]
 
 _SEQ_FILE = re.compile(r"^(\d+)\.txt$")
 
@@ -252,7 +252,8 @@ _TABLES = [
 ]
 
 
-def _fmt(v, fmt) -> str:
+def fmt_value(v, fmt) -> str:
+    """``n/a`` for None / NaN / inf, else ``fmt`` (a format string; None: ``str``)."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "n/a"
     return fmt.format(v) if fmt else str(v)
@@ -278,7 +279,7 @@ def format_markdown(result: dict) -> str:
                 if key not in entry:
                     cells.append("")
                     continue
-                cell = _fmt(entry[key], fmt)
+                cell = fmt_value(entry[key], fmt)
                 if key == "segments" and entry.get("skipped_segments"):
                     cell += f" (skipped {entry['skipped_segments']})"
                 cells.append(cell)
@@ -293,7 +294,7 @@ def format_markdown(result: dict) -> str:
         cells = []
         for n in names:
             e = result["methods"][n]["all"]["per_length"][key]
-            cells.append(f"{_fmt(e['t_rel'], '{:.3f}')} / {_fmt(e['r_rel'], '{:.3f}')} ({e['segments']})")
+            cells.append(f"{fmt_value(e['t_rel'], '{:.3f}')} / {fmt_value(e['r_rel'], '{:.3f}')} ({e['segments']})")
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
@@ -312,8 +313,6 @@ def perturb_poses(poses, seed: int = 0, trans_sigma: float = 0.02, rot_sigma_deg
     """
     from scipy.spatial.transform import Rotation
 
-    from transfusionodom.geometry import chain
-
     G = np.asarray(poses, dtype=np.float64)
     rng = np.random.default_rng(seed)
     rel = np.linalg.solve(G[:-1], G[1:])                          # (N-1, 4, 4)
@@ -323,81 +322,3 @@ def perturb_poses(poses, seed: int = 0, trans_sigma: float = 0.02, rot_sigma_deg
     rel = rel.copy()
     rel[:, :3, 3] *= scale
     return G[0] @ chain(rel @ noise)
-
-
-def bench_evaluate(repeats: int = 3) -> dict:
-    """Time :func:`evaluate_sequence` on KITTI sequence 00 (4541 poses) against a perturbed copy.
-
-    Uses the real ground truth in ../shared/data/kitti/poses/00.txt when present, else a
-    synthetic 4541-pose trajectory. Returns ``{"name", "poses", "segments", "seconds"
-    (best of ``repeats``), "read_seconds" (parsing the file, when real), "source"}``.
-    """
-    path = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti" / "poses" / "00.txt"
-    read_s = None
-    if path.is_file():
-        t0 = time.perf_counter()
-        G, _ = read_poses(path)
-        read_s = time.perf_counter() - t0
-        source = str(path)
-    else:
-        n = 4541
-        yaw = np.cumsum(np.full(n, 0.002))
-        G = np.tile(np.eye(4), (n, 1, 1))
-        G[:, 0, 0] = G[:, 2, 2] = np.cos(yaw)
-        G[:, 0, 2], G[:, 2, 0] = np.sin(yaw), -np.sin(yaw)
-        G[:, 0, 3], G[:, 2, 3] = np.cumsum(np.sin(yaw)), np.cumsum(np.cos(yaw))
-        source = "synthetic"
-    P = perturb_poses(G, seed=0)
-    best = float("inf")
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        res = evaluate_sequence(G, P)
-        best = min(best, time.perf_counter() - t0)
-    return {"name": "evaluate_sequence", "poses": int(len(G)), "segments": res["segments"],
-            "seconds": best, "read_seconds": read_s, "source": source}
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--gt", required=True, type=Path, metavar="GT_DIR",
-                        help="folder of ground-truth poses NN.txt (KITTI format, cam0)")
-    parser.add_argument("--pred", required=True, action="append", metavar="NAME=DIR",
-                        help="a method's folder of predicted poses NN.txt; repeat for several methods "
-                             "(a bare DIR is named after its folder)")
-    parser.add_argument("--seqs", nargs="+", metavar="SEQ",
-                        help="sequences to evaluate (default: every NN.txt in the prediction folders)")
-    parser.add_argument("--out", required=True, type=Path, metavar="OUT_DIR",
-                        help="output folder for metrics.json, metrics.md and plots/ (replaced if it "
-                             "holds an earlier evaluation)")
-    parser.add_argument("--lengths", nargs="+", type=float, default=list(KITTI_LENGTHS), metavar="M",
-                        help="segment lengths in metres (default: KITTI's 100 200 ... 800)")
-    parser.add_argument("--step", type=int, default=KITTI_STEP,
-                        help="frames between segment starts (default: 10, like the devkit)")
-    parser.add_argument("--no-plots", action="store_true", help="write metrics only")
-
-
-def run(args: argparse.Namespace) -> int:
-    if any(v <= 0 for v in args.lengths):
-        raise UserError("--lengths must be positive")
-    if args.step < 1:
-        raise UserError("--step must be at least 1")
-    res = evaluate_dirs(args.gt, args.pred, seqs=args.seqs, out_dir=args.out,
-                        lengths=tuple(args.lengths), step=args.step, plots=not args.no_plots)
-    for name, m in res["methods"].items():
-        a = m["all"]
-        print(f"{name}: t_rel {_fmt(a['t_rel'], '{:.3f}')} %  r_rel {_fmt(a['r_rel'], '{:.3f}')} deg/100m  "
-              f"({a['segments']} segments over {', '.join(res['sequences'])}"
-              + (f"; {a['skipped_segments']} skipped: ends not predicted" if a["skipped_segments"] else "")
-              + ")")
-        ate = "  ".join(f"{s} {_fmt(e['ate_rmse'], '{:.3f}')} m ({_fmt(e['ate_rmse_aligned'], '{:.3f}')} aligned)"
-                        for s, e in m["sequences"].items())
-        print(f"{name}: ATE RMSE {ate};  RPE per frame {_fmt(a['rpe_trans_rmse'], '{:.4f}')} m, "
-              f"{_fmt(a['rpe_rot_rmse_deg'], '{:.4f}')} deg RMSE ({a['rpe_pairs']} pairs)")
-    if all(m["all"]["segments"] == 0 for m in res["methods"].values()):
-        longest = max(res["path_length_m"].values())
-        print(f"no {min(args.lengths):g} m segment exists (the longest ground-truth path is {longest:.1f} m): "
-              f"t_rel and r_rel are undefined, ATE and RPE above are the measures (--lengths sets shorter segments)")
-    print(f"wrote {args.out}/metrics.json, metrics.md" + ("" if args.no_plots else ", plots/"))
-    return 0

@@ -1,18 +1,17 @@
-"""ONNX export and ONNX Runtime inference.
+"""ONNX export: ``model.onnx`` and ``export.json`` (the check of ONNX Runtime against PyTorch).
 
-``tfodom export --checkpoint CKPT --out DIR [--data DIR --seq NN] [--pairs 32] [--batch-size 8]``
-writes
+:func:`export` (``tfodom export``) writes
 
-- ``DIR/model.onnx``: the network in float32 (opset 17, legacy TorchScript exporter), one input
+- ``OUT/model.onnx``: the network in float32 (opset 17, legacy TorchScript exporter), one input
   per modality of the checkpoint (``vertex`` (N,6,H,W), ``normal`` (N,6,H,W), ``imu``
   (N,C,Hi,Wi), ...; N = pairs, the dynamic axis) and three outputs ``translation`` (N,3),
   ``rotation`` (N,3|4), ``log_var`` (N,6) (raw, before bounding). The checkpoint's config and IMU
-  normalisation statistics travel in the model's metadata, so ``tfodom predict --onnx
-  DIR/model.onnx`` and ``Predictor.from_onnx`` need nothing else.
-- ``DIR/export.json``: the largest absolute difference between ONNX Runtime and PyTorch on each
-  output, over real pairs (the first ``--pairs`` of sequence ``--seq`` of ``--data``; without
-  ``--data`` a short sequence is simulated in a temporary folder and removed again), and the
-  speed of both (pairs/s, same batches, same thread count), also as % of a 4096^2 fp32 matmul
+  normalisation statistics travel in the model's metadata (:class:`~transfusionodom.inference.onnx.OnnxModel`
+  reads them).
+- ``OUT/export.json``: the largest absolute difference between ONNX Runtime and PyTorch on each
+  output, over real pairs (the first ``n_pairs`` of a sequence: the caller's ``data`` / ``seq``, or
+  what its ``sample_data`` gives; ``tfodom export`` without ``--data`` simulates a short sequence), and
+  the speed of both (pairs/s, same batches, same thread count), also as % of a 4096^2 fp32 matmul
   timed in the same run (FLOPs per pair from ``model-info``).
 
 Both files are written only once the comparison has run (atomically, temp file + rename).
@@ -20,25 +19,32 @@ Both files are written only once the comparison has run (atomically, temp file +
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, ContextManager, Iterator, Optional
 
-import numpy as np
 import torch
 
-from transfusionodom.errors import UserError, first_line
+from transfusionodom import config as config_mod
+from transfusionodom.data.windows import collate_windows
+from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_path, write_text
+from transfusionodom.inference.checkpoint import load_module
+from transfusionodom.inference.onnx import META_CONFIG, META_STATS, OUTPUTS, OnnxModel, require_onnx
+from transfusionodom.inference.runner import sequence_pairs
+from transfusionodom.model.info import model_info
+from transfusionodom.precision import matmul_gflops
+from transfusionodom.training.module import flatten_inputs
 
-OUTPUTS = ("translation", "rotation", "log_var")
 TOLERANCE = 1e-4        # max |ONNX - PyTorch| accepted on every output
 OPSET = 17
-_META_CONFIG, _META_STATS = "transfusionodom.config", "transfusionodom.norm_stats"
+
+# (config) -> a context manager yielding (dataset root, sequence, description) of the pairs to compare on
+SampleData = Callable[[object], ContextManager[tuple[Path, str, str]]]
 
 
 class _PoseOutputs(torch.nn.Module):
@@ -86,23 +92,12 @@ def _exportable_pooling() -> Iterator[None]:
         torch.nn.functional.adaptive_avg_pool2d = original
 
 
-def _require_onnx():
-    try:
-        import onnx
-        import onnxruntime
-    except ImportError as exc:
-        raise UserError(f"ONNX support needs the onnx extra: pip install -e '.[onnx]' ({exc})") from None
-    return onnx, onnxruntime
-
-
 def onnx_bytes(module, example: dict[str, torch.Tensor]) -> bytes:
     """Trace ``module.model`` (an OdometryModule's network, eval mode, float32) on ``example``
     ({modality: (N, C, H, W)}, N >= 2) -> the bytes of model.onnx, config and stats in its metadata."""
     import warnings
 
-    onnx, _ = _require_onnx()
-    from transfusionodom import config as config_mod
-
+    onnx, _ = require_onnx()
     names = [m for m in module.cfg.data.modalities if m in example]
     wrapper = _PoseOutputs(module.model.eval(), names).eval()
     axes = {k: {0: "pairs"} for k in (*names, *OUTPUTS)}
@@ -112,61 +107,10 @@ def onnx_bytes(module, example: dict[str, torch.Tensor]) -> bytes:
         torch.onnx.export(wrapper, tuple(example[k] for k in names), buf, input_names=names,
                           output_names=list(OUTPUTS), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
     model = onnx.load_from_string(buf.getvalue())
-    meta = {_META_CONFIG: json.dumps(config_mod.to_dict(module.cfg)),
-            _META_STATS: json.dumps(module.hparams.get("norm_stats") or {})}
+    meta = {META_CONFIG: json.dumps(config_mod.to_dict(module.cfg)),
+            META_STATS: json.dumps(module.hparams.get("norm_stats") or {})}
     onnx.helper.set_model_props(model, meta)
     return model.SerializeToString()
-
-
-class OnnxModel:
-    """An exported model run by ONNX Runtime (CPU), with the config and IMU statistics it carries.
-
-    ``model(inputs)`` maps {modality: (N, C, H, W) float32} to {translation (N,3), rotation
-    (N,3|4), log_var (N,6)} torch tensors; :meth:`pair_fn` gives a :data:`predict.PairFn`.
-    """
-
-    def __init__(self, source: str | Path | bytes, threads: int = 0):
-        from transfusionodom import config as config_mod
-
-        _, ort = _require_onnx()
-        where = "ONNX model" if isinstance(source, bytes) else Path(source)
-        if not isinstance(source, bytes) and not Path(source).is_file():
-            raise UserError("ONNX model not found", source)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads or torch.get_num_threads()
-        opts.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(source if isinstance(source, bytes) else str(source), opts,
-                                                providers=["CPUExecutionProvider"])
-            meta = self.session.get_modelmeta().custom_metadata_map
-            self.cfg = config_mod.from_dict(json.loads(meta[_META_CONFIG]))
-            self.norm_stats = json.loads(meta.get(_META_STATS, "{}"))
-        except KeyError:
-            raise UserError("not a transfusionodom ONNX model (no config in its metadata; "
-                            "make it with tfodom export)", where) from None
-        except Exception as exc:  # truncated or foreign file
-            raise UserError(f"cannot read ONNX model ({first_line(exc)})",
-                            where) from None
-        self.input_names = [i.name for i in self.session.get_inputs()]
-        self.hparams = {"config": json.loads(meta[_META_CONFIG]), "norm_stats": self.norm_stats}
-
-    def __call__(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        feed = {k: inputs[k].detach().float().contiguous().cpu().numpy() for k in self.input_names}
-        return {k: torch.from_numpy(v) for k, v in zip(OUTPUTS, self.session.run(list(OUTPUTS), feed))}
-
-    def pair_fn(self):
-        """(batch) -> relative poses (B, 4, 4) float64, bounded log-variances (B, 6), as
-        :func:`transfusionodom.inference.predict.model_pair_fn` does for a PyTorch model."""
-        from transfusionodom.training.loss import OdometryLoss
-        from transfusionodom.training.module import flatten_inputs
-
-        criterion = OdometryLoss(self.cfg.loss)
-
-        def fn(batch: dict):
-            out = self(flatten_inputs(batch["inputs"]))                          # (B*1, ...)
-            return criterion.relative_poses(out, torch.float64), criterion.log_var(out)
-
-        return fn
 
 
 def compare(module, onnx_model: OnnxModel, batches: list[dict[str, torch.Tensor]]) -> dict:
@@ -198,9 +142,6 @@ def compare(module, onnx_model: OnnxModel, batches: list[dict[str, torch.Tensor]
 def speed_in_matmul_terms(cfg, pairs_per_s: dict[str, float]) -> dict:
     """GFLOP per pair of ``cfg`` (``model-info``'s count), a 4096^2 fp32 matmul timed now, and
     each speed as % of it (what ``tfodom bench`` reports for its own timings)."""
-    from transfusionodom.model.info import model_info
-    from transfusionodom.precision import matmul_gflops
-
     gflop = float(model_info(cfg)["gflops_per_pair"])
     matmul = matmul_gflops(torch.float32, 4096, 3)
     return {"gflops_per_pair": gflop, "matmul4096_fp32_gflops": round(matmul, 1),
@@ -208,28 +149,22 @@ def speed_in_matmul_terms(cfg, pairs_per_s: dict[str, float]) -> dict:
 
 
 def _pair_batches(pairs, n_pairs: int, batch_size: int) -> list[dict[str, torch.Tensor]]:
-    from transfusionodom.data.windows import collate_windows
-    from transfusionodom.training.module import flatten_inputs
-
     n = min(n_pairs, len(pairs))
     return [flatten_inputs(collate_windows(pairs.__getitems__(list(range(s, min(s + batch_size, n)))))["inputs"])
             for s in range(0, n, batch_size)]
 
 
 @contextlib.contextmanager
-def _evaluation_data(cfg, data: str | None, seq: str | None, frames: int) -> Iterator[tuple[Path, str, str]]:
-    """(dataset root, sequence, description): the given one, or a short simulated sequence in a
-    temporary folder (removed afterwards)."""
+def _evaluation_data(cfg, data: str | None, seq: str | None,
+                     sample_data: Optional[SampleData]) -> Iterator[tuple[Path, str, str]]:
+    """(dataset root, sequence, description): the given one, else ``sample_data(cfg)``'s."""
     if data:
         yield Path(data), seq or "00", f"{data} sequence {seq or '00'}"
         return
-    from transfusionodom.sim.simulate import simulate
-
-    with tempfile.TemporaryDirectory(prefix="tfodom-export-") as tmp:
-        root = Path(tmp) / "sim"
-        camera = any(m in cfg.data.modalities for m in ("rgb", "depth"))
-        simulate(root, seqs=("00",), frames=frames, seed=0, camera=camera)
-        yield root, "00", f"simulated sequence ({frames} frames, town preset, seed 0)"
+    if sample_data is None:
+        raise UserError("no data to compare the ONNX model on: give a dataset folder (tfodom export --data)")
+    with sample_data(cfg) as found:
+        yield found
 
 
 def _check_out_dir(out: Path) -> None:
@@ -243,16 +178,17 @@ def _check_out_dir(out: Path) -> None:
 
 
 def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq: str | None = None,
-           n_pairs: int = 32, batch_size: int = 8, frames: int = 12, log=print) -> dict:
-    """``tfodom export``: write ``out/model.onnx`` and ``out/export.json``; returns the JSON content."""
-    from transfusionodom.fsutil import atomic_path, write_text
-    from transfusionodom.inference.predict import load_module, sequence_pairs
+           n_pairs: int = 32, batch_size: int = 8, log=print, sample_data: Optional[SampleData] = None) -> dict:
+    """``tfodom export``: write ``out/model.onnx`` and ``out/export.json``; returns the JSON content.
 
+    The comparison runs on the first ``n_pairs`` pairs of sequence ``seq`` (default 00) of the dataset
+    folder ``data``; without ``data``, on those ``sample_data(cfg)`` yields (a context manager of
+    (dataset root, sequence, description), entered once the checkpoint is loaded; ``cfg`` is its config)."""
     out = Path(out)
     _check_out_dir(out)
-    _require_onnx()
+    require_onnx()
     module = load_module(checkpoint)
-    with _evaluation_data(module.cfg, data, seq, frames) as (root, name, described):
+    with _evaluation_data(module.cfg, data, seq, sample_data) as (root, name, described):
         pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, root, [name],
                                progress=False)[name]
         batches = _pair_batches(pairs, n_pairs, batch_size)
@@ -276,29 +212,3 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
         f"translation {d['translation']:.2e}, rotation {d['rotation']:.2e}, log_var {d['log_var']:.2e}; "
         f"pairs/s: PyTorch {s['pytorch']}, ONNX Runtime {s['onnxruntime']}")
     return result
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint of tfodom train")
-    parser.add_argument("--out", required=True, help="folder for model.onnx and export.json")
-    parser.add_argument("--data", default=None, help="dataset to compare on (default: simulate a short sequence "
-                        "in a temporary folder)")
-    parser.add_argument("--seq", default=None, help="sequence of --data (default 00)")
-    parser.add_argument("--pairs", type=int, default=32, help="pairs compared and timed (default 32)")
-    parser.add_argument("--batch-size", type=int, default=8, help="pairs per forward pass (default 8)")
-    parser.add_argument("--frames", type=int, default=12, help="frames of the simulated sequence (default 12)")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.pairs < 1 or args.batch_size < 1:
-        raise UserError("--pairs and --batch-size must be >= 1", "tfodom export")
-    seq = args.seq.zfill(2) if args.seq and args.seq.isdigit() else args.seq
-    result = export(args.checkpoint, args.out, args.data, seq, args.pairs, args.batch_size, args.frames)
-    if not result["within_tolerance"]:
-        print(f"tfodom export: the ONNX outputs differ from PyTorch by more than {TOLERANCE:g} "
-              f"(see {Path(args.out) / 'export.json'})")
-        return 1
-    return 0

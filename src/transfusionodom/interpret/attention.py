@@ -16,12 +16,12 @@ Runs a trained model over the frame pairs of one sequence with attention capture
   turns (|GT yaw rate| above ``--turn-threshold`` deg/s) shaded (paper Fig. 8a);
 - ``summary.json``: what was run, block masses, file list.
 
-The pure statistics live in :mod:`.cross_attention` and :mod:`.smaf`, the figures in :mod:`.plots`.
+The pure statistics live in :mod:`.cross_attention` and :mod:`.smaf`, the figures in :mod:`.plots`;
+the command's options in :mod:`transfusionodom.cli.attention`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,10 +30,11 @@ from typing import Iterable, Iterator
 import numpy as np
 import torch
 
-from transfusionodom.interpret import cross_attention as stats
-from transfusionodom.interpret import plots, smaf
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
+from transfusionodom.inference import predict
+from transfusionodom.interpret import cross_attention as stats
+from transfusionodom.interpret import plots, smaf
 
 
 # ----------------------------------------------------------------------------- model side
@@ -222,8 +223,8 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
                                                    f"{title}attention matrices, pair {frame}->{frame + 1}",
                                                    stage_names), out / "attention_matrices.png", pdf)
     written.append(plots.save_npz(out / "attention_matrices.npz", frame=frame, heads=np.array(heads) + 1,
-                             token_counts=np.array(res.token_counts),
-                             **{f"{n}": a for n, a in zip(stage_names, att)}))
+                                  token_counts=np.array(res.token_counts),
+                                  **{f"{n}": a for n, a in zip(stage_names, att)}))
 
     # the paper's table
     table = res.cross.to_dict()
@@ -289,7 +290,7 @@ def write_outputs(res: Analysis, out: Path, heads: list[int] | None = None, quer
     return summary
 
 
-# ----------------------------------------------------------------------------- command
+# ----------------------------------------------------------------------------- inputs
 def parse_frames(spec: str | None, n_pairs: int) -> range:
     """``a:b`` (pairs a..b-1, either end optional) -> range, clipped to the sequence."""
     if not spec:
@@ -308,9 +309,7 @@ def parse_frames(spec: str | None, n_pairs: int) -> range:
 
 def load_model(checkpoint: Path):
     """(model in eval mode, Config, IMU normalisation statistics) from a tfodom train checkpoint (predict.load_module)."""
-    from transfusionodom.inference.predict import load_module
-
-    module = load_module(checkpoint)
+    module = predict.load_module(checkpoint)
     return module.model, module.cfg, dict(module.hparams.get("norm_stats") or {})
 
 
@@ -321,8 +320,6 @@ def open_pairs(cfg, norm_stats: dict, data: Path, seq: str, cache: Path | None =
     (re)built for this sequence with ``tfodom preprocess``'s code. IMU normalisation: the
     checkpoint's statistics (the training split's).
     """
-    from transfusionodom.inference import predict
-
     ds = predict.sequence_pairs(cfg, norm_stats, data, [seq], str(cache) if cache else None, progress=False)[seq]
     return ds, ds.seqs[seq]
 
@@ -337,31 +334,3 @@ def sequence_pairs(cfg, norm_stats: dict, data: Path, seq: str, frames: str | No
         yield Pair(frame=i, inputs={m: x for m, x in item["inputs"].items()},
                    f2f=f2f if np.all(np.isfinite(f2f)) else None,
                    dt=float(cached.times[i + 1] - cached.times[i]))
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a tfodom train checkpoint (best.ckpt / last.ckpt)")
-    p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout)")
-    p.add_argument("--seq", required=True, help="sequence, e.g. 09")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
-    p.add_argument("--cache", type=Path, default=None, help="pre-processed cache (default: the config's)")
-    p.add_argument("--frames", default=None, help="pairs a:b to analyse (default: the whole sequence)")
-    p.add_argument("--heads", type=int, nargs="+", default=None, help="heads (1-based) to draw (default: all)")
-    p.add_argument("--show-frame", type=int, default=None, help="pair drawn in the matrices/overlays (default: first)")
-    p.add_argument("--query", nargs="+", default=None,
-                   help=f"overlay queries: {', '.join(stats.QUERY_RULES)}, lidar:IDX, imu:IDX (default: the four rules)")
-    p.add_argument("--overlay-stages", type=int, nargs="+", default=None, help="Transformers for overlays (default: 1 and 4)")
-    p.add_argument("--overlay-head", type=int, default=None, help="head (1-based) of the overlays (default: the last)")
-    p.add_argument("--turn-threshold", type=float, default=5.0, help="|GT yaw rate| (deg/s) that counts as turning")
-    p.add_argument("--pdf", action="store_true", help="also write PDF figures")
-
-
-def run(args: argparse.Namespace) -> int:
-    model, cfg, norm = load_model(args.checkpoint)
-    pairs = sequence_pairs(cfg, norm, args.data, args.seq, args.frames, args.cache)
-    res = analyse(model, pairs, show_frame=args.show_frame)
-    summary = write_outputs(res, args.out, args.heads, args.query, args.overlay_stages, args.overlay_head,
-                            args.turn_threshold, args.pdf, title=f"Sequence {args.seq}: ")
-    print(f"attention: {summary['pairs']} pairs of sequence {args.seq}; wrote {len(summary['files'])} files to {args.out}")
-    print((args.out / "cross_attention.md").read_text())
-    return 0

@@ -1,7 +1,7 @@
-"""Figures of the fusion's attention and SMAF masks (paper Fig. 8a, 10, 11), from arrays.
+"""Figures of the fusion's attention (paper Fig. 10, 11, the cross-attention table), from arrays.
 
-Each function returns a matplotlib Figure; :func:`save` writes PNG (and PDF) atomically.
-The numbers behind each figure are saved by the caller (:mod:`.attention`, :mod:`.smaf`) beside it.
+Each function returns a matplotlib Figure; :func:`save` writes PNG (and PDF) atomically and
+:func:`save_npz` the numbers behind a figure, which the caller (:mod:`.attention`, :mod:`.smaf`) saves beside it.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from transfusionodom.fsutil import atomic_path
 from transfusionodom.interpret.cross_attention import Overlay, token_box, upsample_grid
 
 BLOCK_LABELS = {"lidar_self": "LiDAR self", "lidar_to_imu": "LiDAR→IMU",
@@ -19,8 +20,6 @@ BLOCK_LABELS = {"lidar_self": "LiDAR self", "lidar_to_imu": "LiDAR→IMU",
 def save(fig, path: Path, pdf: bool = False) -> list[Path]:
     """PNG (+ PDF) next to each other, written atomically; closes the figure."""
     import matplotlib.pyplot as plt
-
-    from transfusionodom.fsutil import atomic_path
 
     out = []
     for suffix in (".png", ".pdf") if pdf else (".png",):
@@ -34,8 +33,6 @@ def save(fig, path: Path, pdf: bool = False) -> list[Path]:
 
 def save_npz(path: Path, **arrays) -> Path:
     """The numbers behind a figure as ``path`` (.npz), written atomically."""
-    from transfusionodom.fsutil import atomic_path
-
     with atomic_path(path) as tmp:
         np.savez(tmp, **arrays)
     return path
@@ -133,53 +130,6 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
             ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), w, h, fill=False, edgecolor="red", lw=2.0,
                                    label=f"query token {ov.index}"))
             ax.legend(loc="upper right", fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    return fig
-
-
-def smaf_figure(frames: np.ndarray, means: np.ndarray, yaw_rate: np.ndarray | None, turning: np.ndarray | None,
-                threshold_deg: float, title: str):
-    """Fig. 8a: mean vertex and normal SMAF mask per layer against the frame index, turns shaded.
-
-    Args:
-        frames: (N,) frame index of each pair.
-        means: (N, layers, 2) from :func:`.smaf.smaf_means` ([..., 0] vertex, [..., 1] normal).
-        yaw_rate: (N,) GT yaw rate, rad/s, or None; drawn in a bottom panel.
-        turning: (N,) bool, |yaw rate| above ``threshold_deg`` deg/s.
-    """
-    import matplotlib.pyplot as plt
-
-    from transfusionodom.interpret.smaf import turning_spans   # smaf writes with these figures: import here
-
-    L = means.shape[1]
-    rows = L + (yaw_rate is not None)
-    fig, axs = plt.subplots(rows, 1, figsize=(10, 1.9 * rows + 0.8), sharex=True, squeeze=False)
-    axs = axs.ravel()
-    spans = turning_spans(turning) if turning is not None else []
-
-    def shade(ax):
-        for k, (a, b) in enumerate(spans):
-            ax.axvspan(frames[a] - 0.5, frames[b - 1] + 0.5, color="tab:orange", alpha=0.2, lw=0,
-                       label=f"turning (|yaw rate| > {threshold_deg:g}°/s)" if k == 0 else None)
-
-    for l in range(L):
-        ax = axs[l]
-        shade(ax)
-        ax.plot(frames, means[:, l, 0], color="tab:blue", lw=1.2, label="vertex mask $M_{vertex}$")
-        ax.plot(frames, means[:, l, 1], color="tab:green", lw=1.2, label="normal mask $M_{normal}$")
-        ax.set_ylabel(f"layer {l + 1}\nmean mask")
-        ax.grid(alpha=0.3)
-    axs[0].legend(loc="upper right", fontsize=7, ncol=3)
-    if yaw_rate is not None:
-        ax = axs[-1]
-        shade(ax)
-        ax.plot(frames, np.degrees(yaw_rate), color="k", lw=1.0)
-        ax.axhline(threshold_deg, color="tab:orange", ls="--", lw=0.8)
-        ax.axhline(-threshold_deg, color="tab:orange", ls="--", lw=0.8)
-        ax.set_ylabel("GT yaw rate\n[deg/s]")
-        ax.grid(alpha=0.3)
-    axs[-1].set_xlabel("frame index")
     fig.suptitle(title)
     fig.tight_layout()
     return fig

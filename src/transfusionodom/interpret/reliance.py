@@ -16,23 +16,27 @@ and regresses each predicted axis on the ground truth (LiDAR frame; x forward, y
 pitch, yaw of ``R = Rz Ry Rx``): the slope (1 = follows the truth, 0 = does not move with it) and
 the RMS error. When holding one input still leaves an axis' slope where it was, the model does not
 read that axis from that input. Output: ``reliance.json`` and ``reliance.md`` (one table, slopes and
-RMS errors per variant and axis, pooled over the sequences).
+RMS errors per variant and axis, pooled over the sequences). The command's options live in
+:mod:`transfusionodom.cli.reliance`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
+from torch.utils.data import Subset
 
+from transfusionodom import geometry
+from transfusionodom.axes import AXES
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
+from transfusionodom.inference import predict
+from transfusionodom.io.formats import read_calib, read_poses
 
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 IMAGE_MODALITIES = ("vertex", "normal", "rgb", "depth")
 
 
@@ -66,9 +70,7 @@ def variants(modalities) -> dict[str, Callable | None]:
 
 def axis_values(T: np.ndarray) -> np.ndarray:
     """Relative poses (N, 4, 4) -> (N, 6): x, y, z (m) and roll, pitch, yaw (deg)."""
-    from transfusionodom.geometry import matrix_to_euler
-
-    e = matrix_to_euler(torch.from_numpy(np.asarray(T[:, :3, :3], np.float64))).numpy()
+    e = geometry.matrix_to_euler(torch.from_numpy(np.asarray(T[:, :3, :3], np.float64))).numpy()
     return np.c_[T[:, :3, 3], np.degrees(e)]
 
 
@@ -87,10 +89,8 @@ def fit(pred: np.ndarray, gt: np.ndarray) -> dict[str, dict[str, float]]:
 def predict_variant(fn, pairs, change: Callable | None, batch_size: int = 64) -> np.ndarray:
     """Predicted relative poses (N, 4, 4) of one SequencePairs by ``fn`` (``predict.model_pair_fn``)
     with ``change`` applied to every batch's inputs."""
-    from transfusionodom.inference.predict import predict_pairs
-
     changed = fn if change is None else (lambda batch: fn(dict(batch, inputs=change(batch["inputs"]))))
-    return predict_pairs(pairs, changed, batch_size=batch_size, progress=False)[0]
+    return predict.predict_pairs(pairs, changed, batch_size=batch_size, progress=False)[0]
 
 
 def ground_truth(pairs) -> np.ndarray | None:
@@ -106,13 +106,9 @@ def analyse(module, pairs_by_seq: dict, batch_size: int = 64, recorded: dict | N
     Sequences without ground-truth poses are left out. ``recorded``: the as-recorded predictions
     {seq: (N, 4, 4)} when the caller already has them (they are not predicted again). ``every``:
     every k-th pair of each sequence (1: all)."""
-    from torch.utils.data import Subset
-
-    from transfusionodom.inference.predict import model_pair_fn
-
     if every < 1:
         raise UserError(f"--every {every}: must be >= 1 (1 = every pair)")
-    fn = model_pair_fn(module)
+    fn = predict.model_pair_fn(module)
     truth = {seq: ground_truth(pairs) for seq, pairs in pairs_by_seq.items()}
     truth = {seq: G[::every] for seq, G in truth.items() if G is not None and len(G)}
     if not truth:
@@ -161,29 +157,16 @@ def summary_lines(res: dict) -> list[str]:
     return lines
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", required=True, type=Path, help="a tfodom train checkpoint (best.ckpt / last.ckpt)")
-    p.add_argument("--data", required=True, type=Path, help="dataset root (KITTI layout, with poses)")
-    p.add_argument("--seqs", required=True, nargs="+", help="sequences, e.g. 09 10")
-    p.add_argument("--out", required=True, type=Path, help="output folder for reliance.json / reliance.md")
-    p.add_argument("--cache", type=Path, default=None, help="pre-processed cache (default: the config's)")
-    p.add_argument("--every", type=int, default=1, help="every K-th pair of each sequence (default 1: all)")
-
-
 def recorded_from_predictions(pred_dir: Path, data: Path, seqs) -> dict:
     """{seq: (N-1, 4, 4) LiDAR-frame relative poses} of the trajectories ``pred_dir/NN.txt`` that
     ``tfodom predict`` wrote with the same checkpoint (in cam0 where ``data`` has a calib.txt, which is
     undone): the as-recorded row without predicting the pairs again."""
-    from transfusionodom import geometry
-    from transfusionodom.io.formats import read_poses
-    from transfusionodom.inference.predict import _calib_tr
-
     out = {}
     for seq in seqs:
         P, _ = read_poses(Path(pred_dir) / f"{seq}.txt")
-        Tr = _calib_tr(Path(data), seq)
-        if Tr is not None:
-            P = geometry.velo_from_cam(P, Tr)
+        calib = Path(data) / "sequences" / seq / "calib.txt"
+        if calib.is_file():
+            P = geometry.velo_from_cam(P, read_calib(calib)["Tr"])
         out[seq] = np.linalg.solve(P[:-1], P[1:])          # P_i^-1 P_i+1
     return out
 
@@ -193,10 +176,7 @@ def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path |
     """Load ``checkpoint``, :func:`analyse` ``seqs`` of ``data`` (cache built where missing or stale)
     on every ``every``-th pair, write ``out/reliance.json`` and ``out/reliance.md``; returns the
     analysis. ``recorded_dir``: the checkpoint's own ``tfodom predict`` output, read for the
-    as-recorded row (the demo: one pass of the model over the test worlds fewer, ~30 s of its budget
-    with the LiDAR prior)."""
-    from transfusionodom.inference import predict
-
+    as-recorded row (the demo: one pass of the model over the test worlds fewer)."""
     module = predict.load_module(checkpoint)
     pairs = predict.sequence_pairs(module.cfg, dict(module.hparams.get("norm_stats") or {}), data, list(seqs),
                                    str(cache) if cache else None, progress=False)
@@ -206,9 +186,3 @@ def reliance_report(checkpoint: Path, data: Path, seqs, out: Path, cache: Path |
     write_text(Path(out) / "reliance.json", json.dumps(res, indent=2) + "\n")
     write_text(Path(out) / "reliance.md", markdown(res))
     return res
-
-
-def run(args: argparse.Namespace) -> int:
-    res = reliance_report(args.checkpoint, args.data, args.seqs, args.out, args.cache, every=args.every)
-    print(markdown(res) + "\n".join(summary_lines(res)))
-    return 0

@@ -33,18 +33,24 @@ Outputs in DIR:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 
-from transfusionodom.errors import UserError, first_line
+from transfusionodom.axes import AXES
+from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_path, write_text
+from transfusionodom.geometry import velo_from_cam
+from transfusionodom.inference.outputs import read_sigmas
+from transfusionodom.interpret.uncertainty_plots import (plot_calibration, plot_drift, plot_errors, plot_reliability,
+                                                         save_figure)
+from transfusionodom.io.formats import read_calib, read_poses, read_times
+from transfusionodom.io.kitti_calib import kitti_tr
+from transfusionodom.uncertainty.covariance import read_traj_sigma
+from transfusionodom.uncertainty.poses import pair_errors, pose_components, relative_errors, relative_poses  # noqa: F401
 
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
-UNITS = ("m", "m", "m", "deg", "deg", "deg")
 SIGMA_LEVELS = (1, 2, 3)
 RELIABILITY_P = tuple(round(0.05 * i, 2) for i in range(1, 20)) + (0.99,)
 # the issue's acceptance ranges for the calibrated 1 / 2 / 3 sigma coverage on unseen worlds
@@ -137,78 +143,9 @@ def drift_summary(gt_velo: np.ndarray, pred_velo: np.ndarray, traj_sigma: np.nda
             "final_error_m": float(err[-1]), "final_envelope_m": float(env[-1])}
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
-def relative_poses(poses: np.ndarray) -> np.ndarray:
-    """f2f poses ``inv(T_i) @ T_{i+1}``: (N, 4, 4) -> (N-1, 4, 4)."""
-    poses = np.asarray(poses, dtype=np.float64)
-    return np.linalg.inv(poses[:-1]) @ poses[1:]
-
-
-def pose_components(T: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) -> (..., 6): translation (m) and roll, pitch, yaw (rad), ARCHITECTURE.md's Euler convention."""
-    import torch
-
-    from transfusionodom.geometry import matrix_to_euler
-
-    T = np.asarray(T, dtype=np.float64)
-    eul = matrix_to_euler(torch.as_tensor(T[..., :3, :3])).numpy()
-    return np.concatenate([T[..., :3, 3], eul], axis=-1)
-
-
-def relative_errors(pred_velo: np.ndarray, gt_velo: np.ndarray) -> np.ndarray:
-    """Per-axis f2f error (N-1, 6) of two trajectories given in the LiDAR frame.
-
-    Translation in metres, Euler angles in radians (wrapped); prediction minus ground truth.
-    """
-    pred_velo = np.asarray(pred_velo, dtype=np.float64)
-    gt_velo = np.asarray(gt_velo, dtype=np.float64)
-    if pred_velo.shape != gt_velo.shape:
-        raise ValueError(f"trajectories differ in length: {pred_velo.shape} vs {gt_velo.shape}")
-    return pair_errors(relative_poses(pred_velo), relative_poses(gt_velo))
-
-
-def pair_errors(rel_pred: np.ndarray, rel_gt: np.ndarray) -> np.ndarray:
-    """Per-axis error (..., 6) of relative poses (..., 4, 4): translation (m) and wrapped Euler
-    angles (rad), prediction minus ground truth (the quantities the sigmas are predicted for)."""
-    d = pose_components(rel_pred) - pose_components(rel_gt)
-    d[..., 3:] = _wrap(d[..., 3:])
-    return d
-
-
 # ----------------------------------------------------------------------------- files
-def read_sigmas(path: str | Path, n_pairs: int | None = None) -> np.ndarray:
-    """Read ``NN_sigma.txt``: one line per pair, six standard deviations (x, y, z, roll, pitch, yaw).
-
-    Lines starting with ``#`` are comments; a seventh leading column (pair index) is dropped.
-    Units: metres and radians, LiDAR frame (predict.py's format).
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise UserError("sigma file not found (run tfodom predict, which writes NN_sigma.txt)", path)
-    try:
-        s = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
-    except ValueError as exc:
-        raise UserError(f"not a table of numbers ({first_line(exc)})", path) from None
-    if s.shape[1] == 7:
-        s = s[:, 1:]
-    if s.shape[1] != 6:
-        raise UserError(f"expected 6 sigmas per line (x y z roll pitch yaw), got {s.shape[1]}", path)
-    if n_pairs is not None and len(s) != n_pairs:
-        raise UserError(f"{len(s)} sigma lines but the trajectory has {n_pairs} pairs", path)
-    if np.any(~np.isfinite(s)) or np.any(s <= 0):
-        raise UserError("sigmas must be finite and positive", path)
-    return s
-
-
 def _find_tr(gt_dir: Path, seq: str, pred_dir: Path) -> np.ndarray:
     """Velodyne-to-cam0 ``Tr``: DATA/sequences/NN/calib.txt beside GT_DIR, else KITTI's, else identity."""
-    from transfusionodom.io.formats import read_calib
-    from transfusionodom.io.kitti_calib import kitti_tr
-
     for cand in (gt_dir.parent / "sequences" / seq / "calib.txt", gt_dir / seq / "calib.txt",
                  pred_dir / f"{seq}_calib.txt"):
         if cand.is_file():
@@ -220,8 +157,6 @@ def _find_tr(gt_dir: Path, seq: str, pred_dir: Path) -> np.ndarray:
 
 
 def _read_times(gt_dir: Path, seq: str, n: int) -> np.ndarray:
-    from transfusionodom.io.formats import read_times
-
     cand = gt_dir.parent / "sequences" / seq / "times.txt"
     if cand.is_file():
         t = read_times(cand)
@@ -245,11 +180,6 @@ def error_offset(errors: np.ndarray) -> dict[str, float]:
 # ----------------------------------------------------------------------------- plots
 def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf: bool = False) -> dict:
     """Compute errors, sigmas and calibration of one sequence and write figures + data to ``out_dir``."""
-    from transfusionodom.geometry import velo_from_cam
-    from transfusionodom.interpret.uncertainty_plots import (plot_calibration, plot_drift, plot_errors,
-                                                             plot_reliability, save_figure)
-    from transfusionodom.io.formats import read_poses
-
     pred_cam, _ = read_poses(pred_dir / f"{seq}.txt")
     gt_cam, _ = read_poses(gt_dir / f"{seq}.txt")
     if len(pred_cam) != len(gt_cam):
@@ -271,8 +201,6 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
     traj_path = pred_dir / f"{seq}_traj_sigma.txt"
     cal["drift"] = None
     if traj_path.is_file():
-        from transfusionodom.uncertainty.covariance import read_traj_sigma
-
         ts = read_traj_sigma(traj_path)
         if len(ts) != len(gt_cam):
             raise UserError(f"{len(ts)} lines but the trajectory has {len(gt_cam)} poses", traj_path)
@@ -293,26 +221,3 @@ def evaluate_sequence(pred_dir: Path, gt_dir: Path, seq: str, out_dir: Path, pdf
     return cal
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pred", required=True, type=Path, help="prediction folder with NN.txt and NN_sigma.txt")
-    p.add_argument("--gt", required=True, type=Path, help="ground-truth pose folder (KITTI cam0 NN.txt), e.g. DATA/poses")
-    p.add_argument("--seq", required=True, nargs="+", help="sequence name(s), e.g. 09")
-    p.add_argument("--out", required=True, type=Path, help="output folder for figures and numbers")
-    p.add_argument("--pdf", action="store_true", help="also write PDF figures")
-
-
-def run(args: argparse.Namespace) -> int:
-    for seq in args.seq:
-        cal = evaluate_sequence(args.pred, args.gt, seq, args.out, args.pdf)
-        for label, c in (("raw", cal["raw"]), ("calibrated" if cal["raw"] else "sigmas", cal)):
-            if c is None:
-                continue
-            inside = c["inside"]["all"]
-            print(f"{seq} {label}: {c['n']} pairs, inside 1/2/3 sigma = "
-                  f"{100 * inside['1']:.1f} / {100 * inside['2']:.1f} / {100 * inside['3']:.1f} % "
-                  f"(Gaussian 68.3 / 95.4 / 99.7), NLL {c['nll']['all']:.3f}")
-        if cal["drift"]:
-            print(f"{seq}: position error inside 1x / 2x the predicted drift envelope on "
-                  f"{100 * cal['drift']['inside_1x']:.0f} / {100 * cal['drift']['inside_2x']:.0f} % of frames")
-        print(f"{seq}: wrote {args.out}")
-    return 0

@@ -8,8 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from transfusionodom.axes import AXES
 from transfusionodom.fsutil import atomic_path
-from transfusionodom.interpret.uncertainty import AXES, RELIABILITY_P, SIGMA_LEVELS, UNITS, gaussian_coverage
+
+UNITS = ("m", "m", "m", "deg", "deg", "deg")     # of the plotted errors (the angles in degrees)
+
 
 def plot_errors(times: np.ndarray, errors: np.ndarray, sigmas: np.ndarray, title: str):
     """Six panels: error per axis over time with the +-1 sigma band. Returns the figure."""
@@ -123,6 +126,3 @@ def save_figure(fig, path: Path, pdf: bool = False) -> list[Path]:
         written.append(target)
     plt.close(fig)
     return written
-
-
-# ----------------------------------------------------------------------------- command

@@ -51,7 +51,8 @@ def _first(d: Path, names, want_dir: bool) -> Path | None:
     return None
 
 
-def _table(path: Path, cols: int) -> np.ndarray:
+def read_table(path: Path, cols: int) -> np.ndarray:
+    """A whitespace table of ``cols`` numbers a line (``#`` comments) with increasing first column (the time)."""
     try:
         a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
     except ValueError as exc:
@@ -134,7 +135,7 @@ def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.n
     poses = None
     gt_path = _first(d, GT_FILES, False)
     if gt and gt_path is not None:
-        T = interpolate_tum(_table(gt_path, 8), times, gt_path)
+        T = interpolate_tum(read_table(gt_path, 8), times, gt_path)
         if T_body_lidar is not None:
             T = T @ np.asarray(T_body_lidar, dtype=np.float64)
         poses = np.linalg.inv(T[0]) @ T
@@ -147,7 +148,7 @@ def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.n
             from transfusionodom.io.kitti import NoImuError
 
             raise NoImuError(f"no IMU file ({', '.join(IMU_FILES)})", d)
-        a = _table(imu_path, 7)
+        a = read_table(imu_path, 7)
         raw = np.column_stack([a[:, 0], a[:, 4:7], a[:, 1:4]])          # -> [t, ax, ay, az, wx, wy, wz]
         stream = fill_short_gaps(raw, max_gap)
         check_coverage(times, stream.samples, imu_path)

@@ -12,7 +12,8 @@ Public API (see docs/preprocess.md):
     ImuNormalizer.fit(windows) / to_dict() / from_dict(d) / __call__(x)
     imu_image(windows (..., gamma, 6), height, width, channels) -> (..., C, H, W)
     plot_imu_image(raw, image, path)
-    bench_preprocess() -> dict of ms timings     (in .benchmark)
+
+Timings of these: :func:`transfusionodom.bench.preprocess.bench_preprocess`.
 """
 
 from __future__ import annotations
@@ -55,15 +56,8 @@ def scan_maps(points: np.ndarray, params: ProjectionParams | None = None) -> Sca
     return ScanMaps(ri.vertex, ri.range, ri.mask, normals(ri.vertex, ri.range, ri.mask), ri.index)
 
 
-def bench_preprocess(*args, **kwargs) -> dict:
-    """Timings (ms, medians) of projection, normals and the IMU image; see :mod:`.benchmark`."""
-    from transfusionodom.bench.preprocess import bench_preprocess as _bench
-
-    return _bench(*args, **kwargs)
-
-
 __all__ = [
     "CHANNELS", "ImuNormalizer", "PRESETS", "ProjectionParams", "RangeImage", "ScanMaps",
-    "bench_preprocess", "imu_image", "normals", "plot_imu_image", "project", "project_params",
+    "imu_image", "normals", "plot_imu_image", "project", "project_params",
     "resample_imu", "savgol_filter_stream", "scan_maps",
 ]

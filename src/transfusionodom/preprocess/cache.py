@@ -1,4 +1,4 @@
-"""The pre-processing cache: ``tfodom preprocess --data DIR --out CACHE`` (:mod:`.cli_preprocess`).
+"""The pre-processing cache: ``tfodom preprocess --data DIR --out CACHE`` (:mod:`transfusionodom.cli.preprocess`).
 
 Every sequence is pre-processed once (paper Sec. III.A: vertex and normal maps,
 SG-filtered IMU resampled to gamma rows a pair) into memory-mappable ``.npy``
@@ -24,174 +24,45 @@ data module from these arrays.
 A cache is refused (:class:`UserError`, "re-run tfodom preprocess") when its
 version, pre-processing config, source or input files (size + mtime of every file
 a sequence was read from) differ from what the caller has: keys, fingerprints and
-the manifest checks are :mod:`transfusionodom.preprocess.manifest`; this module builds
-the arrays (:func:`preprocess`) and memory-maps them (:func:`load_cache`).
+the manifest checks are :mod:`transfusionodom.preprocess.manifest`, the per-frame arrays
+:mod:`transfusionodom.preprocess.frames`; this module builds the cache (:func:`preprocess`; on
+request only where it lacks sequences or is stale: :func:`ensure_cache`) and memory-maps it
+(:func:`load_cache`).
 """
 
 from __future__ import annotations
 
 import errno
 import json
+import multiprocessing as mp
 import os
+import shutil
 import sys
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from transfusionodom import __version__
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_dir, folder_lock, write_text
+from transfusionodom.io.kitti import NoImuError
 from transfusionodom.io.sources import Sequence, list_sequences, open_sequence, warn
-from transfusionodom.preprocess.manifest import (CACHE_VERSION, MANIFEST, VERTEX_DTYPES, cache_config, check_manifest,
-                                                 file_groups, fingerprint, read_manifest, reusable_sequences,
-                                                 source_options, stale_reason)
+from transfusionodom.preprocess.frames import FrameTask, image_size, imu_stats, imu_windows, run_task
+from transfusionodom.preprocess.manifest import (CACHE_VERSION, MANIFEST, VERTEX_DTYPES, cache_config, cache_dir_for,
+                                                 check_manifest, file_groups, fingerprint, is_fresh, read_manifest,
+                                                 reusable_sequences, source_options, stale_reason)
+from transfusionodom.workers import pool_initializer
 
 CHUNK = 64            # frames per parallel task
-
-
-# --------------------------------------------------------------------------- IMU windows
-
-def imu_windows(seq: Sequence, pcfg) -> tuple[np.ndarray, np.ndarray]:
-    """(N-1, gamma, 6) float32 IMU windows of every pair and the (N-1,) validity.
-
-    The stream is SG-filtered segment by segment (a hole left in the stream cuts it),
-    then each valid pair is resampled to ``gamma`` rows on ``[t_i, t_{i+1}]``
-    (:func:`~transfusionodom.preprocess.imu_image.resample_imu`). Invalid pairs get zeros.
-    """
-    from transfusionodom.preprocess.imu_image import resample_imu, savgol_filter_stream
-
-    n_pairs, gamma = len(seq) - 1, int(pcfg.imu_gamma)
-    out = np.zeros((n_pairs, gamma, 6), np.float32)
-    if seq.imu is None:
-        return out, np.zeros(n_pairs, bool)
-    valid = seq.imu_valid.copy()
-    imu = seq.imu
-    cuts = [0, *[int(np.searchsorted(imu[:, 0], b)) for _, b in seq.info.get("imu_holes", [])], len(imu)]
-    filt = np.concatenate([savgol_filter_stream(imu[a:b], pcfg.savgol_window, pcfg.savgol_order)
-                           for a, b in zip(cuts[:-1], cuts[1:]) if b > a])
-    times = seq.times
-    # a stream may stop within one sample period of the first / last scan: hold its end values
-    if filt[0, 0] > times[0]:
-        filt = np.vstack([np.r_[times[0], filt[0, 1:]], filt])
-    if filt[-1, 0] < times[-1]:
-        filt = np.vstack([filt, np.r_[times[-1], filt[-1, 1:]]])
-    t = filt[:, 0]
-    lo = np.maximum(np.searchsorted(t, times[:-1], side="right") - 1, 0)   # last sample <= t_i
-    hi = np.searchsorted(t, times[1:], side="left") + 1                   # one past first >= t_i+1
-    for i in np.nonzero(valid)[0]:
-        seg = filt[lo[i]:hi[i]]
-        out[i] = resample_imu(seg[:, 0], seg[:, 1:], times[i], times[i + 1], gamma)
-    return out, valid
-
-
-def imu_stats(imu: np.ndarray, valid: np.ndarray) -> dict:
-    x = imu[valid].reshape(-1, 6).astype(np.float64)
-    return {"count": int(len(x)), "sum": x.sum(0).tolist(), "sumsq": (x * x).sum(0).tolist()}
-
-
-# --------------------------------------------------------------------------- image resize
-
-def image_size(pcfg) -> tuple[int, int]:
-    return (int(pcfg.image_height) or int(pcfg.height), int(pcfg.image_width) or int(pcfg.width))
-
-
-def resize_rgb(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """(H, W, 3) uint8 -> (3, h, w) uint8, bilinear (antialiased when shrinking)."""
-    from PIL import Image
-
-    if img.shape[:2] != hw:
-        img = np.asarray(Image.fromarray(img).resize((hw[1], hw[0]), Image.BILINEAR))
-    return np.ascontiguousarray(img.transpose(2, 0, 1))
-
-
-def resize_depth(d: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """(H, W) float32 m -> (h, w) float16 m, nearest (no mixing across depth edges)."""
-    from PIL import Image
-
-    if d.shape != hw:
-        d = np.asarray(Image.fromarray(d.astype(np.float32), mode="F").resize((hw[1], hw[0]), Image.NEAREST))
-    return d.astype(np.float16)
-
-
-# --------------------------------------------------------------------------- per-frame work
-
-@dataclass
-class _Task:
-    source: str
-    root: str
-    seq: str
-    opts: dict
-    out: str
-    start: int
-    stop: int
-    pcfg: dict
-    images: list[str] = field(default_factory=list)
-
-
-_SEQ_CACHE: dict[tuple, Sequence] = {}
-
-
-def _open_light(task: _Task) -> Sequence:
-    """The sequence without IMU and GT (workers need scans and images only); kept per process."""
-    key = (task.source, task.root, task.seq)
-    if key not in _SEQ_CACHE:
-        opts = dict(task.opts, gt=False)
-        if task.source == "kitti":
-            opts["imu_source"] = "none"
-        elif task.source == "gazebo":
-            opts["imu"] = False
-        _SEQ_CACHE.clear()
-        _SEQ_CACHE[key] = open_sequence(task.source, task.root, task.seq, **opts)
-    return _SEQ_CACHE[key]
-
-
-def _run_task(task: _Task) -> tuple[str, int, list[int]]:
-    """Project frames [start, stop) of one sequence into the open memmaps; returns empty-scan indices."""
-    from transfusionodom.preprocess.normals import normals
-    from transfusionodom.preprocess.projection import ProjectionParams, project_params
-
-    seq = _open_light(task)
-    params = ProjectionParams.from_config(_Obj(task.pcfg))
-    d = Path(task.out)
-    vertex = np.load(d / "vertex.npy", mmap_mode="r+")
-    normal = np.load(d / "normal.npy", mmap_mode="r+")
-    mask = np.load(d / "mask.npy", mmap_mode="r+")
-    rgb = np.load(d / "rgb.npy", mmap_mode="r+") if "rgb" in task.images else None
-    depth = np.load(d / "depth.npy", mmap_mode="r+") if "depth" in task.images else None
-    hw = image_size(_Obj(task.pcfg))
-    empty = []
-    for i in range(task.start, task.stop):
-        pts = seq.scan(i)
-        ri = project_params(pts, params)
-        if not ri.mask.any():
-            finite = np.isfinite(pts[:, :3]).all(axis=1).any() if len(pts) else False
-            why = "no point within range" if finite else ("empty scan" if not len(pts) else "all-NaN scan")
-            warn(f"{seq.scan_files[i]}: {why}; its vertex and normal maps are empty")
-            empty.append(i)
-        n = normals(ri.vertex, ri.range, ri.mask)
-        vertex[i] = ri.vertex.transpose(2, 0, 1)
-        normal[i] = n.transpose(2, 0, 1)
-        mask[i] = ri.mask
-        if rgb is not None:
-            rgb[i] = resize_rgb(seq.image(i, "rgb"), hw)
-        if depth is not None:
-            depth[i] = resize_depth(seq.image(i, "depth"), hw)
-    for a in (vertex, normal, mask, rgb, depth):
-        if a is not None:
-            a.flush()
-    return task.seq, task.stop - task.start, empty
-
-
-class _Obj:
-    def __init__(self, d: dict):
-        self.__dict__.update(d)
 
 
 # --------------------------------------------------------------------------- preprocess
 
 def _open_for_cache(cfg, root: Path, seq: str) -> Sequence | None:
-    from transfusionodom.io.kitti import NoImuError
-
     try:
         return open_sequence(cfg.data.source, root, seq, **source_options(cfg))
     except NoImuError as exc:
@@ -216,8 +87,6 @@ def _alloc(path: Path, dtype, shape) -> None:
         os.close(fd)
 
 def _link_tree(src: Path, dst: Path) -> None:
-    import shutil
-
     dst.mkdir()
     for f in src.iterdir():
         try:
@@ -257,8 +126,6 @@ def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int
     needed (KITTI 03) are skipped with a warning. One writer at a time (a lock beside ``out``);
     written atomically: on any error or signal ``out`` is left as it was.
     """
-    from transfusionodom.fsutil import folder_lock
-
     if vertex_dtype not in VERTEX_DTYPES:
         raise UserError(f"vertex dtype {vertex_dtype!r} is not one of {', '.join(VERTEX_DTYPES)}")
     out = Path(out)
@@ -266,12 +133,40 @@ def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int
         return _preprocess_locked(cfg, out, seqs, workers, vertex_dtype, progress, force, rebuild)
 
 
+def ensure_cache(cfg, seqs, *, workers: int = 1, progress: bool = True, rebuild: bool = False) -> Path:
+    """The cache folder of ``cfg`` (:func:`~transfusionodom.preprocess.manifest.cache_dir_for`), built or
+    completed here so that it holds fresh copies of ``seqs``.
+
+    Nothing is done when every sequence is already there and fresh (a sequence the cache skipped, e.g.
+    one without IMU, counts as there). A stale cache is refused with a :class:`UserError` unless
+    ``rebuild``: then it is rebuilt with every sequence it held (:func:`preprocess`).
+    """
+    out = cache_dir_for(cfg)
+    seqs = list(dict.fromkeys(seqs))
+    if not is_fresh(out, cfg, _present(out, seqs)) or not set(seqs) <= _known(out):
+        preprocess(cfg, out, seqs, workers=workers, progress=progress, rebuild=rebuild)
+    return out
+
+
+def _known(out: Path) -> set[str]:
+    """The sequences the cache at ``out`` holds or skipped (none when it has no readable manifest)."""
+    try:
+        m = read_manifest(out)
+    except UserError:
+        return set()
+    return set(m["sequences"]) | set(m.get("skipped", []))
+
+
+def _present(out: Path, seqs) -> list[str]:
+    """Those of ``seqs`` the cache at ``out`` holds (all of them when it has no readable manifest)."""
+    try:
+        have = read_manifest(out)["sequences"]
+    except UserError:
+        return list(seqs)
+    return [s for s in seqs if s in have]
+
+
 def _preprocess_locked(cfg, out: Path, seqs, workers, vertex_dtype, progress, force, rebuild) -> PreprocessReport:
-    from tqdm import tqdm
-
-    from transfusionodom import __version__
-    from transfusionodom.fsutil import atomic_dir, write_text
-
     t_start = time.perf_counter()
     root = Path(cfg.data.root)
     if out.exists() and not (out / MANIFEST).is_file() and (not out.is_dir() or any(out.iterdir())):
@@ -315,7 +210,7 @@ def _preprocess_locked(cfg, out: Path, seqs, workers, vertex_dtype, progress, fo
         "sequences": {k: old[k] for k in sorted(old)}, "skipped": skipped,
     }
     hw = image_size(cfg.preprocess)
-    tasks: list[_Task] = []
+    tasks: list[FrameTask] = []
     with atomic_dir(out, overwrite=True) as tmp:
         for name in old:
             _link_tree(out / name, tmp / name)
@@ -345,23 +240,19 @@ def _preprocess_locked(cfg, out: Path, seqs, workers, vertex_dtype, progress, fo
                 "imu_filled": s.info.get("imu_filled", 0), "empty_scans": [],
             }
             for a in range(0, n, CHUNK):
-                tasks.append(_Task(cfg.data.source, str(root), name, source_options(cfg), str(d),
-                                   a, min(a + CHUNK, n), pcfg, kinds))
+                tasks.append(FrameTask(cfg.data.source, str(root), name, source_options(cfg), str(d),
+                                       a, min(a + CHUNK, n), pcfg, kinds))
         manifest["sequences"] = dict(sorted(manifest["sequences"].items()))
         total = sum(t.stop - t.start for t in tasks)
         bar = tqdm(total=total, unit="scan", desc="preprocess", disable=not progress, file=sys.stderr)
         workers = max(1, min(int(workers), len(tasks)))
         if workers == 1:
-            _collect((_run_task(t) for t in tasks), manifest, bar)
+            _collect((run_task(t) for t in tasks), manifest, bar)
         else:
-            import multiprocessing as mp
-
-            from transfusionodom.workers import pool_initializer
-
             # leaving the block (also on SIGTERM / Ctrl-C) terminates the workers; atomic_dir then
             # removes the temporary folder
             with mp.get_context("spawn").Pool(workers, initializer=pool_initializer(_worker_init)) as pool:
-                _collect(pool.imap_unordered(_run_task, tasks), manifest, bar)
+                _collect(pool.imap_unordered(run_task, tasks), manifest, bar)
         bar.close()
         write_text(tmp / MANIFEST, json.dumps(manifest, indent=1))
     return PreprocessReport(out, sorted(opened), sorted(old), skipped, total, time.perf_counter() - t_start)
@@ -374,8 +265,6 @@ def _collect(results, manifest: dict, bar) -> None:
 
 
 def _worker_init() -> None:
-    import warnings
-
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     warnings.formatwarning = format_warning
 

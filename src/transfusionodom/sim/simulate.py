@@ -13,21 +13,32 @@ seed gives byte-identical output whatever the number of workers, and sequences d
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import time
 import zlib
+from concurrent.futures import wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
+from scipy.io import loadmat
+from tqdm import tqdm
 
+from transfusionodom import __version__
 from transfusionodom.errors import UserError
-
-from .camera import Camera, CameraModel
-from .imu import ImuNoise, imu_times, simulate_imu
-from .lidar import Lidar, LidarModel, lidar_model
-from .trajectory import Trajectory, replay_trajectory, town_trajectory
-from .world import SENSOR_HEIGHT, SmoothTerrain, World, build_world
+from transfusionodom.fsutil import atomic_dir, folder_lock, write_text
+from transfusionodom.geometry import cam_from_velo, velo_from_cam
+from transfusionodom.io.formats import read_poses, write_poses
+from transfusionodom.io.kitti_calib import SEQUENCE_TO_DRIVE, kitti_tr
+from transfusionodom.io.writers import GazeboSequenceWriter, KittiSequenceWriter, drive_name
+from transfusionodom.sim.camera import Camera, CameraModel
+from transfusionodom.sim.imu import ImuNoise, imu_times, simulate_imu
+from transfusionodom.sim.lidar import Lidar, LidarModel, lidar_model
+from transfusionodom.sim.trajectory import Trajectory, replay_trajectory, town_trajectory
+from transfusionodom.sim.world import SENSOR_HEIGHT, SmoothTerrain, World, build_world
+from transfusionodom.workers import process_pool
 
 PRESETS = ("town", "kitti-replay")
 LAYOUTS = ("kitti", "gazebo")
@@ -76,8 +87,6 @@ def _seeds(seed: int, seq: str) -> list[np.random.SeedSequence]:
 
 
 def _replay_poses(kitti_root: Path, seq: str) -> np.ndarray:
-    from transfusionodom.io.formats import read_poses
-
     path = Path(kitti_root) / "poses" / f"{seq}.txt"
     if not path.is_file():
         raise UserError("KITTI pose file for kitti-replay not found", path)
@@ -85,8 +94,6 @@ def _replay_poses(kitti_root: Path, seq: str) -> np.ndarray:
 
 
 def _load_real_imu(kitti_root: Path, seq: str, frames: int, times: np.ndarray) -> np.ndarray:
-    from scipy.io import loadmat
-
     path = Path(kitti_root) / "imu" / f"{seq}.mat"
     if not path.is_file():
         raise UserError("real IMU file for --real-imu not found", path)
@@ -115,14 +122,9 @@ def ground_truth(seq: str, frames: int, seed: int = 0, preset: str = "town", rea
         terrain = SmoothTerrain.random(r_traj)
         traj, path = town_trajectory(r_traj, float(times[-1]), terrain, SENSOR_HEIGHT)
         world = build_world(r_world, path, terrain=terrain)
-        from transfusionodom.io.kitti_calib import kitti_tr
-
         Tr = kitti_tr(TOWN_TR_SEQ)
         info["tr"] = f"kitti_tr('{TOWN_TR_SEQ}')"
     else:
-        from transfusionodom.geometry import velo_from_cam
-        from transfusionodom.io.kitti_calib import kitti_tr
-
         root = Path(kitti_root) if kitti_root is not None else default_kitti_root()
         poses_cam = _replay_poses(root, seq)
         try:
@@ -172,8 +174,6 @@ class Job:
 
 def run_sequence(job: Job, progress=None) -> dict:
     """Simulate and write one sequence into ``job.root``; returns its poses and statistics."""
-    from .writer import GazeboSequenceWriter, KittiSequenceWriter
-
     sc = ground_truth(job.seq, job.frames, job.seed, job.preset, job.real_imu, job.kitti_root)
     _, _, _, s_imu, s_lidar = _seeds(job.seed, job.seq)
     lidar = Lidar(job.lidar)
@@ -214,8 +214,6 @@ _QUEUE = None
 def _init_worker(queue, threads: int) -> None:
     global _QUEUE
     _QUEUE = queue
-    import numba
-
     numba.set_num_threads(max(1, threads))
 
 
@@ -247,8 +245,6 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
     ``imu_noise`` scales every IMU noise level (0: noiseless). ``lidar`` defaults to hdl64 for
     the KITTI layout and vlp16 for the Gazebo one. See docs/simulator.md.
     """
-    from transfusionodom.fsutil import folder_lock
-
     out = Path(out)
     seqs = [str(s) for s in seqs]
     if preset not in PRESETS:
@@ -270,8 +266,6 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
     cam = CameraModel(*image_size) if camera else None
     kroot = Path(kitti_root) if kitti_root is not None else default_kitti_root()
     if preset == "kitti-replay":
-        from transfusionodom.io.kitti_calib import SEQUENCE_TO_DRIVE
-
         for s in seqs:
             if s not in SEQUENCE_TO_DRIVE:
                 raise UserError(f"kitti-replay needs KITTI sequences 00-10, got {s!r}")
@@ -288,8 +282,6 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
 
 def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise, kroot,
                      progress) -> dict:
-    from transfusionodom.fsutil import atomic_dir, write_text
-
     noise = ImuNoise().scaled(imu_noise) if imu_noise > 0 else None
     t0 = time.perf_counter()
     with atomic_dir(out, overwrite=True) as tmp:
@@ -297,10 +289,6 @@ def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layou
         results = _run_jobs(jobs, workers, progress)
         meta = _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results)
         if layout == "kitti":
-            from transfusionodom.geometry import cam_from_velo
-            from transfusionodom.io.formats import write_poses
-            from .writer import drive_name
-
             for r in results:
                 write_poses(tmp / "poses" / f"{r['seq']}.txt", cam_from_velo(r["poses_velo"], r["Tr"]))
             drives = {r["seq"]: {"drive": drive_name(r["seq"]), "start_frame": 0} for r in results}
@@ -311,19 +299,12 @@ def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layou
 
 
 def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
-    from tqdm import tqdm
-
     total = sum(j.frames for j in jobs)
     bar = tqdm(total=total, unit="scan", desc="simulate", disable=not progress, leave=False, mininterval=1.0)
     workers = max(1, min(int(workers), len(jobs)))
     try:
         if workers == 1:
             return [run_sequence(j, progress=bar.update) for j in jobs]
-        import multiprocessing as mp
-        from concurrent.futures import wait
-
-        from transfusionodom.workers import process_pool
-
         # spawn, not fork: the parent may already run numba threads. A worker that dies
         # breaks the pool and raises here instead of hanging.
         ctx = mp.get_context("spawn")
@@ -343,10 +324,6 @@ def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
 
 
 def _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results) -> dict:
-    from transfusionodom import __version__
-
-    from .writer import drive_name
-
     return {
         "generator": f"transfusionodom {__version__} tfodom simulate",
         "seed": int(seed), "preset": preset, "layout": layout, "frames": int(frames),
@@ -384,7 +361,5 @@ def bench_simulator(scans: int = 20, lidar: str = "hdl64", seed: int = 0) -> dic
     for Ti in T[1:]:
         n += len(lid.scan(sc.world, Ti, rng))
     dt = time.perf_counter() - t0
-    import numba
-
     return {"scans_per_s": scans / dt, "points_per_scan": n / scans, "lidar": lidar,
             "rays_per_scan": len(lid.dirs), "threads": numba.get_num_threads()}

@@ -49,9 +49,8 @@ import torch
 from torch import nn
 
 from transfusionodom import geometry
+from transfusionodom.axes import AXES
 from transfusionodom.config import LossConfig
-
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 
 
 class NonFiniteLossError(RuntimeError):

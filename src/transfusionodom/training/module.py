@@ -20,11 +20,14 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import Dataset
 
 from transfusionodom import config as config_mod
+from transfusionodom import geometry
 from transfusionodom.config import Config
-from transfusionodom.errors import UserError
-from transfusionodom.training.loss import OdometryLoss, check_finite
-from transfusionodom.training.checkpoints import check_same_config
 from transfusionodom.data.loaders import WindowData, get_rng_state, set_rng_state
+from transfusionodom.errors import UserError
+from transfusionodom.evaluation.metrics import KITTI_LENGTHS, evaluate_sequence
+from transfusionodom.model.network import PRIOR_KEYS, model_from_config
+from transfusionodom.training.checkpoints import check_same_config
+from transfusionodom.training.loss import OdometryLoss, check_finite
 
 
 def _to_list(x):
@@ -72,15 +75,11 @@ class OdometryModule(L.LightningModule):
         self.cfg: Config = config_mod.from_dict(cfg_dict)
         cfg_dict = config_mod.to_dict(self.cfg)  # resolved (rotation_dim filled in)
         self.save_hyperparameters({"config": cfg_dict, "norm_stats": _to_list(norm_stats or {})})
-        from transfusionodom.model.network import model_from_config
-
         self.model = model_from_config(self.cfg)
         self.criterion = OdometryLoss(self.cfg.loss)
-        from transfusionodom.uncertainty.calibration import Calibration
-
-        # the per-axis sigma calibration (identity while training; predict.load_module sets the
-        # checkpoint's; transfusionodom.uncertainty.calibration)
-        self.calibration = Calibration()
+        # the per-axis sigma calibration: None (the identity) here; transfusionodom.inference.load_module
+        # sets the checkpoint's
+        self.calibration = None
         self._val_pairs: list[tuple[torch.Tensor, ...]] = []
         self._rng_to_restore: Optional[dict] = None
 
@@ -227,9 +226,6 @@ def trajectory_metrics(seq: np.ndarray, idx: np.ndarray, T: np.ndarray, G: np.nd
     than that, ``t_rel`` is the end-point drift (100 * |error of the last position| / path length)
     and ``r_rel`` the end rotation error per 100 m.
     """
-    from transfusionodom import geometry
-    from transfusionodom.evaluation.metrics import KITTI_LENGTHS, evaluate_sequence
-
     out: dict[int, dict] = {}
     for sid in np.unique(seq):
         sel = np.nonzero(seq == sid)[0]
@@ -285,9 +281,6 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     model predicts the best linear combination of the estimates: about 1 for the ICP alone with the
     default iterations (one iteration underestimates the motion: slopes 0.4-0.7); for a rotation axis
     with both the ICP and the gyro, the mix that explains the training motion best. Clamped to [0, 3]."""
-    from transfusionodom import geometry
-    from transfusionodom.model.network import PRIOR_KEYS
-
     head = module.model.head
     picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
     g, y = [], []

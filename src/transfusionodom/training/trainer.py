@@ -1,20 +1,19 @@
-"""The engineering of training: the Lightning Trainer, ``fit`` and ``tfodom train``.
-
-``tfodom train --config CFG [key=value ...] [--out RUN] [--resume]``
+"""The engineering of training: the Lightning Trainer and ``fit`` (``tfodom train``: :mod:`transfusionodom.cli.train`).
 
 - :func:`build_trainer`: devices, DDP, precision, TensorBoard, ``last.ckpt`` every
   ``trainer.checkpoint_every_n_steps`` steps, ``best.ckpt`` by ``val/t_rel``, atomic checkpoint
   writes (:class:`~transfusionodom.training.checkpoints.AtomicCheckpointIO`).
 - :func:`fit`: train a config on a data module into a run directory (resolved config, IMU
-  normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``. At the
-  end, ``best.ckpt`` and ``last.ckpt`` are calibrated on the validation pairs (and the training
-  pairs for ``calibration.fit_on: train+val``; :func:`calibrate_run`, :mod:`transfusionodom.uncertainty.calibration`).
+  normalisation statistics, logs, checkpoints); ``resume`` continues from ``last.ckpt``; ``after_fit``
+  runs at the end of training, in the run directory's lock (``tfodom train`` passes
+  :func:`transfusionodom.inference.calibrate.calibrate_after_fit`, the sigma calibration).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
+import os
+import shutil
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
@@ -23,20 +22,22 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 
 from transfusionodom import config as config_mod
 from transfusionodom.config import Config
+from transfusionodom.data.loaders import LoaderPosition, per_device_batch
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import write_text
-from transfusionodom.training.loss import NonFiniteLossError
+from transfusionodom.fsutil import folder_lock, write_text
+from transfusionodom.precision import announce, training_precision
 from transfusionodom.training.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
-                                               newest_checkpoint, read_checkpoint, remove_partial_writes)
-from transfusionodom.data.loaders import LoaderPosition, build_data, per_device_batch
+                                                  newest_checkpoint, read_checkpoint, remove_partial_writes)
+from transfusionodom.training.loss import NonFiniteLossError
 from transfusionodom.training.module import OdometryModule, start_head_at_prior
+
+# (cfg, run_dir, data module, trainer) -> anything: run by fit at the end of training
+AfterFit = Callable[[Config, Path, L.LightningDataModule, L.Trainer], Any]
 
 
 def resolve_precision(precision: str, accelerator: str) -> str:
     """``trainer.precision`` -> Lightning's precision; ``auto`` is chosen by the hardware and said
     in one line (:func:`transfusionodom.precision.training_precision`)."""
-    from transfusionodom.precision import announce, training_precision
-
     return announce(training_precision(precision, accelerator), "training")
 
 
@@ -86,35 +87,32 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
 
 
 def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
-        resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True, calibrate: bool = True,
-        log: Optional[Callable[[str], None]] = None, **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
+        resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
+        log: Optional[Callable[[str], None]] = None, after_fit: Optional[AfterFit] = None,
+        **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
     """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints).
 
     ``optim.batch_size`` is the global batch, split over the trainer's processes
     (:func:`~transfusionodom.data.loaders.per_device_batch`; refused before anything is written
     when it does not split evenly); ``log`` (e.g. ``print``) gets one line with the global batch,
-    the per-device batch and the learning rate. ``calibrate``: when the data module has validation
-    pairs, fit the per-axis sigma calibration of ``best.ckpt`` and ``last.ckpt`` on them after
-    training (:func:`calibrate_run`)."""
-    from transfusionodom.fsutil import folder_lock
-
+    the per-device batch and the learning rate. ``after_fit(cfg, run_dir, data, trainer)``: run in every
+    training process once training has ended (e.g.
+    :func:`transfusionodom.inference.calibrate.calibrate_after_fit`, the sigma calibration of
+    ``tfodom train``); None: nothing."""
     run_dir = Path(run_dir)
     if not _launched_worker():   # the processes DDP starts share the first one's lock
         with folder_lock(run_dir, "run directory"):
-            return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, calibrate, log,
+            return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, after_fit, log,
                                trainer_overrides)
-    return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, calibrate, log, trainer_overrides)
+    return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides)
 
 
 def _launched_worker() -> bool:
     """True in a training process other than the first (DDP ranks, other nodes, SLURM tasks)."""
-    import os
-
     return any(os.environ.get(k, "0") not in ("", "0") for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"))
 
 
-def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger, calibrate, log, trainer_overrides):
-    last = run_dir / "checkpoints" / "last.ckpt"
+def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides):
     remove_partial_writes(run_dir / "checkpoints")   # temporary files of a writer killed mid-write
     ckpt_path = None
     if resume:
@@ -150,13 +148,8 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
     except BaseException:
         _undo_failed_start(run_dir, fresh_files, resume)
         raise
-    if calibrate and has_pairs and len(data.val_pairs):
-        if not last.is_file():   # written every N steps: make sure the end of training has one
-            trainer.save_checkpoint(str(last))
-        if trainer.is_global_zero:
-            pairs, seqs = calibration_pairs(cfg, data)
-            calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data),
-                          names=[f"{n}.ckpt" for n in cfg.calibration.checkpoints])
+    if after_fit is not None:
+        after_fit(cfg, run_dir, data, trainer)
     return module, trainer
 
 
@@ -167,8 +160,6 @@ _START_FILES = ("config.yaml", "norm_stats.json", "tensorboard")
 def _clear_failed_start(run_dir: Path) -> list[Path]:
     """A fresh start into a run directory without checkpoints: remove what an earlier start that failed
     (or was killed) before its first checkpoint wrote, so its TensorBoard file is not mixed with this one's."""
-    import shutil
-
     if not ((run_dir / "config.yaml").is_file() and (run_dir / "norm_stats.json").is_file()):
         return [run_dir / n for n in _START_FILES if not (run_dir / n).exists()]
     for name in _START_FILES:
@@ -182,8 +173,6 @@ def _clear_failed_start(run_dir: Path) -> list[Path]:
 
 def _undo_failed_start(run_dir: Path, files: list[Path], resume: bool) -> None:
     """A fresh start that failed before its first checkpoint leaves nothing behind (resumed runs keep all)."""
-    import shutil
-
     if resume or not files or any((run_dir / "checkpoints").glob("*.ckpt")):
         return
     for p in files:
@@ -198,122 +187,8 @@ def _undo_failed_start(run_dir: Path, files: list[Path], resume: bool) -> None:
             pass
 
 
-def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
-    """The pairs the end-of-training calibration is fitted on (``calibration.fit_on``) and their
-    sequences: the validation pairs, and for ``train+val`` also every pair of the training
-    sequences (``data.train_pairs``, set by :func:`~transfusionodom.data.loaders.build_data`)."""
-    from torch.utils.data import ConcatDataset
-
-    seqs = list(cfg.data.val_seqs)
-    train = getattr(data, "train_pairs", None)
-    if cfg.calibration.fit_on == "train+val" and train is not None and len(train):
-        return ConcatDataset([train, data.val_pairs]), list(cfg.data.train_seqs) + seqs
-    return data.val_pairs, seqs
-
-
-def offset_pairs(data):
-    """Every training and validation pair (the ICP's rotation offset of the gyro-bias estimate,
-    :func:`transfusionodom.uncertainty.bias.icp_offsets`, which no learned weight enters)."""
-    from torch.utils.data import ConcatDataset
-
-    parts = [d for d in (getattr(data, "train_pairs", None), getattr(data, "val_pairs", None))
-             if d is not None and len(d)]
-    return ConcatDataset(parts) if parts else None
-
-
-def turn_pairs_of(cfg: Config, data):
-    """The training pairs the calibration's turn term is fitted on: the training sequences that turn
-    most, ``calibration.turn_pairs`` pairs of them (:func:`transfusionodom.uncertainty.turn_rate.turning_pairs`);
-    None without a turn term or training pairs."""
-    from transfusionodom.uncertainty.turn_rate import turning_pairs
-
-    train = getattr(data, "train_pairs", None)
-    if not cfg.calibration.turn_axes or train is None or not len(train):
-        return None
-    return turning_pairs(train, int(cfg.calibration.turn_pairs))
-
-
-def calibrate_run(run_dir: str | Path, val_pairs, seqs, offset_pairs=None, turn_pairs=None,
-                  names=("best.ckpt", "last.ckpt")) -> dict[str, dict]:
-    """Fit and store the sigma calibration (the checkpoint's ``calibration.method``) of
-    ``run_dir/checkpoints/{best,last}.ckpt`` (``names``: those of ``calibration.checkpoints``; each
-    with its own weights) on ``val_pairs``;
-    returns ``{checkpoint name: the stored calibration dict}``. ``offset_pairs``: where the ICP's
-    rotation offset is measured for a model with both priors (default: ``val_pairs``); ``turn_pairs``:
-    where the turn term is fitted (:func:`turn_pairs_of`; None: no turn term)."""
-    from transfusionodom.uncertainty.bias import icp_offsets
-    from transfusionodom.uncertainty.calibration import bias_axes_of, calibrate_module, rows_within, write_calibrated
-    from transfusionodom.inference.predict import load_module
-
-    done, offset, spread = {}, None, None
-    # fit_on=train+val: the calibration pairs are the offset pairs, and the first calibration's own pass
-    # measures the ICP's offsets (the ICP has no learned weight: the next checkpoint reuses them)
-    inside = offset_pairs is not None and len(offset_pairs) == len(val_pairs) \
-        and rows_within(val_pairs, offset_pairs) is not None
-    for name in names:
-        path = Path(run_dir) / "checkpoints" / name
-        if path.is_file():
-            module = load_module(path)
-            first = offset is None and offset_pairs is not None and bool(bias_axes_of(module.cfg))
-            if first and not inside:
-                offset, spread = icp_offsets(offset_pairs, module.model.fov, bias_axes_of(module.cfg))
-            cal = calibrate_module(module, val_pairs, seqs, lidar_offset=offset, sequence_var=spread,
-                                   turn_pairs=turn_pairs, offsets_from_pairs=first and inside)
-            if first and inside and cal.rotation_bias.active:
-                offset = cal.rotation_bias.lidar_offset
-                spread = cal.sequence_var
-            write_calibrated(path, cal)
-            done[name] = cal.to_dict()
-    return done
-
-
 def batch_line(cfg: Config, world_size: int, per_device: int) -> str:
     """The line ``tfodom train`` prints: global batch (windows and pairs), its split, learning rate."""
     b, w = int(cfg.optim.batch_size), int(cfg.data.window)
     return (f"batch: {b} windows ({b * w} pairs) a step globally = {per_device} per process x {world_size} "
             f"process(es); learning rate {cfg.optim.lr:g} (optim.lr, not scaled: the batch is global)")
-
-
-# --------------------------------------------------------------------------- CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", help="YAML config (a path, or a packaged name: small.yaml, paper.yaml); "
-                                         "with --resume defaults to RUN_DIR/config.yaml")
-    parser.add_argument("overrides", nargs="*", help="key=value overrides, e.g. trainer.max_epochs=5")
-    parser.add_argument("--out", help="run directory (default runs/<config name>)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue from the run's newest checkpoint (RUN_DIR/checkpoints/last.ckpt, or best.ckpt "
-                             "when newer): optimiser, scheduler, RNG, data position")
-    parser.add_argument("--rebuild-cache", action="store_true",
-                        help="rebuild a pre-processing cache made with another config or from changed inputs "
-                             "(default: refuse it); every sequence it held is rebuilt")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.config is None and not args.resume:
-        raise UserError("--config is required (or --resume with --out RUN_DIR)", "tfodom train")
-    if args.config is None:
-        if not args.out:
-            raise UserError("--resume without --config needs --out RUN_DIR", "tfodom train")
-        cfg_path = Path(args.out) / "config.yaml"
-    else:
-        cfg_path = Path(args.config)
-    cfg = config_mod.load_config(cfg_path, args.overrides)
-    run_dir = Path(args.out) if args.out else Path("runs") / Path(cfg_path).stem
-    if not args.resume and any((run_dir / "checkpoints").glob("*.ckpt")):
-        raise UserError("run directory already holds checkpoints; use --resume or another --out", run_dir)
-    stats = None
-    if args.resume:  # check the checkpoint first, then normalise the data exactly as the interrupted run did
-        ckpt_path = newest_checkpoint(run_dir)
-        ckpt = read_checkpoint(ckpt_path)
-        check_same_config(ckpt["hyper_parameters"]["config"], config_mod.to_dict(cfg), ckpt_path)
-        stats = ckpt["hyper_parameters"].get("norm_stats") or None
-        del ckpt
-    data, norm_stats = build_data(cfg, norm_stats=stats, rebuild_cache=args.rebuild_cache)
-    module, trainer = fit(cfg, run_dir, data, norm_stats, resume=args.resume, log=print)
-    best = run_dir / "checkpoints" / "best.ckpt"
-    print(f"run directory: {run_dir}")
-    if best.is_file():
-        print(f"best checkpoint: {best}")
-    return 0

@@ -1,34 +1,23 @@
-"""The gyro's bias, estimated from the LiDAR along a sequence (issue 17; not in the paper).
+"""The gyro's bias, estimated from the LiDAR along a sequence (not in the paper).
 
-Why: with the gyro prior the fused model's roll and pitch errors are mostly a constant per
-sequence, the simulated gyro's bias (5e-4 rad/s per axis at start, 50 urad a pair at 10 Hz)
-integrated over the pair, which a network that sees one pair cannot tell from motion. On the
-development worlds the mean of a world's roll / pitch error was 0.86-0.95 of its RMS in 8 of 10
-world-axis cases (docs/interpretability.md), so a per-pair sigma fitted on other worlds was too
-narrow for one world and too wide for the next. A LiDAR-inertial filter estimates that bias as a
-state; this is the simplest such estimate.
-
-The model's own ICP (``model.lidar_prior``) measures each pair's rotation without the gyro, noisy
-(80-210 urad RMS a pair on yaw) but with a small, steady offset of its own. For pair k of a sequence
-the bias estimate is
+With the gyro prior, the fused model's roll and pitch errors are mostly a constant per sequence (the
+gyro's bias integrated over the pair), which a network that sees one pair cannot tell from motion.
+The model's own ICP (``model.lidar_prior``) measures each pair's rotation without the gyro, noisy but
+with a small, steady offset of its own. For pair k of a sequence the bias estimate is
 
     b_k = mean_{j<k} (theta(rel_j) - theta_icp_j) + c        (0 for the first ``warmup`` pairs)
 
 with ``theta`` the small-angle rotation vector of the predicted relative rotation (the ICP's
-convention, vee of the antisymmetric part), ``c`` the ICP's mean rotation error on the fit pairs
-(``theta_icp - theta_true``), and only the pairs before k (the estimate is causal, as a streaming
-filter's). The corrected relative pose is ``rel_k`` with its rotation times ``exp(-b_k)`` on the
-chosen axes (``calibration.bias_axes``; all three by default).
+convention, vee of the antisymmetric part: :func:`transfusionodom.geometry.small_angle`), ``c`` the
+ICP's mean rotation error on the fit pairs (``theta_icp - theta_true``), and only the pairs before k
+(the estimate is causal, as a streaming filter's). The corrected relative pose is ``rel_k`` with its
+rotation times ``exp(-b_k)`` on the chosen axes (``calibration.bias_axes``).
 
-What limits it is the ICP's own offset per world, which ``c`` (one number per axis) cannot know. With the
-ICP of 6 iterations down to 0.3 m, yaw's ranged from -72 to +160 urad between worlds, as large as the
-gyro's bias, and yaw was left out (correcting it took dev world 19's yaw error from 87 to 160 urad RMS);
-the converged ICP of 8 iterations down to 0.05 m (``lidar_prior``) spreads 12 urad between worlds.
+The ICP's per-sequence error sums (:func:`add_icp_errors`) give ``c`` (:func:`rotation_offset`) and the
+variance of an error shared by a sequence's pairs (:func:`shared_error_var`); the pass that runs the ICP
+over a dataset is :func:`transfusionodom.inference.calibrate.icp_offsets`.
 
-Measured on the dev worlds 17-20 (seed 5151) with the demo's fused model (300 steps), ``c`` from
-the 17 training and validation worlds, error mean / RMS per world (urad): roll +61/73, +51/61, +53/63,
-+12/35 -> +2/45, +1/38, +19/41, -3/33; pitch -63/77, -35/53, +53/68, +75/83 -> -21/48, -9/42, +8/45,
-+9/45; yaw +12/70, -2/53, +8/56, -16/123 -> +8/70, +7/53, +3/56, -5/121.
+Why, and what limits it: docs/notes/2026-12-17-uncertainty-calibration.md.
 """
 
 from __future__ import annotations
@@ -38,13 +27,10 @@ from typing import Optional
 
 import numpy as np
 
-ROTATION_AXES = ("roll", "pitch", "yaw")
+from transfusionodom.axes import ROTATION_AXES
+from transfusionodom.geometry import small_angle  # noqa: F401  (re-exported: the ICP's theta)
+
 WARMUP = 50          # pairs before the first correction (5 s at 10 Hz)
-
-
-def small_angle(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 3) vee of the antisymmetric part (the ICP prior's theta)."""
-    return 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
 
 
 def _exp(theta: np.ndarray) -> np.ndarray:
@@ -142,8 +128,8 @@ class StreamingBias:
 def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmup: int = WARMUP,
                       lidar_offset: Optional[np.ndarray] = None) -> RotationBias:
     """The ICP's mean rotation error ``c`` on fit pairs ((N, 3) ICP rotations, (N, 4, 4) true relative
-    poses), or ``lidar_offset`` when given (:func:`icp_offsets`), and the axes to correct
-    (names or indices)."""
+    poses), or ``lidar_offset`` when given (:func:`transfusionodom.inference.calibrate.icp_offsets`), and
+    the axes to correct (names or indices)."""
     idx = axis_indices(axes)
     if lidar_offset is not None:
         return RotationBias(idx, np.asarray(lidar_offset, dtype=np.float64), int(warmup))
@@ -152,31 +138,10 @@ def fit_rotation_bias(theta_lidar: np.ndarray, rel_true: np.ndarray, axes, warmu
     return RotationBias(idx, c, int(warmup))
 
 
-def icp_errors_by_sequence(pairs, fov: tuple[float, float], batch_size: int = 64) -> dict[str, tuple]:
-    """The ICP alone on a dataset of window-of-1 pairs with ``inputs``, ``f2f`` (and ``seq``): per
-    sequence ``(n, sum, sum of squares)`` of its component error ``[t_icp - t_true, theta_icp -
-    theta_true]`` (6,) (m, rad). ``fov``: (fov_up, fov_down) of the range images (the model's)."""
-    import torch
-    from torch.utils.data import DataLoader
-
-    from transfusionodom.data.windows import collate_windows
-    from transfusionodom.model.priors.icp import projective_icp
-    from transfusionodom.training.module import flatten_inputs
-
-    out: dict[str, tuple] = {}
-    with torch.no_grad():
-        for batch in DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows):
-            x = flatten_inputs(batch["inputs"])
-            motion = projective_icp(x["vertex"], x["normal"], *fov).double().numpy()
-            T = batch["f2f"].flatten(0, 1).double().numpy()
-            seqs = [str(v) for v in batch["seq"]] if "seq" in batch else [""] * len(T)
-            add_icp_errors(out, motion, T, seqs)
-    return out
-
-
 def add_icp_errors(out: dict, motion: np.ndarray, rel_true: np.ndarray, seqs) -> dict:
-    """Add pairs to :func:`icp_errors_by_sequence`'s per-sequence sums ``out`` (changed in place and
-    returned): ``motion`` (N, 6) the ICP's ``[t, theta]``, ``rel_true`` (N, 4, 4), ``seqs`` N names."""
+    """Add pairs to ``out``, per sequence ``(n, sum, sum of squares)`` of the ICP's component error
+    ``[t_icp - t_true, theta_icp - theta_true]`` (6,) (m, rad); ``out`` is changed in place and
+    returned. ``motion`` (N, 6) the ICP's ``[t, theta]``, ``rel_true`` (N, 4, 4), ``seqs`` N names."""
     T = np.asarray(rel_true, dtype=np.float64)
     m = np.asarray(motion, dtype=np.float64)
     err = np.concatenate([m[:, :3] - T[:, :3, 3], m[:, 3:] - small_angle(T[:, :3, :3])], 1)
@@ -188,28 +153,13 @@ def add_icp_errors(out: dict, motion: np.ndarray, rel_true: np.ndarray, seqs) ->
     return out
 
 
-def icp_offsets(pairs, fov: tuple[float, float], bias_axes=()) -> tuple[np.ndarray, Optional[np.ndarray]]:
-    """The ICP alone over a dataset of window-of-1 pairs: its mean rotation error
-    ``mean(theta_icp - theta_true)`` (3,) (rad; the estimate's ``c``) and the variance of an error
-    shared by a sequence's pairs (6,) (:func:`shared_error_var`, with ``c`` removed on ``bias_axes``;
-    None with fewer than 3 sequences): the drift envelope's ``Calibration.sequence_var``. The ICP has no
-    learned weight, so the training pairs measure it as well as held-out ones do: the trainer uses every
-    training and validation pair (with ``calibration.fit_on=train+val`` from its calibration pass instead,
-    :func:`add_icp_errors`). The spread stands for the model's: a fused model that adds the ICP at
-    its head keeps the ICP's per-sequence translation offsets (dev worlds 17-20: mean x error a pair -1.3
-    / -1.5 / -1.9 / -4.8 mm, the ICP's -1.2 / -1.3 / -1.4 / -4.2 mm; docs/interpretability.md)."""
-    stats = icp_errors_by_sequence(pairs, fov)
-    spread = shared_error_var(stats, axis_indices(bias_axes)) if len(stats) >= 3 else None
-    return rotation_offset(stats)[0], spread
-
-
 def axis_indices(axes) -> list[int]:
     """Rotation axes as names (roll, pitch, yaw) or indices -> indices 0-2."""
     return [ROTATION_AXES.index(a) if isinstance(a, str) else int(a) for a in axes]
 
 
 def rotation_offset(stats: dict[str, tuple]) -> tuple[np.ndarray, int]:
-    """The pooled mean rotation error (3,) and the number of pairs of :func:`icp_errors_by_sequence`'s sums."""
+    """The pooled mean rotation error (3,) and the number of pairs of :func:`add_icp_errors`' sums."""
     n = sum(v[0] for v in stats.values())
     total = sum((v[1] for v in stats.values()), np.zeros(6))
     return total[3:] / max(n, 1), n
@@ -217,7 +167,7 @@ def rotation_offset(stats: dict[str, tuple]) -> tuple[np.ndarray, int]:
 
 def shared_error_var(stats: dict[str, tuple], removed=()) -> np.ndarray:
     """(6,) the second moment of a sequence's mean error per component, less what the sampling noise
-    of each mean explains (at least 0), from :func:`icp_errors_by_sequence`'s sums: the variance of an
+    of each mean explains (at least 0), from :func:`add_icp_errors`' sums: the variance of an
     error shared by all pairs of an unseen sequence. About 0 (the pooled mean counts: nothing removes
     it), except on the rotation axes in ``removed`` (indices 0-2, the bias estimate's, whose pooled mean
     ``c`` is removed), where it is the variance between the sequences. Zeros with fewer than 3."""

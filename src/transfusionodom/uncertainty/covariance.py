@@ -43,6 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError, first_line
+from transfusionodom.geometry import np_hat, np_pose_from_euler, np_se3_log
+from transfusionodom.uncertainty.poses import pose_components
 
 PAIR_COV_HEADER = ("# per-pair covariance (diagonal) of the relative pose of pair i (frame i -> i+1), LiDAR frame of frame i\n"
                    "# var_x[m^2] var_y[m^2] var_z[m^2] var_roll[rad^2] var_pitch[rad^2] var_yaw[rad^2]\n")
@@ -52,50 +54,21 @@ TRAJ_SIGMA_HEADER = ("# predicted position standard deviation of frame k in the 
                      "# sigma_px[m] sigma_py[m] sigma_pz[m] sigma_p[m]=sqrt(trace)\n")
 
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    """(..., 3) -> skew matrices (..., 3, 3) (:func:`transfusionodom.geometry.hat` in float64)."""
-    import torch
-
-    from transfusionodom import geometry
-
-    return geometry.hat(torch.as_tensor(np.asarray(v, dtype=np.float64))).numpy()
-
-
 def adjoint(T: np.ndarray) -> np.ndarray:
     """SE(3) adjoint for twists ``[rho, phi]``: (..., 4, 4) -> (..., 6, 6) ``[[R, hat(t) R], [0, R]]``."""
     T = np.asarray(T, dtype=np.float64)
     R, t = T[..., :3, :3], T[..., :3, 3]
     A = np.zeros(T.shape[:-2] + (6, 6))
     A[..., :3, :3] = R
-    A[..., :3, 3:] = _hat(t) @ R
+    A[..., :3, 3:] = np_hat(t) @ R
     A[..., 3:, 3:] = R
     return A
-
-
-def pose_from_components(c: np.ndarray) -> np.ndarray:
-    """``[x, y, z, roll, pitch, yaw]`` (..., 6) -> poses (..., 4, 4) (the network's Euler convention)."""
-    import torch
-
-    from transfusionodom import geometry
-
-    c = torch.as_tensor(np.asarray(c, dtype=np.float64))
-    return geometry.pose_from_representation(c[..., :3], c[..., 3:], "euler").numpy()
-
-
-def _se3_log(T: np.ndarray) -> np.ndarray:
-    import torch
-
-    from transfusionodom import geometry
-
-    return geometry.se3_log(torch.as_tensor(np.asarray(T, dtype=np.float64))).numpy()
 
 
 def component_jacobian(rel: np.ndarray, h: float = 1e-6) -> np.ndarray:
     """``J = d xi / d c`` (N, 6, 6) at each relative pose (N, 4, 4): how a change of the components
     ``c = [x, y, z, roll, pitch, yaw]`` moves the right-perturbation twist ``xi = log(T_bar^-1 T(c))``.
     Central differences in float64."""
-    from transfusionodom.interpret.uncertainty import pose_components
-
     rel = np.asarray(rel, dtype=np.float64)
     c0 = pose_components(rel)                      # (N, 6)
     inv = np.linalg.inv(rel)
@@ -103,8 +76,8 @@ def component_jacobian(rel: np.ndarray, h: float = 1e-6) -> np.ndarray:
     for j in range(6):
         d = np.zeros(6)
         d[j] = h
-        plus = _se3_log(inv @ pose_from_components(c0 + d))
-        minus = _se3_log(inv @ pose_from_components(c0 - d))
+        plus = np_se3_log(inv @ np_pose_from_euler(c0 + d))
+        minus = np_se3_log(inv @ np_pose_from_euler(c0 - d))
         J[..., :, j] = (plus - minus) / (2 * h)
     return J
 

@@ -1,28 +1,21 @@
-"""The calibration's turn term: rotation errors that grow with the pair's yaw (issue 17).
+"""The calibration's turn term: rotation errors that grow with the pair's yaw.
 
-A sigma map fitted on held-out pairs (:mod:`transfusionodom.uncertainty.calibration`) reads the raw sigma (and the
-ICP's), and neither grows in a sharp turn, while the rotation errors do. Measured on the fused model of
-dev seed 5151 (300 steps; map fitted on world 16, z = error / calibrated sigma): z's RMS on yaw is
-0.93-1.08 on the pairs turning by less than 20 mrad, 2.01 at 30-50 mrad a pair and 2.33 beyond (its 16
-training worlds), and 2.20 / 2.12 on the unseen worlds 17-20; roll and pitch 1.27-1.90 beyond 30 mrad. The
-validation world a calibration is fitted on may not turn at all (world 16 turns by at most 12 mrad a pair;
-the demo's has no sharp corner), so the map cannot see it, and the test worlds' sharp turns put runs
-of consecutive pairs beyond 3 sigma.
-
-The term adds a variance proportional to the square of the pair's predicted yaw ``psi`` (rad) on each
-axis ``a`` it is fitted for (``calibration.turn_axes``)::
+A sigma map fitted on held-out pairs (:mod:`transfusionodom.uncertainty.calibration`) reads the raw sigma
+(and the ICP's), and neither grows in a sharp turn, while the rotation errors do; the validation
+sequences a map is fitted on may not turn at all. The term adds a variance proportional to the square
+of the pair's predicted yaw ``psi`` (rad) on each axis ``a`` it is fitted for (``calibration.turn_axes``)::
 
     sigma_a'^2 = sigma_map,a^2 + (kappa_a psi)^2
 
-which is what an error proportional to the rotation rate gives (a scale error of the rotation that
-varies between pairs: the gyro's mean rate times the interval in a turn whose rate changes within the
-pair, the ICP's rotation in a turn). ``kappa`` is fitted by maximum likelihood with a free level ``c``,
-``e ~ N(0, c sigma_map^2 + kappa^2 psi^2)``, on *training* pairs of the sequences that turn most
-(:func:`turning_sequences`, ``calibration.turn_pairs`` of them): they have the turns, and the ratio of
-the errors in a turn to the others transfers (yaw's z RMS beyond 30 mrad: 2.01 on the training worlds,
-2.20 on unseen ones) while their level does not (``c`` takes it). The map is then fitted on the
-validation pairs with the term's variance taken out (``explained`` in :func:`~transfusionodom.uncertainty.calibration.fit_calibration`),
-so a validation set with turns does not count them twice.
+which is what an error proportional to the rotation rate gives. ``kappa`` is fitted by maximum
+likelihood with a free level ``c``, ``e ~ N(0, c sigma_map^2 + kappa^2 psi^2)``, on *training* pairs of
+the sequences that turn most (:func:`turning_sequences`, ``calibration.turn_pairs`` of them): they have
+the turns, and the ratio of the errors in a turn to the others transfers while their level does not
+(``c`` takes it). The map is then fitted on the validation pairs with the term's variance taken out
+(``explained`` in :func:`~transfusionodom.uncertainty.calibration.fit_calibration`), so a validation set
+with turns does not count them twice.
+
+Measurements: docs/notes/2026-12-17-uncertainty-calibration.md.
 """
 
 from __future__ import annotations
@@ -30,13 +23,14 @@ from __future__ import annotations
 from typing import Optional
 
 import numpy as np
+from torch.utils.data import ConcatDataset
+
+from transfusionodom.uncertainty.poses import pose_components, relative_poses
 
 
 def pair_yaw(rel: np.ndarray) -> np.ndarray:
     """The yaw (rad) of relative poses (..., 4, 4): the Euler angle of the project's pose
-    components (:func:`transfusionodom.interpret.uncertainty.pose_components`)."""
-    from transfusionodom.interpret.uncertainty import pose_components
-
+    components (:func:`transfusionodom.uncertainty.poses.pose_components`)."""
     return pose_components(np.asarray(rel, dtype=np.float64))[..., 5]
 
 
@@ -83,8 +77,6 @@ def turning_sequences(pairs, max_pairs: int) -> list:
     ``train_pairs``), the sequences' datasets that turn most (sum of the squared true yaw a pair, from
     their poses), in that order, until ``max_pairs`` pairs are reached (at least one; none without
     poses or for ``max_pairs`` 0)."""
-    from transfusionodom.interpret.uncertainty import relative_poses
-
     parts = list(getattr(pairs, "datasets", [pairs])) if pairs is not None else []
     scored = []
     for ds in parts:
@@ -105,9 +97,7 @@ def turning_sequences(pairs, max_pairs: int) -> list:
 
 def turning_pairs(pairs, max_pairs: int):
     """:func:`turning_sequences` as one dataset (a ``ConcatDataset``), or None when none is chosen:
-    the ``turn_pairs`` of :func:`transfusionodom.uncertainty.calibration.calibrate_module`."""
-    from torch.utils.data import ConcatDataset
-
+    the ``turn_pairs`` of :func:`transfusionodom.inference.calibrate.calibrate_module`."""
     chosen = turning_sequences(pairs, max_pairs)
     return ConcatDataset(chosen) if chosen else None
 

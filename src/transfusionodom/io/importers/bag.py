@@ -20,15 +20,21 @@ LiDAR is "cam0") and the IMU as OXTS records; ``--layout gazebo`` the paper's Ga
 
 from __future__ import annotations
 
-import argparse
+import json
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from transfusionodom.errors import UserError
+from transfusionodom.io.formats import read_bin, write_bin
+from transfusionodom.io.gazebo import interpolate_tum
 from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
+from transfusionodom.io.writers import GazeboSequenceWriter, write_png
 
 # sensor_msgs/PointField datatype -> numpy kind and size
 _FIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -36,17 +42,16 @@ _GT_TYPES = ("Odometry", "PoseStamped", "PoseWithCovarianceStamped", "TransformS
 IMAGE_TOLERANCE_S = 0.05
 
 
-def add_bag_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--bag", type=Path, required=True, help="a ROS 1 .bag file or a ROS 2 bag folder")
-    p.add_argument("--lidar-topic", required=True, help="sensor_msgs/PointCloud2 topic")
-    p.add_argument("--imu-topic", required=True, help="sensor_msgs/Imu topic")
-    gt = p.add_mutually_exclusive_group()
-    gt.add_argument("--gt-topic", help="ground truth: nav_msgs/Odometry, geometry_msgs/PoseStamped, "
-                                       "PoseWithCovarianceStamped or TransformStamped (the LiDAR pose)")
-    gt.add_argument("--gt-tf", nargs=2, metavar=("PARENT", "CHILD"), help="ground truth from /tf: PARENT -> CHILD")
-    p.add_argument("--rgb-topic", help="sensor_msgs/Image colour topic (optional)")
-    p.add_argument("--depth-topic", help="sensor_msgs/Image depth topic (optional)")
-    p.add_argument("--layout", choices=("kitti", "gazebo"), default="kitti", help="output layout (default kitti)")
+@dataclass
+class BagTopics:
+    """The topics of a bag import: ``gt`` a ground-truth topic or ``gt_tf`` one (PARENT, CHILD) edge of /tf."""
+
+    lidar: str
+    imu: str
+    gt: str | None = None
+    gt_tf: tuple[str, str] | None = None
+    rgb: str | None = None
+    depth: str | None = None
 
 
 # --------------------------------------------------------------------------- messages -> arrays
@@ -142,25 +147,22 @@ def _connections(reader, bag: Path, topics: dict[str, str]) -> dict[str, list]:
     return out
 
 
-def read_bag(bag: Path, args, scan_dir: Path, progress: bool = True) -> dict:
+def read_bag(bag: Path, topics: BagTopics, scan_dir: Path, progress: bool = True) -> dict:
     """One pass over the bag: scans written to ``scan_dir/<k>.bin``; stamps, IMU, GT and images in memory."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
-    from tqdm import tqdm
-
-    from transfusionodom.io.formats import write_bin
 
     if not bag.exists():
         raise UserError("bag not found", bag)
-    topics = {"lidar": args.lidar_topic, "imu": args.imu_topic}
-    if args.gt_topic:
-        topics["gt"] = args.gt_topic
-    if args.gt_tf:
-        topics["tf"] = "/tf"
+    roles = {"lidar": topics.lidar, "imu": topics.imu}
+    if topics.gt:
+        roles["gt"] = topics.gt
+    if topics.gt_tf:
+        roles["tf"] = "/tf"
     for role in ("rgb", "depth"):
-        if getattr(args, f"{role}_topic"):
-            topics[role] = getattr(args, f"{role}_topic")
-    parent, child = (args.gt_tf[0].strip("/"), args.gt_tf[1].strip("/")) if args.gt_tf else (None, None)
+        if getattr(topics, role):
+            roles[role] = getattr(topics, role)
+    parent, child = (topics.gt_tf[0].strip("/"), topics.gt_tf[1].strip("/")) if topics.gt_tf else (None, None)
     got: dict = {"scan_ns": [], "imu": [], "imu_rpy": [], "gt": [], "rgb": [], "depth": []}
     try:
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.LATEST))
@@ -168,7 +170,7 @@ def read_bag(bag: Path, args, scan_dir: Path, progress: bool = True) -> dict:
     except (AnyReaderError, OSError, ValueError) as exc:
         raise UserError(f"not a readable ROS bag ({exc})", bag) from None
     try:
-        conns = _connections(reader, bag, topics)
+        conns = _connections(reader, bag, roles)
         role_of = {id(c): r for r, cs in conns.items() for c in cs}
         for role in ("gt",):
             for c in conns.get(role, []):
@@ -198,14 +200,14 @@ def read_bag(bag: Path, args, scan_dir: Path, progress: bool = True) -> dict:
     finally:
         reader.close()
     if len(got["scan_ns"]) < 2:
-        raise UserError(f"topic {args.lidar_topic}: {len(got['scan_ns'])} point clouds, at least 2 needed", bag)
+        raise UserError(f"topic {topics.lidar}: {len(got['scan_ns'])} point clouds, at least 2 needed", bag)
     if len(got["imu"]) < 2:
-        raise UserError(f"topic {args.imu_topic}: {len(got['imu'])} IMU messages, at least 2 needed", bag)
-    _increasing(got["scan_ns"], args.lidar_topic, "point cloud")
-    _increasing([r[0] for r in got["imu"]], args.imu_topic, "IMU")
-    if topics.keys() & {"gt", "tf"}:
+        raise UserError(f"topic {topics.imu}: {len(got['imu'])} IMU messages, at least 2 needed", bag)
+    _increasing(got["scan_ns"], topics.lidar, "point cloud")
+    _increasing([r[0] for r in got["imu"]], topics.imu, "IMU")
+    if roles.keys() & {"gt", "tf"}:
         if not got["gt"]:
-            raise UserError(f"no ground truth found ({'/tf ' + parent + ' -> ' + child if parent else args.gt_topic})",
+            raise UserError(f"no ground truth found ({'/tf ' + parent + ' -> ' + child if parent else topics.gt})",
                             bag)
         got["gt"].sort(key=lambda r: r[0])
     return got
@@ -232,16 +234,15 @@ def _nearest(stamps_s: np.ndarray, t: np.ndarray, topic: str) -> np.ndarray:
     return k
 
 
-def import_bag(args: argparse.Namespace, progress: bool = True) -> dict:
-    from scipy.spatial.transform import Rotation
-
-    from transfusionodom.io.gazebo import interpolate_tum
-
-    bag, out = Path(args.bag), Path(args.out)
-    with staged(out, args.seq, f"bag_{args.seq}") as st:
+def import_bag(bag: str | Path, out: str | Path, topics: BagTopics, seq: str = "00", layout: str = "kitti",
+               force: bool = False, progress: bool = True) -> dict:
+    """Import the bag ``bag`` as sequence ``seq`` of the dataset ``out`` (module docstring); returns the
+    provenance written beside it. An existing sequence ``seq`` is refused unless ``force``."""
+    bag, out = Path(bag), Path(out)
+    with staged(out, seq, f"bag_{seq}") as st:
         scan_dir = st.root / "scans"
         scan_dir.mkdir()
-        got = read_bag(bag, args, scan_dir, progress)
+        got = read_bag(bag, topics, scan_dir, progress)
         ns = np.asarray(got["scan_ns"], dtype=np.int64)
         imu_ns = np.asarray([r[0] for r in got["imu"]], dtype=np.int64)
         imu = np.asarray([r[1:] for r in got["imu"]], dtype=np.float64)
@@ -269,29 +270,27 @@ def import_bag(args: argparse.Namespace, progress: bool = True) -> dict:
         for role in ("rgb", "depth"):
             if got[role]:
                 st_s = (np.asarray([s for s, _ in got[role]], dtype=np.int64) - t0) / 1e9
-                images[role] = [got[role][j][1] for j in _nearest(st_s, times, getattr(args, f"{role}_topic"))]
-        if args.layout == "gazebo":
+                images[role] = [got[role][j][1] for j in _nearest(st_s, times, getattr(topics, role))]
+        if layout == "gazebo":
             _write_gazebo(st, idx, times + t0 / 1e9, T, imu, images, t0)
         else:
             _write_kitti(st, idx, times, ns[idx], T, imu, imu_ns, rpy, images)
-        prov = {"importer": "bag", "source": str(bag.resolve()), "frames": int(len(idx)), "layout": args.layout,
-                "topics": {"lidar": args.lidar_topic, "imu": args.imu_topic, "gt": args.gt_topic,
-                           "gt_tf": args.gt_tf, "rgb": args.rgb_topic, "depth": args.depth_topic},
+        prov = {"importer": "bag", "source": str(bag.resolve()), "frames": int(len(idx)), "layout": layout,
+                "topics": {"lidar": topics.lidar, "imu": topics.imu, "gt": topics.gt,
+                           "gt_tf": topics.gt_tf, "rgb": topics.rgb, "depth": topics.depth},
                 "poses": "ground truth taken as the LiDAR pose, interpolated at the scan header stamps"
                          if T is not None else "none",
                 "imu": f"{len(imu)} samples" + (", orientation as roll/pitch/yaw" if has_q.any() else ""),
                 "notes": notes}
-        if args.layout == "gazebo":
-            _install_gazebo(st.root / "gazebo", out, args, prov)
+        if layout == "gazebo":
+            _install_gazebo(st.root / "gazebo", out, seq, force, prov)
         else:
             shutil.rmtree(scan_dir)                  # the scans not kept; the kept ones moved already
-            st.install(out, prov, force=args.force)
+            st.install(out, prov, force=force)
     return prov
 
 
 def _write_kitti(st, idx, times, scan_ns, T, imu, imu_ns, rpy, images) -> None:
-    from transfusionodom.sim.writer import write_png
-
     for i, k in enumerate(idx):
         os.replace(st.root / "scans" / f"{k}.bin", st.scan_path(i))
     poses = None if T is None else np.linalg.inv(T[0]) @ T
@@ -305,9 +304,6 @@ def _write_kitti(st, idx, times, scan_ns, T, imu, imu_ns, rpy, images) -> None:
 
 
 def _write_gazebo(st, idx, stamps_s, T, imu, images, t0) -> None:
-    from transfusionodom.io.formats import read_bin
-    from transfusionodom.sim.writer import GazeboSequenceWriter
-
     if T is None:
         raise UserError("--layout gazebo needs ground truth (--gt-topic or --gt-tf)")
     w = GazeboSequenceWriter(st.root / "gazebo", st.seq, camera=bool(images))
@@ -321,19 +317,13 @@ def _write_gazebo(st, idx, stamps_s, T, imu, images, t0) -> None:
     w.finish(stamps_s, T, raw, {"source": "tfodom import bag"})
 
 
-def _install_gazebo(tmp_root: Path, out: Path, args, prov: dict) -> None:
+def _install_gazebo(tmp_root: Path, out: Path, seq: str, force: bool, prov: dict) -> None:
     """Gazebo layout: one folder per sequence under ``out``; refuse a clash unless --force."""
-    import json
-
-    dst = out / args.seq
+    dst = out / seq
     if dst.exists():
-        if not args.force:
-            raise UserError(f"already holds sequence folder {args.seq} (another --seq, or --force)", out)
+        if not force:
+            raise UserError(f"already holds sequence folder {seq} (another --seq, or --force)", out)
         shutil.rmtree(dst)
     out.mkdir(parents=True, exist_ok=True)
-    (tmp_root / args.seq / "import.json").write_text(json.dumps(prov, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp_root / args.seq, dst)
-
-
-def run_bag(args: argparse.Namespace) -> dict:
-    return import_bag(args, progress=not args.no_progress)
+    (tmp_root / seq / "import.json").write_text(json.dumps(prov, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp_root / seq, dst)

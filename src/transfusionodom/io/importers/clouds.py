@@ -13,24 +13,19 @@ Written like a bag import: KITTI layout, ``Tr`` = identity, the IMU as OXTS reco
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from transfusionodom.errors import UserError
-from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
 from transfusionodom.io.clouds import SCAN_SUFFIXES, read_scan
+from transfusionodom.io.formats import read_poses, read_times
+from transfusionodom.io.gazebo import interpolate_tum, read_table
+from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
 
 IMU_COLUMNS = ("t", "ax", "ay", "az", "wx", "wy", "wz")
 _TIME_NAMES = ("t", "time", "timestamp", "stamp", "#t", "#time", "#timestamp")
-
-
-def add_clouds_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scans", type=Path, required=True, help="folder of .pcd / .ply / .bin scans (name order)")
-    p.add_argument("--poses", type=Path, required=True, help="TUM (t tx ty tz qx qy qz qw) or KITTI (12 a line) poses")
-    p.add_argument("--imu", type=Path, required=True, help="IMU table: t, ax, ay, az, wx, wy, wz (CSV or spaces)")
-    p.add_argument("--times", type=Path, default=None, help="scan times, one a line (default: the file names)")
 
 
 def read_imu_table(path: Path) -> np.ndarray:
@@ -77,8 +72,6 @@ def _scan_files(folder: Path) -> list[Path]:
 
 
 def _scan_times(files: list[Path], times_file: Path | None) -> np.ndarray:
-    from transfusionodom.io.formats import read_times
-
     if times_file is not None:
         t = read_times(times_file)
         if len(t) != len(files):
@@ -95,39 +88,41 @@ def _scan_times(files: list[Path], times_file: Path | None) -> np.ndarray:
 
 
 def _poses(path: Path, times: np.ndarray) -> np.ndarray:
-    from transfusionodom.io import formats
-    from transfusionodom.io.gazebo import _table, interpolate_tum
-
     if not path.is_file():
         raise UserError("pose file not found", path)
     first = next((ln.split() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), [])
     if len(first) == 8:
-        return interpolate_tum(_table(path, 8), times, path)
-    poses, _ = formats.read_poses(path)
+        return interpolate_tum(read_table(path, 8), times, path)
+    poses, _ = read_poses(path)
     if len(poses) != len(times):
         raise UserError(f"{len(poses)} KITTI poses but {len(times)} scans (one a scan; TUM poses are interpolated)", path)
     return poses
 
 
-def run_clouds(args: argparse.Namespace) -> dict:
-    from tqdm import tqdm
-
-    files = _scan_files(args.scans)
-    t_abs = _scan_times(files, args.times)
-    imu = read_imu_table(args.imu)
-    T = _poses(args.poses, t_abs)
+def import_clouds(scans: str | Path, poses: str | Path, imu: str | Path, out: str | Path,
+                  times: str | Path | None = None, seq: str = "00", force: bool = False, progress: bool = True) -> dict:
+    """Import the scans of folder ``scans`` with the pose file ``poses`` and the IMU table ``imu`` as
+    sequence ``seq`` of the dataset ``out`` (module docstring); returns the provenance written beside it.
+    ``times``: a file of scan times (default: the scan file names). An existing ``seq`` is refused unless
+    ``force``."""
+    scans, poses, imu_path = Path(scans), Path(poses), Path(imu)
+    times = Path(times) if times is not None else None
+    files = _scan_files(scans)
+    t_abs = _scan_times(files, times)
+    imu = read_imu_table(imu_path)
+    T = _poses(poses, t_abs)
     if imu[0, 0] > t_abs[0] + 1e-6 or imu[-1, 0] < t_abs[-1] - 1e-6:
         raise UserError(f"IMU spans {imu[0, 0]:.3f}..{imu[-1, 0]:.3f} s, the scans {t_abs[0]:.3f}..{t_abs[-1]:.3f} s: "
-                        "it does not cover every scan (same clock needed)", args.imu)
+                        "it does not cover every scan (same clock needed)", imu_path)
     to_ns = (lambda t: int(round(t * 1e9))) if t_abs[0] > 1e6 else (lambda t: int(round((t + 1e9) * 1e9)))
-    with staged(args.out, args.seq, f"clouds_{args.seq}") as st:
-        for i, f in enumerate(tqdm(files, desc="scans", unit="scan", disable=args.no_progress, leave=False)):
+    with staged(out, seq, f"clouds_{seq}") as st:
+        for i, f in enumerate(tqdm(files, desc="scans", unit="scan", disable=not progress, leave=False)):
             st.write_scan(i, read_scan(f))
         st.write_frames(t_abs, np.eye(4), np.linalg.inv(T[0]) @ T)
         st.write_oxts([stamp_line(to_ns(t)) for t in imu[:, 0]], oxts_lines_from_imu(imu),
                       [stamp_line(to_ns(t)) for t in t_abs])
-        prov = {"importer": "clouds", "source": str(Path(args.scans).resolve()), "frames": len(files),
-                "poses": str(Path(args.poses).resolve()), "imu": str(Path(args.imu).resolve()),
-                "times": str(Path(args.times).resolve()) if args.times else "scan file names", "notes": []}
-        st.install(args.out, prov, force=args.force)
+        prov = {"importer": "clouds", "source": str(scans.resolve()), "frames": len(files),
+                "poses": str(poses.resolve()), "imu": str(imu_path.resolve()),
+                "times": str(times.resolve()) if times else "scan file names", "notes": []}
+        st.install(out, prov, force=force)
     return prov

@@ -13,6 +13,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from tqdm import tqdm
+
 from transfusionodom.io.importers.layout import staged
 from transfusionodom.io.clouds import read_txt
 from transfusionodom.io.kitti_raw import cam0_poses, read_raw_drive
@@ -21,8 +23,6 @@ from transfusionodom.io.kitti_raw import cam0_poses, read_raw_drive
 def import_kitti_raw(drive_dir: Path, out: Path, seq: str = "00", copy: bool = False, force: bool = False,
                      progress: bool = True) -> dict:
     """Import one raw drive as sequence ``seq`` of ``out``; returns the provenance written to dataset.json."""
-    from tqdm import tqdm
-
     drive = read_raw_drive(Path(drive_dir))
     folder = f"{drive.name}_{drive.kind}"
     with staged(out, seq, folder) as st:

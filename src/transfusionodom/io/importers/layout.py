@@ -28,10 +28,10 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from transfusionodom import __version__
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import _UMASK, write_text
 from transfusionodom.io.formats import write_bin, write_calib, write_poses, write_times
-
 from transfusionodom.io.kitti import OXTS_ACC, OXTS_GYRO
 from transfusionodom.io.kitti_raw import OXTS_FIELDS
 
@@ -125,8 +125,6 @@ def _entries(root: Path, seq: str, drive: str | None) -> list[Path]:
 
 def install(tmp: Path, out: Path, seq: str, drive: str | None, provenance: dict, force: bool) -> None:
     """Move sequence ``seq`` (and its raw drive) from ``tmp`` into ``out``; refuse clashes unless ``force``."""
-    from transfusionodom import __version__
-
     if out.exists() and not out.is_dir():
         raise UserError("--out exists and is not a folder", out)
     rel = _entries(tmp, seq, drive)
