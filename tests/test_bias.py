@@ -94,7 +94,7 @@ def sim_data(tmp_path_factory):
 
 
 def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(sim_data, tmp_path):
-    from transfusionodom.uncertainty.calibration import calibrate_module
+    from transfusionodom.inference.calibrate import calibrate_module
     from transfusionodom.config import load_config
     from transfusionodom.inference.predict import Predictor, model_pair_fn, predict_dataset, predict_pairs, sequence_pairs
     from transfusionodom.training.module import OdometryModule
@@ -108,7 +108,8 @@ def test_calibrate_module_fits_the_icp_offset_for_a_model_with_both_priors_only(
     gt = np.concatenate([pairs[i]["f2f"].double().numpy()[None, 0] for i in range(len(pairs))])
     assert np.allclose(cal.rotation_bias.lidar_offset, (lidar["theta"] - small_angle(gt[:, :3, :3])).mean(0), atol=1e-7)
     # the trainer measures the ICP's offset without the network, on every pair: the same numbers
-    from transfusionodom.uncertainty.bias import icp_errors_by_sequence, rotation_offset
+    from transfusionodom.inference.calibrate import icp_errors_by_sequence
+    from transfusionodom.uncertainty.bias import rotation_offset
 
     c, n = rotation_offset(icp_errors_by_sequence(pairs, both.model.fov))
     assert n == len(pairs) and np.allclose(c, cal.rotation_bias.lidar_offset, atol=1e-7)
@@ -179,7 +180,7 @@ def _tr(data):
 def test_tfodom_calibrate_measures_the_icp_offset_on_the_offset_sequences(sim_data, tmp_path, capsys):
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.uncertainty.bias import icp_offsets
+    from transfusionodom.inference.calibrate import icp_offsets
     from transfusionodom.cli import main
     from transfusionodom.config import load_config
     from transfusionodom.inference.predict import load_module, sequence_pairs
@@ -226,7 +227,8 @@ def test_calibrate_module_fits_the_turn_term_on_the_turn_pairs_and_predict_appli
     """The turn term's kappa is the fit of the turn pairs' errors against the first map, the map is refitted
     with the term's variance taken out, and tfodom predict and the streaming Predictor add (kappa psi)^2
     with the pair's predicted yaw."""
-    from transfusionodom.uncertainty.calibration import calibrate_module, fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.inference.calibrate import calibrate_module, pair_errors_and_sigmas
+    from transfusionodom.uncertainty.calibration import fit_calibration
     from transfusionodom.inference.predict import Predictor, predict_dataset, read_sigmas, sequence_pairs
     from transfusionodom.inference.predict import model_pair_fn, predict_pairs
     from transfusionodom.training.module import OdometryModule
@@ -282,7 +284,7 @@ def test_turn_pairs_among_the_calibration_pairs_are_read_from_them_not_predicted
     calibration is the one fitted with them predicted apart, with one prediction pass fewer."""
     from torch.utils.data import ConcatDataset
 
-    import transfusionodom.uncertainty.calibration as C
+    import transfusionodom.inference.calibrate as C
     from transfusionodom.config import load_config
     from transfusionodom.inference.predict import sequence_pairs
     from transfusionodom.training.module import OdometryModule
@@ -314,12 +316,11 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     stored offset, sequence_var and map are the ones of the separate pass; the second checkpoint reuses them."""
     from torch.utils.data import ConcatDataset
 
-    import transfusionodom.uncertainty.bias as B
-    from transfusionodom.uncertainty.calibration import calibrate_module
+    import transfusionodom.inference.calibrate as B
+    from transfusionodom.inference.calibrate import calibrate_module, calibrate_run
     from transfusionodom.config import load_config
     from transfusionodom.inference.predict import sequence_pairs
     from transfusionodom.training.module import OdometryModule
-    from transfusionodom.training.trainer import calibrate_run
 
     torch.manual_seed(3)
     both = OdometryModule(load_config(TINY, ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro",
@@ -329,7 +330,7 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     pooled = ConcatDataset([pairs[s] for s in seqs])
     c, spread = B.icp_offsets(pooled, both.model.fov, ["roll", "pitch", "yaw"])
     # the ICP the model runs gives icp_errors_by_sequence's sums, translation and rotation
-    from transfusionodom.uncertainty.calibration import pair_errors_and_sigmas
+    from transfusionodom.inference.calibrate import pair_errors_and_sigmas
 
     stats = {}
     pair_errors_and_sigmas(both, pooled, icp_stats=stats)
@@ -344,8 +345,7 @@ def test_train_plus_val_measures_the_icp_offsets_in_the_calibration_pass(sim_dat
     ck.mkdir(parents=True)
     for name in ("best.ckpt", "last.ckpt"):
         torch.save({"state_dict": both.state_dict(), "hyper_parameters": dict(both.hparams)}, ck / name)
-    from transfusionodom.inference import predict
-    monkeypatch.setattr(predict, "load_module", lambda path: both)
+    monkeypatch.setattr(B, "load_module", lambda path: both)
     monkeypatch.setattr(B, "icp_offsets", lambda *a, **k: pytest.fail("a second ICP pass"))
     done = calibrate_run(tmp_path / "run", pooled, seqs, offset_pairs=pooled)
     for name in ("best.ckpt", "last.ckpt"):

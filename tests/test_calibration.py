@@ -11,8 +11,9 @@ import torch
 from transfusionodom import geometry
 
 from transfusionodom.uncertainty import covariance
-from transfusionodom.uncertainty.calibration import (Calibration, checkpoint_calibration, fit_calibration, fit_variance_scales,
-                                         write_calibrated)
+from transfusionodom.inference.calibrate import write_calibrated
+from transfusionodom.uncertainty.calibration import (Calibration, checkpoint_calibration, fit_calibration,
+                                                     fit_variance_scales)
 from transfusionodom.interpret.uncertainty import calibration as score
 from transfusionodom.cli import main
 from transfusionodom.config import load_config
@@ -256,7 +257,7 @@ def test_adjoint_moves_a_right_perturbation_across_a_pose():
 
 
 def test_propagation_matches_monte_carlo_sampling_of_the_chain():
-    from transfusionodom.interpret.uncertainty import pose_components
+    from transfusionodom.uncertainty.poses import pose_components
 
     rng = np.random.default_rng(4)
     n, samples = 20, 4000
@@ -284,7 +285,7 @@ def test_propagation_matches_monte_carlo_sampling_of_the_chain():
 def test_propagation_with_a_constant_error_per_sequence_matches_monte_carlo():
     """Every pair's error is its own noise plus one draw shared by the whole chain: the sampled
     drift grows linearly in the pairs, and the bias-aware propagation follows it."""
-    from transfusionodom.interpret.uncertainty import pose_components
+    from transfusionodom.uncertainty.poses import pose_components
 
     rng = np.random.default_rng(5)
     n, samples = 30, 4000

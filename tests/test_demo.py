@@ -10,8 +10,8 @@ import shutil
 import pytest
 
 from transfusionodom.cli import main
-from transfusionodom.demo import pipeline, plan, report
-from transfusionodom.experiments import simulate
+from transfusionodom.demo import findings, pipeline, plan, report
+from transfusionodom.experiments import recipe, simulate
 from transfusionodom.evaluation.report import is_png
 
 from test_experiments import TINY_SPEC, tiny_dataset  # the session's one tiny simulation
@@ -31,13 +31,13 @@ def _result(fused_t, fused_ate, other_t, other_ate):
 
 
 def test_comparisons_are_computed_both_ways():
-    worse = report.comparisons(_result(5.0, 9.0, 3.0, 4.0))
+    worse = findings.comparisons(_result(5.0, 9.0, 3.0, 4.0))
     assert "t_rel does NOT beat (5.00 vs 3.00 %)" in worse[0] and "ATE does NOT beat" in worse[0]
-    better = report.comparisons(_result(1.0, 2.0, 3.0, 4.0))
+    better = findings.comparisons(_result(1.0, 2.0, 3.0, 4.0))
     assert "t_rel beats (1.00 vs 3.00 %)" in better[0] and "ATE beats (2.00 vs 4.00 m)" in better[0]
-    nan = report.comparisons(_result(float("nan"), 2.0, 3.0, 4.0))
+    nan = findings.comparisons(_result(float("nan"), 2.0, 3.0, 4.0))
     assert "t_rel" not in nan[0] and "ATE beats" in nan[0]        # no segments: only ATE compared
-    assert "no prediction" in report.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
+    assert "no prediction" in findings.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
 def test_lidar_checks_state_which_acceptance_lines_hold():
@@ -49,13 +49,13 @@ def test_lidar_checks_state_which_acceptance_lines_hold():
                                             "constant-velocity": method(80.0, 50.0), "imu": method(3.0, 60.0),
                                             "kiss-icp": method(1.0, 0.5)}}
     rel = {"variants": {"as recorded": {"x": {"slope": 0.8}}, "LiDAR still": {"x": {"slope": 0.6}}}}
-    lines = report.lidar_checks(res, rel)
+    lines = findings.lidar_checks(res, rel)
     assert "8.00 % — **holds**" in lines[0]                               # LiDAR-only <= 10 %
     assert "= 6.40 %: 4.00 % — **holds**" in lines[1]                    # 4 < 0.8 x 8
     assert "**does not hold**" in lines[2]                               # the strapdown's t_rel 3 % wins
     assert "0.80 -> 0.60 (25 %) — **does not hold**" in lines[3]
     assert "(3.00 %): 4.00 % — **does not hold**" in lines[4]
-    assert len(report.lidar_checks(res, None)) == 4                       # no reliance: no slope line
+    assert len(findings.lidar_checks(res, None)) == 4                       # no reliance: no slope line
 
 
 def _per_length(values, segments=5):
@@ -66,11 +66,11 @@ def test_comparisons_name_the_segment_lengths_a_baseline_wins():
     res = _result(5.0, 2.0, 6.0, 4.0)
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "200": 5.0, "800": 3.0})
     res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 2.0, "200": 6.0, "800": 10.0})
-    line = report.comparisons(res)[0]
+    line = findings.comparisons(res)[0]
     assert "t_rel beats (5.00 vs 6.00 %)" in line and "does NOT beat it on the 100 m segments" in line
     res["methods"]["zero"]["all"]["per_length"] = _per_length({"100": 8.0, "200": 6.0, "800": 10.0})
-    assert "segments" not in report.comparisons(res)[0]              # better at every length: nothing to add
-    table = report.length_table(res)
+    assert "segments" not in findings.comparisons(res)[0]              # better at every length: nothing to add
+    table = findings.length_table(res)
     assert "| t_rel % over | 100 m | 200 m | 800 m |" in table and "| zero motion | 8.00 | 6.00 | 10.00 |" in table
     assert "| segments | 5 | 5 | 5 |" in table
 
@@ -79,13 +79,13 @@ def test_missing_segment_lengths_are_named():
     res = _result(5.0, 2.0, 6.0, 4.0)
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0, "700": float("nan"),
                                                                 "800": float("nan")})
-    assert report.missing_lengths(res) == ["700", "800"]
+    assert findings.missing_lengths(res) == ["700", "800"]
     res["methods"]["fused"]["all"]["per_length"] = _per_length({"100": 7.0})
-    assert report.missing_lengths(res) == []
+    assert findings.missing_lengths(res) == []
 
 
 def test_default_test_worlds_hold_every_devkit_segment_length():
-    spec = plan.default_spec()
+    spec = simulate.default_spec()
     assert spec.frames_test >= 1100 and spec.val_frames() < spec.frames_test   # KITTI 06/07 have 1101 frames
     assert simulate.SimSpec(frames_test=30).val_frames() == 30                     # no frames_val: as the test worlds
 
@@ -97,7 +97,7 @@ def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
     from transfusionodom.evaluation.metrics import KITTI_LENGTHS, path_distances
     from transfusionodom.sim.simulate import ground_truth
 
-    spec = plan.default_spec()
+    spec = simulate.default_spec()
     for seq in spec.split().test:   # the trajectories only (no ray casting): ~1.5 s a world
         sc = ground_truth(seq, spec.frames_test, spec.seed + TEST_SEED_OFFSET, "town")
         assert path_distances(sc.poses())[-1] > max(KITTI_LENGTHS), seq
@@ -105,9 +105,9 @@ def test_default_test_worlds_are_longer_than_the_longest_devkit_segment():
 
 
 def test_calibration_words_follow_the_coverage():
-    assert "too large" in report.calibration_word(0.99)
-    assert "too small" in report.calibration_word(0.2)
-    assert "calibrated" in report.calibration_word(0.7)
+    assert "too large" in findings.calibration_word(0.99)
+    assert "too small" in findings.calibration_word(0.2)
+    assert "calibrated" in findings.calibration_word(0.7)
 
 
 def test_budget_plan_fits_the_minutes():
@@ -295,17 +295,68 @@ def test_validation_epochs_are_paid_from_the_training_time():
 
 def test_the_demo_calibrates_its_predicted_checkpoint_on_the_training_worlds_too():
     from transfusionodom.config import load_config
-    from transfusionodom.demo.plan import CHECKPOINT, recipe
+    from transfusionodom.demo.plan import CHECKPOINT
 
     for name in ("fused", "lidar_only", "imu_only"):
-        cal = load_config("small.yaml", list(recipe(name))).calibration
+        cal = load_config("small.yaml", recipe.recipe_overrides(name)).calibration
         assert cal.fit_on == "train+val" and cal.checkpoints == [CHECKPOINT] and 0 < cal.bin_quantile < 1
 
 
 def test_the_report_says_where_the_calibration_was_fitted():
-    from transfusionodom.demo.plan import DEMO_OVERRIDES
-    from transfusionodom.demo.report import calibration_fit_text
+    from transfusionodom.demo.findings import calibration_fit_text
 
-    assert "train+val" in calibration_fit_text(DEMO_OVERRIDES) and "95.45 % quantile" in calibration_fit_text(DEMO_OVERRIDES)
+    overrides = pipeline.recipe_text("small")          # what demo.json records for the report
+    assert "train+val" in calibration_fit_text(overrides) and "95.45 % quantile" in calibration_fit_text(overrides)
     plain = calibration_fit_text(["optim.lr=1e-3"])
     assert "validation world's pairs" in plain and "RMS" in plain and "quantile" not in plain
+
+
+# The demo's learned models before their recipe moved into configs/demo/*.yaml (computed with the
+# Python tuples it had): what each resolved config changes in its base config, data and split aside.
+RECIPE = {"calibration.bin_quantile": 0.9545, "calibration.checkpoints": ["last"], "calibration.fit_on": "train+val",
+          "loss.nll_beta": 1.0, "optim.lr": 0.001, "optim.warmup_steps": 20, "trainer.log_every_n_steps": 2}
+OLD_RECIPES = {"fused": {**RECIPE, "model.imu_prior": "gyro", "model.lidar_prior": "point_to_plane"},
+               "lidar_only": {**RECIPE, "data.modalities": ["vertex", "normal"], "model.lidar_prior": "point_to_plane"},
+               "imu_only": {**RECIPE, "data.modalities": ["imu"], "model.imu_prior": "gyro"}}
+OLD_OVERRIDES_TEXT = ["trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0",
+                      "calibration.fit_on=train+val", "calibration.bin_quantile=0.9545", "calibration.checkpoints=[last]",
+                      "model.lidar_prior=point_to_plane (fused, LiDAR-only)", "model.imu_prior=gyro (fused, IMU-only)"]
+
+
+def _changes(cfg, base: str) -> dict:
+    from transfusionodom.config import load_config, to_dict
+    from transfusionodom.experiments.cases import flatten
+
+    ref = dict(flatten(to_dict(load_config(base))))
+    return {k: v for k, v in flatten(to_dict(cfg)) if ref[k] != v}
+
+
+@pytest.mark.parametrize("base", ["small", "paper"])
+@pytest.mark.parametrize("name", ["fused", "lidar_only", "imu_only"])
+def test_the_demo_yamls_give_the_configs_of_the_old_recipe(name, base):
+    from transfusionodom.experiments.cases import cpu_overrides
+    from transfusionodom.experiments.splits import Split
+
+    split = Split(["00", "01"], ["02"], ["03"])
+    data = {"data.root": "/data/sim", "data.train_seqs": ["00", "01"], "data.val_seqs": ["02"]}
+    cpu = {"trainer.accelerator": "cpu", "trainer.devices": 1} if cpu_overrides() else {}
+    cfg, _ = recipe.learned_config(name, base, split, "/data/sim")
+    assert _changes(cfg, f"{base}.yaml") == {**OLD_RECIPES[name], **data, **cpu}
+    cfg, _ = recipe.learned_config(name, base, split, "/data/sim", ["optim.lr=5e-4", "seed=3"])
+    assert _changes(cfg, f"{base}.yaml") == {**OLD_RECIPES[name], **data, **cpu, "optim.lr": 0.0005, "seed": 3}
+
+
+@pytest.mark.parametrize("name", ["fused", "lidar_only", "imu_only"])
+def test_tfodom_train_with_a_demo_yaml_trains_the_demos_model(name):
+    from transfusionodom.config import load_config
+
+    assert _changes(load_config(f"configs/demo/{name}.yaml"), "small.yaml") == OLD_RECIPES[name]
+    assert _changes(load_config(f"demo/{name}.yaml"), "small.yaml") == OLD_RECIPES[name]
+
+
+def test_the_report_lists_the_demos_overrides_as_before():
+    from transfusionodom.experiments.cases import cpu_overrides
+
+    text = pipeline.recipe_text("small", ["seed=3"])
+    old = [o.replace("optim.lr=1e-3", "optim.lr=0.001") for o in OLD_OVERRIDES_TEXT]
+    assert text == [*cpu_overrides(), *old[:7], "seed=3", *old[7:]]

@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from transfusionodom import cli
-from transfusionodom.evaluation.evaluate import (bench_evaluate, evaluate_dirs, evaluate_poses, parse_pred,
-                                      perturb_poses)
+from transfusionodom.bench.evaluate import bench_evaluate
+from transfusionodom.evaluation.evaluate import evaluate_dirs, evaluate_poses, parse_pred, perturb_poses
 from transfusionodom.io.formats import format_poses, read_poses, write_poses
 from transfusionodom.evaluation.metrics import (KITTI_LENGTHS, evaluate_sequence, kitti_segments,
                                      path_distances, umeyama_se3)

@@ -273,9 +273,7 @@ LC_SPEC = simulate.SimSpec(n_train=1, n_val=1, n_test=0, frames_train=20, frames
 
 
 def test_learning_curve_scores_development_worlds_at_evenly_spread_steps(tmp_path, monkeypatch):
-    from transfusionodom.demo import plan
-
-    monkeypatch.setattr(plan, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
+    monkeypatch.setattr(simulate, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
     out = tmp_path / "lc"
     rc = main(["experiment", "learning-curve", "--config", "tiny", "--steps", "4", "--points", "2",
                "--modalities", "lidar", "fused", "--dev-worlds", "1", "--dev-frames", "24", "--dev-seed", "77",
@@ -298,18 +296,14 @@ def test_learning_curve_scores_development_worlds_at_evenly_spread_steps(tmp_pat
 
 
 def test_learning_curve_refuses_the_demos_test_seed(tmp_path, monkeypatch):
-    from transfusionodom.demo import plan
-
-    monkeypatch.setattr(plan, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
+    monkeypatch.setattr(simulate, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
     rc = main(["experiment", "learning-curve", "--dev-seed", str(LC_SPEC.seed + 1000), "--out", str(tmp_path / "x")])
     assert rc == 2
     assert not (tmp_path / "x").exists()
 
 
 def test_learning_curve_overfit_check_trains_and_scores_one_training_world(tmp_path, monkeypatch):
-    from transfusionodom.demo import plan
-
-    monkeypatch.setattr(plan, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
+    monkeypatch.setattr(simulate, "default_spec", lambda: simulate.SimSpec(**LC_SPEC.to_dict()))
     out = tmp_path / "of"
     rc = main(["experiment", "learning-curve", "--config", "tiny", "--steps", "2", "--points", "1", "--overfit",
                "--modalities", "lidar", "--dev-worlds", "1", "--dev-frames", "24", "--out", str(out), "--no-progress"])

@@ -117,7 +117,7 @@ def test_learned_imu_enlargement_covers_every_paper_size_exactly():
 
 
 def test_default_keeps_the_interpolated_imu_image_and_no_learned_layer():
-    from transfusionodom.data.datamodule import imu_image_size
+    from transfusionodom.preprocess.imu_image import imu_input_size as imu_image_size
     from transfusionodom.preprocess.imu_image import imu_image
 
     cfg, model = _tiny_model()

@@ -200,7 +200,7 @@ def test_cpu_info_reads_flags(monkeypatch):
 def test_bench_command_names_the_cpu_and_its_instruction_sets(machine, monkeypatch, tmp_path, capsys):
     import json
 
-    from transfusionodom.bench.suite import model as model_bench
+    from transfusionodom.bench import model as model_bench
 
     matmul = {"gflops": {"fp32": 180.0, "bf16": 0.9}, "size": {"fp32": 4096, "bf16": 512}}
     monkeypatch.setattr(model_bench, "matmul_figures", lambda repeats=5: matmul)

@@ -151,7 +151,8 @@ def test_bf16_fast_path_predicts_the_fp32_trajectory(sim_data, tmp_path):
 
 def test_calibrate_then_predict_writes_calibrated_sigmas_and_covariances(sim_data, tmp_path, capsys):
     from transfusionodom.uncertainty import covariance
-    from transfusionodom.uncertainty.calibration import Calibration, write_calibrated
+    from transfusionodom.inference.calibrate import write_calibrated
+    from transfusionodom.uncertainty.calibration import Calibration
 
     torch.manual_seed(0)
     module = OdometryModule(tiny())

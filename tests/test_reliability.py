@@ -78,8 +78,7 @@ def test_train_with_a_bad_value_writes_nothing(tmp_path):
 def saved(tmp_path):
     """A short run (3 pairs -> one batch an epoch, validation after each step) and its run folder."""
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.checkpoint_every_n_steps=1000", "trainer.max_epochs=5")
-    fit(cfg, tmp_path / "run", data_for(cfg, n_train=3, val=True), logger=False, enable_progress_bar=False,
-        calibrate=False)
+    fit(cfg, tmp_path / "run", data_for(cfg, n_train=3, val=True), logger=False, enable_progress_bar=False)
     return cfg, tmp_path / "run"
 
 
@@ -135,7 +134,7 @@ def test_cli_empty_checkpoint_is_one_line_for_predict_and_resume(tmp_path, capsy
     run = tmp_path / "run"
     (run / "checkpoints").mkdir(parents=True)
     (run / "checkpoints" / "last.ckpt").write_bytes(b"")
-    shutil.copy(Path(cli.__file__).parent / "configs" / "small.yaml", run / "config.yaml")
+    shutil.copy(Path(cli.__file__).parents[1] / "configs" / "small.yaml", run / "config.yaml")
     (run / "config.yaml").write_text("base: tiny.yaml\n")
     assert cli.main(["train", "--out", str(run), "--resume"]) == 2
     err = capsys.readouterr().err
@@ -147,8 +146,7 @@ def test_a_moved_run_resumes_from_its_own_newest_checkpoint(saved, tmp_path):
     moved = tmp_path / "moved"
     shutil.move(run, moved)
     more = tiny_cfg("trainer.max_steps=4", "trainer.checkpoint_every_n_steps=1000", "trainer.max_epochs=5")
-    fit(more, moved, data_for(more, n_train=3, val=True), resume=True, logger=False, enable_progress_bar=False,
-        calibrate=False)
+    fit(more, moved, data_for(more, n_train=3, val=True), resume=True, logger=False, enable_progress_bar=False)
     names = sorted(p.name for p in (moved / "checkpoints").iterdir())
     assert names == ["best.ckpt", "last.ckpt"]                 # no last-v1.ckpt
     assert read_checkpoint(moved / "checkpoints" / "last.ckpt")["global_step"] == 4
@@ -164,7 +162,7 @@ def test_resume_is_exact_from_the_checkpoint_of_an_epochs_last_batch(tmp_path):
     cfg = tiny_cfg(*over)
     ref = Recorder()
     ref_module, _ = fit(cfg, tmp_path / "a", data_for(cfg, val=True), callbacks=[ref], logger=False,
-                        enable_progress_bar=False, calibrate=False)
+                        enable_progress_bar=False)
 
     class Killed(Exception):
         pass
@@ -176,11 +174,11 @@ def test_resume_is_exact_from_the_checkpoint_of_an_epochs_last_batch(tmp_path):
 
     with pytest.raises(Killed):
         fit(cfg, tmp_path / "b", data_for(cfg, val=True), callbacks=[Kill()], logger=False,
-            enable_progress_bar=False, calibrate=False)
+            enable_progress_bar=False)
     assert read_checkpoint(tmp_path / "b" / "checkpoints" / "last.ckpt")["global_step"] == 5
     again = Recorder()
     module, _ = fit(cfg, tmp_path / "b", data_for(cfg, val=True), resume=True, callbacks=[again], logger=False,
-                    enable_progress_bar=False, calibrate=False)
+                    enable_progress_bar=False)
     assert sorted(again.losses) == [6, 7, 8]
     assert [again.losses[k] for k in (6, 7, 8)] == [ref.losses[k] for k in (6, 7, 8)]
     ref_sd, sd = ref_module.state_dict(), module.state_dict()
@@ -257,7 +255,7 @@ def test_a_second_writer_of_a_folder_is_refused(tmp_path):
 
 
 def test_a_bug_is_one_line_naming_the_traceback_file(tmp_path, monkeypatch, capsys):
-    import transfusionodom.evaluation.evaluate as ev
+    import transfusionodom.cli.evaluate as ev
 
     monkeypatch.setenv("TFODOM_LOG_DIR", str(tmp_path / "logs"))
     monkeypatch.setattr(ev, "run", lambda args: 1 / 0)
@@ -275,7 +273,7 @@ def test_a_bug_is_one_line_naming_the_traceback_file(tmp_path, monkeypatch, caps
      'a write stopped short ("122176 requested and 98304 written"): the disk is probably full'),
 ])
 def test_permission_and_disk_full_are_one_line_exit_2(monkeypatch, capsys, err, text):
-    import transfusionodom.evaluation.evaluate as ev
+    import transfusionodom.cli.evaluate as ev
 
     def fail(args):
         raise err

@@ -19,6 +19,7 @@ from transfusionodom.config import load_config, to_dict
 from transfusionodom.errors import UserError
 from transfusionodom.training.checkpoints import check_same_config, read_checkpoint
 from transfusionodom.data.loaders import EpochSampler, WindowData
+from transfusionodom.inference.calibrate import calibrate_after_fit
 from transfusionodom.training.module import OdometryModule, trajectory_metrics
 from transfusionodom.training.trainer import fit
 
@@ -152,7 +153,8 @@ def test_checkpoint_is_weights_only_safe_and_other_config_refused(tmp_path):
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.checkpoint_every_n_steps=2", "trainer.max_epochs=5")
     # 3 pairs -> 2 windows -> one batch an epoch: validation runs after each of the two steps
     module, trainer = fit(cfg, tmp_path / "run", data_for(cfg, n_train=3, val=True), norm_stats={"mean": np.zeros(6)},
-                          logger=True, enable_progress_bar=False, check_val_every_n_epoch=1)
+                          logger=True, enable_progress_bar=False, check_val_every_n_epoch=1,
+                          after_fit=calibrate_after_fit)
     run = tmp_path / "run"
     for name in ("config.yaml", "norm_stats.json", "checkpoints/last.ckpt"):
         assert (run / name).is_file(), name
@@ -197,6 +199,7 @@ DDP_SCRIPT = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, {tests!r})
     from test_train import SyntheticWindows, tiny_cfg, data_for
+    from transfusionodom.inference.calibrate import calibrate_after_fit
     from transfusionodom.training.trainer import fit
     if __name__ == "__main__":
         out = sys.argv[1]
@@ -204,7 +207,8 @@ DDP_SCRIPT = textwrap.dedent("""
                        "trainer.precision=32-true", "optim.batch_size=4")
         # 5 pairs -> 4 windows -> 2 a rank -> one step an epoch (global batch 4 = 2 a rank);
         # validation (pairs gathered) after each
-        module, trainer = fit(cfg, out, data_for(cfg, n_train=5, val=True), logger=False, enable_progress_bar=False)
+        module, trainer = fit(cfg, out, data_for(cfg, n_train=5, val=True), logger=False, enable_progress_bar=False,
+                              after_fit=calibrate_after_fit)
         assert trainer.world_size == 2 and trainer.global_step == 2
         t_rel = float(trainer.callback_metrics["val/t_rel"])
         # parameters (BatchNorm running statistics are per-rank buffers, refreshed from rank 0 at each forward)
@@ -320,13 +324,13 @@ def test_separate_f2g_log_var_trains_a_step_and_predicts_with_the_f2f_head(tmp_p
 
 def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
     from transfusionodom.interpret.uncertainty import calibration
-    from transfusionodom.uncertainty.calibration import pair_errors_and_sigmas
+    from transfusionodom.inference.calibrate import pair_errors_and_sigmas
     from transfusionodom.inference.predict import load_module
 
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
                    "calibration.method=variance_scale")
     data = data_for(cfg, n_train=5, val=True)
-    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False, after_fit=calibrate_after_fit)
     for name in ("last.ckpt", "best.ckpt"):
         raw = torch.load(tmp_path / "run" / "checkpoints" / name, weights_only=True)
         assert raw["calibration"]["pairs"] == len(data.val_pairs)
@@ -341,7 +345,7 @@ def test_fit_calibrates_best_and_last_on_the_validation_pairs(tmp_path):
 def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
     from torch.utils.data import ConcatDataset
 
-    from transfusionodom.training.trainer import calibration_pairs
+    from transfusionodom.inference.calibrate import calibration_pairs
 
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4",
                    "calibration.fit_on=train+val", "calibration.bins=2")
@@ -350,7 +354,7 @@ def test_fit_calibrates_with_the_configured_method_on_train_plus_val(tmp_path):
     data.train_pairs = ConcatDataset([SyntheticWindows(cfg, n_pairs=70, window=1, seq="00", seed=3)])
     pairs, seqs = calibration_pairs(cfg, data)
     assert len(pairs) == 70 + len(data.val_pairs) and seqs == [*cfg.data.train_seqs, *cfg.data.val_seqs]
-    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False, after_fit=calibrate_after_fit)
     c = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)["calibration"]
     assert c["method"] == "isotonic" and c["pairs"] == 70 + len(data.val_pairs)
     assert all(1 <= len(x) <= 2 for x in c["log_sigma_raw"])
@@ -363,13 +367,14 @@ def test_fit_calibrates_only_the_configured_checkpoints_with_the_bins_quantile(t
     cfg = tiny_cfg("trainer.max_steps=2", "trainer.max_epochs=10", "optim.batch_size=4", "calibration.bins=2",
                    "calibration.checkpoints=[last]", "calibration.bin_quantile=0.9545")
     data = data_for(cfg, n_train=5, val=True)
-    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False)
+    fit(cfg, tmp_path / "run", data, logger=False, enable_progress_bar=False, after_fit=calibrate_after_fit)
     ck = tmp_path / "run" / "checkpoints"
     last = torch.load(ck / "last.ckpt", weights_only=True)
     assert last["calibration"]["method"] == "isotonic"
     assert "calibration" not in torch.load(ck / "best.ckpt", weights_only=True)     # written, not calibrated
     # the stored map is the quantile's: refit the same pairs both ways and compare
-    from transfusionodom.uncertainty.calibration import fit_calibration, pair_errors_and_sigmas
+    from transfusionodom.inference.calibrate import pair_errors_and_sigmas
+    from transfusionodom.uncertainty.calibration import fit_calibration
     from transfusionodom.inference.predict import load_module
 
     m = load_module(ck / "last.ckpt")

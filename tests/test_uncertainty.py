@@ -142,7 +142,7 @@ def test_reads_the_sigma_files_predict_writes(tmp_path):
 
 
 def test_reliability_diagonal_for_calibrated_sigmas_and_report_table_states_the_ranges():
-    from transfusionodom.demo.report import uncertainty_table
+    from transfusionodom.demo.findings import uncertainty_table
     from transfusionodom.interpret.uncertainty import AXES, calibration
 
     rng = np.random.default_rng(0)

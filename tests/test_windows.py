@@ -167,7 +167,8 @@ def test_missing_modality_and_ground_truth_are_refused(data, tmp_path):
 
 def test_normaliser_is_fitted_on_the_training_split_only(data):
     cfg, c = data
-    from transfusionodom.data import CacheSplits, build_data
+    from transfusionodom.data import CacheSplits
+    from transfusionodom.data.loaders import build_data
 
     dm = CacheSplits(cfg)
     dm.setup()
@@ -209,13 +210,13 @@ def test_data_module_refuses_a_stale_cache(data):
 
 
 def test_ensure_cache_builds_a_missing_cache(tmp_path):
-    from transfusionodom.data import ensure_cache
+    from transfusionodom.preprocess.cache import ensure_cache
 
     root = make_kitti(tmp_path / "d", seqs=("00",), n=5)
     cfg = load_config(None, [f"data.root={root}", *SMALL, "data.train_seqs=[00]", "data.val_seqs=[]"])
-    out = ensure_cache(cfg, progress=False)
+    out = ensure_cache(cfg, ["00"], progress=False)
     assert out == root / "cache" / out.name and (out / "manifest.json").is_file()
-    assert ensure_cache(cfg, progress=False) == out
+    assert ensure_cache(cfg, ["00"], progress=False) == out
     assert load_cache(out, cfg)["00"].vertex.shape == (5, 3, 8, 48)
 
 

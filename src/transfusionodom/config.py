@@ -19,6 +19,7 @@ from typing import Any, Optional
 
 from transfusionodom.config_checks import check_values
 from transfusionodom.errors import UserError, first_line
+from transfusionodom.fsutil import write_text
 from transfusionodom.precision import TRAINING_PRECISIONS
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -88,10 +89,10 @@ class ModelConfig:
     # [frame_i; frame_i+1 - frame_i] (the same numbers recoded; not in the paper)
     pair_input: str = "stack"
     # "point_to_plane": the pose head adds the motion of a few projective point-to-plane ICP
-    # iterations on the LiDAR pair to its output and reads it (model/lidar_prior.py; not in the paper)
+    # iterations on the LiDAR pair to its output and reads it (model/priors/icp.py; not in the paper)
     lidar_prior: str = "none"
     # "gyro": the pose head also adds the pair's rotation integrated from the gyroscope, read off the
-    # IMU input (model/imu_prior.py; not in the paper)
+    # IMU input (model/priors/gyro.py; not in the paper)
     imu_prior: str = "none"
     # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
     # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
@@ -119,7 +120,7 @@ class LossConfig:
     # weighted by stopgrad(sigma^2 / scale^2)^beta (scale: the head's output standardisation).
     # 0 = eq. 19-21 as written; 1 = the mean is fitted as by a standardised L2 loss.
     nll_beta: float = 0.0
-    # not in the paper (issue 17): separate log-variances for the f2f and the f2g terms (a second
+    # not in the paper: separate log-variances for the f2f and the f2g terms (a second
     # pair of log-variance decoders used only for f2g), so the predicted f2f sigma is trained for
     # the f2f error alone. false = eq. 19-21 as written (one s per axis for both).
     separate_f2g_log_var: bool = False
@@ -157,7 +158,7 @@ class TrainerConfig:
 
 @dataclass
 class CalibrationConfig:
-    """The post-hoc sigma calibration fitted at the end of training (not in the paper; issue 17,
+    """The post-hoc sigma calibration fitted at the end of training (not in the paper;
     :mod:`transfusionodom.uncertainty.calibration`)."""
     method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
     fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
@@ -332,7 +333,5 @@ def from_dict(d: dict, where: str = "config") -> Config:
 
 def save_config(cfg: Config, path: str | Path) -> Path:
     import yaml
-
-    from transfusionodom.fsutil import write_text
 
     return write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -10,8 +10,10 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+from transfusionodom.errors import UserError
+
+UMASK = os.umask(0)
+os.umask(UMASK)
 
 
 @contextlib.contextmanager
@@ -31,7 +33,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp
         if tmp.exists():  # mkstemp makes 0600 files; give them the usual umask permissions
-            os.chmod(tmp, 0o666 & ~_UMASK)
+            os.chmod(tmp, 0o666 & ~UMASK)
         os.replace(tmp, path)
     except BaseException as exc:
         tmp.unlink(missing_ok=True)
@@ -56,7 +58,7 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    os.chmod(tmp, 0o777 & ~_UMASK)
+    os.chmod(tmp, 0o777 & ~UMASK)
     try:
         yield tmp
         if path.exists():
@@ -104,8 +106,6 @@ def folder_lock(path: str | os.PathLike, what: str = "output folder") -> Iterato
     """
     import fcntl
 
-    from transfusionodom.errors import UserError
-
     path = Path(path).absolute()
     lock = path.parent / f".{path.name}.lock"
     if lock in _HELD:
@@ -113,7 +113,7 @@ def folder_lock(path: str | os.PathLike, what: str = "output folder") -> Iterato
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~UMASK)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -25,6 +25,17 @@ from pathlib import Path
 from typing import Callable, Optional
 
 import torch
+from torch.utils.data import Subset
+
+from transfusionodom import geometry
+from transfusionodom import precision as hardware
+from transfusionodom.bench.timing import time_calls, upper_median
+from transfusionodom.config import load_config
+from transfusionodom.fsutil import write_text
+from transfusionodom.inference import predict
+from transfusionodom.model.info import example_inputs
+from transfusionodom.model.network import model_from_config
+from transfusionodom.sim.simulate import simulate
 
 POSE_TOLERANCE = {"translation_m": 1e-3, "rotation_rad": 1e-4}   # GPU fp32 vs CPU fp32, per pair
 SIM = {"seqs": ("00", "01"), "frames": 60}                        # the short dataset trained on
@@ -47,15 +58,13 @@ def forward_backward(cfg, device: str, precision: str, batch: int = 8, repeats: 
     Returns finiteness of loss and gradients, the relative error of the outputs against the same
     forward in float32, and pairs/s of forward + backward (median of ``repeats``).
     """
-    from transfusionodom.model.info import example_inputs
-    from transfusionodom.model.network import model_from_config
-
     torch.manual_seed(0)
     model = model_from_config(cfg).to(device).train()
     x = {k: v.to(device) for k, v in example_inputs(cfg, batch).items()}   # (batch, C, H, W)
     dtype = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}.get(precision)
     scaler = torch.amp.GradScaler(device, enabled=dtype is torch.float16)
     keys = ("translation", "rotation", "log_var")
+    last = {}
 
     def step():
         model.zero_grad(set_to_none=True)
@@ -64,7 +73,8 @@ def forward_backward(cfg, device: str, precision: str, batch: int = 8, repeats: 
             out = model(x)
             loss = sum(out[k].float().square().mean() for k in keys)
         scaler.scale(loss).backward()
-        return out, loss
+        _sync(device)
+        last["loss"] = loss
 
     with torch.no_grad():
         model.eval()
@@ -75,17 +85,12 @@ def forward_backward(cfg, device: str, precision: str, batch: int = 8, repeats: 
         model.train()
     num = sum(float((low[k].float() - ref[k]).norm()) for k in keys)
     den = sum(float(ref[k].norm()) for k in keys)
-    times = []
-    for _ in range(repeats + 1):
-        _sync(device)
-        t0 = time.perf_counter()
-        out, loss = step()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
+    _sync(device)
+    times = time_calls(step, repeats + 1)          # the first call warms up
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     finite_grads = all(bool(torch.isfinite(g).all()) for g in grads)
-    s = sorted(times[1:])[len(times[1:]) // 2]
-    return {"precision": precision, "batch_pairs": batch, "loss_finite": bool(torch.isfinite(loss)),
+    s = upper_median(times[1:])
+    return {"precision": precision, "batch_pairs": batch, "loss_finite": bool(torch.isfinite(last["loss"])),
             "grads_finite": finite_grads, "parameters_with_grad": len(grads),
             "relative_error_vs_fp32": num / max(den, 1e-30), "pairs_per_s": round(batch / s, 2)}
 
@@ -122,8 +127,6 @@ def step_seconds(run_dir: str | Path, tag: str = "train/loss_step") -> list[floa
 def pose_difference(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     """Largest per-pair difference of two sets of relative poses (N, 4, 4): translation (m) and
     rotation angle (rad)."""
-    from transfusionodom import geometry
-
     a, b = a.double(), b.double()
     dt = (a[:, :3, 3] - b[:, :3, 3]).norm(dim=1).max()
     dr = geometry.so3_log(a[:, :3, :3].transpose(1, 2) @ b[:, :3, :3]).norm(dim=1).max()
@@ -137,10 +140,6 @@ def within(diff: dict[str, float], tolerance: dict[str, float] = POSE_TOLERANCE)
 def compare_devices(checkpoint: Path, data: Path, seq: str, pairs: int = 32, batch_size: int = 16) -> dict:
     """Check 3: the checkpoint's relative poses on CPU fp32 vs GPU fp32 (TF32 off), and GPU pairs/s
     with ``precision=auto``."""
-    from torch.utils.data import Subset
-
-    from transfusionodom.inference import predict
-
     cpu_module = predict.load_module(checkpoint)
     ds = predict.sequence_pairs(cpu_module.cfg, cpu_module.hparams.get("norm_stats") or {}, data, [seq],
                                 progress=False)[seq]
@@ -168,10 +167,7 @@ def gpu_check(out: Optional[str] = None, steps: int = 50, log: Callable[[str], N
     if line:
         log(line)
         return 0
-    from transfusionodom.config import load_config
-    from transfusionodom.precision import cuda_status
-
-    name, bf16 = cuda_status()
+    name, bf16 = hardware.cuda_status()
     devices = torch.cuda.device_count()
     log(f"gpu-check: {devices} x {name} (bf16: {'yes' if bf16 else 'no'}), torch {torch.__version__}, "
         f"CUDA {torch.version.cuda}")
@@ -185,8 +181,6 @@ def gpu_check(out: Optional[str] = None, steps: int = 50, log: Callable[[str], N
         log(f"  paper.yaml {precision:<10} forward+backward b{r['batch_pairs']}: loss finite {r['loss_finite']}, "
             f"grads finite {r['grads_finite']}, vs fp32 {r['relative_error_vs_fp32']:.2e}, {r['pairs_per_s']} pairs/s")
     ok = all(r["loss_finite"] and r["grads_finite"] for r in res["checks"]["forward_backward"])
-
-    from transfusionodom.sim.simulate import simulate
 
     with tempfile.TemporaryDirectory(prefix="tfodom-gpu-check-") as tmp:
         data, run_dir = Path(tmp) / "sim", Path(tmp) / "run"
@@ -221,8 +215,6 @@ def gpu_check(out: Optional[str] = None, steps: int = 50, log: Callable[[str], N
     res["passed"] = ok
     log(f"gpu-check: {'passed' if ok else 'FAILED'} in {res['seconds']} s")
     if out:
-        from transfusionodom.fsutil import write_text
-
         write_text(out, json.dumps(res, indent=1) + "\n")
         log(f"wrote {out}")
     return 0 if ok else 1

@@ -18,13 +18,13 @@ from typing import Callable
 import torch
 
 from transfusionodom import geometry
+from transfusionodom import precision as hardware   # cpu_info looked up at call time (tests replace it)
 from transfusionodom.bench.timing import time_calls, upper_median
 from transfusionodom.config import load_config
 from transfusionodom.data.windows import collate_windows
 from transfusionodom.inference import predict
 from transfusionodom.model.info import example_inputs, model_info
 from transfusionodom.model.network import model_from_config, optimize_for_inference
-from transfusionodom.precision import cpu_info, matmul_gflops
 
 
 def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1, budget_s: float = 15.0) -> float:
@@ -35,9 +35,9 @@ def _median_s(fn: Callable[[], object], repeats: int, warmup: int = 1, budget_s:
 def matmul_figures(repeats: int = 5) -> dict[str, dict]:
     """GFLOP/s of a matrix product in float32 (4096^2) and bfloat16 (4096^2 where the CPU runs it
     natively, else 512^2 with one repetition: an emulated 4096^2 product takes minutes)."""
-    n_bf16, r_bf16 = (4096, repeats) if cpu_info().native_bf16 else (512, 1)
-    return {"gflops": {"fp32": round(matmul_gflops(torch.float32, 4096, repeats), 1),
-                       "bf16": round(matmul_gflops(torch.bfloat16, n_bf16, r_bf16), 1)},
+    n_bf16, r_bf16 = (4096, repeats) if hardware.cpu_info().native_bf16 else (512, 1)
+    return {"gflops": {"fp32": round(hardware.matmul_gflops(torch.float32, 4096, repeats), 1),
+                       "bf16": round(hardware.matmul_gflops(torch.bfloat16, n_bf16, r_bf16), 1)},
             "size": {"fp32": 4096, "bf16": n_bf16}}
 
 
@@ -48,7 +48,7 @@ def timed_dtypes(precision: str = "auto") -> tuple[tuple[str, ...], dict[str, st
     if precision in ("fp32", "bf16"):
         other = "bf16" if precision == "fp32" else "fp32"
         return (precision,), {other: f"--precision {precision}"}
-    if cpu_info().native_bf16:
+    if hardware.cpu_info().native_bf16:
         return ("fp32", "bf16"), {}
     return ("fp32",), {"bf16": "is emulated on this CPU (no AMX or AVX512-BF16); --precision all times it anyway"}
 

@@ -10,10 +10,14 @@ otherwise a synthetic 124k-point HDL-64-like scan (``source`` says which).
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
+
+from transfusionodom.bench.timing import time_calls
+from transfusionodom.io.formats import read_bin
+from transfusionodom.preprocess import (ImuNormalizer, ProjectionParams, imu_image, normals, project_params,
+                                        resample_imu)
 
 REAL_SCAN = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "kitti" / "scans" / "000000.bin"
 
@@ -38,12 +42,7 @@ def synthetic_scan(n_rings: int = 64, n_azimuth: int = 1950, seed: int = 0) -> n
 
 
 def _median_ms(fn, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts) * 1e3)
+    return float(np.median(time_calls(fn, repeats)) * 1e3)
 
 
 def bench_preprocess(repeats: int = 50, points: np.ndarray | None = None, params=None,
@@ -51,10 +50,6 @@ def bench_preprocess(repeats: int = 50, points: np.ndarray | None = None, params
     """Median timings in ms (keys ``project_ms``, ``normals_ms``, ``scan_total_ms``,
     ``imu_image_ms``) plus what was measured (points, size, valid pixels, source)."""
     import torch
-
-    from transfusionodom.io.formats import read_bin
-    from transfusionodom.preprocess import (ImuNormalizer, ProjectionParams, imu_image, normals,
-                                            project_params, resample_imu)
 
     source = "given"
     if points is None:

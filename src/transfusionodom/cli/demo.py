@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from transfusionodom.demo.plan import TEST_FRAMES, VAL_FRAMES
 from transfusionodom.errors import UserError
+from transfusionodom.experiments.simulate import TEST_FRAMES, VAL_FRAMES, SimSpec
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -41,10 +41,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.report_only is not None:
-        from transfusionodom.demo.report import rebuild_report
+    from transfusionodom.demo import pipeline, report   # torch and lightning: not for `--help`
 
-        md, html = rebuild_report(args.report_only)
+    if args.report_only is not None:
+        md, html = report.rebuild_report(args.report_only)
         print(f"wrote {md} and {html}")
         return 0
     if args.minutes <= 0:
@@ -54,11 +54,9 @@ def run(args: argparse.Namespace) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
-    from transfusionodom.demo.pipeline import demo
-    from transfusionodom.experiments.simulate import SimSpec
-
     spec = SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                    frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
                    columns=args.columns)
-    state = demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
-                 args.attention_pairs, args.overrides, args.threads, args.lanes)
+    pipeline.demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
+         args.attention_pairs, args.overrides, args.threads, args.lanes)
+    return 0

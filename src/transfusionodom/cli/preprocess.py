@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
+from transfusionodom.config import load_config
 from transfusionodom.errors import UserError
 from transfusionodom.preprocess.cache import format_warning, preprocess
 from transfusionodom.preprocess.manifest import VERTEX_DTYPES, cache_dir_for
@@ -30,10 +32,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import warnings
-
-    from transfusionodom.config import load_config
-
     warnings.formatwarning = format_warning
     overrides = list(args.overrides) + [f"data.root={args.data}"]
     if args.source:

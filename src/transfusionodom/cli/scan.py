@@ -12,7 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from transfusionodom.config import PreprocessConfig, load_config
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_path
+from transfusionodom.io.clouds import read_scan
+from transfusionodom.preprocess import scan_maps
 from transfusionodom.preprocess.projection import PRESETS, ProjectionParams
 
 _FIELDS = ("height", "width", "fov_up", "fov_down", "min_range", "max_range")
@@ -38,14 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def params_from_args(args: argparse.Namespace) -> ProjectionParams:
     """Config defaults <- --preset or --config <- the single-value flags."""
     if args.config is not None:
-        from transfusionodom.config import load_config
-
         base = ProjectionParams.from_config(load_config(args.config).preprocess)
     elif args.preset is not None:
         base = PRESETS[args.preset]
     else:
-        from transfusionodom.config import PreprocessConfig
-
         base = ProjectionParams.from_config(PreprocessConfig())
     values = {f: getattr(base, f) for f in _FIELDS}
     for f in _FIELDS:
@@ -62,8 +62,6 @@ def save_figure(path: Path, rng: np.ndarray, mask: np.ndarray, normal: np.ndarra
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
-
-    from transfusionodom.fsutil import atomic_path
 
     H, W = rng.shape
     shown = np.ma.masked_where(~mask, rng)
@@ -86,10 +84,6 @@ def save_figure(path: Path, rng: np.ndarray, mask: np.ndarray, normal: np.ndarra
 
 
 def run(args: argparse.Namespace) -> int:
-    from transfusionodom.fsutil import atomic_path
-    from transfusionodom.io.clouds import read_scan
-    from transfusionodom.preprocess import scan_maps
-
     params = params_from_args(args)
     points = read_scan(args.scan)                                  # by extension; refuses bad files
     if points.shape[0] == 0:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from transfusionodom.sim.simulate import simulate
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="dataset folder to create")
@@ -24,8 +26,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from transfusionodom.sim.simulate import simulate
-
     meta = simulate(args.out, seqs=args.seqs, frames=args.frames, seed=args.seed, preset=args.preset,
                     lidar=args.lidar, camera=args.camera, workers=args.workers, overwrite=args.overwrite,
                     layout=args.layout, real_imu=args.real_imu, imu_noise=args.imu_noise, columns=args.columns,

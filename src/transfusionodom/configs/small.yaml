@@ -14,8 +14,6 @@ model:
 optim:
   batch_size: 4
 trainer:
-  # fp32 on purpose, not `auto`: even on an Intel CPU with AMX (where bf16 matmuls run ~5x
-  # faster than fp32) a 32-pair training step took 0.59 s in float32 but 13.5 s under bf16
-  # autocast (oneDNN's bf16 convolution backward is slow at these small widths); on an AVX2-only
-  # CPU bf16 is emulated. On a GPU set trainer.precision=auto (bf16-mixed / 16-mixed).
+  # fp32 on purpose, not `auto`: bf16 convolutions are slow on CPUs at these small widths
+  # (docs/notes/2026-12-15-16-cpu-bench.md). On a GPU set trainer.precision=auto.
   precision: 32-true

@@ -7,7 +7,7 @@ continues mid-epoch with the very next batch.
 - :class:`LoaderPosition`: the callback that keeps the loader's position current.
 - :func:`get_rng_state` / :func:`set_rng_state`: torch, NumPy and Python RNG as plain containers.
 - :class:`WindowData`: the one LightningDataModule (resumable, rank-sharded loaders over given datasets);
-  :func:`build_data` makes it from the project's cache (:class:`~transfusionodom.data.datamodule.CacheSplits`).
+  :func:`build_data` makes it from the project's cache (:class:`~transfusionodom.data.splits.CacheSplits`).
 """
 
 from __future__ import annotations
@@ -23,9 +23,10 @@ from lightning.pytorch.callbacks import Callback
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler
 
 from transfusionodom.config import Config
-from transfusionodom.data.datamodule import CacheSplits, ensure_cache
+from transfusionodom.data.splits import CacheSplits
 from transfusionodom.data.windows import collate_windows
 from transfusionodom.errors import UserError
+from transfusionodom.preprocess.cache import ensure_cache
 
 
 # --------------------------------------------------------------------------- resumable data order
@@ -225,12 +226,12 @@ def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1,
     """The project's cache and datasets for ``cfg`` -> (:class:`WindowData`, IMU normalisation stats).
 
     Builds (or refreshes) the pre-processing cache of the train + val sequences first
-    (:func:`transfusionodom.data.datamodule.ensure_cache`); the datasets are those of
-    :class:`~transfusionodom.data.datamodule.CacheSplits`. ``norm_stats`` (from a checkpoint) replaces the
+    (:func:`transfusionodom.preprocess.cache.ensure_cache`); the datasets are those of
+    :class:`~transfusionodom.data.splits.CacheSplits`. ``norm_stats`` (from a checkpoint) replaces the
     statistics fitted on the training split. A cache made with another config or from changed inputs
     is refused unless ``rebuild_cache``.
     """
-    cache = ensure_cache(cfg, workers=workers, rebuild=rebuild_cache)
+    cache = ensure_cache(cfg, [*cfg.data.train_seqs, *cfg.data.val_seqs], workers=workers, rebuild=rebuild_cache)
     dm = CacheSplits(cfg, normalization_stats=norm_stats, cache_dir=cache)
     dm.setup()
     if dm.train_set is None:

@@ -22,7 +22,9 @@ second process beside the fused model (:func:`.lanes.train_two_lanes`).
 ``tfodom demo --report-only RUN_DIR`` rewrites ``RUN_DIR/report.md`` / ``report.html`` from the
 run's ``demo.json`` and ``eval/metrics.json`` alone, without running anything again.
 
-Modules: :mod:`.plan` (what runs: methods, the time plan, the default worlds), :mod:`.lanes`
+The learned models' configs are ``configs/demo/*.yaml`` (:mod:`transfusionodom.experiments.recipe`,
+with the default worlds). Modules: :mod:`.plan` (what runs: methods, the time plan), :mod:`.lanes`
 (training the learned models, in one or two processes), :mod:`.pipeline` (the run, writing
-``demo.json``), :mod:`.report` (the report, a function of the results JSON), :mod:`.cli`.
+``demo.json``), :mod:`.report` (the report, a function of the results JSON) and :mod:`.findings` (its
+computed tables and statements); the command's options live in :mod:`transfusionodom.cli.demo`.
 """

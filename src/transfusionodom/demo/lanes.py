@@ -1,26 +1,24 @@
 """Training the demo's learned models: one after another, or the uni-modal ones in a second process.
 
-- :func:`learned_config`: the config of ``fused`` / ``lidar_only`` / ``imu_only`` (the base config,
-  the uni-modal YAML's modalities, the demo's overrides).
 - :func:`train_learned`: one model into ``OUT/runs/<name>``; its ``demo.json`` training entry.
 - :func:`unimodal_budget`: the fused model's step count under a time cap (s).
 - :func:`train_two_lanes`: the fused model here, the uni-modal models beside it in a spawned process.
+
+The models' configs are :func:`transfusionodom.experiments.recipe.learned_config` (``configs/demo/*.yaml``).
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import shutil
+import time
 from pathlib import Path
 
-from transfusionodom.demo.plan import (CHECKPOINT, REFERENCE_STEP_S, UNIMODAL_YAML, VALIDATIONS, Plan, lane_threads,
-                                       recipe, slow_machine_shift)
+import torch
+
+from transfusionodom.demo.plan import CHECKPOINT, REFERENCE_STEP_S, VALIDATIONS, Plan, lane_threads, slow_machine_shift
 from transfusionodom.experiments import cases, run_context
-
-
-def learned_config(name: str, base: str, split, data: Path, extra=()):
-    yaml = UNIMODAL_YAML.get(name)
-    return cases.case_config(base, yaml, split, data, [*cases.cpu_overrides(), *recipe(name), *extra])
-
+from transfusionodom.experiments.recipe import learned_config
 
 
 def train_learned(job: dict, name: str, budget, st, progress: bool, data=None, norm_stats=None) -> dict:
@@ -58,10 +56,6 @@ def _unimodal_lane(job: dict, conn) -> None:
     ``job["steps"]`` steps each under their time caps; sends ``{name: training entry}``. IMU-only's
     cap is what is left until ``job["deadline"]`` (``time.perf_counter()``; at least a quarter of its
     planned cap), so an overrun of the LiDAR-only run's overheads does not make the lane end late."""
-    import time
-
-    import torch
-
     torch.set_num_threads(int(job["threads"]))
     run_context.quiet_lightning()
     st = run_context.Stages("demo lane 2")
@@ -82,11 +76,6 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     The fused model's step count comes from a probe before the second lane starts (both lanes
     then run that many steps). Returns ``{name: training entry}``.
     """
-    import multiprocessing
-    import time
-
-    import torch
-
     t_fused, t_lane = lane_threads(n_threads)
     torch.set_num_threads(t_fused)
     st.log(f"two training lanes: fused with {t_fused} thread(s); LiDAR-only then IMU-only beside it with "
@@ -98,7 +87,7 @@ def train_two_lanes(job: dict, plan: Plan, n_threads: int, st, progress: bool) -
     steps, data, norm = None, None, None
     caps, fused_cap = dict(plan.unimodal_cap_s), plan.fused_s * 1.1
     try:
-        data, norm = cases._build_data(cfg_f)
+        data, norm = cases.build_case_data(cfg_f)
         budget_f, step_s = st.run("probe the fused step time", cases.time_to_steps, cfg_f, run_f, plan.fused_s,
                                   data=data, norm_stats=norm, validations=VALIDATIONS)
         steps = int(budget_f.value)

@@ -11,22 +11,30 @@ import json
 import shutil
 from pathlib import Path
 
-from transfusionodom.demo.lanes import learned_config, train_learned, train_two_lanes, unimodal_budget
-from transfusionodom.demo.report import attention_report_parts, comparisons, rebuild_report
-from transfusionodom.demo.plan import (DEMO_OVERRIDES, GEOMETRIC, IMU_OVERRIDES, LABELS, LEARNED, LIDAR_OVERRIDES,
-                                       REPORT_S, default_spec, plan_budget, reliance_every, reserve_seconds)
+from transfusionodom.config import load_config, to_dict
+from transfusionodom.demo.findings import comparisons
+from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
+from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, REPORT_S, SHORT_LABELS, plan_budget, reliance_every,
+                                       reserve_seconds)
+from transfusionodom.demo.report import attention_report_parts, rebuild_report
 from transfusionodom.errors import UserError
-from transfusionodom.experiments import cases, run_context
-from transfusionodom.experiments.simulate import SimSpec, simulate_dataset, test_seed
-from transfusionodom.experiments.splits import usable_split
-from transfusionodom.fsutil import write_text
+from transfusionodom.evaluation.baselines import write_baseline
+from transfusionodom.evaluation.evaluate import evaluate_dirs
 from transfusionodom.evaluation.report import plot_curves, read_scalars
+from transfusionodom.experiments import cases, run_context
+from transfusionodom.experiments.cases import flatten, resolve_base
+from transfusionodom.experiments.recipe import learned_config, recipe_overrides
+from transfusionodom.experiments.simulate import SimSpec, default_spec, simulate_dataset, test_seed
+from transfusionodom.experiments.splits import usable_split
+from transfusionodom.experiments.summary import json_safe
+from transfusionodom.fsutil import write_text
+from transfusionodom.interpret import attention, uncertainty
+from transfusionodom.interpret.reliance import reliance_report
+from transfusionodom.preprocess.cache import ensure_cache
 
 
 def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print) -> dict:
     """``tfodom baseline NAME`` for each name into ``pred_root/<name>/``; a failing one is recorded."""
-    from transfusionodom.evaluation.baselines import write_baseline
-
     info = {}
     for name in names:
         try:
@@ -39,8 +47,7 @@ def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print)
 
 
 def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
-    from transfusionodom.interpret import uncertainty
-
+    """``tfodom uncertainty``'s figures and numbers of each test world, the parts the report shows."""
     res = {}
     for s in seqs:
         cal = uncertainty.evaluate_sequence(pred_dir, Path(data) / "poses", s, out)
@@ -57,14 +64,42 @@ def uncertainty_figures(pred_dir: Path, data: Path, seqs, out: Path) -> dict:
 
 
 def attention_figures(checkpoint: Path, data: Path, seq: str, out: Path, pairs: int = 80) -> dict:
-    from transfusionodom.interpret import attention
-
+    """``tfodom attention`` on the first ``pairs`` pairs of ``seq``; its summary."""
     model, cfg, norm = attention.load_model(checkpoint)
     it = attention.sequence_pairs(cfg, norm, Path(data), seq, f"0:{pairs}")
     res = attention.analyse(model, it)
     # two query rules at T1 and T4 (of the four): the report shows four overlays
     return attention.write_outputs(res, out, queries=["max_gyro", "lidar_corner"], title=f"seq {seq}: ")
 
+
+def recipe_text(base: str, extra=()) -> list[str]:
+    """The demo's overrides as ``demo.json`` records them for the report: this machine's trainer settings,
+    the settings of ``configs/demo/`` every learned model has (where they change ``base``), ``extra``, then
+    ``key=value (models)`` for a setting only some of them have (``data.modalities`` left out: the report
+    names each model's inputs)."""
+    base_values = dict(flatten(to_dict(load_config(resolve_base(base)))))
+    keys, values = [], {}
+    for name in LEARNED:
+        ovs = recipe_overrides(name)
+        keys += [o.split("=", 1)[0] for o in ovs]
+        values[name] = dict(flatten(to_dict(load_config(resolve_base(base), ovs))))
+    shared, partial = [], []
+    for key in dict.fromkeys(keys):
+        if key == "data.modalities":
+            continue
+        changed = {name: _text(v[key]) for name, v in values.items() if v[key] != base_values[key]}
+        if len(changed) == len(LEARNED) and len(set(changed.values())) == 1:
+            shared.append(f"{key}={changed[LEARNED[0]]}")
+            continue
+        for text in dict.fromkeys(changed.values()):
+            names = ", ".join(SHORT_LABELS[n] for n, t in changed.items() if t == text)
+            partial.append(f"{key}={text} ({names})")
+    return [*cases.cpu_overrides(), *shared, *extra, *partial]
+
+
+def _text(value) -> str:
+    """A config value as written in an override (``[last]``, ``0.001``, ``gyro``)."""
+    return "[" + ",".join(str(v) for v in value) + "]" if isinstance(value, list) else str(value)
 
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: SimSpec | None = None,
@@ -102,10 +137,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     split = usable_split(data, split, log=st.log)
 
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
-    state["overrides"] = [*cases.cpu_overrides(), *DEMO_OVERRIDES, *extra_overrides,
-                          *(f"{o} (fused, LiDAR-only)" for o in LIDAR_OVERRIDES),
-                          *(f"{o} (fused, IMU-only)" for o in IMU_OVERRIDES)]
-    st.run("pre-process (cache)", cases.ensure_cache, cfg_f, split.all(), progress)
+    state["overrides"] = recipe_text(base, extra_overrides)
+    st.run("pre-process (cache)", ensure_cache, cfg_f, split.all(), progress=progress, rebuild=True)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
     state["plan"] = "Plan: " + plan.describe() + "."
@@ -156,8 +189,6 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
 
     # evaluation and figures
     if pred_dirs:
-        from transfusionodom.evaluation.evaluate import evaluate_dirs
-
         res = st.run("evaluate", evaluate_dirs, Path(data) / "poses", pred_dirs, split.test, out / "eval")
         state["evaluation"] = res
         for line in comparisons(res):
@@ -181,8 +212,6 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             state["failures"].append(f"attention: {exc.__class__.__name__}: {exc}"[:300])
     if "fused" in ckpts:
         try:
-            from transfusionodom.interpret.reliance import reliance_report
-
             # its two passes as long as the fused prediction each, in what is left of the budget
             every = reliance_every(st.durations.get("predict fused", 0.0), budget_s - st.elapsed() - REPORT_S)
             if every > 1:
@@ -208,12 +237,10 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
 def write_results(out: Path, state: dict, split, spec: SimSpec) -> Path:
     """``out/demo.json``: ``state`` without the evaluation (that is ``out/eval/metrics.json``; its
     pooled entries are under ``metrics_all``), with the split and the simulated worlds' spec."""
-    from transfusionodom.experiments.summary import _safe
-
     doc = {k: v for k, v in state.items() if k != "evaluation"}
     doc["split"] = split.to_dict()
     doc["spec"] = spec.to_dict()
     if state.get("evaluation"):
         doc["metrics_all"] = {n: m["all"] for n, m in state["evaluation"]["methods"].items()}
-    return write_text(out / "demo.json", json.dumps(_safe(doc), indent=1, default=str) + "\n")
+    return write_text(out / "demo.json", json.dumps(json_safe(doc), indent=1, default=str) + "\n")
 

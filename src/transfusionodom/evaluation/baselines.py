@@ -32,7 +32,6 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
-from transfusionodom.geometry import cam_from_velo, np_so3_exp
 from transfusionodom.io.formats import write_poses
 from transfusionodom.io.kitti import _drive_table, _find_drive, read_datetimes
 from transfusionodom.io.sources import list_sequences, open_sequence
@@ -75,6 +74,8 @@ def strapdown(t: np.ndarray, f: np.ndarray, w: np.ndarray, R0: np.ndarray, p0: n
     World acceleration ``a = R f + g`` taken linear over each step, which integrates
     velocity (trapezoid) and position (``dt^2 (a_k / 3 + a_{k+1} / 6)``) exactly for it.
     """
+    from transfusionodom.geometry import np_so3_exp   # torch: imported where needed, not by `--help`
+
     t = np.asarray(t, dtype=np.float64)
     dt = np.diff(t)                                              # (K-1,)
     dR = np_so3_exp(0.5 * (w[:-1] + w[1:]) * dt[:, None])          # (K-1, 3, 3)
@@ -297,6 +298,8 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
 
     Every sequence is opened before anything is written (a bad one fails the whole call).
     """
+    from transfusionodom.geometry import cam_from_velo   # torch: imported where needed, not by `--help`
+
     if name not in BASELINES:
         raise UserError(f"unknown baseline {name!r} (choose from {', '.join(BASELINES)})")
     data, out = Path(data), Path(out)

@@ -32,7 +32,6 @@ from transfusionodom.evaluation.metrics import (KITTI_LENGTHS, KITTI_STEP, Seque
                                                 relative_summary, rpe_summary, sequence_errors, summarize_sequence)
 from transfusionodom.evaluation.plots import write_plots
 from transfusionodom.fsutil import atomic_dir
-from transfusionodom.geometry import chain
 from transfusionodom.io.formats import read_poses
 
 __all__ = ["evaluate_sequence", "evaluate_dirs", "evaluate_poses", "perturb_poses", "format_markdown", "fmt_value"]
@@ -312,6 +311,8 @@ def perturb_poses(poses, seed: int = 0, trans_sigma: float = 0.02, rot_sigma_deg
     vector); the noisy motions are chained again from ``poses[0]``, so errors accumulate.
     """
     from scipy.spatial.transform import Rotation
+
+    from transfusionodom.geometry import chain   # torch: only this helper needs it
 
     G = np.asarray(poses, dtype=np.float64)
     rng = np.random.default_rng(seed)

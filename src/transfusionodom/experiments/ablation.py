@@ -18,6 +18,7 @@ from pathlib import Path
 
 from transfusionodom.experiments.cases import Case
 from transfusionodom.experiments.summary import cell, markdown_table
+from transfusionodom.fsutil import atomic_path
 
 NAME = "ablation"
 TITLE = "Ablation study (paper Table: ablation study results)"
@@ -108,8 +109,6 @@ def _curve(rec, *tags):
 def figures(records, out: Path) -> list[tuple[Path, str]]:
     """One panel per case: training loss (per step, and per epoch) and validation loss per epoch."""
     from matplotlib.figure import Figure
-
-    from transfusionodom.fsutil import atomic_path
 
     recs = [r for r in records if r.get("curves")]
     if not recs:

@@ -3,9 +3,9 @@
 - :func:`case_config`: a base config (``small``) plus the *differences* a case YAML makes to the
   paper config (``configs/ablation/case2.yaml`` without its ``base:``) plus overrides, so a case
   defined against the paper's scale runs at any scale.
-- :func:`ensure_cache`: the pre-processed cache of a config for the given sequences.
 - :func:`time_to_steps`: a time budget as a step budget (a probe of the step time, s).
-- :func:`train_case`, :func:`predict_case`: ``train.fit`` and prediction into KITTI files.
+- :func:`train_case`, :func:`predict_case`: training (with the sigma calibration of ``tfodom train``)
+  and prediction into KITTI files.
 - :func:`run_case`: all of it; returns a record (dict) and never raises: a case that fails is
   recorded with ``status: "failed"`` and its error, so the other cases go on.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -21,35 +22,54 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+import torch
+import yaml
+from lightning.pytorch.callbacks import Callback
 
+from transfusionodom.config import load_config, resolve_config_path, to_dict
+from transfusionodom.data.loaders import build_data
+from transfusionodom.evaluation.report import read_scalars
 from transfusionodom.experiments.run_context import Budget
 from transfusionodom.experiments.scoring import load_gt, load_pred, per_frame_rotation_error_deg, summarize
 from transfusionodom.experiments.splits import Split, usable_split
+from transfusionodom.inference import predict
+from transfusionodom.inference.calibrate import calibrate_after_fit, turn_pairs_of
+from transfusionodom.preprocess.cache import ensure_cache
+from transfusionodom.training.trainer import fit
+from transfusionodom.uncertainty.calibration import bias_axes_of
 
 # --------------------------------------------------------------------------- configs
 
 
-def _flat(node: dict, prefix: str = "") -> list[tuple[str, object]]:
+def flatten(node: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """``[(dotted key, value), ...]`` of the leaves of a nested dict (a config section tree)."""
     out = []
     for k, v in node.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
-            out += _flat(v, key + ".")
+            out += flatten(v, key + ".")
         else:
             out.append((key, v))
     return out
 
 
-def yaml_overrides(path: str | Path) -> list[str]:
-    """The keys a config YAML sets itself (its ``base:`` left out) as ``key=value`` overrides."""
-    import yaml
+def yaml_overrides(path: str | Path, within: str | Path | None = None) -> list[str]:
+    """The keys a config YAML sets itself (its ``base:`` left out) as ``key=value`` overrides.
 
-    from transfusionodom.config import resolve_config_path
-
+    ``within``: a folder; the YAMLs of the ``base:`` chain inside it count as the YAML's own (their keys
+    first), up to the first base outside it (``configs/demo/lidar_only.yaml`` -> ``fused.yaml`` -> ``small``).
+    """
     p = resolve_config_path(path)
-    node = yaml.safe_load(p.read_text()) or {}
-    node.pop("base", None)
-    return [f"{k}={json.dumps(v)}" for k, v in _flat(node)]
+    layers = []
+    while True:
+        node = yaml.safe_load(p.read_text()) or {}
+        base = node.pop("base", None)
+        layers.insert(0, node)
+        nxt = p.parent / base if base else None
+        if nxt is None or within is None or not nxt.is_file() or nxt.resolve().parent != Path(within).resolve():
+            break
+        p = nxt
+    return [f"{k}={json.dumps(v)}" for node in layers for k, v in flatten(node)]
 
 
 def resolve_base(name: str) -> str:
@@ -60,8 +80,6 @@ def resolve_base(name: str) -> str:
 def case_config(base: str, case_yaml: str | Path | None, split: Split, data: Path, overrides: Sequence[str] = (),
                 seed: int | None = None):
     """``base`` config + the case YAML's own keys + data/split + ``overrides`` -> (Config, overrides used)."""
-    from transfusionodom.config import load_config
-
     ovs = list(yaml_overrides(case_yaml)) if case_yaml else []
     ovs += [f"data.root={json.dumps(str(Path(data).resolve()))}", "data.source=kitti",
             f"data.train_seqs={json.dumps(split.train)}", f"data.val_seqs={json.dumps(split.val)}"]
@@ -72,14 +90,9 @@ def case_config(base: str, case_yaml: str | Path | None, split: Split, data: Pat
 
 
 def cpu_overrides() -> list[str]:
-    """Trainer settings for a machine without a GPU (none when one is there).
-
-    The precision is left to the base config: ``small.yaml`` trains in fp32 (bf16 was slower at
-    its widths even on a CPU with AMX), ``paper.yaml`` says ``auto`` (transfusionodom.precision).
-    """
+    """Trainer settings for a machine without a GPU (none when one is there); the precision is left
+    to the base config (``small.yaml``: fp32, ``paper.yaml``: ``auto``)."""
     try:
-        import torch
-
         if torch.cuda.is_available():
             return []
     except Exception:
@@ -87,44 +100,22 @@ def cpu_overrides() -> list[str]:
     return ["trainer.accelerator=cpu", "trainer.devices=1"]
 
 
-# --------------------------------------------------------------------------- cache
-
-
-def ensure_cache(cfg, seqs: Sequence[str], progress: bool = True, workers: int = 1) -> Path:
-    """The cache folder of ``cfg`` holding fresh copies of ``seqs`` (built or completed here). The experiment
-    owns its simulated data and cache, so a stale cache is rebuilt (with every sequence it held)."""
-    from transfusionodom.preprocess.cache import preprocess
-    from transfusionodom.preprocess.manifest import cache_dir_for, is_fresh
-
-    out = cache_dir_for(cfg)
-    seqs = list(dict.fromkeys(seqs))
-    if not is_fresh(out, cfg, seqs):
-        preprocess(cfg, out, seqs, workers=workers, progress=progress, rebuild=True)
-    return out
-
-
 # --------------------------------------------------------------------------- training
 
 
-class StepTimer:
+class StepTimer(Callback):
     """Lightning callback: wall time of each optimiser step (for budgets and reports)."""
 
-    def __new__(cls, *a, **k):  # built lazily so importing this module does not import lightning
-        from lightning.pytorch.callbacks import Callback
+    def __init__(self):
+        self.times: list[float] = []
+        self._t = None
 
-        class _StepTimer(Callback):
-            def __init__(self):
-                self.times: list[float] = []
-                self._t = None
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self._t = time.perf_counter()
 
-            def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-                self._t = time.perf_counter()
-
-            def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-                if self._t is not None:
-                    self.times.append(time.perf_counter() - self._t)
-
-        return _StepTimer()
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if self._t is not None:
+            self.times.append(time.perf_counter() - self._t)
 
 
 @dataclass
@@ -145,19 +136,19 @@ SETUP_S = 10.0
 """Lightning's set-up, the head's start at the prior and the final checkpoint (s)."""
 
 
-ICP_PASS_STEPS = 0.2       # the ICP alone on one pair, in training steps of one pair (measured 0.11 at 6
-#                            iterations, so ~0.15 at the 8 of lidar_prior.ITERATIONS)
+ICP_PASS_STEPS = 0.2
+"""The ICP alone on one pair, in training steps of one pair (docs/notes/2026-12-17-uncertainty-calibration.md)."""
 
 
 def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int, calibrated: int = 2,
                       icp: bool = False, turn_pairs: int = 0, with_training: bool = False) -> float:
     """Seconds ``validations`` validation epochs of ``data`` (its validation windows and pairs) and the
     calibration of ``calibrated`` checkpoints on the validation pairs take, at a forward pass of a
-    third of a training step per pair. Measured with the demo's fused model, one thread of an AMD
-    EPYC (1.09 s a 32-pair step): 7.5-9.5 s an epoch over 49 windows of 8 + 399 pairs (this gives
-    8.9), 10.8 s to calibrate two checkpoints (9.0). ``turn_pairs``: the training pairs each calibration
-    also predicts for its turn term (:func:`transfusionodom.training.trainer.turn_pairs_of`);
-    ``with_training``: the calibration is also fitted on every training pair (``calibration.fit_on=train+val``)."""
+    third of a training step per pair. ``icp``: a model with both priors, whose calibration also runs
+    the ICP over every training and validation pair once (:data:`ICP_PASS_STEPS` of a step a pair).
+    ``turn_pairs``: the training pairs each calibration also predicts for its turn term
+    (:func:`transfusionodom.inference.calibrate.turn_pairs_of`); ``with_training``: the calibration is
+    also fitted on every training pair (``calibration.fit_on=train+val``)."""
     val = getattr(data, "val", None)
     pairs = getattr(data, "val_pairs", None)
     n_win = len(val) * int(getattr(val, "window", 0) or 0) if val is not None else 0
@@ -166,10 +157,8 @@ def validation_cost_s(data, step_s: float, pairs_per_step: int, validations: int
     # with the training pairs the turn term's are among them (calibration.rows_within), else predicted apart
     n_cal = n_pairs + (len(train) if with_training and train is not None else int(turn_pairs))
     forwards = validations * (n_win + n_pairs) + (calibrated * n_cal if validations else 0)
-    # a model with both priors: the ICP's rotation offset over every training and validation pair
-    # (transfusionodom.uncertainty.bias.icp_offsets), once: 17.5 s for 5183 pairs on one loaded thread
-    # at 1.0 s a 32-pair step, ICP_PASS_STEPS of a step per pair
-    # (with the training pairs in the calibration, its own pass measures them: no separate ICP pass)
+    # the ICP's rotation offsets (transfusionodom.inference.calibrate.icp_offsets); with the training
+    # pairs in the calibration its own pass measures them: no separate ICP pass
     icp_pairs = ((len(train) if train is not None else 0) + n_pairs) \
         if calibrated and validations and icp and not with_training else 0
     return (forwards / 3.0 + ICP_PASS_STEPS * icp_pairs) * step_s / max(1, pairs_per_step)
@@ -180,7 +169,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
                   calibrated: Optional[int] = None) -> tuple[Budget, float]:
     """A time budget as a step budget: time ``probe_steps`` steps, then fit the rest of ``seconds``.
 
-    The cosine schedule of train/module.py needs the run's step count; a bare Lightning ``max_time``
+    The cosine schedule of the training module needs the run's step count; a bare Lightning ``max_time``
     leaves it none (the rate would fall to 0 after the first step). The probe trains into
     ``run_dir/probe`` (removed afterwards) and is paid from the budget; so are :data:`SETUP_S` and
     the ``validations`` epochs with the calibration of ``calibrated`` checkpoints after them
@@ -188,18 +177,13 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     measured seconds per step. ``data`` / ``norm_stats``: the data module to probe with (built from
     ``cfg`` when not given).
     """
-    import shutil
-
-    from transfusionodom.uncertainty.calibration import bias_axes_of
-    from transfusionodom.training.trainer import fit, turn_pairs_of
-
     t0 = time.perf_counter()
     timer = StepTimer()
     if data is None:
-        data, norm_stats = _build_data(cfg)
+        data, norm_stats = build_case_data(cfg)
     probe = Path(run_dir) / "probe"
     fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
-        max_time=None, enable_progress_bar=False, calibrate=False)   # the probe's checkpoints are thrown away
+        max_time=None, enable_progress_bar=False)   # no after_fit: the probe's checkpoints are thrown away
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
@@ -217,7 +201,7 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
 
 def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkpoint: str = "best",
                data=None, norm_stats: Optional[dict] = None, validations: int = VALIDATIONS) -> TrainResult:
-    """``train.fit`` of ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
+    """Train ``cfg`` into ``run_dir`` within ``budget``; the checkpoint to predict with.
 
     A time budget is turned into a step count first (:func:`time_to_steps`) so the learning-rate
     schedule spans the run. A step budget validates ``validations`` times, evenly spread
@@ -225,15 +209,14 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     ``best.ckpt`` (lowest ``val/t_rel`` on the validation worlds) when one was written, else
     ``last.ckpt``; ``"last"``: always ``last.ckpt`` (the end of the cosine schedule). ``data`` /
     ``norm_stats``: an already built data module to train with (built from ``cfg`` when not given).
+    The checkpoints of ``calibration.checkpoints`` are calibrated at the end, as by ``tfodom train``.
     """
-    from transfusionodom.training.trainer import fit
-
     if checkpoint not in ("best", "last"):
         raise ValueError(f"checkpoint must be 'best' or 'last', got {checkpoint!r}")
     run_dir = Path(run_dir)
     t0 = time.perf_counter()
     if data is None:
-        data, norm_stats = _build_data(cfg)
+        data, norm_stats = build_case_data(cfg)
     if budget.kind == "seconds":
         budget, _ = time_to_steps(cfg, run_dir, budget.value, data=data, norm_stats=norm_stats,
                                   validations=validations)
@@ -242,7 +225,7 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
     kw["enable_progress_bar"] = progress
     if budget.kind == "steps":
         kw.update(val_check_interval=max(1, math.ceil(budget.value / validations)), check_val_every_n_epoch=None)
-    module, trainer = fit(cfg, run_dir, data, norm_stats, callbacks=[timer], **kw)
+    module, trainer = fit(cfg, run_dir, data, norm_stats, callbacks=[timer], after_fit=calibrate_after_fit, **kw)
     secs = time.perf_counter() - t0
     ckdir = run_dir / "checkpoints"
     best, last = ckdir / "best.ckpt", ckdir / "last.ckpt"
@@ -258,10 +241,8 @@ def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkp
                        float(np.median(timer.times)) if timer.times else float("nan"), stopped, str(budget))
 
 
-def _build_data(cfg):
-    """(data module, IMU normalisation stats) for ``cfg`` (``train.loaders.build_data``; builds the cache if needed)."""
-    from transfusionodom.data.loaders import build_data
-
+def build_case_data(cfg):
+    """(data module, IMU normalisation stats) for ``cfg`` (``data.loaders.build_data``; builds the cache if needed)."""
     data, norm_stats = build_data(cfg)[:2]
     return data, norm_stats
 
@@ -270,14 +251,12 @@ def _build_data(cfg):
 
 
 def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
-    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and covariance files."""
-    from transfusionodom.inference import predict
-
+    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and
+    covariance files."""
     module = predict.load_module(checkpoint)
     predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
                             predict.model_pair_fn(module), progress=progress, calibration=module.calibration)
     return Path(out)
-
 
 
 # --------------------------------------------------------------------------- one case
@@ -311,16 +290,12 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
         cfg, ovs = case_config(base, case.yaml, split, data,
                                [*cpu_overrides(), "trainer.log_every_n_steps=2", *extra_overrides, *case.overrides],
                                seed=seed)
-        from transfusionodom import config as config_mod
-
         rec["overrides"] = ovs
-        rec["config"] = config_mod.to_dict(cfg)
+        rec["config"] = to_dict(cfg)
         run_dir = case_dir / "run"
         if run_dir.exists():
-            import shutil
-
             shutil.rmtree(run_dir)     # a case re-run starts afresh (no stale checkpoints)
-        ensure_cache(cfg, split.all(), progress=progress)
+        ensure_cache(cfg, split.all(), progress=progress, rebuild=True)   # the experiment owns its cache
         tr = train_case(cfg, run_dir, budget, progress=progress)
         rec["train"] = {"steps": tr.steps, "epochs": tr.epochs, "seconds": round(tr.seconds, 2),
                         "step_seconds": tr.step_seconds, "checkpoint": str(tr.checkpoint), "stopped_by": tr.stopped_by,
@@ -336,8 +311,6 @@ def run_case(case: Case, base: str, data: Path, split: Split, budget: Budget, ou
         if keep_frames:
             rec["rot_err_deg"] = per_frame_rotation_error_deg({s: gts[s] for s in split.test},
                                                               {s: preds[s] for s in split.test}).tolist()
-        from transfusionodom.evaluation.report import read_scalars
-
         sc = read_scalars(run_dir)
         rec["curves"] = {k: sc[k] for k in ("train/loss_step", "train/loss_epoch", "val/loss", "val/loss_epoch",
                                             "val/t_rel") if k in sc}

@@ -3,10 +3,11 @@
     tfodom experiment learning-curve [--modalities lidar imu fused] [--minutes 10] [--points 5]
                                      [--seeds 0 1] [--dev-seed 5151] [--out DIR] [key=value ...]
 
-(options: :func:`transfusionodom.experiments.add_learning_curve_arguments`)
+(options: :mod:`transfusionodom.cli.experiment`)
 
-Trains one model per modality set and training seed on the demo's simulated training worlds
-(:func:`transfusionodom.demo.plan.default_spec`: 16 worlds of seed 7) and, at ``--points`` evenly spaced
+Trains one model per modality set and training seed (the demo's models,
+:mod:`transfusionodom.experiments.recipe`) on the demo's simulated training worlds
+(:func:`~transfusionodom.experiments.simulate.default_spec`: 16 worlds of seed 7) and, at ``--points`` evenly spaced
 moments of its training time, predicts a set of *development* worlds simulated with a seed of
 their own (``--dev-seed``; the demo's test seed is refused, so nothing is ever chosen on the test
 worlds). At each point it records
@@ -26,17 +27,29 @@ line per run, so runs of different seeds show the spread).
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Sequence
 
 import lightning as L
 import numpy as np
+import torch
 
+from transfusionodom.data.loaders import build_data
 from transfusionodom.errors import UserError
+from transfusionodom.experiments import LEARNING_CURVE, recipe, run_context, simulate
+from transfusionodom.experiments.cases import time_to_steps
+from transfusionodom.experiments.splits import Split
+from transfusionodom.fsutil import atomic_path, write_text
+from transfusionodom.inference.predict import model_pair_fn, predict_pairs
+from transfusionodom.interpret import reliance
+from transfusionodom.preprocess.cache import ensure_cache
+from transfusionodom.training.module import trajectory_metrics
+from transfusionodom.training.trainer import fit
 
-NAME = "learning-curve"
-# modality set -> the demo's name for its learned model (demo.plan.UNIMODAL_YAML holds the YAMLs)
+NAME = LEARNING_CURVE
+# modality set -> the demo's name for its learned model (experiments.recipe.CONFIGS holds the YAMLs)
 MODALITIES = {"lidar": "lidar_only", "imu": "imu_only", "fused": "fused"}
 
 
@@ -44,15 +57,12 @@ def dataset(out: Path, dev_seed: int, dev_worlds: int, dev_frames: int, progress
     """The demo's training (+ validation) worlds and ``dev_worlds`` worlds of ``dev_seed`` in one root
     (reused when an earlier run simulated the same). Returns (root, Split with the development worlds
     as ``test``)."""
-    from transfusionodom.demo import plan
-    from transfusionodom.experiments.simulate import simulate_dataset, test_seed
-
-    spec = plan.default_spec()
-    if dev_seed in (spec.seed, test_seed(spec)):
+    spec = simulate.default_spec()
+    if dev_seed in (spec.seed, simulate.test_seed(spec)):
         raise UserError(f"--dev-seed {dev_seed} is the seed of the demo's training ({spec.seed}) or test "
-                        f"({test_seed(spec)}) worlds; development worlds need a seed of their own")
+                        f"({simulate.test_seed(spec)}) worlds; development worlds need a seed of their own")
     spec.n_test, spec.frames_test, spec.test_seed = int(dev_worlds), int(dev_frames), int(dev_seed)
-    root, split, _ = simulate_dataset(Path(out), spec, progress=progress)
+    root, split, _ = simulate.simulate_dataset(Path(out), spec, progress=progress)
     return root, split
 
 
@@ -97,12 +107,6 @@ class DevCurve(L.Callback):
 
 def score(module, pairs: dict) -> dict:
     """t_rel / r_rel (mean over worlds) and reliance slopes of ``module`` on ``pairs``."""
-    import torch
-
-    from transfusionodom.interpret import reliance
-    from transfusionodom.inference.predict import model_pair_fn, predict_pairs
-    from transfusionodom.training.module import trajectory_metrics
-
     fn = model_pair_fn(module)
     per_world, recorded = {}, {}
     with torch.no_grad():
@@ -125,16 +129,10 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
             overrides: Sequence[str], progress: bool, steps: int | None = None, log=print) -> dict:
     """Train one model on ``split.train`` for ``minutes`` (or ``steps``), scoring ``split.test`` at
     ``points`` moments along the way."""
-    from transfusionodom.demo.lanes import learned_config
-    from transfusionodom.experiments.cases import ensure_cache, time_to_steps
-    from transfusionodom.experiments.splits import Split
-    from transfusionodom.data.loaders import build_data
-    from transfusionodom.training.trainer import fit
-
     name = MODALITIES[modality]
     val_split = Split(split.train, list(split.test), [])     # the scored worlds as validation pairs
-    cfg, ovs = learned_config(name, base, val_split, data, [f"seed={int(seed)}", *overrides])
-    ensure_cache(cfg, split.all(), progress=progress)
+    cfg, ovs = recipe.learned_config(name, base, val_split, data, [f"seed={int(seed)}", *overrides])
+    ensure_cache(cfg, split.all(), progress=progress, rebuild=True)
     dm, norm = build_data(cfg)
     pairs = {next(iter(ds.seqs)): ds for ds in dm.val_pairs.datasets}
     run_dir = Path(out) / "runs" / f"{modality}-seed{seed}"
@@ -148,8 +146,6 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
     curve = DevCurve(pairs, at, log=log)
     log(f"{name}, seed {seed}: {total} steps ({step_s:.3f} s/step probed), scored at steps {at}")
     if run_dir.exists():
-        import shutil
-
         shutil.rmtree(run_dir)
     _, trainer = fit(cfg, run_dir, dm, norm, callbacks=[curve], logger=False, max_steps=total,
                      max_epochs=-1, max_time=None, limit_val_batches=0, enable_progress_bar=progress)
@@ -160,8 +156,6 @@ def run_one(modality: str, seed: int, base: str, data: Path, split, minutes: flo
 def plot(result: dict, path: Path) -> Path:
     """t_rel and the forward-motion slopes against training minutes, one line per run."""
     from matplotlib.figure import Figure
-
-    from transfusionodom.fsutil import atomic_path
 
     fig = Figure(figsize=(12, 4.2), layout="constrained")
     ax_t, ax_s = fig.subplots(1, 2)
@@ -193,35 +187,35 @@ def plot(result: dict, path: Path) -> Path:
     return path
 
 
-def run(args) -> int:
-    from transfusionodom.experiments import run_context
-    from transfusionodom.experiments.splits import Split
-    from transfusionodom.fsutil import write_text
-
-    for ov in args.overrides:
+def run_learning_curve(out: Path, *, modalities: Sequence[str] = tuple(MODALITIES), minutes: float = 10.0,
+                       points: int = 5, seeds: Sequence[int] = (0,), dev_seed: int = 5151, steps: int | None = None,
+                       dev_worlds: int = 4, overfit: bool = False, dev_frames: int = 500, config: str = "small",
+                       data: Path | None = None, threads: int = 0, progress: bool = True,
+                       overrides: Sequence[str] = ()) -> tuple[Path, Path]:
+    """Simulate (or reuse) the worlds into ``data`` (default ``out/data``), train and score one run per
+    modality set and seed; write ``out/learning_curve.json`` and ``out/learning_curve.png`` (both returned).
+    ``overfit``: train on the first training world alone and score that world."""
+    for ov in overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
-    if args.minutes <= 0 or args.points < 1 or (args.steps is not None and args.steps < 1) or args.dev_worlds < 1:
+    if minutes <= 0 or points < 1 or (steps is not None and steps < 1) or dev_worlds < 1:
         raise UserError("--minutes, --points, --steps and --dev-worlds must be positive")
-    out = Path(args.out or Path("runs") / "experiments" / NAME)
-    progress = not args.no_progress
+    out = Path(out)
     run_context.quiet_lightning()
-    threads = run_context.set_threads(args.threads)
+    threads = run_context.set_threads(threads)
     stages = run_context.Stages("experiment learning-curve")
     stages.log(f"torch uses {threads} thread(s)")
-    data, split = stages.run("simulate data", dataset, Path(args.data or out / "data"), args.dev_seed,
-                             args.dev_worlds, args.dev_frames, progress)
-    if args.overfit:   # can the model fit one world, and from the motion or from the place?
+    data, split = stages.run("simulate data", dataset, Path(data or out / "data"), dev_seed, dev_worlds, dev_frames,
+                             progress)
+    if overfit:   # can the model fit one world, and from the motion or from the place?
         split = Split(split.train[:1], [], split.train[:1])
-    result = {"experiment": NAME, "dev_seed": args.dev_seed, "steps": args.steps, "overfit": args.overfit,
-              "dev_worlds": list(split.test), "train_worlds": list(split.train), "minutes": args.minutes, "points": args.points,
-              "config": args.config, "overrides": list(args.overrides), "provenance": run_context.provenance(),
+    result = {"experiment": NAME, "dev_seed": dev_seed, "steps": steps, "overfit": overfit,
+              "dev_worlds": list(split.test), "train_worlds": list(split.train), "minutes": minutes, "points": points,
+              "config": config, "overrides": list(overrides), "provenance": run_context.provenance(),
               "runs": []}
-    for modality in args.modalities:
-        for seed in args.seeds:
-            result["runs"].append(run_one(modality, seed, args.config, data, split, args.minutes, args.points, out,
-                                          args.overrides, progress, steps=args.steps, log=stages.log))
+    for modality in modalities:
+        for seed in seeds:
+            result["runs"].append(run_one(modality, seed, config, data, split, minutes, points, out,
+                                          overrides, progress, steps=steps, log=stages.log))
             write_text(out / "learning_curve.json", json.dumps(result, indent=1) + "\n")
-    png = plot(result, out / "learning_curve.png")
-    print(f"wrote {out / 'learning_curve.json'}, {png}")
-    return 0
+    return out / "learning_curve.json", plot(result, out / "learning_curve.png")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from transfusionodom.experiments.cases import Case
 from transfusionodom.experiments.summary import cell, markdown_table
+from transfusionodom.fsutil import atomic_path
 
 NAME = "modalities"
 TITLE = "Generalisation across modalities (paper Table 'Generalization experiments')"
@@ -74,8 +75,6 @@ def figures(records, out: Path) -> list[tuple[Path, str]]:
     """Bars: our position / attitude RMSE per row beside the paper's."""
     import numpy as np
     from matplotlib.figure import Figure
-
-    from transfusionodom.fsutil import atomic_path
 
     if not records:
         return []

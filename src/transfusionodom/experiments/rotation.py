@@ -15,6 +15,7 @@ import numpy as np
 
 from transfusionodom.experiments.cases import Case
 from transfusionodom.experiments.summary import cell, markdown_table
+from transfusionodom.fsutil import atomic_path
 
 NAME = "rotation"
 TITLE = "Rotation representation and distance (paper Table 'All combinations', Fig. 9)"
@@ -91,8 +92,6 @@ def table(records) -> str:
 
 def figures(records, out: Path) -> list[tuple[Path, str]]:
     from matplotlib.figure import Figure
-
-    from transfusionodom.fsutil import atomic_path
 
     top = ranked(records)[:5]
     if not top:

@@ -23,6 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from transfusionodom import __version__
 from transfusionodom.errors import UserError
 
 # --------------------------------------------------------------------------- progress
@@ -172,8 +173,6 @@ def provenance() -> dict:
     import lightning
     import torch
 
-    from transfusionodom import __version__
-
     return {"transfusionodom": __version__, "torch": torch.__version__, "lightning": lightning.__version__,
             "numpy": np.__version__, "git_commit": git_commit(), "machine": machine(),
             "torch_threads": torch.get_num_threads(), "command": " ".join(sys.argv),
@@ -217,9 +216,8 @@ def busy_cores(interval: float = 0.5) -> float:
 
 def set_threads(threads: int | None = None) -> int:
     """torch intra-op threads: ``threads``, or (None / 0) the cores other processes leave free
-    (:func:`busy_cores`, at least one). On this 2-core machine a ``small`` step under others'
-    heavy load took 6.4 s with 2 threads against 1.5 s with one (spinning OpenMP waits), and at
-    load 1.2 with passive waits 0.48 s against 0.43 s."""
+    (:func:`busy_cores`, at least one): a thread on a core another process keeps busy slows every
+    step down."""
     import torch
 
     cores = os.cpu_count() or 1

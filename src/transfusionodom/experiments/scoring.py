@@ -12,30 +12,27 @@ from typing import Sequence
 
 import numpy as np
 
-def load_gt(data: Path, seqs: Sequence[str]) -> dict[str, np.ndarray]:
-    from transfusionodom.io.formats import read_poses
+from transfusionodom.evaluation.evaluate import evaluate_poses
+from transfusionodom.evaluation.metrics import rotation_angle, sequence_errors
+from transfusionodom.io.formats import read_poses
 
+
+def load_gt(data: Path, seqs: Sequence[str]) -> dict[str, np.ndarray]:
     return {s: read_poses(Path(data) / "poses" / f"{s}.txt")[0] for s in seqs}
 
 
 def load_pred(pred_dir: Path, seqs: Sequence[str]) -> dict[str, np.ndarray]:
-    from transfusionodom.io.formats import read_poses
-
     return {s: read_poses(Path(pred_dir) / f"{s}.txt")[0] for s in seqs}
 
 
 def attitude_rmse_deg(gt: np.ndarray, pred: np.ndarray) -> float:
     """RMS over frames of the absolute rotation error angle (deg), both trajectories from the identity."""
-    from transfusionodom.evaluation.metrics import rotation_angle
-
     R = np.einsum("nji,njk->nik", gt[:, :3, :3], pred[:, :3, :3])
     return float(np.degrees(np.sqrt(np.mean(rotation_angle(R) ** 2))))
 
 
 def summarize(gts: dict, preds: dict) -> dict:
     """t_rel / r_rel pooled over the sequences, ATE (raw, m), attitude RMSE (deg), RPE; per sequence too."""
-    from transfusionodom.evaluation.evaluate import evaluate_poses
-
     res = evaluate_poses(gts, {"m": preds}, plots=False)["methods"]["m"]
     out = {"all": {k: res["all"][k] for k in ("t_rel", "r_rel", "segments", "rpe_trans_rmse", "rpe_rot_rmse_deg")}}
     ates = [res["sequences"][s]["ate_rmse"] for s in gts]
@@ -53,7 +50,5 @@ def summarize(gts: dict, preds: dict) -> dict:
 
 def per_frame_rotation_error_deg(gts: dict, preds: dict) -> np.ndarray:
     """Frame-to-frame rotation error (deg) of every pair of every sequence, concatenated."""
-    from transfusionodom.evaluation.metrics import sequence_errors
-
     return np.concatenate([np.degrees(sequence_errors(gts[s], preds[s]).rpe_rot) for s in gts])
 

@@ -1,5 +1,9 @@
 """The small simulated dataset of the demo and the experiments: training worlds + unseen test worlds.
 
+:class:`SimSpec` describes one, :func:`simulate_dataset` makes (or reuses) it, :func:`default_spec` is
+the demo's (16 training worlds, one validation world, two long test worlds; the learning curve trains on
+them too).
+
 ``transfusionodom.sim.simulate`` writes one dataset of equally long sequences from one seed. The
 demo wants training and validation worlds from one seed and longer test worlds from another, in
 one KITTI-layout root; so each part is simulated into its own folder and the parts are merged
@@ -11,7 +15,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -51,8 +55,6 @@ class SimSpec:
         return Split(names[:a], names[a:b], names[b:])
 
     def to_dict(self) -> dict:
-        from dataclasses import asdict
-
         return asdict(self)
 
 
@@ -77,6 +79,18 @@ def simulate_dataset(out: Path, spec: SimSpec, progress: bool = True, fresh: boo
     return out, split, False
 
 
+# The test worlds are longer than 800 m, the devkit's longest segment (a short KITTI sequence has
+# 1101 frames); validation is predicted every epoch, so it stays short.
+TEST_FRAMES = 1300
+VAL_FRAMES = 400
+
+
+def default_spec() -> SimSpec:
+    """The demo's worlds: 16 training worlds of 300 frames, one validation world, two unseen test worlds."""
+    return SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
+                   frames_val=VAL_FRAMES, seed=7, columns=512)
+
+
 def test_seed(spec) -> int:
     """The seed of ``spec``'s test worlds: ``spec.test_seed``, else ``spec.seed + TEST_SEED_OFFSET``."""
     return int(spec.seed + TEST_SEED_OFFSET if spec.test_seed is None else spec.test_seed)
@@ -87,7 +101,7 @@ def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:
     frames), ``split.val`` (same seed, other worlds, ``spec.val_frames()`` frames: long enough for a
     100 m KITTI segment, which validation t_rel needs) and ``split.test`` (:func:`test_seed`,
     ``spec.frames_test`` frames)."""
-    from transfusionodom.sim import simulate
+    from transfusionodom.sim import simulate   # numba: imported where needed, not by `tfodom demo --help`
 
     out = Path(out)
     parts = [(list(split.train), spec.seed, spec.frames_train, "train"),

@@ -13,7 +13,10 @@ from typing import Sequence
 
 import numpy as np
 
+from transfusionodom.config import normalize_seq
 from transfusionodom.errors import UserError
+from transfusionodom.io.formats import read_poses
+from transfusionodom.io.sources import list_sequences
 
 @dataclass
 class Split:
@@ -43,15 +46,11 @@ def default_split(seqs: Sequence[str]) -> Split:
 
 
 def list_dataset_seqs(data: Path) -> list[str]:
-    from transfusionodom.io.sources import list_sequences
-
     return list_sequences("kitti", data)
 
 
 def split_from_args(data: Path, train=None, val=None, test=None) -> Split:
     """The split given on the command line, or :func:`default_split` of the dataset's sequences."""
-    from transfusionodom.config import normalize_seq
-
     d = default_split(list_dataset_seqs(data))
     pick = lambda given, dflt: [normalize_seq(s) for s in given] if given is not None else dflt  # noqa: E731
     sp = Split(pick(train, d.train), pick(val, d.val), pick(test, d.test))
@@ -63,8 +62,6 @@ def split_from_args(data: Path, train=None, val=None, test=None) -> Split:
 
 def path_length(data: Path, seq: str) -> float:
     """Ground-truth path length (m) of one sequence of a KITTI-layout dataset."""
-    from transfusionodom.io.formats import read_poses
-
     P = read_poses(Path(data) / "poses" / f"{seq}.txt")[0]
     return float(np.sum(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1)))
 

@@ -6,15 +6,17 @@ import json
 import math
 from pathlib import Path
 
-from transfusionodom.fsutil import write_text
 from transfusionodom.evaluation.report import Section, fmt, markdown_table, write_report
+from transfusionodom.experiments.run_context import machine_line
+from transfusionodom.fsutil import write_text
 
 
-def _safe(x):
+def json_safe(x):
+    """``x`` with NaN / inf as None, Paths as strings and every key a string (for ``json.dumps``)."""
     if isinstance(x, dict):
-        return {str(k): _safe(v) for k, v in x.items()}
+        return {str(k): json_safe(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_safe(v) for v in x]
+        return [json_safe(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
     if isinstance(x, Path):
@@ -27,13 +29,11 @@ def write_json(out: Path, name: str, records, prov, budget, base, data, split, s
            "base_config": base, "data": str(data), "split": split.to_dict(),
            "simulated": spec.to_dict() if spec is not None else None, "provenance": prov,
            "stage_seconds": {k: round(v, 2) for k, v in stages.durations.items()}, "cases": records}
-    return write_text(Path(out) / f"{name}.json", json.dumps(_safe(doc), indent=1) + "\n")
+    return write_text(Path(out) / f"{name}.json", json.dumps(json_safe(doc), indent=1) + "\n")
 
 
 def scale_text(records, budget, base, data, split, spec, prov) -> str:
     """What the numbers were measured at (the paper trained 250 epochs on KITTI with a GV100)."""
-    from transfusionodom.experiments.run_context import machine_line
-
     cfg = next((r["config"] for r in records if r.get("config")), None)
     lines = [f"- Budget per case: **{budget}** of training; base config `{base}`."]
     if cfg:

@@ -49,7 +49,8 @@ from transfusionodom.interpret.uncertainty_plots import (plot_calibration, plot_
 from transfusionodom.io.formats import read_calib, read_poses, read_times
 from transfusionodom.io.kitti_calib import kitti_tr
 from transfusionodom.uncertainty.covariance import read_traj_sigma
-from transfusionodom.uncertainty.poses import pair_errors, pose_components, relative_errors, relative_poses  # noqa: F401
+from transfusionodom.uncertainty.poses import (pair_errors, pose_components, relative_errors,  # noqa: F401
+                                               relative_poses)
 
 SIGMA_LEVELS = (1, 2, 3)
 RELIABILITY_P = tuple(round(0.05 * i, 2) for i in range(1, 20)) + (0.99,)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_path
 from transfusionodom.io.formats import read_bin
 
 INTENSITY_NAMES = ("intensity", "reflectance", "i")
@@ -88,8 +89,6 @@ def read_pcd(path: str | Path) -> np.ndarray:
 
 def write_pcd(path: str | Path, points: np.ndarray) -> Path:
     """Write (N, 4) ``x y z intensity`` as a binary PCD (atomically)."""
-    from transfusionodom.fsutil import atomic_path
-
     pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 4))
     head = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
             "SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\n"

@@ -1,4 +1,5 @@
-"""``tfodom inspect DS``: one screen on a dataset, so a user sees at once what an import produced.
+"""One screen on a dataset (``tfodom inspect DS``, :mod:`transfusionodom.cli.inspect`), so a user sees at once
+what an import produced: :func:`inspect_dataset` yields its lines.
 
 Per sequence: frames, duration and scan rate, ground-truth path length, points in a few
 scans, the IMU (samples, rate, holes, pairs it does not cover), images, and where the
@@ -7,29 +8,21 @@ sequence came from (``dataset.json`` of ``tfodom import``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import warnings
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from transfusionodom.errors import UserError
+from transfusionodom.io.kitti import NoImuError
+from transfusionodom.io.sources import list_sequences, open_sequence
 
 SAMPLED_SCANS = 5
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data", type=Path, help="dataset root (KITTI odometry layout, or the Gazebo layout)")
-    p.add_argument("--source", choices=("kitti", "gazebo"), default=None,
-                   help="layout (default: kitti when DS/sequences exists, else gazebo)")
-    p.add_argument("--seqs", nargs="+", default=None, help="only these sequences")
-
-
 def _open(source: str, root: Path, seq: str):
-    from transfusionodom.io.kitti import NoImuError
-    from transfusionodom.io.sources import open_sequence
-
     no_imu = {"kitti": {"imu_source": "none"}, "gazebo": {"imu": False}}[source]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -80,23 +73,22 @@ def _provenance(root: Path) -> dict:
         raise UserError("not a valid dataset.json", p) from None
 
 
-def run(args: argparse.Namespace) -> int:
-    from transfusionodom.io.sources import list_sequences
-
-    root = Path(args.data)
+def inspect_dataset(root: str | Path, source: str | None = None, seqs: list[str] | None = None) -> Iterator[str]:
+    """The lines of ``tfodom inspect``: the dataset at ``root`` (``source`` default: kitti when
+    ``root/sequences`` exists, else gazebo), then each of ``seqs`` (default: all) and where it came from."""
+    root = Path(root)
     if not root.is_dir():
         raise UserError("dataset folder not found", root)
-    source = args.source or ("kitti" if (root / "sequences").is_dir() else "gazebo")
-    seqs = args.seqs or list_sequences(source, root)
+    source = source or ("kitti" if (root / "sequences").is_dir() else "gazebo")
+    seqs = seqs or list_sequences(source, root)
     if not seqs:
         raise UserError(f"no sequence found ({source} layout)", root)
     prov = _provenance(root)
-    print(f"{root}: {source} layout, {len(seqs)} sequence(s)")
+    yield f"{root}: {source} layout, {len(seqs)} sequence(s)"
     for seq in seqs:
-        print("\n".join(describe(source, root, seq)))
+        yield "\n".join(describe(source, root, seq))
         if seq in prov:
             p = prov[seq]
-            print(f"  from: {p.get('importer', '?')} {p.get('source', '?')}")
+            yield f"  from: {p.get('importer', '?')} {p.get('source', '?')}"
             for note in p.get("notes", []):
-                print(f"  note: {note}")
-    return 0
+                yield f"  note: {note}"

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
-from transfusionodom.io.kitti import MAX_GAP_S, check_coverage, fill_short_gaps, pair_validity
+from transfusionodom.io.kitti import MAX_GAP_S, NoImuError, check_coverage, fill_short_gaps, pair_validity
 from transfusionodom.io.clouds import read_pcd, write_pcd  # noqa: F401  (re-exported: the Gazebo layout's clouds)
 from transfusionodom.io.sources import Sequence, read_depth_png, read_rgb, register_source, warn
 
@@ -145,8 +145,6 @@ def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.n
     if imu:
         imu_path = _first(d, IMU_FILES, False)
         if imu_path is None:
-            from transfusionodom.io.kitti import NoImuError
-
             raise NoImuError(f"no IMU file ({', '.join(IMU_FILES)})", d)
         a = read_table(imu_path, 7)
         raw = np.column_stack([a[:, 0], a[:, 4:7], a[:, 1:4]])          # -> [t, ax, ay, az, wx, wy, wz]

@@ -19,23 +19,22 @@ were seen to collapse to a constant prediction.
 
 LiDAR prior (``model.lidar_prior=point_to_plane``, not in the paper): with ``prior_axes=(0, ..., 5)``
 the head also reads a first estimate of the motion g = [t (3), theta (3)] computed from the LiDAR pair
-(``lidar_prior.projective_icp``). Its standardised value joins the pooled features at the
+(``priors.icp.projective_icp``). Its standardised value joins the pooled features at the
 decoders' input, and ``alpha * (g - mean)`` (one gain per prior column, fitted before training and
 then fixed) is added to the translation and rotation outputs, so an untrained model predicts the
 geometric step itself and the decoders learn its correction.
 
 Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation from the gyroscope
-(``imu_prior.GyroPrior``) joins the same way, as three more prior columns on the rotation axes.
+(``priors.gyro.GyroPrior``) joins the same way, as three more prior columns on the rotation axes.
 ``prior_axes`` names the output axis (0-5: x, y, z, roll, pitch, yaw) of every prior column; an axis
 with two columns (the ICP's and the gyro's rotation) adds both, each with its own gain, and the gains
 start at the least-squares combination of the columns on the training motion
-(``train.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
+(``training.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
 
 With a prior the decoders' output is a correction, so its standardisation is the prior's: the same fit
 sets ``correction_scale`` (per axis) to the RMS of the training motion's residual after the fitted
 prior, over the motion's own spread. Without it, a decoder moving by its usual step adds the noise of a
-motion-sized output to a prior that is far better: measured in demo run 15, the fused model's rotation
-error per pair was 0.032 deg RMS against the gyro's 0.005.
+motion-sized output to a prior that is far better (docs/notes/2026-12-17-demo-runs-15-36.md).
 """
 
 from __future__ import annotations
@@ -74,7 +73,7 @@ class PoseHead(nn.Module):
             onehot = torch.zeros(len(prior_axes), 6)
             onehot[torch.arange(len(prior_axes)), torch.tensor(prior_axes)] = 1.0
             self.register_buffer("prior_onehot", onehot, persistent=False)
-            # fitted (train.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
+            # fitted (training.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
             # is a rotation error of lr x the pair's rotation, more than the gyro's own error
             self.register_buffer("prior_gain", 1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
         self.multi_task = multi_task
@@ -96,7 +95,7 @@ class PoseHead(nn.Module):
         self.register_buffer("r_mean", torch.zeros(rotation_dim))
         self.register_buffer("r_scale", torch.ones(rotation_dim))
         # with a prior: the decoders' part is a correction, scaled to the prior's residual spread
-        # (set by train.module.fit_prior_gain; 1 = the motion's own spread)
+        # (set by training.module.fit_prior_gain; 1 = the motion's own spread)
         self.register_buffer("correction_scale", torch.ones(6))
 
     def add_f2g_log_var(self) -> None:

@@ -1,4 +1,4 @@
-"""``tfodom model-info --config CFG``: one JSON line describing a config's network.
+"""What ``tfodom model-info --config CFG`` (:mod:`transfusionodom.cli.model_info`) prints: :func:`model_info`.
 
 Parameter counts (total and per block), FLOPs per pair (torch.utils.flop_counter, one
 forward at batch 1: a multiply-add counts 2), output shapes, token counts per Transformer,
@@ -8,29 +8,20 @@ counts of a plain ResNet34 and ResNet18 (3-channel stem, 1000-class fc, as in to
 
 from __future__ import annotations
 
-import argparse
 import gc
-import json
 import resource
-import sys
 
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--config", default="paper.yaml",
-                        help="config YAML (a path, or a name under the packaged configs/, e.g. ablation/case7.yaml)")
-    parser.add_argument("--override", "-o", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override, repeatable (e.g. -o model.depth=2)")
-    parser.add_argument("--no-flops", action="store_true", help="skip the FLOP count (one extra forward)")
+from transfusionodom.model.backbone import Stem, resnet_layers
+from transfusionodom.model.network import in_channels_from_config, model_from_config
+from transfusionodom.preprocess.imu_image import imu_input_size
 
 
 def example_inputs(cfg, batch: int = 1, channels_last: bool = False) -> dict[str, torch.Tensor]:
     """Random inputs of the config's sizes: {modality: (batch, C, H, W)} float32."""
-    from transfusionodom.model.network import in_channels_from_config
-    from transfusionodom.preprocess.imu_image import imu_input_size
-
     pp = cfg.preprocess
     chans = in_channels_from_config(cfg)
     sizes = {
@@ -72,8 +63,6 @@ def parameter_blocks(model) -> dict[str, int]:
 
 def plain_resnet_parameters() -> dict[str, int]:
     """torchvision-equivalent ResNet34 / ResNet18 (3-channel stem, 1000-class fc)."""
-    from transfusionodom.model.backbone import Stem, resnet_layers
-
     out = {}
     for name, blocks in (("resnet34", [3, 4, 6, 3]), ("resnet18", [2, 2, 2, 2])):
         body = count_parameters(Stem(3, 64)) + count_parameters(resnet_layers(64, [64, 128, 256, 512], blocks))
@@ -128,8 +117,6 @@ def _max_rss_mb() -> float:
 
 def model_info(cfg, flops: bool = True) -> dict:
     """Everything model-info prints, as a dict."""
-    from transfusionodom.model.network import model_from_config
-
     torch.manual_seed(cfg.seed)
     model = model_from_config(cfg).eval()
     x = example_inputs(cfg, batch=1)
@@ -152,8 +139,6 @@ def model_info(cfg, flops: bool = True) -> dict:
         "plain_resnet_parameters": plain_resnet_parameters(),
     }
     if flops:
-        from torch.utils.flop_counter import FlopCounterMode
-
         counter = FlopCounterMode(display=False, depth=6)
         with torch.inference_mode(), counter:
             model(x)
@@ -161,12 +146,3 @@ def model_info(cfg, flops: bool = True) -> dict:
         info["gflops_per_pair"] = round(counter.get_total_flops() / 1e9, 3)
         info["gflops_per_block"] = _flops_per_block(model, counter.get_flop_counts())
     return info
-
-
-def run(args: argparse.Namespace) -> int:
-    from transfusionodom.config import load_config
-
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    cfg = load_config(args.config, args.override)
-    print(json.dumps(model_info(cfg, flops=not args.no_flops)), file=sys.stdout)
-    return 0

@@ -18,18 +18,21 @@ layer-4 maps ([SMAF_l4; IMU_l4]).
 
 from __future__ import annotations
 
+import copy
 from typing import Optional
 
 import torch
 from torch import nn
 
-from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, init_resnet_
+from transfusionodom.errors import UserError
+from transfusionodom.model.backbone import Branch, LearnedImuEnlarge, fold_batchnorm_, init_resnet_
 from transfusionodom.model.fusion import (HeterogeneousFusion, HomogeneousFusion, JointFusion,
                                           TransformerFusion, TransformerSpec)
 from transfusionodom.model.heads import PoseHead
 from transfusionodom.model.priors.gyro import IMU_PRIORS, GyroPrior
 from transfusionodom.model.priors.icp import LIDAR_PRIORS, projective_icp
 from transfusionodom.model.pair_encoding import encode_pairs
+from transfusionodom.preprocess.imu_image import CHANNELS, imu_image_size
 
 PRIOR_KEYS = ("lidar_prior", "gyro_prior")      # what the head adds, in its prior_axes order
 
@@ -262,8 +265,6 @@ def in_channels_from_config(cfg) -> dict[str, int]:
 
 def imu_sizes_from_config(cfg) -> tuple[tuple[int, int], tuple[int, int]]:
     """((gamma, 6) raw IMU window, (H_IMU, W_IMU) IMU image) of a full Config."""
-    from transfusionodom.preprocess.imu_image import CHANNELS, imu_image_size
-
     return (int(cfg.preprocess.imu_gamma), len(CHANNELS)), imu_image_size(cfg.preprocess)
 
 
@@ -272,8 +273,6 @@ def model_from_config(cfg) -> TransFusionOdom:
 
     A model section that cannot be built (e.g. widths not divisible by the heads) raises
     :class:`UserError`."""
-    from transfusionodom.errors import UserError
-
     try:
         model = build_model(cfg.model, cfg.data.modalities, in_channels_from_config(cfg), imu_sizes_from_config(cfg),
                             (cfg.preprocess.fov_up, cfg.preprocess.fov_down))
@@ -287,9 +286,5 @@ def model_from_config(cfg) -> TransFusionOdom:
 def optimize_for_inference(model: TransFusionOdom, channels_last: bool = True) -> TransFusionOdom:
     """A copy of ``model`` for prediction: eval mode, BatchNorm folded into the convolutions,
     channels-last memory format. Outputs equal the eval-mode model's up to rounding."""
-    import copy
-
-    from transfusionodom.model.backbone import fold_batchnorm_
-
     fast = fold_batchnorm_(copy.deepcopy(model).eval())
     return fast.to(memory_format=torch.channels_last) if channels_last else fast

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import atomic_path
 
 CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
 
@@ -195,8 +196,6 @@ def plot_imu_image(raw: np.ndarray, image: np.ndarray, path: str | Path, title: 
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
-
-    from transfusionodom.fsutil import atomic_path
 
     raw = np.asarray(raw, dtype=np.float64)
     img = np.asarray(image)

@@ -72,10 +72,8 @@ def _rel(p: Path, root: Path) -> str:
 
 class _Resolver:
     """``str(Path(p).resolve())`` relative to the resolved ``root`` (absolute when outside it), on
-    strings, with the resolved folders remembered. A sequence has thousands of files in a few
-    folders; with ``pathlib`` (a resolve, a ``relative_to`` and a sort of ``Path`` objects per file)
-    the two freshness checks of a training start took 17 s on 61,000 files (the 17 training and
-    validation worlds of the demo's development data, AMD EPYC)."""
+    strings, with the resolved folders remembered: a sequence has thousands of files in a few
+    folders, and ``pathlib`` per file made the freshness checks of a training start take seconds."""
 
     def __init__(self, root):
         self.root = os.path.realpath(os.fspath(root))

@@ -1,5 +1,5 @@
 """The simulator behind ``tfodom simulate``: seeded towns, LiDAR, IMU, RGB-D, KITTI/Gazebo layouts."""
 
-from .simulate import bench_simulator, ground_truth, simulate
+from transfusionodom.sim.simulate import bench_simulator, ground_truth, simulate
 
 __all__ = ["simulate", "ground_truth", "bench_simulator"]

@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .raycast import KIND_GROUND, KIND_MISS, cast_rays
-from .world import ALBEDO, MAT_GRASS, MAT_MARKING, MAT_ROAD, MAT_SIDEWALK
+from transfusionodom.sim.ground import ALBEDO, MAT_GRASS, MAT_MARKING, MAT_ROAD, MAT_SIDEWALK
+from transfusionodom.sim.raycast import KIND_GROUND, KIND_MISS, cast_rays
 
 _KITTI_W, _KITTI_H, _KITTI_F, _KITTI_CX, _KITTI_CY = 1241.0, 376.0, 718.856, 607.1928, 185.2157
 _MAT_RGB = {MAT_GRASS: (0.32, 0.52, 0.22), MAT_ROAD: (0.3, 0.3, 0.32), MAT_SIDEWALK: (0.62, 0.6, 0.57),

@@ -14,7 +14,7 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 
-from .raycast import cast_rays
+from transfusionodom.sim.raycast import cast_rays
 
 
 @dataclass(frozen=True)

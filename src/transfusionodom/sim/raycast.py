@@ -3,7 +3,7 @@
 The world (see :mod:`.world`) is a height-field ground on a regular grid plus a list of
 primitives, one row each in a (P, 12) float64 array::
 
-    0 kind (KIND_BOX | KIND_CYLINDER | KIND_SPHERE)
+    0 kind (KIND_BOX | KIND_CYLINDER | KIND_SPHERE; their ray intersections: :mod:`.primitives`)
     1 cx, 2 cy          centre in the world xy plane (m)
     3 z0, 4 z1          bottom and top (m); sphere: 3 = centre z
     5 hx (box half length along its own x) | radius (cylinder, sphere)
@@ -28,9 +28,10 @@ import math
 import numba as nb
 import numpy as np
 
+from transfusionodom.sim.primitives import hash3, ray_box, ray_cylinder, ray_sphere
+
 KIND_MISS, KIND_GROUND, KIND_BOX, KIND_CYLINDER, KIND_SPHERE = 0, 1, 2, 3, 4
 N_BINS = 720
-_EPS = 1e-6
 
 
 @nb.njit(cache=True)
@@ -199,127 +200,6 @@ def _ground(ox, oy, oz, dx, dy, dz, tmax, h, gx0, gy0, cell, bmax, blip, bsize):
     return -1.0
 
 
-@nb.njit(cache=True, inline="always")
-def _hash(x, y, z):
-    v = math.sin(x * 12.9898 + y * 78.233 + z * 37.719) * 43758.5453
-    return v - math.floor(v)
-
-
-@nb.njit(cache=True, inline="always")
-def _box(p, ox, oy, oz, dx, dy, dz):
-    """(t, nx, ny, nz, u, w): entry distance, world normal, face coordinates; t = -1 on a miss."""
-    c, s = p[7], p[8]
-    lx = c * (ox - p[1]) + s * (oy - p[2])
-    ly = -s * (ox - p[1]) + c * (oy - p[2])
-    ldx = c * dx + s * dy
-    ldy = -s * dx + c * dy
-    tmin = -1e30
-    tmax = 1e30
-    axis = -1
-    sign = 0.0
-    # x slab
-    if abs(ldx) < 1e-12:
-        if lx < -p[5] or lx > p[5]:
-            return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    else:
-        t1 = (-p[5] - lx) / ldx
-        t2 = (p[5] - lx) / ldx
-        sg = -1.0
-        if t1 > t2:
-            t1, t2 = t2, t1
-            sg = 1.0
-        if t1 > tmin:
-            tmin, axis, sign = t1, 0, sg
-        if t2 < tmax:
-            tmax = t2
-    if abs(ldy) < 1e-12:
-        if ly < -p[6] or ly > p[6]:
-            return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    else:
-        t1 = (-p[6] - ly) / ldy
-        t2 = (p[6] - ly) / ldy
-        sg = -1.0
-        if t1 > t2:
-            t1, t2 = t2, t1
-            sg = 1.0
-        if t1 > tmin:
-            tmin, axis, sign = t1, 1, sg
-        if t2 < tmax:
-            tmax = t2
-    if abs(dz) < 1e-12:
-        if oz < p[3] or oz > p[4]:
-            return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    else:
-        t1 = (p[3] - oz) / dz
-        t2 = (p[4] - oz) / dz
-        sg = -1.0
-        if t1 > t2:
-            t1, t2 = t2, t1
-            sg = 1.0
-        if t1 > tmin:
-            tmin, axis, sign = t1, 2, sg
-        if t2 < tmax:
-            tmax = t2
-    if tmin > tmax or tmin <= _EPS:
-        return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
-    hz = oz + tmin * dz - p[3]
-    if axis == 0:
-        return tmin, sign * c, sign * s, 0.0, ly + tmin * ldy, hz
-    if axis == 1:
-        return tmin, -sign * s, sign * c, 0.0, lx + tmin * ldx, hz
-    return tmin, 0.0, 0.0, sign, lx + tmin * ldx, -1.0  # roof
-
-
-@nb.njit(cache=True, inline="always")
-def _cylinder(p, ox, oy, oz, dx, dy, dz):
-    lx = ox - p[1]
-    ly = oy - p[2]
-    r = p[5]
-    a = dx * dx + dy * dy
-    best = -1.0
-    nx = 0.0
-    ny = 0.0
-    nz = 0.0
-    if a > 1e-12:
-        b = lx * dx + ly * dy
-        cc = lx * lx + ly * ly - r * r
-        disc = b * b - a * cc
-        if disc >= 0.0:
-            t = (-b - math.sqrt(disc)) / a
-            if t > _EPS:
-                z = oz + t * dz
-                if p[3] <= z <= p[4]:
-                    best = t
-                    nx = (lx + t * dx) / r
-                    ny = (ly + t * dy) / r
-    if dz < -1e-12 and oz > p[4]:
-        t = (p[4] - oz) / dz
-        if best < 0.0 or t < best:
-            hx = lx + t * dx
-            hy = ly + t * dy
-            if hx * hx + hy * hy <= r * r:
-                best = t
-                nx, ny, nz = 0.0, 0.0, 1.0
-    return best, nx, ny, nz
-
-
-@nb.njit(cache=True, inline="always")
-def _sphere(p, ox, oy, oz, dx, dy, dz):
-    lx = ox - p[1]
-    ly = oy - p[2]
-    lz = oz - p[3]
-    r = p[5]
-    b = lx * dx + ly * dy + lz * dz
-    cc = lx * lx + ly * ly + lz * lz - r * r
-    disc = b * b - cc
-    if disc < 0.0:
-        return -1.0, 0.0, 0.0, 0.0
-    t = -b - math.sqrt(disc)
-    if t <= _EPS:
-        return -1.0, 0.0, 0.0, 0.0
-    return t, (lx + t * dx) / r, (ly + t * dy) / r, (lz + t * dz) / r
-
-
 @nb.njit(parallel=True, cache=True)
 def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy0, cell, bmax, blip, bsize,
                  max_range, out_t, out_n, out_alb, out_kind, out_idx):
@@ -344,7 +224,7 @@ def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy
             p = prims[j]
             pk = int(p[0])
             if pk == KIND_BOX:
-                t, a1, a2, a3, u, w = _box(p, ox, oy, oz, dx, dy, dz)
+                t, a1, a2, a3, u, w = ray_box(p, ox, oy, oz, dx, dy, dz)
                 if t > 0.0 and t < tbest:
                     tbest, kind, idx, nx, ny, nz = t, KIND_BOX, j, a1, a2, a3
                     alb = p[9]
@@ -354,12 +234,12 @@ def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy
                         if 0.7 < fu < 2.3 and 1.0 < fw < 2.5 and w > 0.8:
                             alb = 0.06
             elif pk == KIND_CYLINDER:
-                t, a1, a2, a3 = _cylinder(p, ox, oy, oz, dx, dy, dz)
+                t, a1, a2, a3 = ray_cylinder(p, ox, oy, oz, dx, dy, dz)
                 if t > 0.0 and t < tbest:
                     tbest, kind, idx, nx, ny, nz = t, KIND_CYLINDER, j, a1, a2, a3
                     alb = p[9]
             else:
-                t, a1, a2, a3 = _sphere(p, ox, oy, oz, dx, dy, dz)
+                t, a1, a2, a3 = ray_sphere(p, ox, oy, oz, dx, dy, dz)
                 if t > 0.0 and t < tbest:
                     tbest, kind, idx, nx, ny, nz = t, KIND_SPHERE, j, a1, a2, a3
                     alb = p[9]
@@ -367,7 +247,7 @@ def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy
                         hx = ox + t * dx
                         hy = oy + t * dy
                         hz = oz + t * dz
-                        alb = p[9] * (0.6 + 0.8 * _hash(math.floor(hx * 3.0), math.floor(hy * 3.0),
+                        alb = p[9] * (0.6 + 0.8 * hash3(math.floor(hx * 3.0), math.floor(hy * 3.0),
                                                          math.floor(hz * 3.0)))
         tg = _ground(ox, oy, oz, dx, dy, dz, tbest, hgrid, gx0, gy0, cell, bmax, blip, bsize)
         if tg > 0.0:

@@ -29,7 +29,6 @@ from tqdm import tqdm
 from transfusionodom import __version__
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_dir, folder_lock, write_text
-from transfusionodom.geometry import cam_from_velo, velo_from_cam
 from transfusionodom.io.formats import read_poses, write_poses
 from transfusionodom.io.kitti_calib import SEQUENCE_TO_DRIVE, kitti_tr
 from transfusionodom.io.writers import GazeboSequenceWriter, KittiSequenceWriter, drive_name
@@ -37,7 +36,8 @@ from transfusionodom.sim.camera import Camera, CameraModel
 from transfusionodom.sim.imu import ImuNoise, imu_times, simulate_imu
 from transfusionodom.sim.lidar import Lidar, LidarModel, lidar_model
 from transfusionodom.sim.trajectory import Trajectory, replay_trajectory, town_trajectory
-from transfusionodom.sim.world import SENSOR_HEIGHT, SmoothTerrain, World, build_world
+from transfusionodom.sim.ground import SmoothTerrain
+from transfusionodom.sim.world import SENSOR_HEIGHT, World, build_world
 from transfusionodom.workers import process_pool
 
 PRESETS = ("town", "kitti-replay")
@@ -125,6 +125,8 @@ def ground_truth(seq: str, frames: int, seed: int = 0, preset: str = "town", rea
         Tr = kitti_tr(TOWN_TR_SEQ)
         info["tr"] = f"kitti_tr('{TOWN_TR_SEQ}')"
     else:
+        from transfusionodom.geometry import velo_from_cam   # geometry pulls in torch: the workers stay without it
+
         root = Path(kitti_root) if kitti_root is not None else default_kitti_root()
         poses_cam = _replay_poses(root, seq)
         try:
@@ -289,6 +291,8 @@ def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layou
         results = _run_jobs(jobs, workers, progress)
         meta = _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results)
         if layout == "kitti":
+            from transfusionodom.geometry import cam_from_velo   # torch: only where needed
+
             for r in results:
                 write_poses(tmp / "poses" / f"{r['seq']}.txt", cam_from_velo(r["poses_velo"], r["Tr"]))
             drives = {r["seq"]: {"drive": drive_name(r["seq"]), "start_frame": 0} for r in results}

@@ -1,9 +1,12 @@
-"""Training with PyTorch Lightning: ``tfodom train`` (:mod:`.trainer`).
+"""Training with PyTorch Lightning (``tfodom train``: :mod:`transfusionodom.cli.train`).
 
 - :mod:`.module`: :class:`OdometryModule`, the LightningModule (the science: step, loss, metrics).
-- :mod:`.loaders`: data loading with exact resume (sampler, loader, position, RNG state), the data module.
+- :mod:`.loss`: the multi-task loss.
 - :mod:`.checkpoints`: reading, atomic writing and config checks of checkpoints.
-- :mod:`.trainer`: the Trainer factory, :func:`fit` and the command.
+- :mod:`.trainer`: the Trainer factory and :func:`fit`.
+
+Data loading with exact resume is :mod:`transfusionodom.data.loaders`; the sigma calibration after
+training is :func:`transfusionodom.inference.calibrate.calibrate_after_fit` (``fit(..., after_fit=...)``).
 """
 
 # The documented Python entry points (docs/training.md), kept here for user scripts:

@@ -30,7 +30,7 @@ import numpy as np
 
 from transfusionodom import __version__
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import _UMASK, write_text
+from transfusionodom.fsutil import UMASK, write_text
 from transfusionodom.io.formats import write_bin, write_calib, write_poses, write_times
 from transfusionodom.io.kitti import OXTS_ACC, OXTS_GYRO
 from transfusionodom.io.kitti_raw import OXTS_FIELDS
@@ -162,7 +162,7 @@ def staged(out: Path, seq: str, drive: str) -> Iterator[StagedSequence]:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.import.", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~_UMASK)
+    os.chmod(tmp, 0o777 & ~UMASK)
     try:
         yield StagedSequence(tmp, seq, drive)
     finally:

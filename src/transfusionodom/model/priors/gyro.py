@@ -4,9 +4,8 @@ beside the LiDAR prior (``heads.PoseHead``), so the fused model starts from "tra
 LiDAR, rotation from the IMU" (the paper's Sec. IV.C reading of its attention) instead of having to
 find both in a few hundred CPU steps.
 
-Why: with the LiDAR prior alone the fused model's rotation drifted 1.2-1.9 deg/100 m on the demo's
-test worlds, while integrating the simulated gyro (bias 5e-4 rad/s) drifts 0.44 (docs/demo.md, the
-strapdown row); the translation error of a chained trajectory grows with its rotation error.
+Why: the gyro's rotation drifts far less than the LiDAR prior's, and a chained trajectory's translation
+error grows with its rotation error (measurements: docs/notes/2026-12-17-gyro-prior.md).
 
 The IMU input is the pair's (gamma, 6) window ``[ax, ay, az, wx, wy, wz]`` at ``linspace(t0, t1,
 gamma)``, standardised per channel (``(x - mean) / std``, the training split's statistics) and
@@ -18,17 +17,6 @@ give ``sum_hw v_h u_k,w image_hw`` = the standardised mean rate of channel k (ex
 least squares otherwise). De-standardised and times :data:`NOMINAL_INTERVAL_S` it is the rotation
 vector of the pair in the IMU frame; the head's fitted per-axis gain absorbs the true scan interval
 and the sign of an axis, and its decoders correct the rest (IMU-to-LiDAR rotation, bias).
-
-Measured (issue 17, dev worlds 16-20 of seed 5151): the simulator's scans, like KITTI's, come every
-~0.1035 s, so this prior reads 3.5 % less rotation than the pair's (slope of its yaw error on the true
-yaw -3.46 to -3.57 % on every world; the ICP's -0.17 to +0.45 %). With the ICP on the same axis the
-fitted mix absorbs most of it, not all: the fused model's yaw error has a slope of -0.09 to -0.29 % on
-the true yaw, and on world 17's sharp turns (|yaw| > 20 mrad a pair, 39 pairs) its error is -93 urad
-against the turn, 124 urad RMS against 63 on the other pairs; 9 of that world's 12 yaw errors beyond 3
-calibrated sigmas are in two such turns. But the shortfall is not their cause: multiplying by the
-training sequences' median interval (0.1036 s) instead, the retrained model's error on those turns was
--113 urad against them, 153 RMS (one retrain, 300 steps; dev t_rel 0.70 % against 0.67), so that change
-was not kept.
 """
 
 from __future__ import annotations

@@ -4,26 +4,13 @@ from its own inputs; the pose head adds the result to its output and reads it (`
 with ``prior_axes``), so the learned layers correct a geometric estimate instead of finding the
 motion in stacked coordinates.
 
-Why: the stacked-pair network of the small configs did not learn LiDAR odometry on a CPU budget
-(issue 16: the LiDAR-only model's yaw slope stayed ~0 after 900 steps, 44.7 % t_rel; in the fused
-model holding the LiDAR still changed nothing). Measured on development worlds of seed 5151
-(32 x 256 images, the demo's sensor), ICP alone with :data:`ITERATIONS` iterations gives 2-3 %
-t_rel; one iteration (identity association) 32-41 %, two 11-21 %. docs/training.md has the table.
+Why: the stacked-pair network of the small configs does not learn LiDAR odometry on a CPU budget; the
+measurements behind the iterations and thresholds are in docs/notes/2026-12-16-lidar-motion-and-icp-prior.md.
 
 The first iteration starts from zero motion, so its residual threshold must exceed the largest
-motion of a pair: a plane facing the direction of travel is off by the whole step. With 1.0 m (the
-first version) the ICP stalled near zero forward motion on 4.9 % of the pairs of the development
-worlds (fastest pair 1.42 m, 14 m/s), with forward errors above 0.1 m, and that was the heavy tail of
-the fused model's forward error (issue 17). 3.0 m covers 30 m/s at 10 Hz (KITTI's highway drives run
-at about 25 m/s); the thresholds then halve down to 0.05 m (2.5 times the simulated range noise).
-
-The ICP must also converge: with 6 iterations down to 0.3 m (the second version) its rotation kept
-an offset per world, the same sign in both directions of registration, and as large as the gyro's
-bias (yaw mean error per world -72 to +160 urad on the development worlds 16-20, 358 urad RMS a pair).
-With 8 iterations down to 0.05 m: yaw -23 to +13 urad per world on worlds 00, 03, 05, 16-20 (standard
-deviation of the world means 79 -> 12 urad), ~100 urad RMS a pair, forward RMS 0.0087 -> 0.0042 m,
-ICP alone on worlds 16-20 0.77-2.17 -> 0.21-0.58 % t_rel, for 1.36 times the ICP's time (issue 17).
-10 iterations, or 14 down to 0.1 m, gave the same; 8 down to 0.1 m left 25 urad between worlds.
+motion of a pair (a plane facing the direction of travel is off by the whole step): 3.0 m covers
+30 m/s at 10 Hz; the thresholds then halve down to 0.05 m (2.5 times the simulated range noise),
+over :data:`ITERATIONS` iterations so that the rotation converges.
 
 One iteration, for frame i's maps (a, n_a) and frame i+1's points p under the current estimate
 (R, t): each q = R p + t is projected into frame i's image with the pre-processing's spherical

@@ -7,8 +7,8 @@
     splits.pairs_dataset(seq)             # every pair of one cached sequence (prediction)
 
 The one Lightning data module over these datasets is :class:`~transfusionodom.data.loaders.WindowData`
-(:func:`~transfusionodom.data.loaders.build_data`). The cache is never built implicitly; :func:`ensure_cache`
-does that on request.
+(:func:`~transfusionodom.data.loaders.build_data`). The cache is never built implicitly;
+:func:`transfusionodom.preprocess.cache.ensure_cache` does that on request.
 """
 
 from __future__ import annotations
@@ -17,23 +17,10 @@ from pathlib import Path
 
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
-from transfusionodom.preprocess.cache import ensure_cache as ensure_seqs_cache
 from transfusionodom.preprocess.cache import load_cache
 from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_input_size
 from transfusionodom.preprocess.manifest import cache_dir_for, read_manifest
 from transfusionodom.data.windows import SequencePairs, WindowDataset, fit_normalizer, tune_malloc
-
-
-def ensure_cache(cfg, workers: int = 1, progress: bool = True, rebuild: bool = False) -> Path:
-    """Build (or complete) the cache of ``cfg`` for its train + val sequences; returns its folder
-    (:func:`transfusionodom.preprocess.cache.ensure_cache`)."""
-    return ensure_seqs_cache(cfg, [*cfg.data.train_seqs, *cfg.data.val_seqs], workers=workers, progress=progress,
-                             rebuild=rebuild)
-
-
-def imu_image_size(cfg) -> tuple[int, int]:
-    """(H, W) of the IMU input the network reads (preprocess.imu_image.imu_input_size)."""
-    return imu_input_size(cfg)
 
 
 class CacheSplits:
@@ -91,7 +78,7 @@ class CacheSplits:
         # whole batches in place in the main process; per-sample + torch's collate in workers
         # (measured faster there: the collate writes straight into shared memory)
         self.batched = int(self.cfg.data.num_workers) == 0
-        common = dict(modalities=mods, normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
+        common = dict(modalities=mods, normalizer=self.normalizer, imu_size=imu_input_size(self.cfg),
                       imu_channels=int(self.cfg.preprocess.imu_channels), batched=self.batched)
         W = int(self.cfg.data.window)
         if train:
@@ -124,6 +111,6 @@ class CacheSplits:
         if seq not in self.cached:
             self.cached.update(load_cache(self.cache_dir, self.cfg, [seq], self.check_sources))
         return SequencePairs(self.cached[seq], modalities=tuple(self.cfg.data.modalities),
-                             normalizer=self.normalizer, imu_size=imu_image_size(self.cfg),
+                             normalizer=self.normalizer, imu_size=imu_input_size(self.cfg),
                              imu_channels=int(self.cfg.preprocess.imu_channels),
                              batched=int(self.cfg.data.num_workers) == 0)

@@ -1,0 +1,118 @@
+"""The batch runner: a model as a function of a batch of pairs, run over the pairs of a sequence.
+
+- :data:`PairFn`: ``(batch) -> relative poses (B, 4, 4), log-variances (B, 6)[, the ICP's outputs]``;
+  :func:`model_pair_fn` makes one of a PyTorch model (:class:`~transfusionodom.inference.onnx.OnnxModel`
+  has its own ``pair_fn``).
+- :func:`predict_pairs`: every pair of a dataset of pairs, in order.
+- :func:`sequence_pairs`: the pairs of sequences of a dataset folder, through the project's cache
+  (:func:`transfusionodom.preprocess.cache.ensure_cache`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from transfusionodom import config as config_mod
+from transfusionodom.data.windows import SequencePairs, collate_windows
+from transfusionodom.errors import UserError
+from transfusionodom.model.network import optimize_for_inference
+from transfusionodom.precision import announce, inference_precision
+from transfusionodom.preprocess.cache import ensure_cache, load_cache
+from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_input_size
+from transfusionodom.preprocess.manifest import read_manifest
+from transfusionodom.training.module import flatten_inputs
+
+# (batch) -> relative poses (B, 4, 4), log-variances (B, 6)[, the ICP's {"theta": (B, 3), "sigma": (B, 6)} or None]
+PairFn = Callable[[dict], tuple]
+
+
+def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "fp32",
+                  compile: bool = False) -> PairFn:
+    """The network as a :data:`PairFn` (no autograd).
+
+    ``precision="fp32"``: the model as trained. ``"bf16"``: the fast inference path measured by
+    ``tfodom bench`` (BatchNorm folded into the convolutions, channels-last, bfloat16 autocast;
+    relative poses still built in float64); ``"fp16"`` the same in float16 (CUDA only).
+    ``"auto"``: bf16 where the device runs it natively, fp16 on older GPUs, else fp32
+    (:func:`transfusionodom.precision.inference_precision`). ``compile`` wraps that network in
+    ``torch.compile`` (one graph per batch shape; the last, shorter batch of a sequence compiles once more).
+    The third output is the ICP prior's ``{"theta": rotation (B, 3), "t": translation (B, 3), "sigma":
+    Gauss-Newton sigmas (B, 6)}``
+    (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
+    (:mod:`transfusionodom.uncertainty.bias`) and a feature of the sigma calibration.
+    """
+    dev = torch.device(device)
+    if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
+        raise UserError(f"precision {precision!r} on {dev.type}: auto, fp32 or bf16 (fp16 on CUDA)", "tfodom predict")
+    precision = announce(inference_precision(precision, str(dev)), "inference")
+    low = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)   # None: float32
+    net = optimize_for_inference(module.model) if low is not None else module.model
+    if compile:
+        net = torch.compile(net, dynamic=False)
+
+    @torch.no_grad()
+    def fn(batch: dict):
+        inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
+        if low is not None:
+            inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
+        with torch.autocast(device_type=dev.type, dtype=low or torch.bfloat16, enabled=low is not None):
+            out = net(inputs)
+        T, s = module.pairs_from_output(out)
+        lidar = out.get("lidar_prior")
+        icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(), "t": lidar[:, :3].float().cpu(),
+                                          "sigma": out["lidar_prior_sigma"].float().cpu()}
+        return T.cpu(), s.cpu(), icp
+
+    return fn
+
+
+def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict",
+                  progress: bool = True, with_lidar: bool = False) -> tuple:
+    """Every pair of a :class:`~transfusionodom.data.windows.SequencePairs` in order.
+
+    Returns relative poses (N-1, 4, 4) float64 and log-variances (N-1, 6); with ``with_lidar`` also
+    the ICP prior's ``{"theta": (N-1, 3), "sigma": (N-1, 6)}`` (None when ``fn`` gives none: no prior,
+    or ONNX).
+    """
+    loader = DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows)
+    Ts, ss, ls = [], [], []
+    for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
+        T, s, *lidar = fn(batch)
+        Ts.append(T.double().numpy())
+        ss.append(s.float().numpy())
+        ls.append(lidar[0] if lidar else None)
+    rel, s = np.concatenate(Ts), np.concatenate(ss)
+    if not with_lidar:
+        return rel, s
+    if any(x is None for x in ls):
+        return rel, s, None
+    return rel, s, {k: np.concatenate([x[k].double().numpy() for x in ls]) for k in ls[0]}
+
+
+def sequence_pairs(cfg, norm_stats: dict, data: str | Path, seqs: list[str], cache: str | None = None,
+                   workers: int = 1, progress: bool = True, rebuild_cache: bool = False) -> dict:
+    """Pre-process ``data`` with ``cfg`` where its cache lacks ``seqs``, and return ``{seq: SequencePairs}``
+    (every consecutive pair, IMU normalised with ``norm_stats``). A stale cache is refused unless
+    ``rebuild_cache`` (then rebuilt with every sequence it held)."""
+    data = Path(data)
+    if not data.is_dir():
+        raise UserError("data folder not found", data)
+    cfg = config_mod.from_dict(config_mod.to_dict(cfg))  # a copy
+    cfg.data.root, cfg.data.cache = str(data), cache or ""
+    cfg.data.train_seqs, cfg.data.val_seqs = [], list(seqs)
+    cache_dir = ensure_cache(cfg, list(seqs), workers=workers, progress=progress, rebuild=rebuild_cache)
+    skipped = set(read_manifest(cache_dir).get("skipped", []))
+    if set(seqs) & skipped:
+        raise UserError(f"sequences {sorted(set(seqs) & skipped)} could not be pre-processed (no IMU?)", data)
+    cached = load_cache(cache_dir, cfg, list(seqs))
+    normalizer = ImuNormalizer.from_dict(norm_stats) if norm_stats else ImuNormalizer.identity()
+    return {seq: SequencePairs(cached[seq], modalities=tuple(cfg.data.modalities), normalizer=normalizer,
+                               imu_size=imu_input_size(cfg), imu_channels=int(cfg.preprocess.imu_channels),
+                               batched=True)
+            for seq in seqs}
