@@ -62,8 +62,8 @@ def run_suite(what: str = "model", *, precision: str = "auto", configs: Sequence
               batches: Sequence[int] = (1, 8, 16), train_batch: int = 0, compile_too: bool = False,
               repeats: int = 5, cache: str = "", checkpoint: str = "", data: str = "", seqs: Sequence[str] = (),
               pairs: int = 256, out: str = "") -> int:
-    """Run benchmark ``what`` (one of :data:`PARTS`, ``all`` or ``gpu``), print one line per measurement, write the results as JSON
-    to ``out`` when given. ``configs``: model configs (default paper and small; none with ``checkpoint``);
+    """Run benchmark ``what`` (one of :data:`PARTS`, ``all`` or ``gpu``), print one line per measurement,
+    write the results as JSON to ``out`` when given. ``configs``: model configs (default paper and small; none with ``checkpoint``);
     ``checkpoint`` / ``data`` / ``seqs`` / ``pairs``: also bf16 against fp32 on a trained model's predictions."""
     if what == "gpu":
         return gpu_check(out=out or None)

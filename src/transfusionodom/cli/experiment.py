@@ -1,5 +1,6 @@
-"""``tfodom experiment NAME``: the options of the table experiments (:func:`transfusionodom.experiments.table.run_table`)
-and of the learning curve (:func:`transfusionodom.experiments.learning_curve.run_learning_curve`)."""
+"""``tfodom experiment NAME``: the options of the table experiments
+(:func:`transfusionodom.experiments.table.run_table`) and of the learning curve
+(:func:`transfusionodom.experiments.learning_curve.run_learning_curve`)."""
 
 from __future__ import annotations
 
@@ -78,19 +79,19 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     if args.name == LEARNING_CURVE:
         out = Path(args.out or Path("runs") / "experiments" / LEARNING_CURVE)
-        js, png = learning_curve.run_learning_curve(out, modalities=args.modalities, minutes=args.minutes, points=args.points,
-                                     seeds=args.seeds, dev_seed=args.dev_seed, steps=args.steps,
-                                     dev_worlds=args.dev_worlds, overfit=args.overfit, dev_frames=args.dev_frames,
-                                     config=args.config, data=args.data, threads=args.threads, progress=progress,
-                                     overrides=args.overrides)
+        js, png = learning_curve.run_learning_curve(
+            out, modalities=args.modalities, minutes=args.minutes, points=args.points, seeds=args.seeds,
+            dev_seed=args.dev_seed, steps=args.steps, dev_worlds=args.dev_worlds, overfit=args.overfit,
+            dev_frames=args.dev_frames, config=args.config, data=args.data, threads=args.threads, progress=progress,
+            overrides=args.overrides)
         print(f"wrote {js}, {png}")
         return 0
     out = Path(args.out) if args.out else Path("runs") / "experiments" / args.name
-    paths, failed = table.run_table(args.name, out, budget=args.budget, config=args.config, data=args.data,
-                              case_names=args.cases, train_seqs=args.train_seqs, val_seqs=args.val_seqs,
-                              test_seqs=args.test_seqs, seed=args.seed, frames=args.frames, sim_seed=args.sim_seed,
-                              columns=args.columns, threads=args.threads, progress=progress,
-                              overrides=args.overrides)
+    paths, failed = table.run_table(
+        args.name, out, budget=args.budget, config=args.config, data=args.data, case_names=args.cases,
+        train_seqs=args.train_seqs, val_seqs=args.val_seqs, test_seqs=args.test_seqs, seed=args.seed,
+        frames=args.frames, sim_seed=args.sim_seed, columns=args.columns, threads=args.threads, progress=progress,
+        overrides=args.overrides)
     print(f"wrote {', '.join(str(p) for p in paths)}")
     if failed:
         print(f"{len(failed)} case(s) failed: {', '.join(failed)} (see {out / (args.name + '.json')})")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from transfusionodom.experiments.recipe import LEARNED
+from transfusionodom.experiments.recipe import LEARNED  # noqa: F401  (the learned methods, beside GEOMETRIC)
 
 GEOMETRIC = ("kiss-icp", "imu", "zero", "constant-velocity")
 LABELS = {"fused": "TransFusionOdom (fused)", "lidar_only": "LiDAR-only (learned)", "imu_only": "IMU-only (learned)",

@@ -7,8 +7,8 @@
 
 Trains one model per modality set and training seed (the demo's models,
 :mod:`transfusionodom.experiments.recipe`) on the demo's simulated training worlds
-(:func:`~transfusionodom.experiments.simulate.default_spec`: 16 worlds of seed 7) and, at ``--points`` evenly spaced
-moments of its training time, predicts a set of *development* worlds simulated with a seed of
+(:func:`~transfusionodom.experiments.simulate.default_spec`: 16 worlds of seed 7) and, at
+``--points`` evenly spaced moments of its training time, predicts a set of *development* worlds simulated with a seed of
 their own (``--dev-seed``; the demo's test seed is refused, so nothing is ever chosen on the test
 worlds). At each point it records
 
