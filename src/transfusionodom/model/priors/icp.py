@@ -79,6 +79,10 @@ def _project(qx: torch.Tensor, qy: torch.Tensor, qz: torch.Tensor, height: int, 
     projection (``preprocess.projection.project``'s formulas)."""
     up, down = math.radians(fov_up), math.radians(fov_down)
     fov = up - down
+    # atan2(0, 0) is 0 in PyTorch but NaN in ONNX Runtime's decomposition (and a NaN index is out of
+    # range there): the points at the origin (empty pixels, weight 0) get atan2(0, 1) = 0 instead
+    at_origin = (qx == 0) & (qy == 0)
+    qx = torch.where(at_origin, torch.ones_like(qx), qx)
     u = torch.floor(-0.5 * width / math.pi * torch.atan2(qy, qx) + 0.5 * width).clamp(0, width - 1)
     rng = torch.sqrt(qx * qx + qy * qy + qz * qz).clamp(min=1e-6)
     v = torch.floor(-height / fov * torch.asin((qz / rng).clamp(-1.0, 1.0)) + height * (1.0 + down / fov))

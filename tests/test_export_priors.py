@@ -1,0 +1,60 @@
+"""tfodom export on models with the ICP and gyro priors (the demo's recipe): ONNX equals PyTorch.
+
+The ICP prior projects every point, including the empty pixels at the origin; ONNX Runtime's atan2
+returns NaN at (0, 0) where PyTorch returns 0, and a NaN pixel index made GatherElements fail.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("onnxruntime", reason="the onnx extra is not installed (pip install -e '.[onnx]')")
+
+from transfusionodom.cli import main  # noqa: E402
+from transfusionodom.config import load_config  # noqa: E402
+from transfusionodom.io.formats import read_poses  # noqa: E402
+from transfusionodom.model.priors.icp import _project  # noqa: E402
+from transfusionodom.training.module import OdometryModule  # noqa: E402
+
+
+def test_projection_of_points_at_the_origin_is_pixel_column_of_azimuth_zero():
+    z = torch.zeros(1, 3)
+    idx = _project(z, z, z, 8, 16, 3.0, -25.0)
+    assert idx.dtype == torch.int64 and (idx >= 0).all() and (idx < 8 * 16).all()
+    # azimuth 0 (straight ahead) is the middle column, as for a point on the +x axis
+    ahead = _project(torch.ones(1, 3), z, z, 8, 16, 3.0, -25.0)
+    assert ((idx % 16) == (ahead % 16)).all()
+
+
+@pytest.mark.parametrize("priors", [["model.lidar_prior=point_to_plane"],
+                                    ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"]],
+                         ids=["icp", "icp+gyro"])
+def test_export_of_a_model_with_priors_passes_its_check_and_predicts_the_pytorch_trajectory(tmp_path, priors):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_baselines import _write_dataset
+
+    root = tmp_path / "data"
+    _write_dataset(root)
+    torch.manual_seed(0)
+    module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat", *priors]))
+    ckpt = tmp_path / "model.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    out = tmp_path / "onnx"
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--data", str(root), "--seq", "0",
+                 "--pairs", "8", "--batch-size", "3"]) == 0
+    info = json.loads((out / "export.json").read_text())
+    assert info["within_tolerance"] and all(v <= 1e-4 for v in info["max_abs_diff"].values())
+    a, b = tmp_path / "pt", tmp_path / "ort"
+    assert main(["predict", "--checkpoint", str(ckpt), "--precision", "fp32", "--data", str(root), "--seqs", "00",
+                 "--out", str(a)]) == 0
+    assert main(["predict", "--onnx", str(out / "model.onnx"), "--data", str(root), "--seqs", "00",
+                 "--out", str(b)]) == 0
+    pa, _ = read_poses(a / "00.txt")
+    pb, _ = read_poses(b / "00.txt")
+    assert np.isfinite(pa).all() and np.abs(pa - pb).max() < 1e-4
