@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from transfusionodom.evaluation import baselines as B
+from transfusionodom.io.formats import read_poses
 
 
 G = np.array([0.0, 0.0, -B.GRAVITY])
@@ -87,6 +88,22 @@ def test_zero_and_constant_velocity_floors():
     cv = B.constant_velocity(d, 5)
     np.testing.assert_allclose(np.linalg.inv(cv[2]) @ cv[3], d, atol=1e-12)
     assert np.allclose(Rotation.from_matrix(cv[4, :3, :3]).as_euler("xyz")[2], 0.4)
+
+
+def test_lagged_motion_moves_each_pair_by_the_previous_estimate():
+    rng = np.random.default_rng(0)
+    f2f = [np.eye(4) for _ in range(6)]
+    for d in f2f:
+        d[:3, :3] = Rotation.from_euler("xyz", rng.normal(0, 0.05, 3)).as_matrix()
+        d[:3, 3] = rng.normal(0, 1, 3)
+    est = [np.eye(4)]
+    for d in f2f:
+        est.append(est[-1] @ d)
+    cv = B.lagged_motion(np.stack(est))
+    assert cv.shape == (7, 4, 4)
+    np.testing.assert_allclose(np.linalg.inv(cv[0]) @ cv[1], np.eye(4), atol=1e-12)
+    for i in range(1, 6):
+        np.testing.assert_allclose(np.linalg.inv(cv[i]) @ cv[i + 1], f2f[i - 1], atol=1e-9)
 
 
 def test_kiss_options_follow_the_sensor_and_kiss_voxel_rule():
@@ -197,7 +214,10 @@ def test_baseline_command_writes_kitti_poses_that_evaluate_reads(dataset, tmp_pa
     if name == "zero":
         assert np.allclose(est, np.eye(4), atol=1e-6)
     elif name == "constant-velocity":
-        np.testing.assert_allclose(np.linalg.inv(est[0]) @ est[1], np.linalg.inv(gt[0]) @ gt[1], atol=1e-6)
+        # online: pair 0 does not move (nothing is known yet), later pairs lag KISS-ICP by one
+        np.testing.assert_allclose(np.linalg.inv(est[0]) @ est[1], np.eye(4), atol=1e-6)
+        step = np.linalg.norm(gt[1, :3, 3] - gt[0, :3, 3])
+        assert err_end < 0.03 * travelled + 1.5 * step, err_end
     elif name == "imu":
         # the .mat holds exact IMU at 100 Hz: strapdown is exact up to the resampling
         assert err_end < 1e-4 * travelled, err_end
@@ -255,3 +275,18 @@ def test_kiss_icp_beats_zero_on_a_short_simulated_sequence(sim_dataset, tmp_path
     err_kiss = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1).mean()
     err_zero = np.linalg.norm(zero[:, :3, 3] - gt[:, :3, 3], axis=1).mean()
     assert err_kiss < 0.5 * err_zero, (err_kiss, err_zero)
+
+
+def test_constant_velocity_from_a_kiss_icp_folder_equals_running_it(tmp_path):
+    """The demo lags KISS-ICP's written estimate instead of registering every scan again."""
+    from transfusionodom.evaluation.baselines import write_baseline
+
+    _write_dataset(tmp_path / "data")
+    write_baseline("kiss-icp", tmp_path / "data", ["00"], tmp_path / "kiss", log=None)
+    write_baseline("constant-velocity", tmp_path / "data", ["00"], tmp_path / "run", log=None)
+    write_baseline("constant-velocity", tmp_path / "data", ["00"], tmp_path / "lag", log=None,
+                   kiss_dir=tmp_path / "kiss")
+    ran, lagged = read_poses(tmp_path / "run" / "00.txt")[0], read_poses(tmp_path / "lag" / "00.txt")[0]
+    kiss = read_poses(tmp_path / "kiss" / "00.txt")[0]
+    assert ran.shape == lagged.shape == kiss.shape and np.abs(ran - lagged).max() < 1e-9
+    assert np.abs(lagged - kiss).max() > 1e-3          # lagged by a pair, not a copy of KISS-ICP

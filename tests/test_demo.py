@@ -114,7 +114,9 @@ def test_budget_plan_fits_the_minutes():
     assert plan.reserve_seconds(10_000, 80, 900.0) == 0.4 * 900.0            # never more than 40 %
     assert plan.reserve_seconds(800, 40, 900.0) < plan.reserve_seconds(2600, 40, 900.0)
     one = plan.plan_budget(900.0, 150.0, plan.reserve_seconds(2600, 40, 900.0))   # the demo's two test worlds
-    assert 150 < one.reserve_s < 0.36 * 900.0                                 # a third of the budget, about
+    assert 150 < one.reserve_s <= 0.4 * 900.0                                 # a third of the budget, about
+    real = plan.reserve_seconds(2600, 40, 900.0, real_frames=22)               # the real drive: on top of it
+    assert real == pytest.approx(one.reserve_s + plan.REAL_BASE_S + 22 * plan.REAL_FRAME_S)
     train = one.fused_s + sum(one.unimodal_cap_s.values())
     assert abs(150.0 + one.reserve_s + train - 900.0) < 1e-6   # every second is planned, none twice
     assert one.fused_s > one.unimodal_cap_s["lidar_only"] > one.unimodal_cap_s["imu_only"]
@@ -152,14 +154,18 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
         assert state["training"][name]["checkpoint_kind"] == "last", name
     assert not state["failures"], state["failures"]
     res = state["evaluation"]
-    assert set(res["methods"]) == {"fused", "lidar_only", "imu_only", "kiss-icp", "imu", "zero", "constant-velocity"}
+    assert set(res["methods"]) == {"fused", "lidar_only", "imu_only", "kiss-icp", "imu", "zero", "constant-velocity",
+                                   *plan.PRIOR_ROWS.values()}
     for name, m in res["methods"].items():
         for s in split.test:
             assert math.isfinite(m["sequences"][s]["ate_rmse"]), name
     md = (out / "report.md").read_text()
-    for label in plan.LABELS.values():
-        assert f"| {label} |" in md                                 # a metrics row per method
-    assert md.count("fused vs **") == 6                             # one computed statement per baseline
+    for name in res["methods"]:
+        assert f"| {plan.LABELS[name]} |" in md                     # a metrics row per method
+    assert md.count("fused vs **") == 8                             # one computed statement per baseline
+    for line in findings.prior_checks(res):                         # against the priors alone, computed
+        assert line in md and any(w in line for w in ("**holds**", "**does not hold**", "**not computed**"))
+    assert "## Real KITTI drive" not in md                           # no drive given
     assert "| t_rel % over | 100 m |" in md and "| segments |" in md    # the by-length table
     assert "No test world is long enough for the 100, 200, 300, 400, 500, 600, 700, 800 m segments" in md
     for section in ("Trajectories", "Training curves", "Uncertainty of the fused model",

@@ -8,6 +8,7 @@ seconds in all) and many more under ``make test-slow`` (the ``_long`` twins, mar
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -347,6 +348,85 @@ def _checkpoint(data):
 
 test_checkpoint, test_checkpoint_long = fuzz(checkpoints(), settings(FAST, max_examples=10),
                                              settings(SLOW, max_examples=150))(_checkpoint)
+
+
+# --------------------------------------------------------------------------- output paths and names
+
+path_parts = st.one_of(st.sampled_from(["", ".", "..", "f", "d", "loop", "dangling", "n" * 300, "a b", "-x", "~"]),
+                       st.text(alphabet=st.characters(blacklist_characters="\0", blacklist_categories=("Cs",)),
+                               max_size=12))
+
+
+def _paths_world() -> Path:
+    """A folder with a file ``f``, a folder ``d``, a link loop and a link to nothing."""
+    w = _TMP / "paths"
+    if not w.is_dir():
+        (w / "d").mkdir(parents=True)
+        (w / "f").write_text("x")
+        os.symlink(w / "loop", w / "loop")
+        os.symlink(w / "nothing", w / "dangling")
+    return w
+
+
+def _output_path(args):
+    from transfusionodom.fsutil import check_name, check_output
+
+    parts, kind, absolute = args
+    w = _paths_world()
+    raw = "/".join(parts)
+    path = raw if absolute else str(w / raw) if raw else raw
+    before = sorted(p.name for p in w.iterdir())
+    got = ends_well(check_output, path, "--out", kind, [w / "d"])
+    if got is not None:        # accepted: not inside the input, and nothing on the way is a file or a loop
+        real = Path(os.path.realpath(got))
+        assert not (real == (w / "d").resolve() or (w / "d").resolve() in real.parents)
+    assert sorted(p.name for p in w.iterdir()) == before        # the guard creates nothing
+    name = ends_well(check_name, raw)
+    if name is not None:
+        assert "/" not in name and name not in ("", ".", "..") and not name.startswith(".")
+
+
+test_output_path, test_output_path_long = fuzz(st.tuples(st.lists(path_parts, max_size=4),
+                                                         st.sampled_from(["folder", "file"]), st.booleans()))(_output_path)
+
+
+# --------------------------------------------------------------------------- non-finite values
+
+wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64), st.sampled_from([float("nan"), float("inf")]))
+
+
+def _imu_table(rows):
+    from transfusionodom.io.importers.clouds import read_imu_table
+
+    text = "t,ax,ay,az,wx,wy,wz\n" + "".join(",".join(repr(v) for v in r) + "\n" for r in rows)
+    got = ends_well(read_imu_table, write("imu.csv", text))
+    if got is not None:
+        assert np.isfinite(got).all()
+
+
+test_imu_table, test_imu_table_long = fuzz(st.lists(st.lists(wild, min_size=7, max_size=7), max_size=6))(_imu_table)
+
+
+def _nonfinite_stream(args):
+    from transfusionodom.io.kitti import finite_stream, pair_validity
+
+    cells, n = args
+    t = np.arange(len(cells)) * 0.01
+    samples = np.c_[t, np.asarray(cells, dtype=np.float64).reshape(len(cells), 6)]
+    times = np.linspace(0.0, t[-1], n)
+    stream = finite_stream(samples, times)
+    assert np.isfinite(stream.samples).all()
+    valid = pair_validity(times, stream)
+    assert valid.shape == (n - 1,)
+    bad = ~np.isfinite(samples).all(axis=1)
+    for k in np.nonzero(bad)[0]:         # every pair whose interval holds a non-finite sample is invalid
+        inside = (times[:-1] <= t[k]) & (times[1:] >= t[k])
+        assert not valid[inside & (t[k] > times[:-1]) & (t[k] < times[1:])].any()
+
+
+test_nonfinite_stream, test_nonfinite_stream_long = fuzz(st.tuples(
+    st.lists(st.lists(st.one_of(st.floats(-10, 10), st.just(float("nan")), st.just(float("inf"))), min_size=6,
+                      max_size=6), min_size=3, max_size=40), st.integers(2, 5)))(_nonfinite_stream)
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -219,3 +219,118 @@ def geometry_tr(data):
     from transfusionodom.io.formats import read_calib
 
     return read_calib(data / "sequences" / "00" / "calib.txt")["Tr"]
+
+
+# --------------------------------------------------------------------------- --priors-only
+
+
+@pytest.fixture(scope="module")
+def fake_data(tmp_path_factory):
+    """A fake KITTI drive (ray-cast walls, OXTS IMU; tests/fake_kitti.py): no simulator needed."""
+    from fake_kitti import make_kitti
+
+    return make_kitti(tmp_path_factory.mktemp("fake") / "data", seqs=("00",), n=10)
+
+
+def _prior_model(modalities=("vertex", "normal", "imu"), gyro=True, seed=0):
+    """A tiny model with the demo's priors, non-trivial means, gains and decoders (as a trained one has)."""
+    over = [f"data.modalities=[{','.join(modalities)}]", "model.lidar_prior=point_to_plane",
+            f"model.imu_prior={'gyro' if gyro else 'none'}"]
+    torch.manual_seed(seed)
+    module = OdometryModule(tiny(*over))
+    head = module.model.head
+    head.set_prior(torch.tensor([0.8, 0.02, -0.01]), torch.tensor([0.001, -0.002, 0.01]), None,
+                   torch.tensor([0.3, 0.05, 0.02]), torch.tensor([1e-3, 1e-3, 5e-3]))
+    with torch.no_grad():
+        head.prior_gain.copy_(torch.linspace(0.6, 1.2, len(head.prior_axes)))
+        for dec in (head.translation, head.rotation):      # a learned correction far from zero
+            dec.weight.normal_(0.0, 0.2)
+            dec.bias.normal_(0.0, 0.5)
+    return module.eval()
+
+
+def _hand_prior_poses(module, batch) -> torch.Tensor:
+    """mean + sum_j gain_j (prior_j - mean of its axis), per output axis, as poses (B, 4, 4) float64."""
+    from transfusionodom.training.module import flatten_inputs
+
+    head = module.model.head
+    with torch.no_grad():
+        pri = module.model.motion_priors(flatten_inputs(batch["inputs"]))
+    cols = torch.cat([pri[k] for k in ("lidar_prior", "gyro_prior") if k in pri], dim=1).double()
+    mean = torch.cat([head.t_mean, head.r_mean]).double()
+    y = mean.repeat(len(cols), 1)
+    for j, a in enumerate(head.prior_axes):
+        y[:, a] += float(head.prior_gain[j]) * (cols[:, j] - mean[a])
+    return geometry.pose_from_representation(y[:, :3], y[:, 3:], module.criterion.cfg.f2f_rotation)
+
+
+def test_priors_only_predicts_the_heads_gained_priors_computed_by_hand(fake_data):
+    from torch.utils.data import DataLoader
+
+    from transfusionodom.data.windows import collate_windows
+    from transfusionodom.inference.runner import sequence_pairs
+
+    module = _prior_model()
+    assert len(module.model.head.prior_axes) == 9          # ICP (6 axes) + gyro (3)
+    pairs = sequence_pairs(module.cfg, {}, fake_data, ["00"], progress=False)["00"]
+    batch = next(iter(DataLoader(pairs, batch_size=5, collate_fn=collate_windows)))
+    T_prior, s_prior, icp = model_pair_fn(module, precision="fp32", priors_only=True)(batch)
+    T_full, s_full, _ = model_pair_fn(module, precision="fp32")(batch)
+    hand = _hand_prior_poses(module, batch)
+    assert np.abs(T_prior.numpy() - hand.numpy()).max() < 1e-6
+    # the decoders' correction is large here, so the full prediction is elsewhere; the sigmas are the same
+    assert np.abs(T_full.numpy()[:, :3, 3] - hand.numpy()[:, :3, 3]).max() > 0.05
+    assert torch.allclose(s_prior, s_full) and icp is not None
+    # the switch is the pair function's: the module itself still predicts with its decoders
+    assert module.model.head.priors_only is False
+    assert torch.allclose(model_pair_fn(module, precision="fp32")(batch)[0], T_full)
+
+
+def test_streaming_predictor_priors_only_matches_the_batch_path(fake_data, tmp_path):
+    from transfusionodom.io.sources import open_sequence
+
+    module = _prior_model(("vertex", "normal"), gyro=False)     # LiDAR-only: the maps are the same both ways
+    batch_dir = tmp_path / "b"
+    written = predict_dataset(module.cfg, {}, fake_data, ["00"], batch_dir,
+                              model_pair_fn(module, precision="fp32", priors_only=True), progress=False)
+    seq = open_sequence("kitti", fake_data, "00")
+    rels = {}
+    for only in (True, False):
+        p = Predictor(module, precision="fp32", priors_only=only)
+        rels[only] = [p.step(seq.scan(i), None, seq.times[i]).relative for i in range(len(seq))][1:]
+    stream = geometry.cam_from_velo(geometry.chain(np.stack(rels[True])), seq.Tr)
+    batch, _ = read_poses(written["00"])
+    assert np.abs(stream - batch).max() < 1e-5
+    assert np.abs(np.stack(rels[True]) - np.stack(rels[False])).max() > 0.05
+
+
+def test_priors_only_is_refused_for_a_model_without_a_prior(fake_data, tmp_path, capsys):
+    from transfusionodom.errors import UserError
+
+    torch.manual_seed(0)
+    plain = OdometryModule(tiny())
+    assert not plain.model.head.prior
+    with pytest.raises(UserError, match="no prior"):
+        model_pair_fn(plain, priors_only=True)
+    with pytest.raises(UserError, match="no prior"):
+        Predictor(plain, priors_only=True)
+    ckpt = tmp_path / "plain.ckpt"
+    torch.save({"state_dict": plain.state_dict(), "hyper_parameters": dict(plain.hparams)}, ckpt)
+    out = tmp_path / "pred"
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(fake_data), "--seqs", "00", "--out", str(out),
+                 "--priors-only"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no prior" in err and "plain.ckpt" in err
+    assert not out.exists()
+    # a model with priors: the CLI writes the priors-alone trajectory, not the full one
+    module = _prior_model()
+    ckpt = tmp_path / "prior.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    for flag, sub in ((["--priors-only"], "p"), ([], "f")):
+        assert main(["predict", "--checkpoint", str(ckpt), "--data", str(fake_data), "--seqs", "00",
+                     "--out", str(tmp_path / sub), "--precision", "fp32", *flag]) == 0
+    ref = predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "ref",
+                          model_pair_fn(module, precision="fp32", priors_only=True), progress=False)
+    p, f, r = (read_poses(tmp_path / d / "00.txt")[0] for d in ("p", "f", "ref"))
+    assert np.abs(p - r).max() < 1e-6 and np.abs(p - f).max() > 0.05

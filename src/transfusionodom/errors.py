@@ -48,7 +48,10 @@ def on_terminate() -> None:
 
 _USER_ERRNOS = {errno.EACCES: "permission denied", errno.EPERM: "operation not permitted",
                 errno.EROFS: "read-only file system", errno.ENOSPC: "no space left on the device",
-                errno.EDQUOT: "disk quota exceeded"}
+                errno.EDQUOT: "disk quota exceeded", errno.EEXIST: "exists already",
+                errno.EISDIR: "is a folder, a file was expected", errno.ENOTDIR: "a part of this path is a file, not a folder",
+                errno.ENAMETOOLONG: "file name too long", errno.ELOOP: "too many levels of symbolic links (a loop?)"}
+_PATH_ERRNOS = (errno.EEXIST, errno.EISDIR, errno.ENOTDIR, errno.ENAMETOOLONG, errno.ELOOP)
 
 
 # numpy's tofile / array writes report a short write this way, without an errno (seen on a full disk)
@@ -65,6 +68,7 @@ def os_error_line(exc: OSError) -> str | None:
         return None
     path = exc.filename
     hint = " (choose another --out or --cache, or free space)" if exc.errno in (errno.ENOSPC, errno.EDQUOT) \
+        else " (choose another path)" if exc.errno in _PATH_ERRNOS \
         else " (choose a folder you may write, e.g. --out or --cache)"
     return f"{path}: {what}{hint}" if path else f"{what}{hint}"
 

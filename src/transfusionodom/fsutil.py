@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
+import re
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -148,3 +151,181 @@ def folder_lock(path: str | os.PathLike, what: str = "output folder") -> Iterato
 
 
 _HELD: set[Path] = set()
+
+
+# --------------------------------------------------------------------------- the output-path guard
+
+NAME_MAX = 255
+PREDICTION_MARKER = "predict.json"      # written by tfodom predict beside NN.txt: which model wrote the folder
+_PREDICTION_FILE = re.compile(r".+_(sigma_raw|cov|traj_cov|traj_sigma)\.txt")
+
+
+def _path_problem(exc: OSError, path: Path, what: str) -> UserError:
+    why = {errno.ELOOP: "is a symbolic-link loop", errno.ENAMETOOLONG: "has a name too long for the file system",
+           errno.ENOTDIR: "lies under a file, not a folder", errno.EACCES: "cannot be reached (permission denied)"}
+    return UserError(f"{what} {why.get(exc.errno, os.strerror(exc.errno or 0).lower())}; choose another {what}",
+                     path)
+
+
+def _stat(path: Path, what: str) -> os.stat_result | None:
+    """``os.stat(path)``; None when it does not exist; a UserError for a loop, a too long name, a file on the way."""
+    try:
+        return os.stat(path)
+    except FileNotFoundError:
+        if os.path.islink(path):
+            raise UserError(f"{what} is a symbolic link to nothing; choose another {what}", path) from None
+        return None
+    except OSError as exc:
+        raise _path_problem(exc, path, what) from None
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+def check_name(name: str, what: str = "--seq") -> str:
+    """Refuse a name that would not stay one entry of its folder: empty, ``.``, ``..``, hidden
+    (``.x``), with a ``/``, ``\\`` or NUL, surrounding blanks, or too long."""
+    if not isinstance(name, str) or not name or name in (".", "..") or any(c in name for c in "/\\\0") \
+            or name.startswith(".") or name != name.strip() or len(os.fsencode(name)) > NAME_MAX - 32:
+        raise UserError(f"{what} {name!r} is not a plain name (no '/', '\\', '..', leading '.', blanks or "
+                        f"empty name; at most {NAME_MAX - 32} bytes)")
+    return name
+
+
+def check_output(out: str | os.PathLike, what: str = "--out", kind: str = "folder", inputs=(),
+                 protected=()) -> Path:
+    """The output-path guard every writing command runs before it reads or computes anything.
+
+    Refuses, with a one-line :class:`~transfusionodom.errors.UserError` naming ``out``:
+
+    - a path whose name is too long, a symbolic-link loop or a link to nothing, a path under a file,
+      a folder one may not write into;
+    - ``kind="folder"``: an existing file; ``kind="file"``: an existing folder;
+    - a path equal to or inside one of ``inputs`` (the data a command reads: a dataset root, a
+      raw drive, a bag folder, a scan folder);
+    - a path equal to or inside one of ``protected``, pairs ``(path, what it is)`` (an input's own
+      files: ground-truth ``poses/``, ``sequences/``), or equal to it for triples ``(path, what, True)``.
+
+    Returns ``out`` as a Path. Nothing is created.
+    """
+    raw = os.fspath(out)
+    if not raw.strip():
+        raise UserError(f"{what} is empty; give a path")
+    out = Path(raw)
+    parts = [p for p in out.parts if p not in ("/", "")]
+    long = next((p for p in parts if len(os.fsencode(p)) > NAME_MAX), None)
+    if long is not None or len(os.fsencode(os.path.abspath(out))) >= 4096:
+        raise UserError(f"{what} has a name too long for the file system "
+                        f"({len(os.fsencode(long or raw))} bytes; at most {NAME_MAX} a name)", raw[:80] + "...")
+    st = _stat(out, what)
+    if st is not None:
+        is_dir = stat.S_ISDIR(st.st_mode)
+        if kind == "folder" and not is_dir:
+            raise UserError(f"{what} exists and is not a folder", out)
+        if kind == "file" and is_dir:
+            raise UserError(f"{what} is a folder; give a file name", out)
+        probe = out if is_dir else (out.parent if str(out.parent) else Path("."))
+    else:
+        probe = None
+        for parent in out.absolute().parents:
+            pst = _stat(parent, what)
+            if pst is None:
+                continue
+            if not stat.S_ISDIR(pst.st_mode):
+                raise UserError(f"{what} lies under a file, not a folder ({parent}); choose another {what}", out)
+            probe = parent
+            break
+    if probe is not None and not os.access(probe, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write there (permission denied; choose a folder you may write, e.g. {what})", probe)
+    real = Path(os.path.realpath(out))
+    for inp in inputs:
+        if inp is not None and str(inp) and _inside(real, Path(os.path.realpath(inp))):
+            raise UserError(f"{what} lies inside the input {inp}; write the output elsewhere", out)
+    for path, desc, *exact in protected:
+        if path is None:
+            continue
+        target = Path(os.path.realpath(path))
+        if real == target if exact and exact[0] else _inside(real, target):
+            raise UserError(f"{what} is {desc} ({path}); choose another {what}", out)
+    return out
+
+
+def dataset_parts(root: str | os.PathLike) -> list[tuple[Path, str]]:
+    """The folders of a dataset root a command must never write into, as ``protected`` entries of
+    :func:`check_output`: the root itself (as the output; a folder inside it is fine) and its KITTI layout
+    folders (nothing inside them)."""
+    root = Path(root)
+    parts = [(root, "the dataset root", True)]
+    for name, desc in (("poses", "the ground-truth poses of the dataset"), ("sequences", "the dataset's sequences"),
+                       ("raw", "the dataset's raw OXTS"), ("imu", "the dataset's IMU files")):
+        parts.append((root / name, desc))
+    return parts
+
+
+def prediction_model(folder: str | os.PathLike) -> str | None:
+    """Which model's predictions ``folder`` holds: the model path its ``predict.json`` records, ``"an
+    unknown model"`` for prediction files without one (NN_sigma_raw.txt, NN_cov.txt, ...), else None."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return None
+    marker = folder / PREDICTION_MARKER
+    if marker.is_file():
+        try:
+            return str(json.loads(marker.read_text())["model"])
+        except (ValueError, KeyError, TypeError):
+            return "an unknown model"
+    if any(_PREDICTION_FILE.fullmatch(p.name) for p in folder.iterdir()):
+        return "an unknown model"
+    return None
+
+
+def check_foreign_predictions(folder: str | os.PathLike, model: str | os.PathLike, force: bool,
+                              what: str = "--out") -> None:
+    """Refuse to write into a folder holding another model's predictions unless ``force``."""
+    owner = prediction_model(folder)
+    if owner is None or force or owner == os.path.realpath(model):
+        return
+    raise UserError(f"{what} holds the predictions of {owner}; choose another {what} or pass --force to "
+                    "replace them", folder)
+
+
+def write_prediction_marker(folder: str | os.PathLike, model: str | os.PathLike, data: str | os.PathLike,
+                            seqs) -> Path:
+    """``folder/predict.json``: which model predicted which sequences of which dataset (read by
+    :func:`prediction_model`)."""
+    marker, model = Path(folder) / PREDICTION_MARKER, os.path.realpath(model)
+    try:
+        old = json.loads(marker.read_text()) if marker.is_file() else {}
+        kept = list(old.get("sequences", [])) if old.get("model") == model else []
+    except (ValueError, AttributeError, TypeError):
+        kept = []
+    return write_text(marker, json.dumps({"model": model, "data": os.path.realpath(data),
+                                          "sequences": sorted(set(kept) | set(seqs))}, indent=1) + "\n")
+
+
+@contextlib.contextmanager
+def no_empty_leftovers(path: str | os.PathLike) -> Iterator[Path]:
+    """On an error or interrupt inside the block, remove the folders the block created for ``path`` that
+    are still empty: ``path`` (with its empty sub-folders, when the block created it) and its missing parents
+    (a refused ``preprocess`` leaves no empty ``DATA/cache/``, a Ctrl-C'd demo no empty ``--out``).
+    Files are never removed."""
+    path = Path(path).absolute()
+    missing = [p for p in (path, *path.parents) if not os.path.lexists(p)]
+    try:
+        yield path
+    except BaseException:
+        if missing and missing[0] == path and path.is_dir() and not path.is_symlink():
+            for folder, _, _ in sorted(os.walk(path), key=lambda w: -len(w[0])):
+                try:
+                    os.rmdir(folder)
+                except OSError:
+                    pass
+        for p in missing:
+            try:
+                os.rmdir(p)
+            except FileNotFoundError:
+                continue
+            except OSError:
+                break
+        raise

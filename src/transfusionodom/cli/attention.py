@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.fsutil import check_name, check_output, dataset_parts
 from transfusionodom.interpret.cross_attention import QUERY_RULES
 
 
@@ -27,6 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from transfusionodom.interpret import attention   # torch and the model: not for `--help`
+
+    check_name(args.seq, "--seq")
+    check_output(args.out, inputs=[args.data], protected=dataset_parts(args.data))
 
     model, cfg, norm = attention.load_model(args.checkpoint)
     pairs = attention.sequence_pairs(cfg, norm, args.data, args.seq, args.frames, args.cache)

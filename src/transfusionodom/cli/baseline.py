@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from transfusionodom.evaluation.baselines import BASELINES, SENSOR_RANGES, write_baseline
+from transfusionodom.fsutil import check_name, check_output, dataset_parts
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    for s in args.seqs or []:
+        check_name(s, "--seqs")
+    check_output(args.out, inputs=[args.data], protected=dataset_parts(args.data))
     write_baseline(args.name, args.data, args.seqs, args.out, source=args.source, sensor=args.sensor,
                    min_range=args.min_range, max_range=args.max_range, voxel_size=args.voxel_size,
                    threads=args.threads, imu_source=args.imu_source, imu_root=args.imu_root, gravity=args.gravity)

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import check_output
 
 WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu")
 BENCH_PRECISIONS = ("auto", "all", "fp32", "bf16")
@@ -39,6 +40,15 @@ def run(args: argparse.Namespace) -> int:
 
     from transfusionodom.bench.suite import run_suite   # torch and every stage: not for `--help`
 
+    bad = [f"--batches {b}" for b in args.batches if b < 1] + [f"--{k.replace('_', '-')} {v}" for k, v in
+           (("repeats", args.repeats), ("pairs", args.pairs)) if v < 1]
+    bad += [f"--{k.replace('_', '-')} {v}" for k, v in (("train_batch", args.train_batch), ("threads", args.threads))
+            if v < 0]
+    if bad:
+        raise UserError(f"{bad[0]}: must be >= 1" if not bad[0].startswith(("--train-batch", "--threads"))
+                        else f"{bad[0]}: must be >= 0 (0: the default)", "tfodom bench")
+    if args.out:
+        check_output(args.out, "--out", kind="file")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.cache and not Path(args.cache).is_dir():

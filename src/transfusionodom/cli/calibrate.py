@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import check_name, check_output, dataset_parts
 from transfusionodom.inference.calibrate import calibrate_checkpoint
 from transfusionodom.uncertainty.calibration import FAMILIES, METHODS, check_quantile, describe
 
@@ -42,7 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
+    seqs = [check_name(s.zfill(2) if s.isdigit() else s, "--seqs") for s in args.seqs]
+    check_output(args.out or args.checkpoint, "--out", kind="file",
+                 protected=dataset_parts(args.data))
     if args.bins is not None and args.bins < 1:
         raise UserError("--bins must be >= 1", "tfodom calibrate")
     if args.bin_quantile is not None:

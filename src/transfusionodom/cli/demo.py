@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.config import load_config
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import check_output, no_empty_leftovers
 from transfusionodom.experiments.simulate import TEST_FRAMES, VAL_FRAMES, SimSpec
 
 
@@ -34,14 +36,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="2: train the uni-modal baselines in a second process beside the fused model, half the "
                         "threads each (default when there are >= 2 threads); 1: one model after another")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines only)")
+    p.add_argument("--real", default=None, metavar="DRIVE_DIR",
+                   help="a KITTI raw sync drive as KITTI ships it (DATE/DATE_drive_NNNN_sync, calib_*.txt beside "
+                        "it): the report gets a section with every model, its priors alone and KISS-ICP on it "
+                        "(ATE, RPE, the fused model's calibrated coverage). Default: the first drive under "
+                        "../shared/data/kitti-raw beside the repository when there is one, else none; "
+                        "'none': no real section")
     p.add_argument("--report-only", type=Path, default=None, metavar="RUN_DIR",
                    help="run nothing: rewrite RUN_DIR/report.md and report.html from the finished run's "
                         "demo.json and eval/metrics.json")
     p.add_argument("overrides", nargs="*", help="config overrides key=value for the learned models")
 
 
+def check_config(config: str, overrides) -> None:
+    """Load the base config (``small`` -> small.yaml) with the user's overrides: a missing file, an unknown
+    key or a bad value is refused now, not after the simulation."""
+    load_config(config if config.endswith((".yaml", ".yml")) else f"{config}.yaml", list(overrides))
+
+
 def run(args: argparse.Namespace) -> int:
-    from transfusionodom.demo import pipeline, report   # torch and lightning: not for `--help`
+    if args.report_only is None:   # before torch and lightning are imported, before any simulation (as train)
+        for ov in args.overrides:
+            if "=" not in ov:
+                raise UserError(f"override {ov!r} is not key=value")
+        check_config(args.config, args.overrides)
+        check_output(args.out)
+    from transfusionodom.demo import pipeline, real, report   # torch and lightning: not for `--help`
 
     if args.report_only is not None:
         md, html = report.rebuild_report(args.report_only)
@@ -54,9 +74,19 @@ def run(args: argparse.Namespace) -> int:
     for ov in args.overrides:
         if "=" not in ov:
             raise UserError(f"override {ov!r} is not key=value")
+    if args.real is None:
+        drive = real.default_drive()
+    elif args.real.strip().lower() == "none":
+        drive = None
+    else:
+        drive = Path(args.real)
+    if drive is not None:
+        real.drive_scans(drive)   # refused now (one line, exit 2), not after the minutes of training
+        print(f"real drive for the report: {drive}")
     spec = SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                    frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
                    columns=args.columns)
-    pipeline.demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
-         args.attention_pairs, args.overrides, args.threads, args.lanes)
+    with no_empty_leftovers(args.out):
+        pipeline.demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
+                      args.attention_pairs, args.overrides, args.threads, args.lanes, drive)
     return 0

@@ -7,7 +7,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.cli.demo import check_config
+from transfusionodom.errors import UserError
 from transfusionodom.experiments import EXPERIMENTS, LEARNING_CURVE
+from transfusionodom.fsutil import check_output
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,7 +76,24 @@ def add_learning_curve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", help="config overrides key=value for every run")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Everything that can be checked before the first simulation: seeds, the config with the overrides, the
+    output and data paths."""
+    for ov in args.overrides:
+        if "=" not in ov:
+            raise UserError(f"override {ov!r} is not key=value")
+    seeds = list(getattr(args, "seeds", [])) + [getattr(args, k) for k in ("dev_seed", "seed", "sim_seed")
+                                                if getattr(args, k, None) is not None]
+    if any(s < 0 for s in seeds):
+        raise UserError(f"seed {min(seeds)} is negative; seeds are >= 0")
+    check_config(args.config, args.overrides)
+    check_output(args.out or Path("runs") / "experiments" / args.name)
+    if args.data is not None:
+        check_output(args.data, "--data")
+
+
 def run(args: argparse.Namespace) -> int:
+    check_arguments(args)                    # before torch and lightning are even imported
     from transfusionodom.experiments import learning_curve, table   # torch and lightning: not for `--help`
 
     progress = not args.no_progress

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.fsutil import check_name, check_output
 from transfusionodom.io.importers.bag import BagTopics, import_bag
 from transfusionodom.io.importers.clouds import import_clouds
 from transfusionodom.io.importers.kitti_raw import import_kitti_raw
@@ -59,8 +60,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     _common(sub.choices["clouds"])
 
 
+def check_paths(args: argparse.Namespace) -> None:
+    """Before anything is read: a plain --seq name, and an --out that is not inside the recording."""
+    check_name(args.seq, "--seq")
+    source = {"kitti-raw": "drive", "bag": "bag", "clouds": "scans"}[args.kind]
+    inputs = [getattr(args, source)]
+    if args.kind == "clouds":
+        inputs += [args.poses, args.imu] + ([args.times] if args.times else [])
+    check_output(args.out, "--out", inputs=inputs)
+
+
 def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
+    check_paths(args)
     if args.kind == "kitti-raw":
         prov = import_kitti_raw(args.drive, args.out, seq=args.seq, copy=args.copy, force=args.force,
                                 progress=progress)

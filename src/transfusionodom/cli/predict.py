@@ -1,6 +1,7 @@
-"""``tfodom predict --checkpoint CKPT --data DIR --seqs 09 10 --out PRED_DIR [--batch-size B]``: predict
+"""``tfodom predict --checkpoint CKPT --data DIR [--seqs 09 10] --out PRED_DIR [--batch-size B]``: predict
 trajectories (KITTI format) with sigmas and covariances (:func:`transfusionodom.inference.predict.predict_dataset`;
-``--onnx`` runs a model of ``tfodom export`` instead)."""
+``--onnx`` runs a model of ``tfodom export`` instead; ``--priors-only`` predicts with the model's fitted priors
+alone, the decoders' motion correction switched off)."""
 
 from __future__ import annotations
 
@@ -9,10 +10,15 @@ import argparse
 import torch
 
 from transfusionodom.errors import UserError
+from transfusionodom.fsutil import (check_foreign_predictions, check_name, check_output, dataset_parts,
+                                   write_prediction_marker)
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
 from transfusionodom.inference.predict import predict_dataset
-from transfusionodom.inference.runner import model_pair_fn
+from transfusionodom.inference.extra_outputs import check_exports, write_exports
+from transfusionodom.inference.imu_rate import warn_imu_rate
+from transfusionodom.inference.runner import check_priors_only, model_pair_fn
+from transfusionodom.io.sources import list_sequences
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--checkpoint", help="a checkpoint of tfodom train (last.ckpt, best.ckpt)")
     model.add_argument("--onnx", help="a model.onnx written by tfodom export (ONNX Runtime, CPU, float32)")
     parser.add_argument("--data", required=True, help="dataset folder (KITTI layout or the Gazebo layout)")
-    parser.add_argument("--seqs", nargs="+", required=True, help="sequences to predict, e.g. 09 10")
+    parser.add_argument("--seqs", nargs="+", help="sequences to predict, e.g. 09 10 (default: every sequence of --data)")
     parser.add_argument("--out", required=True, help="folder for NN.txt, NN_sigma.txt (calibrated), NN_sigma_raw.txt, "
                                                      "NN_cov.txt, NN_traj_cov.txt, NN_traj_sigma.txt")
     parser.add_argument("--batch-size", type=int, default=32, help="pairs per forward pass (default 32)")
@@ -34,6 +40,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="auto (default: bf16 where the CPU/GPU runs it natively, fp16 on older GPUs, else "
                              "fp32), fp32 (as trained), bf16 / fp16 (BatchNorm folded, channels-last, autocast)")
     parser.add_argument("--compile", action="store_true", help="torch.compile the network (slow first batch)")
+    parser.add_argument("--map", metavar="OUT.ply",
+                        help="also write the scans accumulated along the predicted trajectory, voxel-downsampled, as a "
+                             ".ply (OUT_NN.ply for each of several sequences)")
+    parser.add_argument("--map-voxel", type=float, default=0.2, help="--map / --rerun voxel size in metres (0.2)")
+    parser.add_argument("--map-every", type=int, default=1, help="--map / --rerun: every N-th scan (1)")
+    parser.add_argument("--bag-out", metavar="DIR",
+                        help="also write a ROS 2 bag (new folder): nav_msgs/Odometry with covariance, /tf and the "
+                             "nav_msgs/Path, for Foxglove, RViz, ros2 bag")
+    parser.add_argument("--rerun", metavar="OUT.rrd",
+                        help="also write a Rerun recording (trajectory, scans, sigma ellipsoids): `rerun OUT.rrd`; "
+                             "needs rerun-sdk (the viewer extra)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into a folder that holds another model's predictions (default: refuse it)")
+    parser.add_argument("--priors-only", action="store_true",
+                        help="predict with the decoders' motion correction switched off: the model's fitted priors "
+                             "alone (ICP and / or gyro, times their fitted gains, plus the output mean; the gyro-bias "
+                             "estimate still applies), the reference the learned part is measured against; the "
+                             "sigmas are still the log-variance decoders' (calibrated as usual). A model without a "
+                             "prior is refused")
+
+
+def default_seqs(module, data) -> list[str]:
+    """Every sequence of ``data`` (the model's data source), as ``baseline`` and ``evaluate`` do."""
+    seqs = list_sequences(module.cfg.data.source, data)
+    if not seqs:
+        raise UserError("no sequences found (give --seqs)", data)
+    return seqs
+
+
+def check_out(args: argparse.Namespace) -> None:
+    """--out: not inside the data, not another model's prediction folder (unless --force), a writable folder."""
+    check_output(args.out, inputs=[args.data], protected=dataset_parts(args.data))
+    check_foreign_predictions(args.out, args.onnx or args.checkpoint, args.force)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,17 +87,32 @@ def run(args: argparse.Namespace) -> int:
     if args.onnx:
         if args.device != "cpu":
             raise UserError(f"--device {args.device}: --onnx runs on the CPU", args.onnx)
+        if args.priors_only:
+            raise UserError("--priors-only needs --checkpoint: an ONNX model is a fixed graph with its decoders "
+                            "in it", args.onnx)
         module = OnnxModel(args.onnx)
+        check_out(args)
         fn = module.pair_fn()
     else:
         module = load_module(args.checkpoint, args.device)
-        fn = model_pair_fn(module, args.device, args.precision, args.compile)
-    seqs = [s.zfill(2) if s.isdigit() else s for s in args.seqs]
+        if args.priors_only:
+            check_priors_only(module, args.checkpoint)
+        check_out(args)
+        fn = model_pair_fn(module, args.device, args.precision, args.compile, priors_only=args.priors_only)
+    seqs = [check_name(s.zfill(2) if s.isdigit() else s, "--seqs")
+            for s in args.seqs or default_seqs(module, args.data)]
+    warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
+    check_exports(args.map, args.bag_out, args.rerun)
+    if args.map_voxel < 0 or args.map_every < 1:
+        raise UserError("--map-voxel must be >= 0 and --map-every >= 1", "tfodom predict")
     cal = getattr(module, "calibration", None)
     written = predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, args.data, seqs, args.out,
                               fn, args.batch_size, args.cache, args.workers, calibration=cal,
                               rebuild_cache=args.rebuild_cache)
+    write_prediction_marker(args.out, args.onnx or args.checkpoint, args.data, seqs)
     state = "uncalibrated sigmas" if cal is None or cal.is_identity else "calibrated sigmas"
     for seq, path in written.items():
         print(f"{seq}: {path}, {path.with_name(f'{seq}_sigma.txt')} ({state}) and the covariance files")
+    write_exports(module.cfg, args.data, seqs, args.out, args.map, args.bag_out, args.rerun, args.map_voxel,
+                  args.map_every)
     return 0

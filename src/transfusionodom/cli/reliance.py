@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.fsutil import check_name, check_output, dataset_parts
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, type=Path, help="a tfodom train checkpoint (best.ckpt / last.ckpt)")
@@ -17,6 +19,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from transfusionodom.interpret import reliance   # torch and the model: not for `--help`
+
+    for s in args.seqs:
+        check_name(s, "--seqs")
+    check_output(args.out, inputs=[args.data], protected=dataset_parts(args.data))
 
     res = reliance.reliance_report(args.checkpoint, args.data, args.seqs, args.out, args.cache, every=args.every)
     print(reliance.markdown(res) + "\n".join(reliance.summary_lines(res)))

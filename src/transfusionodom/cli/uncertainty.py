@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from transfusionodom.fsutil import check_name, check_output
 from transfusionodom.interpret.uncertainty import evaluate_sequence
 
 
@@ -19,6 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    args.seq = [check_name(s, "--seq") for s in args.seq]
+    check_output(args.out, inputs=[args.gt, args.pred])
     for seq in args.seq:
         cal = evaluate_sequence(args.pred, args.gt, seq, args.out, args.pdf)
         for label, c in (("raw", cal["raw"]), ("calibrated" if cal["raw"] else "sigmas", cal)):

@@ -25,6 +25,11 @@ run's ``demo.json`` and ``eval/metrics.json`` alone, without running anything ag
 The learned models' configs are ``configs/demo/*.yaml`` (:mod:`transfusionodom.experiments.recipe`,
 with the default worlds). Modules: :mod:`.plan` (what runs: methods, the time plan), :mod:`.lanes`
 (training the learned models, in one or two processes), :mod:`.pipeline` (the run, writing
-``demo.json``), :mod:`.report` (the report, a function of the results JSON) and :mod:`.findings` (its
-computed tables and statements); the command's options live in :mod:`transfusionodom.cli.demo`.
+``demo.json``), :mod:`.report` (the report, a function of the results JSON), :mod:`.findings` (its
+computed tables and statements) and :mod:`.real` (the real KITTI drive's section, ``--real``); the command's
+options live in :mod:`transfusionodom.cli.demo`.
+
+Every learned model with a prior is also predicted with its fitted priors alone (``tfodom predict
+--priors-only``: rows "fused: priors alone" and "LiDAR-only: ICP prior alone"), the reference the report's
+acceptance lines measure the learned part against.
 """

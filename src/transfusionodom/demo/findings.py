@@ -2,6 +2,7 @@
 
 - :func:`comparisons` / :func:`lidar_checks`: where the fused model does or does not beat a baseline,
   and the checks of "the LiDAR must carry the motion", each with its figures.
+- :func:`prior_checks`: the learned models against their own fitted priors alone (the priors-alone rows).
 - :func:`metrics_tables` / :func:`length_table` / :func:`missing_lengths`: the metrics on the test worlds.
 - :func:`uncertainty_table` / :func:`calibration_word` / :func:`calibration_fit_text`: the sigmas and
   their calibration, in numbers and words.
@@ -81,6 +82,49 @@ def lidar_checks(result: dict, rel: dict | None) -> list[str]:
     if "kiss-icp" in methods:
         k = t("kiss-icp")
         lines.append(f"- stretch: fused t_rel <= 3 x KISS-ICP's ({3 * k:.2f} %): {fu:.2f} % — {word(fu <= 3 * k)}")
+    return lines
+
+
+def prior_checks(result: dict) -> list[str]:
+    """The checks that the learned part earns its place, computed from this run's test worlds (pooled t_rel):
+    fused <= 0.8 x min(fused priors alone, LiDAR-only ICP prior alone, LiDAR-only, IMU-only), and the learned
+    LiDAR-only model <= its ICP prior alone. A run without the priors-alone rows (written before they
+    existed, or their prediction failed) gets a line saying so instead."""
+    methods = result["methods"]
+
+    def t(name):
+        v = methods.get(name, {}).get("all", {}).get("t_rel")
+        return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
+
+    def word(ok: bool) -> str:
+        return "**holds**" if ok else "**does not hold**"
+
+    def missing(names):
+        gone = [LABELS.get(n, n) for n in names if n not in methods]
+        return (f"not computed: this run has no row for {' / '.join(gone)} (a run from before these rows "
+                "existed, or their prediction failed)") if gone else None
+
+    def verdict(ok: bool, *values) -> str:
+        if not all(math.isfinite(v) for v in values):
+            return "**not computed** (t_rel undefined: no test world is long enough for a devkit segment)"
+        return word(ok)
+
+    refs = ("fused_priors", "lidar_only_prior", "lidar_only", "imu_only")
+    lines = []
+    miss = missing(("fused", *refs))
+    if miss:
+        lines.append(f"- fused t_rel <= 0.8 x min(fused priors alone, LiDAR-only ICP prior alone, LiDAR-only, "
+                     f"IMU-only): {miss}")
+    else:
+        vals = {n: t(n) for n in refs}
+        best = min(vals.values()) if all(math.isfinite(v) for v in vals.values()) else float("nan")
+        inner = ", ".join(f"{LABELS.get(n, n)} {fmt(v, '{:.2f}')}" for n, v in vals.items())
+        lines.append(f"- fused t_rel <= 0.8 x min({inner}) = {fmt(0.8 * best, '{:.2f}')} %: "
+                     f"{fmt(t('fused'), '{:.2f}')} % — " + verdict(t("fused") <= 0.8 * best, t("fused"), best))
+    miss = missing(("lidar_only", "lidar_only_prior"))
+    lo, lp = t("lidar_only"), t("lidar_only_prior")
+    lines.append("- learned LiDAR-only t_rel <= its ICP prior alone: "
+                 + (miss or f"{fmt(lo, '{:.2f}')} % vs {fmt(lp, '{:.2f}')} % — " + verdict(lo <= lp, lo, lp)))
     return lines
 
 

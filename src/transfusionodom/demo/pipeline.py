@@ -12,10 +12,11 @@ import shutil
 from pathlib import Path
 
 from transfusionodom.config import load_config, to_dict
-from transfusionodom.demo.findings import comparisons
+from transfusionodom.demo.findings import comparisons, prior_checks
 from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
-from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, REPORT_S, SHORT_LABELS, plan_budget, reliance_every,
-                                       reserve_seconds)
+from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, PRIOR_ROWS, REPORT_S, SHORT_LABELS, plan_budget,
+                                       reliance_every, reserve_seconds)
+from transfusionodom.demo.real import drive_scans, predict_checkpoint, run_real
 from transfusionodom.demo.report import attention_report_parts, rebuild_report
 from transfusionodom.errors import UserError
 from transfusionodom.evaluation.baselines import write_baseline
@@ -38,7 +39,9 @@ def run_baselines(data: Path, seqs, pred_root: Path, names=GEOMETRIC, log=print)
     info = {}
     for name in names:
         try:
-            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log)
+            # constant velocity lags KISS-ICP's estimate: read it back rather than run KISS-ICP twice
+            kiss = pred_root / "kiss-icp" if info.get("kiss-icp", {}).get("status") == "ok" else None
+            summary = write_baseline(name, data, list(seqs), pred_root / name, log=log, kiss_dir=kiss)
             info[name] = {"status": "ok", "sequences": summary.get("sequences", {}), "options": summary.get("options")}
         except Exception as exc:  # one baseline failing must not lose the others
             info[name] = {"status": "failed", "error": f"{exc.__class__.__name__}: {exc}"[:300]}
@@ -104,8 +107,9 @@ def _text(value) -> str:
 
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: SimSpec | None = None,
          progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
-         lanes: int | None = None) -> dict:
-    """Run the demo into ``out``; returns the state written to ``out/demo.json``."""
+         lanes: int | None = None, real: Path | None = None) -> dict:
+    """Run the demo into ``out``; returns the state written to ``out/demo.json``. ``real``: a KITTI raw
+    drive for the report's real section (:mod:`.real`; None: no such section)."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
     spec = spec or default_spec()
@@ -119,8 +123,9 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     st.log(f"torch uses {n_threads} thread(s); {lanes} training lane(s)")
     prov = run_context.provenance()
     state: dict = {"provenance": prov, "base": base, "budget_s": budget_s, "failures": [], "training": {}}
+    real_frames = drive_scans(real) if real is not None else 0   # a bad drive is refused before anything runs
     if fresh:
-        for sub in ("data", "runs", "pred", "eval", "uncertainty", "attention"):
+        for sub in ("data", "runs", "pred", "eval", "uncertainty", "attention", "real"):
             shutil.rmtree(out / sub, ignore_errors=True)
 
     data, split, reused = st.run("simulate worlds", simulate_dataset, out / "data", spec, progress)
@@ -139,9 +144,11 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
     state["overrides"] = recipe_text(base, extra_overrides)
     st.run("pre-process (cache)", ensure_cache, cfg_f, split.all(), progress=progress, rebuild=True)
-    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s)
+    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s, real_frames)
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
-    state["plan"] = "Plan: " + plan.describe() + "."
+    state["plan"] = "Plan: " + plan.describe() + (
+        f" (of it {reserve - reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s):.0f} s for "
+        f"the real drive's {real_frames} scans)" if real_frames else "") + "."
     st.log(state["plan"])
     p, m = cfg_f.preprocess, cfg_f.model
     state["config_text"] = (f"Scale: inputs {p.height} x {p.width}, widths {m.widths}, blocks {m.lidar_layers} / "
@@ -179,6 +186,16 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
             st.log(f"prediction {name} FAILED: {exc}")
+    for name, row in PRIOR_ROWS.items():   # the reference: each model's fitted priors alone
+        if name not in ckpts:
+            continue
+        try:
+            st.run(f"predict {row}", predict_checkpoint, ckpts[name], data, split.test, pred_root / row, True,
+                   progress)
+            pred_dirs[row] = pred_root / row
+        except Exception as exc:
+            state["failures"].append(f"prediction {row}: {exc.__class__.__name__}: {exc}"[:300])
+            st.log(f"prediction {row} FAILED: {exc}")
     base_info = st.run("baselines", run_baselines, data, split.test, pred_root, GEOMETRIC, st.log)
     state["baselines"] = base_info
     for name, inf in base_info.items():
@@ -191,7 +208,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     if pred_dirs:
         res = st.run("evaluate", evaluate_dirs, Path(data) / "poses", pred_dirs, split.test, out / "eval")
         state["evaluation"] = res
-        for line in comparisons(res):
+        for line in comparisons(res) + prior_checks(res):
             st.log(line.lstrip("- ").replace("**", ""))
     curves = {LABELS[k]: read_scalars(v) for k, v in runs.items()}
     state["curves"] = plot_curves(curves, out / "training_curves.png", "Training curves", extra=("val/t_rel",)) \
@@ -202,6 +219,13 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
                                           split.test, out / "uncertainty")
         except Exception as exc:
             state["failures"].append(f"uncertainty: {exc.__class__.__name__}: {exc}"[:300])
+    if real is not None and ckpts:
+        try:
+            state["real"] = st.run("real drive", run_real, real, out, ckpts, st.log)
+            state["failures"] += [f"real drive: {f}" for f in state["real"]["failures"]]
+        except Exception as exc:
+            state["failures"].append(f"real drive: {exc.__class__.__name__}: {exc}"[:300])
+            st.log(f"real drive FAILED: {exc}")
     if "fused" in ckpts:
         try:
             state["attention_seq"] = split.test[0]

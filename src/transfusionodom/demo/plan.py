@@ -1,7 +1,8 @@
 """What the demo runs and in how much time: the methods, the time plan.
 
 - :data:`LEARNED` / :data:`GEOMETRIC` / :data:`LABELS`: the methods and their names in the report (the
-  learned models' configs: :mod:`transfusionodom.experiments.recipe`, ``configs/demo/*.yaml``).
+  learned models' configs: :mod:`transfusionodom.experiments.recipe`, ``configs/demo/*.yaml``);
+  :data:`PRIOR_ROWS` / :data:`REAL_PRIOR_ROWS`: the learned models predicted with their fitted priors alone.
 - :class:`Plan` / :func:`plan_budget`: seconds (wall clock) for the fused model's training and the
   uni-modal caps; :func:`reserve_seconds`: what is kept for what follows training;
   :func:`slow_machine_shift`: more of it on a slower machine.
@@ -24,6 +25,13 @@ GEOMETRIC = ("kiss-icp", "imu", "zero", "constant-velocity")
 LABELS = {"fused": "TransFusionOdom (fused)", "lidar_only": "LiDAR-only (learned)", "imu_only": "IMU-only (learned)",
           "kiss-icp": "KISS-ICP", "imu": "IMU strapdown", "zero": "zero motion", "constant-velocity": "constant velocity"}
 SHORT_LABELS = {"fused": "fused", "lidar_only": "LiDAR-only", "imu_only": "IMU-only"}
+PRIOR_ROWS = {"fused": "fused_priors", "lidar_only": "lidar_only_prior"}
+"""The rows of the test worlds predicted with the decoders' correction switched off (``tfodom predict
+--priors-only``): the reference the learned models are measured against."""
+REAL_PRIOR_ROWS = {**PRIOR_ROWS, "imu_only": "imu_only_prior"}
+"""The same on the real drive, for every learned model with a prior."""
+LABELS.update({"fused_priors": "fused: priors alone", "lidar_only_prior": "LiDAR-only: ICP prior alone",
+               "imu_only_prior": "IMU-only: gyro prior alone"})
 
 
 @dataclass
@@ -102,11 +110,22 @@ def lane_threads(total: int) -> tuple[int, int]:
     return first, max(1, total - first)
 
 
-def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float) -> float:
+PRIORS_FRAME_S = 0.015
+"""Seconds per test frame of the two priors-alone predictions (:data:`PRIOR_ROWS`): each a full forward
+pass with its ICP, like the model's own prediction."""
+REAL_BASE_S, REAL_FRAME_S = 20.0, 0.8
+"""The real drive's section (:mod:`.real`): import, pre-processing and the models' loading (base), and per
+frame the HDL-64 scan's projection, five predictions with their ICP, KISS-ICP and the evaluation."""
+
+
+def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float, real_frames: int = 0) -> float:
     """Time kept for what follows training: 30 s + 0.10 s per test frame (the predictions with their ICP,
-    KISS-ICP, the input reliance, the evaluation) + 0.25 s per attention pair, at most 40 % of the whole
-    budget; about 40 % more than measured, for a loaded machine."""
-    return min(0.4 * total_s, 30.0 + 0.10 * test_frames + 0.25 * attention_pairs)
+    KISS-ICP, the input reliance, the evaluation) + :data:`PRIORS_FRAME_S` per test frame (the priors-alone
+    rows) + 0.25 s per attention pair, at most 40 % of the whole budget; about 40 % more than measured, for a
+    loaded machine. With ``real_frames`` (the real drive's scans) also :data:`REAL_BASE_S` +
+    :data:`REAL_FRAME_S` a scan, outside the 40 % cap (a fixed cost of a few seconds a scan)."""
+    real = REAL_BASE_S + REAL_FRAME_S * real_frames if real_frames else 0.0
+    return min(0.4 * total_s, 30.0 + (0.10 + PRIORS_FRAME_S) * test_frames + 0.25 * attention_pairs) + real
 
 
 VALIDATIONS = 4

@@ -14,8 +14,9 @@ from pathlib import Path
 
 from transfusionodom.demo.findings import (calibration_fit_text, calibration_word, comparisons, first_method,
                                            length_table, lidar_checks, metrics_tables, missing_lengths,
-                                           uncertainty_table)
+                                           prior_checks, uncertainty_table)
 from transfusionodom.demo.plan import LABELS
+from transfusionodom.demo.real import real_text
 from transfusionodom.errors import UserError
 from transfusionodom.evaluation.report import Section, fmt, markdown_table, write_report
 from transfusionodom.experiments.run_context import machine_line
@@ -53,7 +54,11 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                                 "Pooled over the test worlds (computed, not written by hand):\n\n"
                                 + "\n".join(comparisons(res))
                                 + "\n\nDoes the LiDAR carry the motion? The project's acceptance checks, computed "
-                                  "from this run:\n\n" + "\n".join(lidar_checks(res, state.get("reliance")))))
+                                  "from this run:\n\n" + "\n".join(lidar_checks(res, state.get("reliance")))
+                                + "\n\nDoes the learned part earn its place? Each model against its own fitted "
+                                  "priors alone (the same model with its decoders' motion correction switched "
+                                  "off, `tfodom predict --priors-only`), computed from this run:\n\n"
+                                + "\n".join(prior_checks(res))))
         traj = [(out / "eval" / "plots" / f"{s}_trajectory.png", f"Sequence {s}: every method against ground truth")
                 for s in res["sequences"]]
         traj.append((out / "eval" / "plots" / "all_errors_vs_length.png", "Errors against segment length, pooled"))
@@ -109,6 +114,12 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
             body += ("\n\nPer axis, pooled over the test worlds (computed):\n\n" + table + "\n"
                      + "\n".join(f"- {c}" for c in checks))
         sections.append(Section("Uncertainty of the fused model", body, imgs))
+    if state.get("real"):
+        real = state["real"]
+        what = {"trajectory": "every method against the OXTS ground truth", "rpe": "frame-to-frame RPE"}
+        imgs = [(out / p, f"Real drive {real.get('name', '')}: "
+                          + what.get(Path(p).stem.split("_", 1)[-1], Path(p).stem)) for p in real.get("figures", [])]
+        sections.append(Section("Real KITTI drive", real_text(real), imgs))
     att = state.get("attention")
     if att:
         adir = out / "attention"
@@ -205,6 +216,11 @@ def load_results(run_dir: Path) -> dict:
     for key in ("uncertainty", "reliance"):
         if state.get(key):
             state[key] = _nan_for_null(state[key])
+    real = state.get("real")
+    if isinstance(real, dict):   # its metrics back to NaN, its absent coverage left None
+        for key in ("methods", "coverage"):
+            if real.get(key):
+                real[key] = _nan_for_null(real[key])
     if "metrics_all" in state:
         res = read(run_dir / "eval" / "metrics.json")
         res["methods"] = _nan_for_null(res.get("methods", {}))

@@ -9,8 +9,11 @@ NAME is one of :data:`BASELINES`:
   KISS-ICP's own rule (max_range / 100).
 - ``imu``: strapdown integration of the IMU alone, from the true initial pose and velocity.
 - ``zero``: no motion (every pose is the first one).
-- ``constant-velocity``: the ground-truth motion of the first pair, repeated for every pair
-  (the floor a method with no sensor at all reaches once told the initial speed).
+- ``constant-velocity``: the constant-velocity motion model run online on KISS-ICP: pair i is
+  given the motion KISS-ICP estimated for pair i - 1 (pair 0: no motion), i.e. the prediction
+  a LiDAR odometry makes before it registers the new scan. Its gap to ``kiss-icp`` is what the
+  current scan adds; no ground truth is used. (Repeating the ground truth of pair 0, its old
+  rule, equalled ``zero`` on every drive that starts at rest.)
 
 Each writes, per sequence, ``PRED_DIR/NN.txt`` (KITTI format, cam0 frame, converted from
 the LiDAR frame with the sequence's ``Tr``, the same as ``tfodom predict``) and
@@ -32,7 +35,7 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import write_text
-from transfusionodom.io.formats import write_poses
+from transfusionodom.io.formats import read_poses, write_poses
 from transfusionodom.io.kitti import _drive_table, _find_drive, read_datetimes
 from transfusionodom.io.sources import list_sequences, open_sequence
 
@@ -54,6 +57,17 @@ def constant_velocity(first_f2f: np.ndarray, n: int) -> np.ndarray:
     for _ in range(n - 1):
         out.append(out[-1] @ first_f2f)
     return np.stack(out)
+
+
+def lagged_motion(poses: np.ndarray) -> np.ndarray:
+    """The constant-velocity model on an online estimate: poses (N, 4, 4) whose pair i moves by
+    the estimate's pair i - 1 (pair 0 does not move). Uses only motion known before frame i + 1."""
+    P = np.asarray(poses, dtype=np.float64)
+    f2f = np.linalg.solve(P[:-1], P[1:])                 # (N-1, 4, 4): inv(P_i) P_{i+1}
+    out = [P[0]] if len(P) else []
+    for i in range(1, len(P)):
+        out.append(out[-1] @ (f2f[i - 2] if i >= 2 else np.eye(4)))
+    return np.stack(out) if out else P.copy()
 
 
 # ----------------------------------------------------------------------------- IMU strapdown
@@ -252,7 +266,7 @@ def run_baseline(name: str, seq, opts: KissOptions | None = None,
                  gravity=(0.0, 0.0, -GRAVITY)) -> tuple[np.ndarray, np.ndarray]:
     """Poses (N, 4, 4) in the LiDAR frame of frame 0 and per-frame seconds (N,) for one Sequence."""
     n = len(seq)
-    needs_gt = name in ("imu", "constant-velocity")
+    needs_gt = name == "imu"
     if needs_gt and (seq.poses is None or n < 2):
         raise UserError(f"the {name} baseline needs ground-truth poses (its initial velocity comes from them)",
                         getattr(seq, "name", None))
@@ -260,7 +274,8 @@ def run_baseline(name: str, seq, opts: KissOptions | None = None,
     if name == "zero":
         poses = zero_motion(n)
     elif name == "constant-velocity":
-        poses = seq.poses[0] @ constant_velocity(np.linalg.inv(seq.poses[0]) @ seq.poses[1], n)
+        est, secs = kiss_icp((seq.scan(i) for i in range(n)), opts or kiss_options("hdl64"))
+        return lagged_motion(est), secs
     elif name == "imu":
         if seq.imu is None or len(seq.imu) < 2:
             raise UserError("the imu baseline needs an IMU stream", seq.name)
@@ -292,10 +307,13 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
                    source: str = "kitti", sensor: str = "auto", min_range: float | None = None,
                    max_range: float | None = None, voxel_size: float | None = None, threads: int = 0,
                    imu_source: str = "oxts", imu_root: str | None = None, gravity: str = "oxts",
-                   log=print) -> dict:
+                   log=print, kiss_dir: str | Path | None = None) -> dict:
     """Run baseline ``name`` on ``seqs`` of ``data`` and write NN.txt (cam0), NN_time.txt and
     baseline_NAME.json into ``out``; return the summary. What ``tfodom baseline`` does.
 
+    ``kiss_dir``: for ``constant-velocity``, a ``kiss-icp`` output folder of the same sequences to
+    lag instead of running KISS-ICP again (the lag commutes with the change to cam0, so the poses are
+    the same to rounding; the time per frame is KISS-ICP's, read from its NN_time.txt).
     Every sequence is opened before anything is written (a bad one fails the whole call).
     """
     from transfusionodom.geometry import cam_from_velo   # torch: imported where needed, not by `--help`
@@ -307,12 +325,13 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
     if not seqs:
         raise UserError("no sequences found", data)
     opts = None
-    if name == "kiss-icp":
+    if name in ("kiss-icp", "constant-velocity"):
         opts = kiss_options(detect_sensor(data) if sensor == "auto" else sensor, min_range, max_range,
                             voxel_size, threads)
     summary = {"baseline": name, "data": str(data), "options": asdict(opts) if opts else {}, "sequences": {}}
     if name == "constant-velocity":
-        summary["options"]["rule"] = "ground-truth f2f motion of pair 0 repeated for every pair"
+        summary["options"]["rule"] = ("pair i moves by KISS-ICP's estimate of pair i-1 (pair 0: no motion): "
+                                      "the constant-velocity prediction on an online estimate, no ground truth")
     if name == "imu":
         summary["options"]["rule"] = ("strapdown from the GT pose of frame 0 and the velocity fitting GT frame 1; "
                                       "gravity 9.81 m/s^2, direction from the OXTS roll/pitch at the first scan, "
@@ -330,8 +349,14 @@ def write_baseline(name: str, data: str | Path, seqs: list[str] | None, out: str
             summary["options"].setdefault("gravity", {})[s] = {
                 "from": "OXTS roll/pitch at the first scan" if att is not None else "-z of the first LiDAR frame",
                 "vector_m_s2": [float(v) for v in g]}
-        poses, secs = run_baseline(name, seq, opts, g)
-        write_poses(out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
+        reuse = Path(kiss_dir) if kiss_dir is not None and name == "constant-velocity" else None
+        if reuse is not None and (reuse / f"{s}.txt").is_file() and (reuse / f"{s}_time.txt").is_file():
+            cam = lagged_motion(read_poses(reuse / f"{s}.txt")[0])
+            secs = np.loadtxt(reuse / f"{s}_time.txt", ndmin=1)
+            write_poses(out / f"{s}.txt", cam)
+        else:
+            poses, secs = run_baseline(name, seq, opts, g)
+            write_poses(out / f"{s}.txt", cam_from_velo(poses, seq.Tr))
         write_text(out / f"{s}_time.txt", "".join(f"{x:.6e}\n" for x in secs))
         summary["sequences"][s] = {"frames": len(seq), "total_s": float(secs.sum()),
                                    "mean_ms": float(1e3 * secs.mean()), "median_ms": float(1e3 * np.median(secs))}

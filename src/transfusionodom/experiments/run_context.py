@@ -48,12 +48,18 @@ class Stages:
         self._k += 1
         self.log(f"stage {self._k}: {title} ...")
         t = time.perf_counter()
+        how = "failed after"
         try:
-            return fn(*args, **kwargs)
+            result = fn(*args, **kwargs)
+            how = "done in"
+            return result
+        except KeyboardInterrupt:
+            how = "interrupted after"
+            raise
         finally:
             dt = time.perf_counter() - t
             self.durations[title] = self.durations.get(title, 0.0) + dt
-            self.log(f"stage {self._k}: {title} done in {dt:.1f} s")
+            self.log(f"stage {self._k}: {title} {how} {dt:.1f} s")
 
 
 def quiet_lightning() -> None:

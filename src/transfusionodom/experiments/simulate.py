@@ -45,6 +45,7 @@ class SimSpec:
     camera: bool = False
     frames_val: Optional[int] = None
     test_seed: Optional[int] = None     # None: seed + TEST_SEED_OFFSET (the demo's unseen worlds)
+    realism: Optional[dict] = None      # the simulator's realism switches (docs/simulator.md); None: all off
 
     def val_frames(self) -> int:
         return self.frames_test if self.frames_val is None else int(self.frames_val)
@@ -55,7 +56,10 @@ class SimSpec:
         return Split(names[:a], names[a:b], names[b:])
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["realism"] is None:     # absent when off: datasets made before the switch are still reused
+            del d["realism"]
+        return d
 
 
 def simulate_dataset(out: Path, spec: SimSpec, progress: bool = True, fresh: bool = False) -> tuple[Path, Split, bool]:
@@ -115,7 +119,8 @@ def simulate_worlds(out: Path, split, spec, progress: bool = True) -> dict:
                 continue
             part = tmp / f".part{k}"
             meta = simulate(part, seqs=seqs, frames=frames, seed=seed, lidar=spec.lidar, camera=spec.camera,
-                            columns=spec.columns, workers=workers, progress=progress)
+                            columns=spec.columns, workers=workers, progress=progress,
+                            realism=getattr(spec, "realism", None))
             meta["role"] = role
             meta["seqs"] = seqs
             metas.append(meta)

@@ -215,12 +215,17 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
     ``calibration.turn_axes`` is fitted, the ``calibration.turn_pairs`` that turn most; none: no turn term.
     ``bin_quantile``: the isotonic bins' quantile (default the checkpoint's ``calibration.bin_quantile``)."""
     module = load_module(checkpoint)
+    check_options(module.cfg, method, family, bins, bin_quantile, offset_seqs, turn_seqs, checkpoint)
     if bin_quantile is not None:
         module.cfg.calibration.bin_quantile = float(bin_quantile)
 
     extra = [s for s in dict.fromkeys((offset_seqs or []) + (turn_seqs or [])) if s not in seqs]
     all_pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs) + extra, cache,
                                progress=progress)
+    blind = [s for s in dict.fromkeys(list(seqs) + extra) if all_pairs[s].seqs[s].poses is None]
+    if blind:
+        raise UserError(f"sequence {blind[0]} has no ground truth (poses/{blind[0]}.txt): a calibration is fitted on "
+                        "the errors against it; give sequences with ground truth", data)
     offset = spread = None
     if offset_seqs and bias_axes_of(module.cfg):
         offset, spread = icp_offsets(ConcatDataset([all_pairs[s] for s in offset_seqs]), module.model.fov,
@@ -229,8 +234,30 @@ def calibrate_checkpoint(checkpoint: str | Path, data: str | Path, seqs: list[st
                          int(module.cfg.calibration.turn_pairs)) if turn_seqs else None
     cal = calibrate_module(module, ConcatDataset([all_pairs[s] for s in seqs]), seqs, family,
                            method=method, bins=bins, lidar_offset=offset, sequence_var=spread, turn_pairs=turn)
+    before = getattr(module, "calibration", None)
+    if cal.is_identity and before is not None and not before.is_identity:
+        raise UserError("the fit on these sequences is the identity (no usable error): the checkpoint's "
+                        "calibration is kept", checkpoint)
     write_calibrated(checkpoint, cal, out)
     return cal
+
+
+def check_options(cfg: Config, method, family, bins, bin_quantile, offset_seqs, turn_seqs, where) -> None:
+    """Refuse the options of ``tfodom calibrate`` that cannot apply to this checkpoint's calibration (instead of
+    ignoring them): ``--family`` with isotonic, ``--bins`` / ``--bin-quantile`` with variance_scale,
+    ``--offset-seqs`` without a gyro-bias estimate, ``--turn-seqs`` without ``calibration.turn_axes``."""
+    method = method or cfg.calibration.method
+    if family is not None and method != "variance_scale":
+        raise UserError(f"--family applies to --method variance_scale, not {method}", where)
+    if method != "isotonic":
+        for flag, value in (("--bins", bins), ("--bin-quantile", bin_quantile)):
+            if value is not None:
+                raise UserError(f"{flag} applies to --method isotonic, not {method}", where)
+    if offset_seqs and not bias_axes_of(cfg):
+        raise UserError("--offset-seqs: this model has no gyro-bias estimate (it needs both priors, "
+                        "model.lidar_prior and model.imu_prior=gyro)", where)
+    if turn_seqs and not turn_axes_of(cfg):
+        raise UserError("--turn-seqs: this model's calibration.turn_axes is empty (no turn term to fit)", where)
 
 
 def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
@@ -304,7 +331,7 @@ def calibrate_after_fit(cfg: Config, run_dir: str | Path, data, trainer) -> dict
         return {}
     last = Path(run_dir) / "checkpoints" / "last.ckpt"
     if not last.is_file():   # written every N steps: make sure the end of training has one
-        trainer.save_checkpoint(str(last))
+        trainer.save_checkpoint(str(last), weights_only=False)
     if not trainer.is_global_zero:
         return {}
     pairs, seqs = calibration_pairs(cfg, data)

@@ -60,10 +60,30 @@ class OnnxModel:
                             where) from None
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.hparams = {"config": json.loads(meta[META_CONFIG]), "norm_stats": self.norm_stats}
+        self.where = where
+        extra = [n for n in self.input_names if n not in self.cfg.data.modalities]
+        outs = [o.name for o in self.session.get_outputs()]
+        if extra or sorted(outs) != sorted(OUTPUTS):
+            raise UserError(f"the graph's inputs {self.input_names} / outputs {outs} disagree with its metadata "
+                            f"(modalities {list(self.cfg.data.modalities)}, outputs {list(OUTPUTS)}); export it again "
+                            "with tfodom export", where)
 
     def __call__(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         feed = {k: inputs[k].detach().float().contiguous().cpu().numpy() for k in self.input_names}
-        return {k: torch.from_numpy(v) for k, v in zip(OUTPUTS, self.session.run(list(OUTPUTS), feed))}
+        try:
+            got = self.session.run(list(OUTPUTS), feed)
+        except Exception as exc:   # onnxruntime's own error types: the graph does not take these inputs
+            shapes = {k: list(v.shape[1:]) for k, v in feed.items()}
+            raise UserError(f"the graph does not take the inputs its metadata's config gives {shapes} "
+                            f"({first_line(exc, 160)}); export it again with tfodom export",
+                            getattr(self, "where", "ONNX model")) from None
+        out = {k: torch.from_numpy(v) for k, v in zip(OUTPUTS, got)}
+        rot = int(self.cfg.model.rotation_dim)
+        if out["rotation"].shape[-1] != rot or out["translation"].shape[-1] != 3 or out["log_var"].shape[-1] != 6:
+            raise UserError(f"the graph's outputs {[list(v.shape[1:]) for v in out.values()]} disagree with its "
+                            f"metadata (rotation_dim {rot}); export it again with tfodom export",
+                            getattr(self, "where", "ONNX model"))
+        return out
 
     def pair_fn(self):
         """(batch) -> relative poses (B, 4, 4) float64, bounded log-variances (B, 6), as

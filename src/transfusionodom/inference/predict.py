@@ -11,8 +11,8 @@ relative poses from the identity and writes
 - the sigma and covariance files of :mod:`transfusionodom.inference.outputs`.
 
 This module also gathers the names users import for inference: :func:`load_module`
-(:mod:`.checkpoint`), :data:`PairFn`, :func:`model_pair_fn`, :func:`predict_pairs`, :func:`sequence_pairs`
-(:mod:`.runner`), :func:`sigma_text`, :func:`uncertainty_texts`, :func:`read_sigmas` (:mod:`.outputs`) and
+(:mod:`.checkpoint`), :data:`PairFn`, :func:`model_pair_fn` (``priors_only``: the fitted priors alone),
+:func:`has_priors`, :func:`check_priors_only`, :func:`predict_pairs`, :func:`sequence_pairs` (:mod:`.runner`), :func:`sigma_text`, :func:`uncertainty_texts`, :func:`read_sigmas` (:mod:`.outputs`) and
 the streaming :class:`Predictor` (:mod:`.stream`).
 """
 
@@ -24,11 +24,13 @@ from typing import Optional
 import numpy as np
 
 from transfusionodom import geometry
+from transfusionodom.errors import UserError
 from transfusionodom.fsutil import folder_lock, write_text
 from transfusionodom.inference.checkpoint import load_module  # noqa: F401  (re-exported)
 from transfusionodom.inference.outputs import (CAL_NOTE, RAW_NOTE, SIGMA_HEADER, read_sigmas,  # noqa: F401
                                                sigma_text, uncertainty_texts)
-from transfusionodom.inference.runner import PairFn, model_pair_fn, predict_pairs, sequence_pairs  # noqa: F401
+from transfusionodom.inference.runner import (PairFn, check_priors_only, has_priors, model_pair_fn,  # noqa: F401
+                                               predict_pairs, sequence_pairs)
 from transfusionodom.inference.stream import Predictor, StreamResult  # noqa: F401
 from transfusionodom.io.formats import read_calib, write_poses
 
@@ -65,6 +67,10 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
                                           with_lidar=True)
             if calibration is not None:   # the gyro-bias estimate (transfusionodom.uncertainty.bias)
                 rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
+            bad = np.nonzero(~(np.isfinite(rel).all(axis=(1, 2)) & np.isfinite(s).all(axis=1)))[0]
+            if bad.size:   # never a NaN into a trajectory: the inputs of these pairs were not finite
+                raise UserError(f"sequence {seq}: the prediction of {bad.size} pairs is not finite (first: pair "
+                                f"{int(bad[0])}); their inputs hold NaN or inf (tfodom inspect {data})", data)
             poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
             Tr = _calib_tr(data, seq)
             if Tr is not None:

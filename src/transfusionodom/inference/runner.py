@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Callable
 
@@ -32,8 +33,20 @@ from transfusionodom.training.module import flatten_inputs
 PairFn = Callable[[dict], tuple]
 
 
+def has_priors(module) -> bool:
+    """Whether the model's pose head adds a fitted prior (``model.lidar_prior`` / ``model.imu_prior``)."""
+    return bool(getattr(module.model.head, "prior", False))
+
+
+def check_priors_only(module, where: str | Path) -> None:
+    """Refuse ``priors_only`` for a model without a prior (there would be nothing left to predict)."""
+    if not has_priors(module):
+        raise UserError("--priors-only: this model has no prior (model.lidar_prior and model.imu_prior are none): "
+                        "without its decoders it predicts nothing", where)
+
+
 def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "fp32",
-                  compile: bool = False) -> PairFn:
+                  compile: bool = False, priors_only: bool = False) -> PairFn:
     """The network as a :data:`PairFn` (no autograd).
 
     ``precision="fp32"``: the model as trained. ``"bf16"``: the fast inference path measured by
@@ -46,13 +59,21 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     Gauss-Newton sigmas (B, 6)}``
     (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
     (:mod:`transfusionodom.uncertainty.bias`) and a feature of the sigma calibration.
+    ``priors_only``: the decoders' motion correction switched off (:attr:`PoseHead.priors_only
+    <transfusionodom.model.heads.PoseHead>`): poses from the head's mean and fitted priors alone, log-variances
+    still from its decoders; refused (:class:`UserError`) for a model without a prior.
     """
+    if priors_only:
+        check_priors_only(module, "tfodom predict")
     dev = torch.device(device)
     if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
         raise UserError(f"precision {precision!r} on {dev.type}: auto, fp32 or bf16 (fp16 on CUDA)", "tfodom predict")
     precision = announce(inference_precision(precision, str(dev)), "inference")
     low = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)   # None: float32
     net = optimize_for_inference(module.model) if low is not None else module.model
+    if priors_only:   # a copy whose head adds the fitted priors alone; ``module`` itself stays as it was
+        net = net if low is not None else copy.deepcopy(net)
+        net.head.priors_only = True
     if compile:
         net = torch.compile(net, dynamic=False)
 

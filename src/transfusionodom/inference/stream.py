@@ -57,10 +57,19 @@ class Predictor:
         for scan, imu, t in stream:          # (N, 4) float32, (K, 7) [t, ax..wz], seconds
             r = p.step(scan, imu, t)
             r.pose, r.sigma
+
+    ``priors_only=True`` predicts with the decoders' motion correction switched off: the model's fitted
+    priors alone (``tfodom predict --priors-only``; the sigmas still come from its log-variance decoders);
+    refused for a model without a prior.
     """
 
-    def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64, precision: str = "auto"):
+    def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64, precision: str = "auto",
+                 priors_only: bool = False):
         onnx = isinstance(module, OnnxModel)   # runs on the CPU in float32
+        if priors_only and onnx:
+            raise UserError("priors_only: an ONNX model is a fixed graph with its decoders in it; "
+                            "use the checkpoint (Predictor.from_checkpoint)", "Predictor")
+        self.priors_only = bool(priors_only)
         self.module = module if onnx else module.eval().to(device)
         self.device = device
         self.cfg = module.cfg
@@ -68,7 +77,8 @@ class Predictor:
         self.normalizer = ImuNormalizer.from_dict(stats) if stats else ImuNormalizer.identity()
         self.params = ProjectionParams.from_config(self.cfg.preprocess)
         self.imu_history = int(imu_history)
-        self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision)
+        self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision,
+                                                               priors_only=self.priors_only)
         self.calibration = getattr(module, "calibration", None) or IDENTITY   # ONNX models: uncalibrated
         self.reset()
 

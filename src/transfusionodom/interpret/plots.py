@@ -82,7 +82,13 @@ def attention_matrices(att: list[np.ndarray], token_counts: list[tuple[int, int]
 
 
 def _image_axes(ax, image: np.ndarray, kind: str):
-    im = ax.imshow(image, cmap="gray", aspect="auto", interpolation="nearest")
+    if kind == "lidar":   # pixels without a return in a pale grey; the range clipped at its 98th percentile
+        img = np.ma.masked_less_equal(np.asarray(image, dtype=np.float64), 0.0)
+        cmap = plt_colormap("gray").with_extremes(bad="#d9d9d9")
+        top = float(np.percentile(img.compressed(), 98)) if img.count() else 1.0
+        im = ax.imshow(img, cmap=cmap, aspect="auto", interpolation="nearest", vmin=0.0, vmax=max(top, 1e-6))
+    else:
+        im = ax.imshow(image, cmap="gray", aspect="auto", interpolation="nearest")
     if kind == "imu":
         H, W = image.shape
         ax.set_xticks([W / 12 + k * W / 6 for k in range(6)], ["ax", "ay", "az", "wx", "wy", "wz"])
@@ -91,6 +97,34 @@ def _image_axes(ax, image: np.ndarray, kind: str):
         ax.set_xlabel("azimuth column")
         ax.set_ylabel("elevation row")
     return im
+
+
+def plt_colormap(name: str):
+    from matplotlib import colormaps
+
+    return colormaps[name]
+
+
+def attention_layer(ax, values: np.ndarray, shape: tuple[int, int], grid: tuple[int, int], cmap: str = "plasma"):
+    """The attention of one token grid over an image of ``shape``: each token's colour on the colour map and
+    its opacity growing with its weight (clear at the least, 80 % at the most), so the image stays visible
+    where attention is low; thin lines mark the token grid. Returns a mappable for the colour bar."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    lo = float(values.min())
+    hi = max(float(values.max()), lo + 1e-12)
+    n = (upsample_grid(values, shape) - lo) / (hi - lo)
+    rgba = plt_colormap(cmap)(n)
+    rgba[..., 3] = 0.8 * n
+    ax.imshow(rgba, aspect="auto", interpolation="nearest")
+    H, W = shape
+    h, w = grid
+    for r in range(1, h):
+        ax.axhline(r * H / h - 0.5, color="w", lw=0.4, alpha=0.5)
+    for c in range(1, w):
+        ax.axvline(c * W / w - 0.5, color="w", lw=0.4, alpha=0.5)
+    return ScalarMappable(Normalize(lo, hi), plt_colormap(cmap))
 
 
 def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, tuple[int, int]], title: str):
@@ -109,8 +143,10 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
     names = {"lidar": "LiDAR range image", "imu": "IMU image"}
     label_of = {"lidar": "LiDAR", "imu": "IMU"}
     wide = {k: images[k].shape[1] / images[k].shape[0] > 3 for k in images}
+    heights = [1.4 if k == "lidar" else 1.0 for k in (own, other)]
     fig, axs = plt.subplots(2, 1 if all(wide.values()) else 2,
-                            figsize=(11, 6) if all(wide.values()) else (12, 4.5), squeeze=False)
+                            figsize=(11, 7) if all(wide.values()) else (12, 4.5), squeeze=False,
+                            gridspec_kw={"height_ratios": heights} if all(wide.values()) else None)
     axs = axs.ravel()
     for ax, kind, values, label in ((axs[0], own, ov.own, f"attention inside own modality (sum {ov.own_sum:.2f})"),
                                     (axs[1], other, ov.other, f"attention over the {label_of[other]} tokens "
@@ -119,15 +155,13 @@ def overlay_figure(ov: Overlay, images: dict[str, np.ndarray], grids: dict[str, 
         im = _image_axes(ax, img, kind)
         cb = fig.colorbar(im, ax=ax, fraction=0.04, pad=0.08, location="left")
         cb.set_label("range [m]" if kind == "lidar" else "IMU image value", fontsize=8)
-        heat = upsample_grid(values, img.shape)
-        hm = ax.imshow(heat, cmap="jet", alpha=0.5, aspect="auto", interpolation="nearest",
-                       vmin=float(values.min()), vmax=max(float(values.max()), float(values.min()) + 1e-12))
+        hm = attention_layer(ax, values, img.shape, grids[kind])
         cb2 = fig.colorbar(hm, ax=ax, fraction=0.04, pad=0.01)
         cb2.set_label("attention weight", fontsize=8)
         ax.set_title(f"{names[kind]}: {label}", fontsize=9)
         if kind == own:
             x0, y0, w, h = token_box(ov.index, grids[own], img.shape)
-            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), w, h, fill=False, edgecolor="red", lw=2.0,
+            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), w, h, fill=False, edgecolor="#00e5ff", lw=2.5,
                                    label=f"query token {ov.index}"))
             ax.legend(loc="upper right", fontsize=7)
     fig.suptitle(title)

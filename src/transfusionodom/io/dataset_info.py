@@ -58,7 +58,9 @@ def describe(source: str, root: Path, seq: str) -> list[str]:
         lines.append(f"  IMU: {len(s.imu)} samples, {1 / np.median(dt):.1f} Hz (~{per_pair:.1f} a scan interval), "
                      f"largest gap {dt.max() * 1e3:.0f} ms, {len(holes)} holes, "
                      f"{int((~s.imu_valid).sum())}/{len(s.imu_valid)} pairs not covered"
-                     + (f", {s.info['imu_filled']} samples filled" if s.info.get("imu_filled") else ""))
+                     + (f", {s.info['imu_filled']} samples filled" if s.info.get("imu_filled") else "")
+                     + (f", {s.info['imu_nonfinite']} non-finite samples (NaN / inf) read as holes"
+                        if s.info.get("imu_nonfinite") else ""))
     lines.append(f"  images: {', '.join(s.image_kinds) or 'none'}")
     return lines
 

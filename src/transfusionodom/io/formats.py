@@ -124,6 +124,29 @@ def write_calib(path: str | Path, Tr: np.ndarray, P: list[np.ndarray] | None = N
     return write_text(path, "\n".join(lines) + "\n")
 
 
+def data_line(path: Path, row: int, comments: str = "#") -> int:
+    """The 1-based line number of data row ``row`` of a text table (blank and comment lines skipped)."""
+    k = -1
+    with open(path, errors="replace") as f:
+        for n, line in enumerate(f, 1):
+            text = line.split(comments, 1)[0] if comments else line
+            if text.strip():
+                k += 1
+                if k == row:
+                    return n
+    return row + 1
+
+
+def refuse_nonfinite(a: np.ndarray, path: Path, columns: tuple[str, ...] | None = None, what: str = "value") -> None:
+    """Refuse a table (rows, cols) of a text file holding NaN or inf, naming its line and column."""
+    bad = np.argwhere(~np.isfinite(np.asarray(a, dtype=np.float64).reshape(len(a), -1)))
+    if bad.size:
+        row, col = (int(v) for v in bad[0])
+        name = f" ({columns[col]})" if columns and col < len(columns) else ""
+        raise UserError(f"line {data_line(path, row)}, column {col + 1}{name}: {what} "
+                        f"{np.asarray(a).reshape(len(a), -1)[row, col]} is not a finite number", path)
+
+
 def read_times(path: str | Path) -> np.ndarray:
     """Read times.txt (one time in seconds a line); refuse non-increasing times."""
     path = Path(path)
@@ -137,6 +160,9 @@ def read_times(path: str | Path) -> np.ndarray:
         raise UserError(f"not a column of numbers ({exc})", path) from None
     if t.ndim != 1:
         raise UserError("expected one number per line", path)
+    if not np.isfinite(t).all():
+        k = int(np.nonzero(~np.isfinite(t))[0][0])
+        raise UserError(f"line {data_line(path, k)}: time {t[k]} is not a finite number", path)
     bad = np.nonzero(np.diff(t) <= 0)[0]
     if bad.size:
         raise UserError(f"line {bad[0] + 2}: timestamps are not strictly increasing", path)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError
+from transfusionodom.io.formats import refuse_nonfinite
 from transfusionodom.io.kitti import MAX_GAP_S, NoImuError, check_coverage, fill_short_gaps, pair_validity
 from transfusionodom.io.clouds import read_pcd, write_pcd  # noqa: F401  (re-exported: the Gazebo layout's clouds)
 from transfusionodom.io.sources import Sequence, read_depth_png, read_rgb, register_source, warn
@@ -38,9 +39,12 @@ IMAGE_TOLERANCE_S = 0.05     # an image further than this from its scan is refus
 
 def _stamp(p: Path) -> float:
     try:
-        return float(p.stem)
+        t = float(p.stem)
     except ValueError:
         raise UserError("file name is not a timestamp in seconds (e.g. 1650000000.123456.pcd)", p) from None
+    if not np.isfinite(t):
+        raise UserError("file name is not a finite timestamp in seconds (e.g. 1650000000.123456.pcd)", p)
+    return t
 
 
 def _first(d: Path, names, want_dir: bool) -> Path | None:
@@ -51,7 +55,10 @@ def _first(d: Path, names, want_dir: bool) -> Path | None:
     return None
 
 
-def read_table(path: Path, cols: int) -> np.ndarray:
+TUM_COLUMNS = ("t", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+
+
+def read_table(path: Path, cols: int, columns: tuple[str, ...] | None = None) -> np.ndarray:
     """A whitespace table of ``cols`` numbers a line (``#`` comments) with increasing first column (the time)."""
     try:
         a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
@@ -61,6 +68,7 @@ def read_table(path: Path, cols: int) -> np.ndarray:
         raise UserError("file is empty", path)
     if a.shape[1] != cols:
         raise UserError(f"{a.shape[1]} numbers a line, expected {cols}", path)
+    refuse_nonfinite(a, path, columns)
     bad = np.nonzero(np.diff(a[:, 0]) <= 0)[0]
     if bad.size:
         raise UserError(f"line {bad[0] + 2}: timestamps are not monotonic", path)
@@ -77,10 +85,15 @@ def interpolate_tum(gt: np.ndarray, times: np.ndarray, path: Path) -> np.ndarray
         raise UserError(f"ground truth spans {t[0]:.6f}..{t[-1]:.6f} s, the scans "
                         f"{times[0]:.6f}..{times[-1]:.6f} s: it does not cover every scan", path)
     tq = np.clip(times, t[0], t[-1])
+    for cols, what in ((slice(0, 1), "time"), (slice(1, 4), "position"), (slice(4, 8), "quaternion")):
+        bad = np.nonzero(~np.isfinite(gt[:, cols]).all(axis=1))[0]
+        if bad.size:
+            raise UserError(f"ground truth row {int(bad[0]) + 1} (of {len(gt)}): {what} "
+                            f"{np.round(gt[bad[0], cols], 6).tolist()} is not finite", path)
     q = gt[:, 4:8]
     norms = np.linalg.norm(q, axis=1)
-    if np.any(norms < 1e-6) or not np.all(np.isfinite(gt)):
-        raise UserError("ground truth has a zero or non-finite quaternion", path)
+    if np.any(norms < 1e-6):
+        raise UserError(f"ground truth row {int(np.argmax(norms < 1e-6)) + 1}: zero quaternion", path)
     T = np.tile(np.eye(4), (len(times), 1, 1))
     if len(t) == 1:
         T[:, :3, :3] = Rotation.from_quat(q[0] / norms[0]).as_matrix()
@@ -135,7 +148,7 @@ def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.n
     poses = None
     gt_path = _first(d, GT_FILES, False)
     if gt and gt_path is not None:
-        T = interpolate_tum(read_table(gt_path, 8), times, gt_path)
+        T = interpolate_tum(read_table(gt_path, 8, TUM_COLUMNS), times, gt_path)
         if T_body_lidar is not None:
             T = T @ np.asarray(T_body_lidar, dtype=np.float64)
         poses = np.linalg.inv(T[0]) @ T
@@ -146,7 +159,7 @@ def open_gazebo(root: str | Path, seq: str, imu: bool = True, T_body_lidar: np.n
         imu_path = _first(d, IMU_FILES, False)
         if imu_path is None:
             raise NoImuError(f"no IMU file ({', '.join(IMU_FILES)})", d)
-        a = read_table(imu_path, 7)
+        a = read_table(imu_path, 7, ("t", "wx", "wy", "wz", "ax", "ay", "az"))
         raw = np.column_stack([a[:, 0], a[:, 4:7], a[:, 1:4]])          # -> [t, ax, ay, az, wx, wy, wz]
         stream = fill_short_gaps(raw, max_gap)
         check_coverage(times, stream.samples, imu_path)

@@ -105,6 +105,7 @@ class ImuStream:
     samples: np.ndarray           # (M, 7) [t, ax, ay, az, wx, wy, wz]
     holes: list[tuple[float, float]]   # (t_a, t_b): no data strictly between
     filled: int = 0               # samples inserted into short holes
+    nonfinite: int = 0            # samples dropped for a NaN / inf value (each run of them is a hole)
 
 
 def fill_short_gaps(samples: np.ndarray, max_gap: float = MAX_GAP_S) -> ImuStream:
@@ -133,6 +134,41 @@ def fill_short_gaps(samples: np.ndarray, max_gap: float = MAX_GAP_S) -> ImuStrea
             holes.append((float(t[g]), float(t[g + 1])))
     pieces.append(samples[last:])
     return ImuStream(np.concatenate(pieces), holes, filled)
+
+
+def finite_stream(samples: np.ndarray, times: np.ndarray, max_gap: float = MAX_GAP_S) -> ImuStream:
+    """:func:`fill_short_gaps` of the finite rows of ``samples`` (M, 7); each run of rows with a
+    non-finite value (NaN, inf) becomes a hole between its finite neighbours (so every pair it touches
+    is invalid, :func:`pair_validity`), counted in ``nonfinite``. A run at either end is a hole from
+    the first / to the last scan time, the stream held at its nearest finite value there."""
+    ok = np.isfinite(samples).all(axis=1)
+    if ok.all():
+        return fill_short_gaps(samples, max_gap)
+    if ok.sum() < 2:
+        return ImuStream(samples[ok], [(float(times[0]), float(times[-1]))], nonfinite=int((~ok).sum()))
+    t = samples[:, 0]
+    holes = []
+    k = 0
+    while k < len(ok):
+        if ok[k]:
+            k += 1
+            continue
+        j = k
+        while j < len(ok) and not ok[j]:
+            j += 1
+        a = t[k - 1] if k > 0 else min(float(times[0]), float(np.nanmin(t[ok])))
+        b = t[j] if j < len(ok) else max(float(times[-1]), float(np.nanmax(t[ok])))
+        holes.append((float(a), float(b)))
+        k = j
+    good = samples[ok]
+    if not ok[0] and good[0, 0] > times[0]:
+        good = np.vstack([np.r_[times[0], good[0, 1:]], good])
+    if not ok[-1] and good[-1, 0] < times[-1]:
+        good = np.vstack([good, np.r_[times[-1], good[-1, 1:]]])
+    stream = fill_short_gaps(good, max_gap)
+    stream.holes = sorted(set(stream.holes) | set(holes))
+    stream.nonfinite = int((~ok).sum())
+    return stream
 
 
 def pair_validity(times: np.ndarray, stream: ImuStream) -> np.ndarray:
@@ -237,7 +273,10 @@ def read_oxts(imu_root: Path, seq: str, times: np.ndarray, max_gap: float = MAX_
         warn(f"{vt_path}: raw scan times differ from times.txt by up to {drift:.3f} s "
              f"(is start_frame {start} right for sequence {seq}?)")
     t_seq = to_sequence_clock(t_raw, scan_raw, times)
-    stream = fill_short_gaps(np.column_stack([t_seq, vals]), max_gap)
+    stream = finite_stream(np.column_stack([t_seq, vals]), times, max_gap)
+    if stream.nonfinite:
+        warn(f"{ddir / 'oxts' / 'data'}: {stream.nonfinite} OXTS records with a non-finite acceleration or "
+             "angular rate: read as IMU holes")
     check_coverage(times, stream.samples, ts_path)
     files = [ts_path, vt_path, *sorted((ddir / "oxts" / "data").glob("*.txt"))]
     return stream, pair_validity(times, stream), files
@@ -326,7 +365,7 @@ def open_kitti(root: str | Path, seq: str, imu_source: str = "oxts", imu_root: s
         iroot = Path(imu_root) if imu_root else root / "raw"
         stream, valid, ifiles = read_oxts(iroot, seq, times, max_gap)
         imu, files = stream.samples, files + ifiles
-        info = {"imu_holes": stream.holes, "imu_filled": stream.filled}
+        info = {"imu_holes": stream.holes, "imu_filled": stream.filled, "imu_nonfinite": stream.nonfinite}
         if stream.holes:
             warn(f"sequence {seq}: {len(stream.holes)} IMU holes >= {max_gap} s, "
                  f"{int((~valid).sum())} pairs marked invalid")

@@ -32,6 +32,7 @@ EARTH_RADIUS = 6378137.0   # m, the devkit's er
 OXTS_FIELDS = ("lat lon alt roll pitch yaw vn ve vf vl vu ax ay az af al au wx wy wz wf wl wu "
                "pos_accuracy vel_accuracy navstat numsats posmode velmode orimode").split()   # dataformat.txt
 OXTS_NUMBERS = len(OXTS_FIELDS)
+_IMU_FIELDS = [11, 12, 13, 17, 18, 19]   # ax ay az wx wy wz
 CALIB_FILES = ("calib_imu_to_velo.txt", "calib_velo_to_cam.txt", "calib_cam_to_cam.txt")
 
 
@@ -231,6 +232,10 @@ def read_raw_drive(folder: Path) -> RawDrive:
     for why, frames in dropped.items():
         notes.append(f"{len(frames)} frames dropped ({why}; the devkit gives them no pose): raw frames "
                      + ", ".join(map(str, frames[:8])) + (" ..." if len(frames) > 8 else ""))
+    bad_imu = sum(1 for k in oxts_ok if not np.isfinite(records[k][_IMU_FIELDS]).all())
+    if bad_imu:
+        notes.append(f"{bad_imu} OXTS records have a non-finite acceleration or angular rate: read as IMU holes "
+                     "(the scan pairs they touch are marked invalid)")
     dt = np.diff(t_scan_all[keep])
     if dt.size > 2 and (dt > 1.5 * np.median(dt)).any():
         notes.append(f"{int((dt > 1.5 * np.median(dt)).sum())} scan intervals longer than 1.5x the median "

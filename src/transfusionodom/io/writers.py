@@ -134,7 +134,11 @@ class KittiSequenceWriter:
             write_png(self.seq_dir / "image_2" / f"{i:06d}.png", rgb)
             write_png(self.seq_dir / "depth" / f"{i:06d}.png", depth)
 
-    def finish(self, times: np.ndarray, Tr: np.ndarray, P: np.ndarray | None, traj, imu: np.ndarray) -> None:
+    def finish(self, times: np.ndarray, Tr: np.ndarray, P: np.ndarray | None, traj, imu: np.ndarray,
+               sweep: tuple[np.ndarray, np.ndarray] | None = None,
+               imu_to_velo: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """``sweep``: (start, end) times of each scan's sweep (velodyne_points/timestamps_start.txt,
+        _end.txt as KITTI raw); ``imu_to_velo``: (R, T) written as KITTI's calib_imu_to_velo.txt."""
         write_times(self.seq_dir / "times.txt", times)
         write_calib(self.seq_dir / "calib.txt", Tr, None if P is None else [P] * 4)
         oxts = self.raw_dir / "oxts"
@@ -146,6 +150,14 @@ class KittiSequenceWriter:
         vel = self.raw_dir / "velodyne_points"
         vel.mkdir(parents=True)
         (vel / "timestamps.txt").write_text("".join(datetime_line(t) + "\n" for t in times))
+        if sweep is not None:
+            for name, ts in zip(("timestamps_start.txt", "timestamps_end.txt"), sweep):
+                (vel / name).write_text("".join(datetime_line(t) + "\n" for t in ts))
+        if imu_to_velo is not None:
+            R, T = imu_to_velo
+            (self.raw_dir / "calib_imu_to_velo.txt").write_text(
+                "calib_time: simulated\nR: " + " ".join(f"{v:.6e}" for v in np.ravel(R))
+                + "\nT: " + " ".join(f"{v:.6e}" for v in np.ravel(T)) + "\n")
 
 
 # ----------------------------------------------------------------------------- Gazebo layout

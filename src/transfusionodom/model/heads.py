@@ -97,6 +97,10 @@ class PoseHead(nn.Module):
         # with a prior: the decoders' part is a correction, scaled to the prior's residual spread
         # (set by training.module.fit_prior_gain; 1 = the motion's own spread)
         self.register_buffer("correction_scale", torch.ones(6))
+        # the reference of every claim about the learned part (``tfodom predict --priors-only``): True zeroes
+        # the decoders' motion correction, so a head with a prior predicts mean + the gained prior alone
+        # (the log-variance decoders still run); a switch, not a weight (not saved, off after loading)
+        self.priors_only = False
 
     def add_f2g_log_var(self) -> None:
         """``loss.separate_f2g_log_var``: a second pair of log-variance decoders (width -> 3 + 3),
@@ -160,8 +164,11 @@ class PoseHead(nn.Module):
             # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
             gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
             c = self.correction_scale
-            out = {"translation": self.t_mean + self.t_scale * c[:3] * self.translation(h).float() + gained[:, :3],
-                   "rotation": self.r_mean + self.r_scale * c[3:] * self.rotation(h).float() + gained[:, 3:]}
+            if self.priors_only:   # the fitted priors alone, the decoders' correction switched off
+                out = {"translation": self.t_mean + gained[:, :3], "rotation": self.r_mean + gained[:, 3:]}
+            else:
+                out = {"translation": self.t_mean + self.t_scale * c[:3] * self.translation(h).float() + gained[:, :3],
+                       "rotation": self.r_mean + self.r_scale * c[3:] * self.rotation(h).float() + gained[:, 3:]}
         # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss
         out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from transfusionodom import __version__
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import atomic_dir, folder_lock, write_text
+from transfusionodom.fsutil import atomic_dir, folder_lock, no_empty_leftovers, write_text
 from transfusionodom.io.kitti import NoImuError
 from transfusionodom.io.sources import Sequence, list_sequences, open_sequence, warn
 from transfusionodom.preprocess.frames import FrameTask, image_size, imu_stats, imu_windows, run_task
@@ -129,7 +129,7 @@ def preprocess(cfg, out: str | Path, seqs: list[str] | None = None, workers: int
     if vertex_dtype not in VERTEX_DTYPES:
         raise UserError(f"vertex dtype {vertex_dtype!r} is not one of {', '.join(VERTEX_DTYPES)}")
     out = Path(out)
-    with folder_lock(out, "cache folder"):
+    with no_empty_leftovers(out), folder_lock(out, "cache folder"):
         return _preprocess_locked(cfg, out, seqs, workers, vertex_dtype, progress, force, rebuild)
 
 

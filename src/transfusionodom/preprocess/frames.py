@@ -47,6 +47,8 @@ def imu_windows(seq: Sequence, pcfg) -> tuple[np.ndarray, np.ndarray]:
     for i in np.nonzero(valid)[0]:
         seg = filt[lo[i]:hi[i]]
         out[i] = resample_imu(seg[:, 0], seg[:, 1:], times[i], times[i + 1], gamma)
+    bad = ~np.isfinite(out).all(axis=(1, 2))      # a NaN / inf reached a window: that pair is an IMU hole
+    out[bad], valid[bad] = 0.0, False
     return out, valid
 
 

@@ -1,5 +1,7 @@
 """The simulator behind ``tfodom simulate``: seeded towns, LiDAR, IMU, RGB-D, KITTI/Gazebo layouts."""
 
-from transfusionodom.sim.simulate import bench_simulator, ground_truth, simulate
+from transfusionodom.sim.bench import bench_simulator
+from transfusionodom.sim.realism import Realism
+from transfusionodom.sim.simulate import ground_truth, simulate
 
-__all__ = ["simulate", "ground_truth", "bench_simulator"]
+__all__ = ["simulate", "ground_truth", "bench_simulator", "Realism"]

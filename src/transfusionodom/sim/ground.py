@@ -101,13 +101,15 @@ def _noise(rng, shape, sigma_cells):
 
 def build_grid(rng: np.random.Generator, path_xy: np.ndarray, path_ground_z: np.ndarray | None,
                terrain: SmoothTerrain | None, margin: float, road_half_width: float,
-               max_cells: int = 9_000_000) -> tuple[Grid, np.ndarray, np.ndarray]:
+               max_cells: int = 9_000_000, field_arcs=None) -> tuple[Grid, np.ndarray, np.ndarray]:
     """Ground grids around a path (M, 2) sampled every <= 0.5 m.
 
     The low-frequency ground is ``terrain`` (town) or, if None, the road height
     ``path_ground_z`` (M,) carried sideways from the nearest path point and blended into a
     blurred version of itself away from the road (KITTI replay). Returns the grid, the distance
     of every node to the road centre line (m) and the arc length of the nearest path point.
+    ``field_arcs``: arc-length intervals (m) of open fields, where bumps and mounds are flattened
+    (20 m ramps at the ends; :mod:`.degenerate`).
     """
     lo = path_xy.min(0) - margin
     hi = path_xy.max(0) + margin
@@ -142,6 +144,12 @@ def build_grid(rng: np.random.Generator, path_xy: np.ndarray, path_ground_z: np.
     bumps = (0.12 * _noise(rng, (ny, nx), 3.0 / cell) + 0.03 * _noise(rng, (ny, nx), 0.8 / cell)) * off_road
     mounds = rng.uniform(0.3, 0.9) * _noise(rng, (ny, nx), 12.0 / cell) * far
     rough = 0.01 * _noise(rng, (ny, nx), 1.5 / cell)
+    if field_arcs:
+        flat = np.zeros((ny, nx))
+        for a, b in field_arcs:
+            flat = np.maximum(flat, _smoothstep((arc - a + 20.0) / 20.0) * _smoothstep((b + 20.0 - arc) / 20.0))
+        bumps = bumps * (1.0 - flat)
+        mounds = mounds * (1.0 - flat)
     height = base + kerb + bumps + mounds + rough
 
     material = np.full((ny, nx), MAT_GRASS, np.uint8)

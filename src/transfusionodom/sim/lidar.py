@@ -1,7 +1,9 @@
 """Spinning LiDAR models (HDL-64E-like, VLP-16-like) and one scan of the world.
 
-A scan is a snapshot at the scan time (no motion distortion): every ray leaves the sensor's
-pose at that instant. Points are returned in the sensor (Velodyne) frame, x forward, y left,
+By default a scan is a snapshot at the scan time (no motion distortion): every ray leaves the
+sensor's pose at that instant. Given one pose per column (:func:`.realism.column_poses`), each
+column's rays leave the pose of its own firing time and its points stay in that sensor frame
+(a rotating sweep stored without deskewing, as KITTI raw). Points are returned in the sensor (Velodyne) frame, x forward, y left,
 z up, ordered ring by ring from the top beam down, each ring sweeping clockwise from behind
 the vehicle (azimuth +180 deg down to -180 deg), as float32 x, y, z, reflectance (0..1).
 """
@@ -15,6 +17,7 @@ import numpy as np
 from transfusionodom.errors import UserError
 
 from transfusionodom.sim.raycast import cast_rays
+from transfusionodom.sim.realism import extra_losses
 
 
 @dataclass(frozen=True)
@@ -59,8 +62,8 @@ PRESETS = {
 }
 
 
-def lidar_model(name: str, columns: int | None = None) -> LidarModel:
-    """A preset by name (``hdl64`` | ``vlp16``), optionally with another column count."""
+def lidar_model(name: str, columns: int | None = None, elevation_deg: tuple[float, ...] | None = None) -> LidarModel:
+    """A preset by name (``hdl64`` | ``vlp16``), optionally with another column count or beam table."""
     if name not in PRESETS:
         raise UserError(f"unknown LiDAR model {name!r} (choose from {', '.join(PRESETS)})")
     m = PRESETS[name]
@@ -68,6 +71,8 @@ def lidar_model(name: str, columns: int | None = None) -> LidarModel:
         if columns < 8:
             raise UserError(f"--columns {columns} is too small (>= 8)")
         m = LidarModel(**{**asdict(m), "columns": int(columns)})
+    if elevation_deg is not None:
+        m = LidarModel(**{**asdict(m), "elevation_deg": tuple(float(e) for e in elevation_deg)})
     return m
 
 
@@ -78,11 +83,22 @@ class Lidar:
         self.model = model
         self.dirs = model.directions()            # (R, 3) sensor frame
 
-    def scan(self, world, T_world_sensor: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """(N, 4) float32 points x, y, z, reflectance in the sensor frame."""
+    def scan(self, world, T_world_sensor: np.ndarray, rng: np.random.Generator, losses: bool = False) -> np.ndarray:
+        """(N, 4) float32 points x, y, z, reflectance in the sensor frame.
+
+        ``T_world_sensor`` is one pose (4, 4) or one per column (C, 4, 4) (a rotating sweep).
+        ``losses``: also lose returns to glass and range (:func:`.realism.extra_losses`; one more draw per ray).
+        """
         m = self.model
-        dirs_world = self.dirs @ T_world_sensor[:3, :3].T
-        hit = cast_rays(world, T_world_sensor[:3, 3], dirs_world, m.max_range)
+        T = np.asarray(T_world_sensor, np.float64)
+        if T.ndim == 2:
+            dirs_world = self.dirs @ T[:3, :3].T
+            origin = T[:3, 3]
+        else:   # rays ring-major: ray b * C + c belongs to column c
+            d = self.dirs.reshape(m.beams, m.columns, 3)
+            dirs_world = np.einsum("cij,bcj->bci", T[:, :3, :3], d).reshape(-1, 3)
+            origin = np.broadcast_to(T[None, :, :3, 3], (m.beams, m.columns, 3)).reshape(-1, 3)
+        hit = cast_rays(world, origin, dirs_world, m.max_range)
         n = len(self.dirs)
         # the same number of draws every scan keeps the random stream aligned
         u = rng.random(n)
@@ -93,6 +109,8 @@ class Lidar:
         alb = hit["albedo"]
         p_drop = m.dropout + m.grazing_dropout * (1 - cosi) ** 6 + m.dark_dropout * (alb < 0.08)
         keep = np.isfinite(t) & (t > m.min_range) & (u >= p_drop)
+        if losses:
+            keep &= ~extra_losses(t, alb, cosi, rng.random(n), m.max_range)
         r = t[keep] + m.range_noise * e_r[keep]
         pts = np.empty((int(keep.sum()), 4), np.float32)
         pts[:, :3] = self.dirs[keep] * r[:, None]

@@ -35,8 +35,12 @@ N_BINS = 720
 
 
 @nb.njit(cache=True)
-def _bins(prims, ox, oy, max_range, nbins):
-    """CSR lists (start (nbins+1,), items) of the primitives whose footprint may meet each azimuth bin."""
+def _bins(prims, ox, oy, max_range, nbins, pad):
+    """CSR lists (start (nbins+1,), items) of the primitives whose footprint may meet each azimuth bin.
+
+    ``pad`` (m) widens every footprint's bounding circle: a ray that leaves from within ``pad`` of
+    (ox, oy) in xy then still finds every primitive it can meet in the bin of its direction.
+    """
     n = prims.shape[0]
     lo = np.zeros(n, np.int64)
     hi = np.full(n, -1, np.int64)
@@ -44,7 +48,7 @@ def _bins(prims, ox, oy, max_range, nbins):
     for i in range(n):
         dx = prims[i, 1] - ox
         dy = prims[i, 2] - oy
-        r = prims[i, 11]
+        r = prims[i, 11] + pad
         d = math.sqrt(dx * dx + dy * dy)
         if d - r > max_range:
             continue
@@ -201,11 +205,13 @@ def _ground(ox, oy, oz, dx, dy, dz, tmax, h, gx0, gy0, cell, bmax, blip, bsize):
 
 
 @nb.njit(parallel=True, cache=True)
-def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy0, cell, bmax, blip, bsize,
+def _cast_kernel(origins, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy0, cell, bmax, blip, bsize,
                  max_range, out_t, out_n, out_alb, out_kind, out_idx):
-    ox, oy, oz = origin[0], origin[1], origin[2]
     two_pi = 2.0 * math.pi
+    stride = 1 if origins.shape[0] > 1 else 0
     for i in nb.prange(dirs.shape[0]):
+        o = i * stride
+        ox, oy, oz = origins[o, 0], origins[o, 1], origins[o, 2]
         dx, dy, dz = dirs[i, 0], dirs[i, 1], dirs[i, 2]
         b = int(math.floor((math.atan2(dy, dx) + math.pi) / two_pi * nbins))
         if b < 0:
@@ -272,22 +278,34 @@ def _cast_kernel(origin, dirs, prims, start, items, nbins, hgrid, rgrid, gx0, gy
 
 
 def cast_rays(world, origin: np.ndarray, dirs: np.ndarray, max_range: float) -> dict[str, np.ndarray]:
-    """Cast rays from one ``origin`` (3,) along unit ``dirs`` (N, 3), both in the world frame.
+    """Cast rays from ``origin`` along unit ``dirs`` (N, 3), both in the world frame.
+
+    ``origin`` is one point (3,) for every ray, or one per ray (N, 3) (a rotating sweep: each
+    column leaves from the sensor's position at its own time). Per-ray origins are binned around
+    their mean with every footprint widened by their largest xy distance from it, so the result
+    is exact either way.
 
     Returns ``t`` (N,) distance in metres (inf: no hit within ``max_range``), ``normal`` (N, 3)
     world-frame surface normal, ``albedo`` (N,) bare reflectance 0..1, ``kind`` (N,) int8
     (KIND_*), ``index`` (N,) primitive row (-1 for ground and misses).
     """
-    origin = np.ascontiguousarray(origin, dtype=np.float64)
+    origins = np.ascontiguousarray(np.atleast_2d(origin), dtype=np.float64)
     dirs = np.ascontiguousarray(dirs, dtype=np.float64)
     n = dirs.shape[0]
-    start, items = _bins(world.prims, origin[0], origin[1], float(max_range), N_BINS)
+    if origins.shape[0] not in (1, n) or origins.shape[1] != 3:
+        raise ValueError(f"cast_rays: origin must be (3,) or ({n}, 3), got {np.shape(origin)}")
+    if origins.shape[0] > 1:
+        c = origins.mean(axis=0)
+        pad = float(np.sqrt(np.max(np.sum((origins[:, :2] - c[:2]) ** 2, axis=1)))) + 1e-6
+    else:
+        c, pad = origins[0], 0.0
+    start, items = _bins(world.prims, c[0], c[1], float(max_range), N_BINS, pad)
     out_t = np.empty(n)
     out_n = np.empty((n, 3))
     out_alb = np.empty(n)
     out_kind = np.empty(n, np.int8)
     out_idx = np.empty(n, np.int64)
     g = world.grid
-    _cast_kernel(origin, dirs, world.prims, start, items, N_BINS, g.height, g.albedo, g.x0, g.y0, g.cell,
+    _cast_kernel(origins, dirs, world.prims, start, items, N_BINS, g.height, g.albedo, g.x0, g.y0, g.cell,
                  g.block_max, g.block_slope, g.block, float(max_range), out_t, out_n, out_alb, out_kind, out_idx)
     return {"t": out_t, "normal": out_n, "albedo": out_alb, "kind": out_kind, "index": out_idx}

@@ -4,7 +4,9 @@ Public API::
 
     simulate(out, seqs=("00",), frames=300, seed=0, preset="town", lidar="hdl64", camera=False, ...)
     ground_truth(seq, frames, seed, preset="town", ...) -> Scenario      # for tests and checks
-    bench_simulator(scans=20) -> dict                                   # scans/s, for `tfodom bench`
+
+``realism`` (:class:`.realism.Realism`, every effect off by default) adds the rotating sweep,
+KITTI-like IMUs, degenerate stretches, KITTI's beam table and lost returns.
 
 Every random choice comes from ``numpy.random.SeedSequence([seed, crc32(seq)])``, so the same
 seed gives byte-identical output whatever the number of workers, and sequences differ.
@@ -35,6 +37,8 @@ from transfusionodom.io.writers import GazeboSequenceWriter, KittiSequenceWriter
 from transfusionodom.sim.camera import Camera, CameraModel
 from transfusionodom.sim.imu import ImuNoise, imu_times, simulate_imu
 from transfusionodom.sim.lidar import Lidar, LidarModel, lidar_model
+from transfusionodom.sim.realism import (HDL64_KITTI_EL, Realism, column_poses, imu_extrinsic, imu_noise,
+                                         simulate_imu_realistic, sweep_bounds, sync_times)
 from transfusionodom.sim.trajectory import Trajectory, replay_trajectory, town_trajectory
 from transfusionodom.sim.ground import SmoothTerrain
 from transfusionodom.sim.world import SENSOR_HEIGHT, World, build_world
@@ -69,6 +73,7 @@ class Scenario:
     Tr: np.ndarray                # (4, 4) Velodyne -> cam0
     real_imu: np.ndarray | None = None   # (K, 7) rows from a real KITTI .mat (kitti-replay --real-imu)
     info: dict = field(default_factory=dict)
+    realism: Realism = field(default_factory=Realism)
 
     def poses(self) -> np.ndarray:
         """(N, 4, 4) GT poses of the LiDAR frame relative to frame 0 (the KITTI convention)."""
@@ -78,12 +83,27 @@ class Scenario:
     def imu(self, noise: ImuNoise | None, rng: np.random.Generator) -> np.ndarray:
         if self.real_imu is not None:
             return self.real_imu
-        return simulate_imu(self.trajectory, self.imu_times, noise, rng)
+        r = self.realism
+        if r.imu_rate == 100 and r.imu_latency == 0.0 and not r.imu_extrinsic:
+            return simulate_imu(self.trajectory, self.imu_times, noise, rng)
+        return simulate_imu_realistic(self.trajectory, self.imu_times, noise, rng, r.imu_latency, r.imu_extrinsic)
+
+    def scan_pose(self, i: int, columns: int) -> np.ndarray:
+        """The LiDAR pose of scan i: (4, 4), or (columns, 4, 4) one per column with the sweep on."""
+        if self.realism.sweep:
+            return column_poses(self.trajectory, float(self.times[i]), columns, SCAN_PERIOD)
+        return self.trajectory.pose(self.times[i])[0]
 
 
 def _seeds(seed: int, seq: str) -> list[np.random.SeedSequence]:
     """world, trajectory, clocks, imu, lidar."""
     return np.random.SeedSequence([int(seed), zlib.crc32(seq.encode())]).spawn(5)
+
+
+def _realism_rngs(seed: int, seq: str) -> list[np.random.Generator]:
+    """degenerate stretches, 10 Hz IMU clock: a sixth child, so the other five streams are unchanged."""
+    s = np.random.SeedSequence([int(seed), zlib.crc32(seq.encode())]).spawn(6)[5]
+    return [np.random.default_rng(c) for c in s.spawn(2)]
 
 
 def _replay_poses(kitti_root: Path, seq: str) -> np.ndarray:
@@ -107,21 +127,24 @@ def _load_real_imu(kitti_root: Path, seq: str, frames: int, times: np.ndarray) -
 
 
 def ground_truth(seq: str, frames: int, seed: int = 0, preset: str = "town", real_imu: bool = False,
-                 kitti_root: str | Path | None = None) -> Scenario:
+                 kitti_root: str | Path | None = None, realism: Realism | None = None) -> Scenario:
     """The scenario of one sequence: world, analytic trajectory, scan and IMU clocks."""
+    realism = realism or Realism()
     if preset not in PRESETS:
         raise UserError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     if frames < 2:
         raise UserError(f"--frames {frames}: a sequence needs at least 2 frames")
     s_world, s_traj, s_clock, _, _ = _seeds(seed, seq)
     r_world, r_traj, r_clock = (np.random.default_rng(s) for s in (s_world, s_traj, s_clock))
+    r_deg, r_sync = _realism_rngs(seed, seq)
+    r_deg = r_deg if realism.degenerate else None
     info: dict = {}
     if preset == "town":
         times = np.arange(frames) * SCAN_PERIOD
         times[1:] += r_clock.uniform(-SCAN_JITTER, SCAN_JITTER, frames - 1)
         terrain = SmoothTerrain.random(r_traj)
         traj, path = town_trajectory(r_traj, float(times[-1]), terrain, SENSOR_HEIGHT)
-        world = build_world(r_world, path, terrain=terrain)
+        world = build_world(r_world, path, terrain=terrain, degenerate_rng=r_deg)
         Tr = kitti_tr(TOWN_TR_SEQ)
         info["tr"] = f"kitti_tr('{TOWN_TR_SEQ}')"
     else:
@@ -142,11 +165,13 @@ def ground_truth(seq: str, frames: int, seed: int = 0, preset: str = "town", rea
         times = np.arange(frames) * SCAN_PERIOD
         tp = np.arange(traj.t_min, traj.t_max, 0.1)
         p = traj.position(tp)
-        world = build_world(r_world, p[:, :2], path_ground_z=p[:, 2] - SENSOR_HEIGHT)
+        world = build_world(r_world, p[:, :2], path_ground_z=p[:, 2] - SENSOR_HEIGHT, degenerate_rng=r_deg)
         info["tr"] = f"kitti_tr('{seq}')"
         info["source_poses"] = str(root / "poses" / f"{seq}.txt")
     it = imu_times(r_clock, times[0] - IMU_MARGIN, times[-1] + IMU_MARGIN)
-    sc = Scenario(seq, preset, world, traj, times, it, Tr, info=info)
+    if realism.imu_rate == 10:
+        it = sync_times(r_sync, times)
+    sc = Scenario(seq, preset, world, traj, times, it, Tr, info=info, realism=realism)
     if real_imu:
         if preset != "kitti-replay":
             raise UserError("--real-imu needs --preset kitti-replay")
@@ -172,11 +197,12 @@ class Job:
     imu_noise: ImuNoise | None
     real_imu: bool
     kitti_root: str | None
+    realism: Realism = field(default_factory=Realism)
 
 
 def run_sequence(job: Job, progress=None) -> dict:
     """Simulate and write one sequence into ``job.root``; returns its poses and statistics."""
-    sc = ground_truth(job.seq, job.frames, job.seed, job.preset, job.real_imu, job.kitti_root)
+    sc = ground_truth(job.seq, job.frames, job.seed, job.preset, job.real_imu, job.kitti_root, job.realism)
     _, _, _, s_imu, s_lidar = _seeds(job.seed, job.seq)
     lidar = Lidar(job.lidar)
     cam = Camera(job.camera, sc.Tr) if job.camera is not None else None
@@ -185,7 +211,8 @@ def run_sequence(job: Job, progress=None) -> dict:
     writer = writer_cls(Path(job.root), job.seq, cam is not None)
     n_points = []
     for i, (rng_seed, T) in enumerate(zip(s_lidar.spawn(job.frames), T_world)):
-        pts = lidar.scan(sc.world, T, np.random.default_rng(rng_seed))
+        T_scan = sc.scan_pose(i, job.lidar.columns) if job.realism.sweep else T
+        pts = lidar.scan(sc.world, T_scan, np.random.default_rng(rng_seed), losses=job.realism.losses)
         rgb = depth = None
         if cam is not None:
             rgb, depth = cam.render(sc.world, T)
@@ -195,11 +222,16 @@ def run_sequence(job: Job, progress=None) -> dict:
             progress(1)
     imu = sc.imu(job.imu_noise, np.random.default_rng(s_imu))
     if job.layout == "kitti":
-        writer.finish(sc.times, sc.Tr, job.camera.P if job.camera is not None else None, sc.trajectory, imu)
+        writer.finish(sc.times, sc.Tr, job.camera.P if job.camera is not None else None, sc.trajectory, imu,
+                      sweep=sweep_bounds(sc.times, SCAN_PERIOD) if job.realism.sweep else None,
+                      imu_to_velo=imu_extrinsic(True) if job.realism.imu_extrinsic else None)
     else:
         sensors = {"lidar": job.lidar.to_dict(), "T_lidar_camera": np.linalg.inv(sc.Tr).tolist(),
                    "camera": job.camera.to_dict() if job.camera is not None else None,
                    "imu_frame": "lidar", "gravity": [0.0, 0.0, -9.81]}
+        if not job.realism.is_default():
+            sensors["realism"] = job.realism.to_dict()
+            sensors["imu_frame"] = "kitti imu (calib_imu_to_velo)" if job.realism.imu_extrinsic else "lidar"
         writer.finish(sc.times, T_world, imu, sensors)
     counts = np.histogram(np.diff(np.searchsorted(imu[:, 0], sc.times, side="left")), bins=[0, 10, 11, 12, 13, 14, 10**6])[0]
     return {"seq": job.seq, "poses_velo": sc.poses(), "Tr": sc.Tr,
@@ -241,12 +273,14 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
              lidar: str | None = None, camera: bool = False, workers: int = 1, overwrite: bool = False,
              layout: str = "kitti", real_imu: bool = False, imu_noise: float = 1.0, columns: int | None = None,
              image_size: tuple[int, int] = (96, 320), kitti_root: str | Path | None = None,
-             progress: bool = False) -> dict:
+             progress: bool = False, realism: Realism | dict | None = None) -> dict:
     """Write a dataset to ``out`` (atomically) and return the content of its dataset.json.
 
     ``imu_noise`` scales every IMU noise level (0: noiseless). ``lidar`` defaults to hdl64 for
-    the KITTI layout and vlp16 for the Gazebo one. See docs/simulator.md.
+    the KITTI layout and vlp16 for the Gazebo one. ``realism``: :class:`.realism.Realism` (or its
+    dict), every effect off by default. See docs/simulator.md.
     """
+    realism = realism if isinstance(realism, Realism) else Realism.from_dict(realism)
     out = Path(out)
     seqs = [str(s) for s in seqs]
     if preset not in PRESETS:
@@ -264,7 +298,13 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
         raise UserError(f"--imu-noise {imu_noise} must be >= 0")
     if real_imu and preset != "kitti-replay":
         raise UserError("--real-imu needs --preset kitti-replay")
-    model = lidar_model(lidar or ("hdl64" if layout == "kitti" else "vlp16"), columns)
+    name = lidar or ("hdl64" if layout == "kitti" else "vlp16")
+    if realism.beams == "kitti" and name != "hdl64":
+        raise UserError(f"--beams kitti is the HDL-64E's table (got --lidar {name})")
+    model = lidar_model(name, columns, HDL64_KITTI_EL if realism.beams == "kitti" else None)
+    if real_imu and not realism.is_default() and (realism.imu_rate, realism.imu_latency, realism.imu_extrinsic,
+                                                  realism.imu_profile) != (100, 0.0, False, "sim"):
+        raise UserError("--real-imu writes the real IMU: it takes none of the --imu-* realism options")
     cam = CameraModel(*image_size) if camera else None
     kroot = Path(kitti_root) if kitti_root is not None else default_kitti_root()
     if preset == "kitti-replay":
@@ -279,17 +319,25 @@ def simulate(out: str | Path, seqs=("00",), frames: int = 300, seed: int = 0, pr
     with folder_lock(out, "dataset folder"):   # one writer; SIGTERM stops the workers, the folder is removed
         _check_out(out, overwrite)
         return _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise,
-                                kroot, progress)
+                                kroot, progress, realism)
 
 
-def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise, kroot,
-                     progress) -> dict:
-    noise = ImuNoise().scaled(imu_noise) if imu_noise > 0 else None
+def _simulate_locked(out, seqs, frames, seed, preset, model, cam, workers, layout, real_imu, imu_noise_scale, kroot,
+                     progress, realism) -> dict:
+    noise = imu_noise(realism.imu_profile, imu_noise_scale)
     t0 = time.perf_counter()
     with atomic_dir(out, overwrite=True) as tmp:
-        jobs = [Job(str(tmp), s, frames, seed, preset, model, cam, layout, noise, real_imu, str(kroot)) for s in seqs]
+        jobs = [Job(str(tmp), s, frames, seed, preset, model, cam, layout, noise, real_imu, str(kroot), realism)
+                for s in seqs]
         results = _run_jobs(jobs, workers, progress)
         meta = _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results)
+        if not realism.is_default():
+            meta["realism"] = realism.to_dict()
+            meta["imu"]["rate_hz"] = realism.imu_rate
+            if realism.imu_rate == 10:
+                meta["imu"]["clock"] = "10 Hz (KITTI sync): one sample within +-2 ms of each scan"
+            if realism.imu_extrinsic:
+                meta["imu"]["frame"] = "KITTI IMU (calib_imu_to_velo.txt in each raw drive)"
         if layout == "kitti":
             from transfusionodom.geometry import cam_from_velo   # torch: only where needed
 
@@ -348,22 +396,3 @@ def _metadata(seed, preset, layout, frames, model, cam, noise, real_imu, results
         "frames_convention": {"poses": "poses/NN.txt: cam0, T_cam = Tr @ T_velo @ inv(Tr)",
                               "world": "x east, y north, z up; OXTS lat/lon by KITTI's Mercator"},
     }
-
-
-# ----------------------------------------------------------------------------- benchmark
-
-
-def bench_simulator(scans: int = 20, lidar: str = "hdl64", seed: int = 0) -> dict:
-    """Scans per second of the LiDAR simulation (ray casting + noise, no disk), after warm-up."""
-    sc = ground_truth("00", scans + 1, seed)
-    lid = Lidar(lidar_model(lidar))
-    T = sc.trajectory.pose(sc.times)
-    rng = np.random.default_rng(0)
-    lid.scan(sc.world, T[0], rng)  # compile / load the numba cache
-    t0 = time.perf_counter()
-    n = 0
-    for Ti in T[1:]:
-        n += len(lid.scan(sc.world, Ti, rng))
-    dt = time.perf_counter() - t0
-    return {"scans_per_s": scans / dt, "points_per_scan": n / scans, "lidar": lidar,
-            "rays_per_scan": len(lid.dirs), "threads": numba.get_num_threads()}

@@ -12,10 +12,11 @@ Different seeds give different terrain, stretch sequences, sizes and placements.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from transfusionodom.sim.degenerate import apply as apply_stretches, field_arcs, plan_stretches
 from transfusionodom.sim.ground import Grid, SmoothTerrain, bilinear, build_grid
 from transfusionodom.sim.raycast import KIND_BOX, KIND_CYLINDER, KIND_SPHERE
 
@@ -29,13 +30,17 @@ class World:
     colors: np.ndarray       # (P, 3) float64 RGB 0..1 for the camera
     labels: list[str]        # (P,) "building" | "wall" | "car" | "pole" | "trunk" | "crown"
     road_half_width: float
+    stretches: list = field(default_factory=list)   # (kind, start, end) degenerate stretches, arc length m
 
     def summary(self) -> dict:
         kinds, counts = np.unique(np.asarray(self.labels), return_counts=True) if self.labels else ([], [])
         g = self.grid
-        return {"objects": {str(k): int(c) for k, c in zip(kinds, counts)},
-                "grid_cells": [int(g.height.shape[0]), int(g.height.shape[1])], "cell_m": g.cell,
-                "road_half_width_m": round(self.road_half_width, 3)}
+        out = {"objects": {str(k): int(c) for k, c in zip(kinds, counts)},
+               "grid_cells": [int(g.height.shape[0]), int(g.height.shape[1])], "cell_m": g.cell,
+               "road_half_width_m": round(self.road_half_width, 3)}
+        if self.stretches:
+            out["degenerate_stretches"] = [[k, round(a, 1), round(b, 1)] for k, a, b in self.stretches]
+        return out
 
 
 # --------------------------------------------------------------------------- objects
@@ -212,8 +217,11 @@ def place_objects(rng: np.random.Generator, grid: Grid, dist: np.ndarray, path_x
 
 def build_world(rng: np.random.Generator, path_xy: np.ndarray, path_ground_z: np.ndarray | None = None,
                 terrain: SmoothTerrain | None = None, margin: float = 130.0,
-                road_half_width: float | None = None) -> World:
-    """A world around ``path_xy`` (M, 2), the driven road's centre line."""
+                road_half_width: float | None = None, degenerate_rng: np.random.Generator | None = None) -> World:
+    """A world around ``path_xy`` (M, 2), the driven road's centre line.
+
+    With ``degenerate_rng`` the road runs through tunnels, walls and open fields (:mod:`.degenerate`).
+    """
     cols = np.asarray(path_xy, np.float64)
     if path_ground_z is not None:
         cols = np.c_[cols, np.asarray(path_ground_z, np.float64)]
@@ -221,9 +229,15 @@ def build_world(rng: np.random.Generator, path_xy: np.ndarray, path_ground_z: np
     path_xy = cols[:, :2]
     path_ground_z = cols[:, 2] if path_ground_z is not None else None
     hw = float(road_half_width if road_half_width is not None else rng.uniform(3.8, 5.5))
-    grid, dist, _ = build_grid(rng, path_xy, path_ground_z, terrain, margin, hw)
+    stretches = []
+    if degenerate_rng is not None:
+        total = float(np.sum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1)))
+        stretches = plan_stretches(degenerate_rng, total)
+    grid, dist, arc = build_grid(rng, path_xy, path_ground_z, terrain, margin, hw,
+                                 field_arcs=field_arcs(stretches))
     prims, colors, labels = place_objects(rng, grid, dist, path_xy, hw)
-    return World(grid, prims, colors, labels, hw)
+    prims, colors, labels = apply_stretches(stretches, grid, dist, arc, path_xy, hw, prims, colors, labels)
+    return World(grid, prims, colors, labels, hw, stretches)
 
 
 def _resample(cols: np.ndarray, step: float) -> np.ndarray:

@@ -82,6 +82,21 @@ def check_same_config(ckpt_cfg: dict, cfg: dict, path: object) -> None:
         raise UserError(f"checkpoint was trained with another config; differing keys: {shown}{more}", path)
 
 
+def check_same_model(ckpt_cfg: dict, cfg: dict, path: object) -> None:
+    """``tfodom train --init``: refuse (UserError, one line) a checkpoint whose network differs from
+    ``cfg``'s (a ``model.*`` key); data, training and calibration keys may differ."""
+    fa, fb = flatten(ckpt_cfg), flatten(cfg)
+    defaults = flatten(config_mod.to_dict(Config()))
+    diff = [k for k in sorted(set(fa) | set(fb)) if k.startswith("model.")
+            and fa.get(k, defaults.get(k)) != fb.get(k, defaults.get(k))]
+    if diff:
+        shown = "; ".join(f"{k}: checkpoint {fa.get(k, defaults.get(k))!r} vs config {fb.get(k, defaults.get(k))!r}"
+                          for k in diff[:4])
+        more = f" (+{len(diff) - 4} more)" if len(diff) > 4 else ""
+        raise UserError(f"--init checkpoint has another network than the config ({shown}{more}); start from a "
+                        "config with its model keys, e.g. --config RUN_DIR/config.yaml", path)
+
+
 DIGEST_KEY = "weights_sha256"
 
 
@@ -203,7 +218,7 @@ class LastCheckpoint(Callback):
         self._pending = False
 
     def _save(self, trainer) -> None:
-        trainer.save_checkpoint(str(self.path))
+        trainer.save_checkpoint(str(self.path), weights_only=False)   # full state: --resume continues from it
         self._saved_step, self._pending = trainer.global_step, False
 
     @staticmethod

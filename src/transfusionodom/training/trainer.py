@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
@@ -29,7 +30,8 @@ from transfusionodom.precision import announce, training_precision
 from transfusionodom.training.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
                                                   newest_checkpoint, read_checkpoint, remove_partial_writes)
 from transfusionodom.training.loss import NonFiniteLossError
-from transfusionodom.training.module import OdometryModule, start_head_at_prior
+from transfusionodom.training.module import OdometryModule, fit_prior_gain, start_head_at_prior
+from transfusionodom.training.progress import ValidationLines, quiet_third_party
 
 # (cfg, run_dir, data module, trainer) -> anything: run by fit at the end of training
 AfterFit = Callable[[Config, Path, L.LightningDataModule, L.Trainer], Any]
@@ -49,6 +51,7 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
     after every validation (:class:`~transfusionodom.training.checkpoints.LastCheckpoint`),
     ``run_dir/checkpoints/best.ckpt`` (lowest ``val/t_rel``), ``run_dir/tensorboard/``.
     """
+    quiet_third_party()
     t = cfg.trainer
     run_dir = Path(run_dir)
     ckpt_dir = run_dir / "checkpoints"
@@ -89,6 +92,7 @@ def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback
 def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stats: Optional[dict] = None,
         resume: bool = False, callbacks: Iterable[Callback] = (), logger: bool = True,
         log: Optional[Callable[[str], None]] = None, after_fit: Optional[AfterFit] = None,
+        init: Optional[tuple[dict, Path]] = None, refit_prior_gains: bool = True,
         **trainer_overrides) -> tuple[OdometryModule, L.Trainer]:
     """Train ``cfg`` on ``data`` into ``run_dir`` (resolved config, stats, logs, checkpoints).
 
@@ -98,13 +102,17 @@ def fit(cfg: Config, run_dir: str | Path, data: L.LightningDataModule, norm_stat
     the per-device batch and the learning rate. ``after_fit(cfg, run_dir, data, trainer)``: run in every
     training process once training has ended (e.g.
     :func:`transfusionodom.inference.calibrate.calibrate_after_fit`, the sigma calibration of
-    ``tfodom train``); None: nothing."""
+    ``tfodom train``); None: nothing. ``init = (state_dict, path)``: a new run starts from these weights
+    (``tfodom train --init``; the caller checks the network with
+    :func:`~transfusionodom.training.checkpoints.check_same_model`) instead of the data's prior, and the
+    priors' gains are refitted on ``data``'s training split unless ``refit_prior_gains`` is False."""
     run_dir = Path(run_dir)
     if not _launched_worker():   # the processes DDP starts share the first one's lock
         with folder_lock(run_dir, "run directory"):
             return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, after_fit, log,
-                               trainer_overrides)
-    return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides)
+                               trainer_overrides, init, refit_prior_gains)
+    return _fit_locked(cfg, run_dir, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides,
+                       init, refit_prior_gains)
 
 
 def _launched_worker() -> bool:
@@ -112,7 +120,8 @@ def _launched_worker() -> bool:
     return any(os.environ.get(k, "0") not in ("", "0") for k in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID"))
 
 
-def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides):
+def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger, after_fit, log, trainer_overrides,
+                init=None, refit_prior_gains=True):
     remove_partial_writes(run_dir / "checkpoints")   # temporary files of a writer killed mid-write
     ckpt_path = None
     if resume:
@@ -127,9 +136,17 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
     if resume:
         load_weights(module, ckpt["state_dict"], ckpt_path)   # refuse weights that do not fit before Lightning
         del ckpt
+    elif init is not None:
+        load_weights(module, init[0], init[1])
+        line = start_from_weights(module, getattr(data, "train", None), refit_prior_gains)
+        if log is not None and line:
+            log(f"--init {init[1]}: {line}")
     else:
         start_head_at_prior(module, getattr(data, "train", None))
     has_pairs = getattr(data, "val_pairs", None) is not None and trainer_overrides.get("limit_val_batches") != 0
+    if log is not None:   # a line per validation; the progress bar only on a terminal (a log file gets the lines)
+        callbacks = [*callbacks, ValidationLines(log, cfg.trainer.max_time)]
+        trainer_overrides.setdefault("enable_progress_bar", sys.stdout.isatty())
     trainer = build_trainer(cfg, run_dir, callbacks, logger, validate_trajectory=has_pairs, **trainer_overrides)
     per_device = per_device_batch(int(cfg.optim.batch_size), trainer.world_size)
     if log is not None and trainer.is_global_zero:
@@ -151,6 +168,22 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
     if after_fit is not None:
         after_fit(cfg, run_dir, data, trainer)
     return module, trainer
+
+
+def start_from_weights(module: OdometryModule, train, refit_prior_gains: bool = True) -> str:
+    """After loading a checkpoint's weights into a new run: refit the priors' gains on ``train`` (the
+    decoders' correction scale is kept, the decoders were trained with it); returns a line saying what."""
+    head = module.model.head
+    if not getattr(head, "prior", False):
+        return "weights loaded (the model has no prior)"
+    before = [round(float(v), 3) for v in head.prior_gain]
+    if not refit_prior_gains or train is None or not len(train):
+        return f"weights loaded, prior gains kept {before}"
+    keep = head.correction_scale.clone()
+    fit_prior_gain(module, train)
+    head.correction_scale.copy_(keep)
+    return f"weights loaded, prior gains refitted on the new training data: {before} -> " \
+           f"{[round(float(v), 3) for v in head.prior_gain]}"
 
 
 # what a fresh start writes into a run directory before its first checkpoint

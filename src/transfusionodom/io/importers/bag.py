@@ -147,6 +147,42 @@ def _connections(reader, bag: Path, topics: dict[str, str]) -> dict[str, list]:
     return out
 
 
+_ROLE_TYPES = {"lidar": ("PointCloud2", "--lidar-topic"), "imu": ("Imu", "--imu-topic"),
+               "rgb": ("Image", "--rgb-topic"), "depth": ("Image", "--depth-topic"), "tf": ("TFMessage", "--gt-tf")}
+
+
+def _check_types(conns: dict[str, list]) -> None:
+    """Refuse a topic of the wrong message type for its role (a cloud topic given as --imu-topic)."""
+    for role, (kind, flag) in _ROLE_TYPES.items():
+        for c in conns.get(role, []):
+            if c.msgtype.rsplit("/", 1)[-1] != kind:
+                raise UserError(f"{flag} {c.topic} is {c.msgtype}, it needs sensor_msgs/{kind}"
+                                if kind != "TFMessage" else f"{c.topic} is {c.msgtype}, --gt-tf needs tf2_msgs/TFMessage")
+
+
+def _finite_imu(imu_ns: np.ndarray, imu: np.ndarray, rpy: np.ndarray, topic: str, notes: list[str]):
+    """Drop the IMU messages with a non-finite value (they become IMU holes of the sequence), said in a note."""
+    ok = np.isfinite(imu).all(axis=1)
+    if ok.all():
+        return imu_ns, imu, rpy
+    first = int(np.nonzero(~ok)[0][0])
+    notes.append(f"topic {topic}: {int((~ok).sum())} IMU messages with a NaN or inf value dropped (first: message "
+                 f"{first + 1}): gaps in the IMU stream, interpolated when shorter than 0.1 s, else IMU holes")
+    if ok.sum() < 2:
+        raise UserError(f"topic {topic}: fewer than 2 IMU messages with finite values")
+    return imu_ns[ok], imu[ok], rpy[ok]
+
+
+def _finite_gt(rows: list, topic: str) -> None:
+    """Refuse a ground-truth message with a non-finite position or orientation, naming it."""
+    a = np.array([r[1] for r in rows], dtype=np.float64)
+    for cols, what in ((slice(0, 3), "position"), (slice(3, 7), "orientation")):
+        bad = np.nonzero(~np.isfinite(a[:, cols]).all(axis=1))[0]
+        if bad.size:
+            raise UserError(f"topic {topic}: ground-truth message {int(bad[0]) + 1} (stamp {rows[bad[0]][0] / 1e9:.6f} s) "
+                            f"has a non-finite {what} {np.round(a[bad[0], cols], 6).tolist()}")
+
+
 def read_bag(bag: Path, topics: BagTopics, scan_dir: Path, progress: bool = True) -> dict:
     """One pass over the bag: scans written to ``scan_dir/<k>.bin``; stamps, IMU, GT and images in memory."""
     from rosbags.highlevel import AnyReader, AnyReaderError
@@ -168,9 +204,11 @@ def read_bag(bag: Path, topics: BagTopics, scan_dir: Path, progress: bool = True
         reader = AnyReader([bag], default_typestore=get_typestore(Stores.LATEST))
         reader.open()
     except (AnyReaderError, OSError, ValueError) as exc:
-        raise UserError(f"not a readable ROS bag ({exc})", bag) from None
+        why = " ".join(" ".join(str(exc).split()).split())[:160]
+        raise UserError(f"not a readable ROS bag ({why})", bag) from None
     try:
         conns = _connections(reader, bag, roles)
+        _check_types(conns)
         role_of = {id(c): r for r, cs in conns.items() for c in cs}
         for role in ("gt",):
             for c in conns.get(role, []):
@@ -210,6 +248,7 @@ def read_bag(bag: Path, topics: BagTopics, scan_dir: Path, progress: bool = True
             raise UserError(f"no ground truth found ({'/tf ' + parent + ' -> ' + child if parent else topics.gt})",
                             bag)
         got["gt"].sort(key=lambda r: r[0])
+        _finite_gt(got["gt"], topics.gt or f"/tf {parent} -> {child}")
     return got
 
 
@@ -246,6 +285,9 @@ def import_bag(bag: str | Path, out: str | Path, topics: BagTopics, seq: str = "
         ns = np.asarray(got["scan_ns"], dtype=np.int64)
         imu_ns = np.asarray([r[0] for r in got["imu"]], dtype=np.int64)
         imu = np.asarray([r[1:] for r in got["imu"]], dtype=np.float64)
+        notes: list[str] = []
+        q = np.asarray(got["imu_rpy"], dtype=np.float64).reshape(-1, 4)
+        imu_ns, imu, q = _finite_imu(imu_ns, imu, q, topics.imu, notes)
         imu = np.column_stack([(imu_ns - int(ns[0])) / 1e9, imu])
         t0 = int(ns[0])
         scan_s = (ns - t0) / 1e9
@@ -255,13 +297,14 @@ def import_bag(bag: str | Path, out: str | Path, topics: BagTopics, seq: str = "
             gt = np.column_stack([(np.array([r[0] for r in got["gt"]], dtype=np.int64) - t0) / 1e9,
                                   np.array([r[1] for r in got["gt"]], dtype=np.float64)])
             spans["ground truth"] = (gt[0, 0], gt[-1, 0])
-        keep, notes = _keep_span(scan_s, spans)
+        keep, span_notes = _keep_span(scan_s, spans)
+        notes += span_notes
         if keep.sum() < 2:
             raise UserError(f"{int(keep.sum())} scans inside the IMU and ground-truth time spans, at least 2 needed", bag)
         idx = np.nonzero(keep)[0]
         times = scan_s[idx]
         T = interpolate_tum(gt, times, bag) if gt is not None else None
-        q = np.asarray(got["imu_rpy"])
+        q = np.where(np.isfinite(q).all(axis=1, keepdims=True), q, 0.0)
         has_q = np.linalg.norm(q, axis=1) > 0.5
         rpy = np.zeros((len(q), 3))
         if has_q.any():

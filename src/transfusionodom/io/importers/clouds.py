@@ -21,7 +21,7 @@ from tqdm import tqdm
 from transfusionodom.errors import UserError
 from transfusionodom.io.clouds import SCAN_SUFFIXES, read_scan
 from transfusionodom.io.formats import read_poses, read_times
-from transfusionodom.io.gazebo import interpolate_tum, read_table
+from transfusionodom.io.gazebo import TUM_COLUMNS, interpolate_tum, read_table
 from transfusionodom.io.importers.layout import oxts_lines_from_imu, stamp_line, staged
 
 IMU_COLUMNS = ("t", "ax", "ay", "az", "wx", "wy", "wz")
@@ -56,6 +56,11 @@ def read_imu_table(path: Path) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] <= max(order) or len(a) < 2:
         raise UserError(f"need at least 2 rows of {max(order) + 1} numbers", path)
     a = a[:, order]
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        row, col = (int(v) for v in bad[0])
+        raise UserError(f"line {row + 1 + (len(lines) - len(body))}, column {order[col] + 1} ({IMU_COLUMNS[col]}): "
+                        f"{a[row, col]} is not a finite number (an IMU table needs finite times and values)", path)
     bad = np.nonzero(np.diff(a[:, 0]) <= 0)[0]
     if bad.size:
         raise UserError(f"line {bad[0] + 2 + (len(lines) - len(body))}: IMU timestamps go backwards or repeat", path)
@@ -82,6 +87,8 @@ def _scan_times(files: list[Path], times_file: Path | None) -> np.ndarray:
     except ValueError:
         raise UserError("scan names are not times in seconds (e.g. 1650000000.123456.pcd): give --times FILE",
                         files[0].parent) from None
+    if not np.isfinite(t).all():
+        raise UserError("scan name is not a finite time in seconds", files[int(np.argmin(np.isfinite(t)))])
     if np.any(np.diff(t) <= 0):
         raise UserError("scan name times are not increasing in name order", files[0].parent)
     return t
@@ -92,7 +99,7 @@ def _poses(path: Path, times: np.ndarray) -> np.ndarray:
         raise UserError("pose file not found", path)
     first = next((ln.split() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), [])
     if len(first) == 8:
-        return interpolate_tum(read_table(path, 8), times, path)
+        return interpolate_tum(read_table(path, 8, TUM_COLUMNS), times, path)
     poses, _ = read_poses(path)
     if len(poses) != len(times):
         raise UserError(f"{len(poses)} KITTI poses but {len(times)} scans (one a scan; TUM poses are interpolated)", path)

@@ -30,7 +30,7 @@ import numpy as np
 
 from transfusionodom import __version__
 from transfusionodom.errors import UserError
-from transfusionodom.fsutil import UMASK, write_text
+from transfusionodom.fsutil import UMASK, check_name, write_text
 from transfusionodom.io.formats import write_bin, write_calib, write_poses, write_times
 from transfusionodom.io.kitti import OXTS_ACC, OXTS_GYRO
 from transfusionodom.io.kitti_raw import OXTS_FIELDS
@@ -129,12 +129,17 @@ def install(tmp: Path, out: Path, seq: str, drive: str | None, provenance: dict,
         raise UserError("--out exists and is not a folder", out)
     rel = _entries(tmp, seq, drive)
     clashes = [r for r in _entries(out, seq, drive)] if out.is_dir() else []
+    drives = _read_json(out / "raw" / "drives.json")
+    base = drive.rsplit("_", 1)[0] if drive and drive.endswith(("_sync", "_extract")) else drive
+    if drive:
+        users = sorted(s for s, v in drives.items() if s != seq and isinstance(v, dict) and v.get("drive") == base)
+        if users and (out / "raw" / drive).exists():
+            raise UserError(f"raw/{drive} holds the OXTS of sequence {users[0]}: a drive goes into a dataset "
+                            "once (import this copy into another --out)", out)
     if clashes and not force:
         raise UserError(f"already holds {clashes[0]} (import under another --seq, or pass --force)", out)
-    drives = _read_json(out / "raw" / "drives.json")
     meta = _read_json(out / "dataset.json") or {"format": "kitti-odometry", "sequences": {}}
     if drive:
-        base = drive.rsplit("_", 1)[0] if drive.endswith(("_sync", "_extract")) else drive
         drives[seq] = {"drive": base, "start_frame": 0}      # io.kitti finds base, base_sync, base_extract
     meta.setdefault("sequences", {})[seq] = {**provenance, "tfodom_version": __version__,
                                              "imported": _dt.datetime.now().isoformat(timespec="seconds")}
@@ -160,6 +165,7 @@ def install(tmp: Path, out: Path, seq: str, drive: str | None, provenance: dict,
 def staged(out: Path, seq: str, drive: str) -> Iterator[StagedSequence]:
     """A :class:`StagedSequence` in a temporary folder beside ``out``, removed on failure (and after install)."""
     out = Path(out)
+    check_name(str(seq), "--seq")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.import.", dir=out.parent))
     os.chmod(tmp, 0o777 & ~UMASK)

@@ -1,0 +1,205 @@
+"""The demo's real section (``tfodom demo --real DRIVE_DIR``): the run's models on a real KITTI raw drive.
+
+:func:`run_real` imports the drive as KITTI ships it (``tfodom import kitti-raw``, into ``OUT/real/data``),
+predicts it with every learned model of the run, with each model's fitted priors alone (the decoders'
+correction switched off: ``tfodom predict --priors-only``) and with KISS-ICP, evaluates ATE and the
+frame-to-frame RPE (a short drive has no KITTI devkit segment) and the fused model's calibrated sigmas
+there, and returns what the report needs for ``demo.json``. Nothing is fitted or chosen on the drive.
+
+:func:`real_table` and :func:`real_checks` turn that entry into the report's table and the issue's
+acceptance lines (computed, each held or not); :func:`default_drive` is the drive ``tfodom demo`` takes
+when none is named; :func:`predict_checkpoint` is the prediction both the test worlds' priors-alone rows
+and this section use.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+from transfusionodom.axes import AXES
+from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
+from transfusionodom.evaluation.baselines import write_baseline
+from transfusionodom.evaluation.evaluate import evaluate_dirs
+from transfusionodom.evaluation.report import fmt, markdown_table
+from transfusionodom.inference.checkpoint import load_module
+from transfusionodom.inference.predict import predict_dataset
+from transfusionodom.inference.runner import has_priors, model_pair_fn
+from transfusionodom.interpret import uncertainty
+from transfusionodom.io.importers.kitti_raw import import_kitti_raw
+from transfusionodom.io.kitti_raw import read_raw_drive
+
+SEQ = "00"
+SHARED_DRIVES = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "kitti-raw"
+"""Where ``tfodom demo`` looks for a drive when ``--real`` names none: ``../shared/data/kitti-raw`` beside
+the repository (a source checkout)."""
+SLACK = 1.01
+"""The issue's 1 % slack on the real drive's comparisons with the learned models and the priors."""
+COVERAGE_1SIGMA, COVERAGE_2SIGMA = (0.45, 0.85), 0.85
+"""The real drive's calibrated-coverage acceptance: 45-85 % of the errors inside 1 sigma, >= 85 % inside 2."""
+
+
+def default_drive(root: Path = SHARED_DRIVES) -> Path | None:
+    """The first KITTI raw drive (``DATE/DATE_drive_NNNN_sync``) under ``root``, None when there is none."""
+    root = Path(root)
+    if not root.is_dir():
+        return None
+    drives = sorted(p for p in root.glob("*/*_drive_*_sync") if (p / "velodyne_points").is_dir())
+    return drives[0] if drives else None
+
+
+def drive_scans(drive: Path) -> int:
+    """The scans of ``drive``, read as a KITTI raw drive (scans, OXTS, calibration): checked before the
+    demo runs for minutes, and what the time plan reserves for.
+
+    Raises:
+        UserError: not a KITTI raw drive (:func:`transfusionodom.io.kitti_raw.read_raw_drive`).
+    """
+    return len(read_raw_drive(Path(drive)).scan_files)
+
+
+def predict_checkpoint(checkpoint: Path, data: Path, seqs, out: Path, priors_only: bool = False,
+                       progress: bool = False, module=None) -> Path:
+    """``tfodom predict [--priors-only]`` of ``checkpoint`` (or the loaded ``module``) on ``seqs`` of ``data``
+    into ``out`` (fp32, the checkpoint's calibration)."""
+    module = module or load_module(checkpoint)
+    predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
+                    model_pair_fn(module, priors_only=priors_only), progress=progress,
+                    calibration=module.calibration)
+    return Path(out)
+
+
+def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) -> dict:
+    """The real section into ``out/real``: import, predict (models, priors alone, KISS-ICP), evaluate.
+
+    Returns the ``demo.json`` entry: ``drive``, ``frames``, ``path_length_m``, ``methods`` ({name: ATE,
+    RPE translation / rotation}), ``coverage`` (the fused model's sigmas on the drive), ``figures``,
+    ``failures`` (a method that failed is named there and left out).
+    """
+    out = Path(out)
+    root = out / "real"
+    shutil.rmtree(root, ignore_errors=True)
+    data = root / "data"
+    prov = import_kitti_raw(Path(drive), data, seq=SEQ, progress=False)
+    entry: dict = {"drive": str(Path(drive).resolve()), "name": f"{prov['drive']}_{prov['kind']}",
+                   "frames": int(prov["frames"]), "failures": [], "coverage": None, "figures": []}
+    preds: dict[str, Path] = {}
+    for name, ck in checkpoints.items():
+        try:
+            module = load_module(ck)
+            preds[name] = predict_checkpoint(ck, data, [SEQ], root / "pred" / name, module=module)
+            if has_priors(module) and name in REAL_PRIOR_ROWS:
+                row = REAL_PRIOR_ROWS[name]
+                preds[row] = predict_checkpoint(ck, data, [SEQ], root / "pred" / row, True, module=module)
+        except Exception as exc:   # one model failing must not lose the others
+            entry["failures"].append(f"{name}: {exc.__class__.__name__}: {exc}"[:300])
+            log(f"real drive: {name} FAILED: {exc}")
+    try:
+        write_baseline("kiss-icp", data, [SEQ], root / "pred" / "kiss-icp", log=log)
+        preds["kiss-icp"] = root / "pred" / "kiss-icp"
+    except Exception as exc:
+        entry["failures"].append(f"kiss-icp: {exc.__class__.__name__}: {exc}"[:300])
+    if not preds:
+        return entry
+    res = evaluate_dirs(data / "poses", preds, [SEQ], root / "eval")
+    entry["path_length_m"] = float(res["path_length_m"][SEQ])
+    entry["methods"] = {n: {k: float(m["sequences"][SEQ][k])
+                            for k in ("ate_rmse", "ate_rmse_aligned", "rpe_trans_rmse", "rpe_rot_rmse_deg")}
+                        for n, m in res["methods"].items()}
+    plots = root / "eval" / "plots"   # the report's figures, relative to ``out`` (a moved run still finds them)
+    entry["figures"] = [str(p.relative_to(out)) for p in (plots / f"{SEQ}_trajectory.png", plots / f"{SEQ}_rpe.png")
+                        if p.is_file()]
+    if "fused" in preds:
+        try:
+            cal = uncertainty.evaluate_sequence(preds["fused"], data / "poses", SEQ, root / "uncertainty")
+            entry["coverage"] = {"n": int(cal["n"]), "inside": cal["inside"], "nll": cal["nll"]["all"],
+                                 "raw_inside": (cal.get("raw") or {}).get("inside")}
+        except Exception as exc:
+            entry["failures"].append(f"coverage: {exc.__class__.__name__}: {exc}"[:300])
+    return entry
+
+
+def _value(real: dict, name: str, key: str) -> float:
+    v = (real.get("methods") or {}).get(name, {}).get(key)
+    return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
+
+
+def real_table(real: dict) -> str:
+    """ATE and RPE per method on the drive (markdown)."""
+    rows = [[LABELS.get(n, n), fmt(m["ate_rmse"], "{:.3f}"), fmt(m["ate_rmse_aligned"], "{:.3f}"),
+             fmt(m["rpe_trans_rmse"], "{:.4f}"), fmt(m["rpe_rot_rmse_deg"], "{:.3f}")]
+            for n, m in (real.get("methods") or {}).items()]
+    return markdown_table(["method", "ATE m", "ATE aligned m", "RPE m / frame", "RPE ° / frame"], rows)
+
+
+def coverage_table(cov: dict) -> str:
+    """The fused model's calibrated (and raw) coverage at 1 / 2 / 3 sigma per axis and pooled (markdown)."""
+    def cell(inside, a):
+        ok = isinstance(inside, dict) and isinstance(inside.get(a), dict)
+        return " / ".join(f"{100 * inside[a][k]:.0f}" for k in ("1", "2", "3")) if ok else "-"
+
+    rows = [[a, cell(cov.get("raw_inside"), a), cell(cov["inside"], a)] for a in (*AXES, "all")]
+    return markdown_table(["axis", "raw inside 1/2/3 σ %", "calibrated inside 1/2/3 σ %"], rows)
+
+
+def real_checks(real: dict) -> list[str]:
+    """The issue's real-drive acceptance lines, computed: each states its figures and whether it holds
+    (RPE = frame-to-frame RMSE; 1 % slack on comparisons with the learned models and the priors)."""
+    def word(ok: bool) -> str:
+        return "**holds**" if ok else "**does not hold**"
+
+    def need(*names) -> str | None:
+        gone = [LABELS.get(n, n) for n in names if n not in (real.get("methods") or {})]
+        return f"not computed (no {', '.join(gone)} on the drive)" if gone else None
+
+    ft, fr = _value(real, "fused", "rpe_trans_rmse"), _value(real, "fused", "rpe_rot_rmse_deg")
+    lt, lr = _value(real, "lidar_only", "rpe_trans_rmse"), _value(real, "lidar_only", "rpe_rot_rmse_deg")
+    kt = _value(real, "kiss-icp", "rpe_trans_rmse")
+    pt, pr = _value(real, "fused_priors", "rpe_trans_rmse"), _value(real, "fused_priors", "rpe_rot_rmse_deg")
+    lines = []
+    miss = need("fused", "lidar_only")
+    lines.append("- fused RPE translation <= 1.01 x LiDAR-only's: " + (miss or (
+        f"{ft:.4f} m vs {lt:.4f} m — {word(ft <= SLACK * lt)}")))
+    miss = need("fused", "kiss-icp")
+    lines.append("- fused RPE translation <= 0.9 x KISS-ICP's: " + (miss or (
+        f"{ft:.4f} m vs {0.9 * kt:.4f} m (KISS-ICP {kt:.4f} m) — {word(ft <= 0.9 * kt)}")))
+    miss = need("fused", "lidar_only")
+    lines.append("- fused RPE rotation <= 1.01 x LiDAR-only's: " + (miss or (
+        f"{fr:.3f}° vs {lr:.3f}° — {word(fr <= SLACK * lr)}")))
+    miss = need("fused", "fused_priors")
+    lines.append("- fused no worse than its priors alone (1.01 x, translation and rotation): " + (miss or (
+        f"{ft:.4f} m vs {pt:.4f} m, {fr:.3f}° vs {pr:.3f}° — {word(ft <= SLACK * pt and fr <= SLACK * pr)}")))
+    cov = real.get("coverage")
+    if not cov:
+        lines.append("- calibrated coverage: not computed (no fused prediction with sigmas on the drive)")
+        return lines
+    c1, c2 = cov["inside"]["all"]["1"], cov["inside"]["all"]["2"]
+    lo, hi = COVERAGE_1SIGMA
+    lines.append(f"- calibrated coverage of the fused model's pairs (all axes, {cov['n']} pairs) at 1 σ in "
+                 f"{100 * lo:.0f}-{100 * hi:.0f} %: {100 * c1:.1f} % — {word(lo <= c1 <= hi)}")
+    lines.append(f"- ... at 2 σ >= {100 * COVERAGE_2SIGMA:.0f} %: {100 * c2:.1f} % — {word(c2 >= COVERAGE_2SIGMA)}")
+    return lines
+
+
+def real_text(real: dict) -> str:
+    """The real section's body (markdown): what ran, the table, the coverage and the acceptance lines."""
+    if not real.get("methods"):
+        return ("Nothing could be predicted on the drive `" + real.get("drive", "?") + "`: "
+                + "; ".join(real.get("failures") or ["no method ran"]))
+    head = (f"KITTI raw drive `{real['name']}` ({real['frames']} scans, {real.get('path_length_m', float('nan')):.1f} m; "
+            "ground truth: the OXTS poses of the raw devkit; a sync drive's OXTS IMU gives one or two samples a "
+            "pair, not the 100 Hz the models were trained on), imported as KITTI ships it (`tfodom import "
+            "kitti-raw`). Every model of this run, trained on simulated worlds only, predicts it as is; "
+            "\"priors alone\" is the same model with its decoders' motion correction switched off (`tfodom predict "
+            "--priors-only`). The drive is too short for a KITTI devkit segment: ATE (RMSE, m, without and with "
+            "alignment) and the frame-to-frame RPE (RMSE per frame). Nothing is fitted or chosen on it.\n\n")
+    body = head + real_table(real)
+    cov = real.get("coverage")
+    if cov:
+        body += (f"\nThe fused model's sigmas on the drive ({cov['n']} pairs; NLL {cov['nll']:.2f}): share of "
+                 "the f2f errors inside 1 / 2 / 3 σ (Gaussian 68 / 95 / 99.7):\n\n" + coverage_table(cov))
+    body += "\nThe issue's acceptance lines on the real drive, computed:\n\n" + "\n".join(real_checks(real))
+    if real.get("failures"):
+        body += "\n\nFailed on the drive: " + "; ".join(real["failures"])
+    return body

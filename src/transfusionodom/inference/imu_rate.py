@@ -1,0 +1,81 @@
+"""The IMU rate a model was trained at, and a warning when it predicts on another.
+
+The IMU image resamples every pair's samples to a fixed number of rows, so a model runs on any rate;
+but a 10 Hz IMU (KITTI sync's OXTS: one sample a scan) gives it a nearly constant image where it was
+trained on ten samples a pair. ``tfodom train`` stores the training data's rate in the normaliser
+statistics (``norm_stats["imu_rate_hz"]``, kept in the checkpoint and ``RUN_DIR/norm_stats.json``);
+``tfodom predict`` warns once, with both rates, when the data's rate differs by more than
+:data:`RATE_TOLERANCE`.
+
+- :func:`imu_rate_hz`: the rate of one IMU stream (1 / median sample spacing);
+- :func:`dataset_imu_rate`: the median rate over a few sequences of a data set (None without an IMU);
+- :func:`rate_mismatch`: the warning's text, or None; :func:`warn_imu_rate`: warn once.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from transfusionodom.errors import UserError
+from transfusionodom.io.sources import open_sequence
+from transfusionodom.preprocess.manifest import source_options
+
+RATE_TOLERANCE = 1.25      # a ratio of the two rates beyond this (either way) is warned about
+RATE_KEY = "imu_rate_hz"
+_warned: set = set()
+
+
+def imu_rate_hz(imu: Optional[np.ndarray]) -> Optional[float]:
+    """Samples per second of (M, 7) rows ``[t, ...]``: 1 / the median positive spacing; None when unknown."""
+    if imu is None or len(imu) < 2:
+        return None
+    dt = np.diff(np.asarray(imu, dtype=np.float64)[:, 0])
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if len(dt) else None
+
+
+def dataset_imu_rate(cfg, root: str | Path, seqs, max_seqs: int = 3) -> Optional[float]:
+    """Median IMU rate (Hz) over the first ``max_seqs`` of ``seqs`` of the data set at ``root`` read as
+    ``cfg.data`` says (source, IMU source); None without an IMU (``data.imu_source=none``, no stream)."""
+    if getattr(cfg.data, "imu_source", "none") == "none":
+        return None
+    rates = []
+    for s in list(seqs)[:max_seqs]:
+        try:
+            seq = open_sequence(cfg.data.source, root, s, **source_options(cfg))
+        except UserError:
+            continue          # a sequence that does not open: the command reports it where it reads it
+        r = imu_rate_hz(seq.imu)
+        if r is not None:
+            rates.append(r)
+    return float(np.median(rates)) if rates else None
+
+
+def rate_mismatch(trained_hz: Optional[float], data_hz: Optional[float]) -> Optional[str]:
+    """The warning when the two rates differ by more than :data:`RATE_TOLERANCE`; None when they agree or
+    one is unknown (a checkpoint from before the rate was stored)."""
+    if not trained_hz or not data_hz:
+        return None
+    ratio = data_hz / trained_hz
+    if 1.0 / RATE_TOLERANCE <= ratio <= RATE_TOLERANCE:
+        return None
+    return (f"the IMU here runs at {data_hz:.3g} Hz, the model was trained on {trained_hz:.3g} Hz: its IMU image "
+            f"holds {ratio:.2g}x the samples of a training pair, so the IMU branch sees inputs unlike its "
+            "training data (expect a larger error; train or fine-tune at this rate: tfodom train --init)")
+
+
+def warn_imu_rate(norm_stats: Optional[dict], cfg, root: str | Path, seqs) -> Optional[str]:
+    """Warn once per process (both rates in the message) when the data's IMU rate differs from the
+    checkpoint's, one line on stderr; returns the message or None."""
+    trained = (norm_stats or {}).get(RATE_KEY)
+    if not trained:
+        return None
+    msg = rate_mismatch(float(trained), dataset_imu_rate(cfg, root, seqs))
+    if msg and msg not in _warned:
+        _warned.add(msg)
+        print(f"tfodom: warning: {msg}", file=sys.stderr, flush=True)
+    return msg
