@@ -53,17 +53,23 @@ def comparisons(result: dict, fused: str = "fused") -> list[str]:
     return out
 
 
+
+def pooled_t_rel(methods: dict, name: str) -> float:
+    """A method's pooled t_rel (%) over the test worlds; NaN when it has none (no devkit segment)."""
+    v = methods.get(name, {}).get("all", {}).get("t_rel")
+    return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
+
+
+def word(ok: bool) -> str:
+    """How a check's line ends: **holds** or **does not hold**."""
+    return "**holds**" if ok else "**does not hold**"
+
 def lidar_checks(result: dict, rel: dict | None) -> list[str]:
     """The checks of "the LiDAR must carry the motion", computed from this run: each line says the
     figures and whether it holds (pooled t_rel and mean ATE over the test worlds; the reliance slopes)."""
     methods = result["methods"]
 
-    def t(name):
-        v = methods.get(name, {}).get("all", {}).get("t_rel")
-        return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
-
-    def word(ok: bool) -> str:
-        return "**holds**" if ok else "**does not hold**"
+    t = lambda name: pooled_t_rel(methods, name)   # noqa: E731
 
     lines = []
     lo, io, fu = t("lidar_only"), t("imu_only"), t("fused")
@@ -92,12 +98,7 @@ def prior_checks(result: dict) -> list[str]:
     existed, or their prediction failed) gets a line saying so instead."""
     methods = result["methods"]
 
-    def t(name):
-        v = methods.get(name, {}).get("all", {}).get("t_rel")
-        return float(v) if v is not None and math.isfinite(float(v)) else float("nan")
-
-    def word(ok: bool) -> str:
-        return "**holds**" if ok else "**does not hold**"
+    t = lambda name: pooled_t_rel(methods, name)   # noqa: E731
 
     def missing(names):
         gone = [LABELS.get(n, n) for n in names if n not in methods]

@@ -19,6 +19,7 @@ import shutil
 from pathlib import Path
 
 from transfusionodom.axes import AXES
+from transfusionodom.demo.findings import word
 from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
@@ -146,9 +147,6 @@ def coverage_table(cov: dict) -> str:
 def real_checks(real: dict) -> list[str]:
     """The issue's real-drive acceptance lines, computed: each states its figures and whether it holds
     (RPE = frame-to-frame RMSE; 1 % slack on comparisons with the learned models and the priors)."""
-    def word(ok: bool) -> str:
-        return "**holds**" if ok else "**does not hold**"
-
     def need(*names) -> str | None:
         gone = [LABELS.get(n, n) for n in names if n not in (real.get("methods") or {})]
         return f"not computed (no {', '.join(gone)} on the drive)" if gone else None
