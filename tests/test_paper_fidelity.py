@@ -173,8 +173,9 @@ def test_fit_prints_the_batch_line_and_refuses_an_uneven_split_before_writing(tm
     cfg = tiny_cfg("trainer.max_steps=1", "trainer.precision=32-true")          # global batch 2
     lines: list[str] = []
     fit(cfg, tmp_path / "one", data_for(cfg), logger=False, enable_progress_bar=False, log=lines.append)
-    assert lines == ["batch: 2 windows (4 pairs) a step globally = 2 per process x 1 process(es); learning rate "
-                     "0.0001 (optim.lr, not scaled: the batch is global)"]
+    assert lines[0] == ("batch: 2 windows (4 pairs) a step globally = 2 per process x 1 process(es); learning rate "
+                        "0.0001 (optim.lr, not scaled: the batch is global)")
+    assert len(lines) == 2 and lines[1].startswith("training: 1 steps (from step 0)")   # the run's progress line
     monkeypatch.setattr(L.Trainer, "world_size", property(lambda self: 3))      # as on 3 devices
     with pytest.raises(UserError, match="optim.batch_size=2 .* multiple of 3"):
         fit(cfg, tmp_path / "three", data_for(cfg), logger=False, enable_progress_bar=False, log=lines.append)
