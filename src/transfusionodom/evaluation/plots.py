@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.evaluation.metrics import RAD2DEG, SequenceErrors, relative_summary
+from transfusionodom.evaluation.report import running_mean
 
 
 def write_plots(plot_dir: Path, gts: dict, loaded: dict, errors: dict) -> list[Path]:
@@ -41,7 +42,7 @@ def write_plots(plot_dir: Path, gts: dict, loaded: dict, errors: dict) -> list[P
             e = errors[n][s]
             for a, v in ((ax_t, e.rpe_trans), (ax_r, e.rpe_rot * RAD2DEG)):
                 a.plot(e.rpe_frame, v, color=colors[n], lw=0.6, alpha=0.35)
-                a.plot(e.rpe_frame, _running_mean(v, 25), color=colors[n], lw=1.6, label=f"{n} (mean of 25)")
+                a.plot(e.rpe_frame, running_mean(v, 25), color=colors[n], lw=1.6, label=f"{n} (mean of 25)")
         ax_t.set(ylabel="translation (m)", title=f"Sequence {s}: frame-to-frame RPE")
         ax_r.set(ylabel="rotation (deg)", xlabel="frame i (pair i -> i+1)")
         for a in (ax_t, ax_r):
@@ -52,16 +53,6 @@ def write_plots(plot_dir: Path, gts: dict, loaded: dict, errors: dict) -> list[P
     save(_length_figure({n: list(errors[n].values()) for n in names}, colors,
                         f"All sequences ({', '.join(gts)})"), "all_errors_vs_length.png")
     return written
-
-
-def _running_mean(v: np.ndarray, k: int) -> np.ndarray:
-    """Centred running mean over ``k`` samples (shorter at the ends), same length as ``v``."""
-    if len(v) == 0:
-        return v
-    c = np.concatenate([[0.0], np.cumsum(v)])
-    i = np.arange(len(v))
-    lo, hi = np.maximum(i - k // 2, 0), np.minimum(i + k // 2 + 1, len(v))
-    return (c[hi] - c[lo]) / (hi - lo)
 
 
 def _fmt(v: float, fmt: str) -> str:

@@ -150,7 +150,15 @@ def _smooth(v, k: int = 9):
     import numpy as np
 
     v = np.asarray(v, dtype=float)
-    if len(v) < k:
+    return v if len(v) < k else running_mean(v, k)
+
+
+def running_mean(v, k: int):
+    """Centred running mean over ``k`` samples (shorter at the ends), same length as ``v``."""
+    import numpy as np
+
+    v = np.asarray(v, dtype=float)
+    if len(v) == 0:
         return v
     c = np.concatenate([[0.0], np.cumsum(v)])
     i = np.arange(len(v))
