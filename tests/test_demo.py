@@ -40,6 +40,20 @@ def test_comparisons_are_computed_both_ways():
     assert "no prediction" in findings.comparisons({"sequences": [], "methods": {"zero": {}}})[0]
 
 
+def test_the_report_says_which_rows_coincide():
+    def method(t, ate, rpe=0.05):
+        seq = {"t_rel": t, "r_rel": 0.1, "ate_rmse": ate, "rpe_trans_rmse": rpe, "rpe_rot_rmse_deg": 0.01}
+        return {"all": {"t_rel": t}, "sequences": {"05": dict(seq), "06": dict(seq, ate_rmse=ate * 2)}}
+
+    res = {"sequences": ["05", "06"], "methods": {"fused": method(0.5, 2.0), "fused_priors": method(0.5, 2.0),
+                                                   "zero": method(80.0, 300.0), "constant-velocity": method(0.5, 2.0, 0.06)}}
+    line = findings.coinciding_rows(res)
+    assert "TransFusionOdom (fused) and fused: priors alone" in line
+    assert "zero" not in line and "constant velocity" not in line       # one RPE differs: not the same row
+    res["methods"]["fused_priors"]["sequences"]["06"]["ate_rmse"] = 4.0001
+    assert findings.coinciding_rows(res).startswith("No two rows coincide")
+
+
 def test_lidar_checks_state_which_acceptance_lines_hold():
     def method(t, ate):
         return {"all": {"t_rel": t}, "sequences": {"05": {"ate_rmse": ate}}}
@@ -163,6 +177,7 @@ def test_demo_end_to_end_tiny(sim, tmp_path, lanes):
     for name in res["methods"]:
         assert f"| {plan.LABELS[name]} |" in md                     # a metrics row per method
     assert md.count("fused vs **") == 8                             # one computed statement per baseline
+    assert findings.coinciding_rows(res) in md
     for line in findings.prior_checks(res):                         # against the priors alone, computed
         assert line in md and any(w in line for w in ("**holds**", "**does not hold**", "**not computed**"))
     assert "## Real KITTI drive" not in md                           # no drive given

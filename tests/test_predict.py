@@ -334,3 +334,25 @@ def test_priors_only_is_refused_for_a_model_without_a_prior(fake_data, tmp_path,
                           model_pair_fn(module, precision="fp32", priors_only=True), progress=False)
     p, f, r = (read_poses(tmp_path / d / "00.txt")[0] for d in ("p", "f", "ref"))
     assert np.abs(p - r).max() < 1e-6 and np.abs(p - f).max() > 0.05
+
+
+def test_one_pass_writes_a_model_and_its_priors_alone_as_two_passes_do(fake_data, tmp_path):
+    """predict_dataset(priors_out=...) with model_pair_fn(with_priors_only=True): the model's files and the
+    priors-alone files of one forward pass equal those of the full and the --priors-only passes."""
+    module = _prior_model(seed=2)
+    kw = dict(progress=False)
+    predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "full1",
+                    model_pair_fn(module, with_priors_only=True), priors_out=tmp_path / "prior1", **kw)
+    predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "full2", model_pair_fn(module), **kw)
+    predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "prior2", model_pair_fn(module, priors_only=True),
+                    **kw)
+    for one, two in (("full1", "full2"), ("prior1", "prior2")):
+        names = sorted(p.name for p in (tmp_path / one).iterdir() if p.is_file())
+        assert names == sorted(p.name for p in (tmp_path / two).iterdir() if p.is_file()) and "00.txt" in names
+        a, _ = read_poses(tmp_path / one / "00.txt")
+        b, _ = read_poses(tmp_path / two / "00.txt")
+        assert np.abs(a - b).max() < 1e-9
+        assert (tmp_path / one / "00_sigma.txt").read_text() == (tmp_path / two / "00_sigma.txt").read_text()
+    full, _ = read_poses(tmp_path / "full1" / "00.txt")
+    prior, _ = read_poses(tmp_path / "prior1" / "00.txt")
+    assert np.abs(full - prior).max() > 0.05            # the decoders' correction is large in this model

@@ -94,6 +94,11 @@ class ModelConfig:
     # "gyro": the pose head also adds the pair's rotation integrated from the gyroscope, read off the
     # IMU input (model/priors/gyro.py; not in the paper)
     imu_prior: str = "none"
+    # with both priors: "gain" = each prior column times a gain fitted on the training motion;
+    # "inverse_variance" = per pair, the ICP's and the gyro's rotation weighted by their own variances
+    # (the ICP's Gauss-Newton variance; the gyro's from its disagreement with the ICP on the recording
+    # at hand): model/priors/weighting.py (not in the paper)
+    prior_fusion: str = "gain"
     # how the IMU window (gamma, 6) becomes the IMU image (H_IMU, W_IMU): "interpolate" = fixed
     # bilinear resize in the data loader (the paper's choice, Sec. III.A.2); "learned" = the loader
     # passes the raw window and the network enlarges it (backbone.LearnedImuEnlarge)
@@ -263,6 +268,7 @@ _CHOICES = {
     ("model", "imu_enlarge"): ("interpolate", "learned"),
     ("model", "lidar_prior"): ("none", "point_to_plane"),
     ("model", "imu_prior"): ("none", "gyro"),
+    ("model", "prior_fusion"): ("gain", "inverse_variance"),
     ("data", "source"): ("kitti", "gazebo"),
     ("data", "imu_source"): ("oxts", "mat", "none"),
     ("trainer", "precision"): TRAINING_PRECISIONS,

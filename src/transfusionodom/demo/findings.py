@@ -217,6 +217,33 @@ def uncertainty_table(unc: dict) -> tuple[str, list[str]]:
     return table, lines
 
 
+ROW_METRICS = ("t_rel", "r_rel", "ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse_deg")
+
+
+def coinciding_rows(result: dict, rel: float = 1e-6) -> str:
+    """A sentence naming the rows of the metrics table whose every metric on every test world agrees to
+    ``rel`` (relative): two methods that predict the same trajectory (e.g. a learned model whose correction
+    is zero and its priors alone); or that no two rows coincide."""
+    def close(a, b) -> bool:
+        if a is None or b is None:
+            return a is None and b is None
+        a, b = float(a), float(b)
+        if not (math.isfinite(a) and math.isfinite(b)):
+            return math.isnan(a) and math.isnan(b) or a == b
+        return abs(a - b) <= rel * max(abs(a), abs(b), 1e-12)
+
+    names = list(result["methods"])
+    same = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ma, mb = result["methods"][a]["sequences"], result["methods"][b]["sequences"]
+            if all(close(ma[s].get(k), mb[s].get(k)) for s in result["sequences"] for k in ROW_METRICS):
+                same.append(f"{LABELS.get(a, a)} and {LABELS.get(b, b)}")
+    if not same:
+        return "No two rows coincide (every pair differs in some metric of some test world)."
+    return ("These rows coincide, every metric on every test world equal to 6 digits: " + "; ".join(same) + ".")
+
+
 def metrics_tables(result: dict) -> str:
     seqs = result["sequences"]
     names = list(result["methods"])

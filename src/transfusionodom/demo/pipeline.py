@@ -180,22 +180,18 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     pred_root = out / "pred"
     pred_dirs: dict[str, Path] = {}
     for name, ck in ckpts.items():
+        row = PRIOR_ROWS.get(name)   # the reference: the model's fitted priors alone, from the same pass
         try:
-            st.run(f"predict {name}", cases.predict_case, ck, data, split.test, pred_root / name, progress)
+            if row is None:
+                st.run(f"predict {name}", cases.predict_case, ck, data, split.test, pred_root / name, progress)
+            else:
+                st.run(f"predict {name} and {row}", predict_checkpoint, ck, data, split.test, pred_root / name,
+                       False, progress, None, pred_root / row)
+                pred_dirs[row] = pred_root / row
             pred_dirs[name] = pred_root / name
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
             st.log(f"prediction {name} FAILED: {exc}")
-    for name, row in PRIOR_ROWS.items():   # the reference: each model's fitted priors alone
-        if name not in ckpts:
-            continue
-        try:
-            st.run(f"predict {row}", predict_checkpoint, ckpts[name], data, split.test, pred_root / row, True,
-                   progress)
-            pred_dirs[row] = pred_root / row
-        except Exception as exc:
-            state["failures"].append(f"prediction {row}: {exc.__class__.__name__}: {exc}"[:300])
-            st.log(f"prediction {row} FAILED: {exc}")
     base_info = st.run("baselines", run_baselines, data, split.test, pred_root, GEOMETRIC, st.log)
     state["baselines"] = base_info
     for name, inf in base_info.items():

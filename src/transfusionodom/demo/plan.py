@@ -110,22 +110,20 @@ def lane_threads(total: int) -> tuple[int, int]:
     return first, max(1, total - first)
 
 
-PRIORS_FRAME_S = 0.015
-"""Seconds per test frame of the two priors-alone predictions (:data:`PRIOR_ROWS`): each a full forward
-pass with its ICP, like the model's own prediction."""
 REAL_BASE_S, REAL_FRAME_S = 20.0, 0.8
 """The real drive's section (:mod:`.real`): import, pre-processing and the models' loading (base), and per
-frame the HDL-64 scan's projection, five predictions with their ICP, KISS-ICP and the evaluation."""
+frame the HDL-64 scan's projection, three predictions with their ICP (the priors alone from the same
+passes), KISS-ICP and the evaluation."""
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float, real_frames: int = 0) -> float:
     """Time kept for what follows training: 30 s + 0.10 s per test frame (the predictions with their ICP,
-    KISS-ICP, the input reliance, the evaluation) + :data:`PRIORS_FRAME_S` per test frame (the priors-alone
-    rows) + 0.25 s per attention pair, at most 40 % of the whole budget; about 40 % more than measured, for a
+    KISS-ICP, the input reliance, the evaluation; the priors-alone rows come from the models' own prediction
+    passes) + 0.25 s per attention pair, at most 40 % of the whole budget; about 40 % more than measured, for a
     loaded machine. With ``real_frames`` (the real drive's scans) also :data:`REAL_BASE_S` +
     :data:`REAL_FRAME_S` a scan, outside the 40 % cap (a fixed cost of a few seconds a scan)."""
     real = REAL_BASE_S + REAL_FRAME_S * real_frames if real_frames else 0.0
-    return min(0.4 * total_s, 30.0 + (0.10 + PRIORS_FRAME_S) * test_frames + 0.25 * attention_pairs) + real
+    return min(0.4 * total_s, 30.0 + 0.10 * test_frames + 0.25 * attention_pairs) + real
 
 
 VALIDATIONS = 4

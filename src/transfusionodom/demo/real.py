@@ -61,13 +61,14 @@ def drive_scans(drive: Path) -> int:
 
 
 def predict_checkpoint(checkpoint: Path, data: Path, seqs, out: Path, priors_only: bool = False,
-                       progress: bool = False, module=None) -> Path:
+                       progress: bool = False, module=None, priors_out: Path | None = None) -> Path:
     """``tfodom predict [--priors-only]`` of ``checkpoint`` (or the loaded ``module``) on ``seqs`` of ``data``
-    into ``out`` (fp32, the checkpoint's calibration)."""
+    into ``out`` (fp32, the checkpoint's calibration); ``priors_out``: the priors alone of the same pass
+    there too."""
     module = module or load_module(checkpoint)
     predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
-                    model_pair_fn(module, priors_only=priors_only), progress=progress,
-                    calibration=module.calibration)
+                    model_pair_fn(module, priors_only=priors_only, with_priors_only=priors_out is not None),
+                    progress=progress, calibration=module.calibration, priors_out=priors_out)
     return Path(out)
 
 
@@ -89,10 +90,11 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
     for name, ck in checkpoints.items():
         try:
             module = load_module(ck)
-            preds[name] = predict_checkpoint(ck, data, [SEQ], root / "pred" / name, module=module)
-            if has_priors(module) and name in REAL_PRIOR_ROWS:
-                row = REAL_PRIOR_ROWS[name]
-                preds[row] = predict_checkpoint(ck, data, [SEQ], root / "pred" / row, True, module=module)
+            row = REAL_PRIOR_ROWS.get(name) if has_priors(module) else None   # its priors alone, in the same pass
+            preds[name] = predict_checkpoint(ck, data, [SEQ], root / "pred" / name, module=module,
+                                             priors_out=None if row is None else root / "pred" / row)
+            if row is not None:
+                preds[row] = root / "pred" / row
         except Exception as exc:   # one model failing must not lose the others
             entry["failures"].append(f"{name}: {exc.__class__.__name__}: {exc}"[:300])
             log(f"real drive: {name} FAILED: {exc}")

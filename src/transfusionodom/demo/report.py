@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from transfusionodom.demo.findings import (calibration_fit_text, calibration_word, comparisons, first_method,
+from transfusionodom.demo.findings import (calibration_fit_text, calibration_word, coinciding_rows, comparisons, first_method,
                                            length_table, lidar_checks, metrics_tables, missing_lengths,
                                            prior_checks, uncertainty_table)
 from transfusionodom.demo.plan import LABELS
@@ -47,7 +47,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
             f"sequence: {', '.join(f'{s}: {n}' for s, n in seg.items())}); ATE: RMSE (m) without alignment; "
             "RPE: frame-to-frame RMSE (m, deg). Computed by `tfodom evaluate` (full tables: "
             f"`{_rel(out / 'eval' / 'metrics.md', out)}`).{absent}\n\n" + metrics_tables(res)
-            + "\nBy segment length, pooled over the test worlds: a strapdown integration drifts quadratically "
+            + "\n" + coinciding_rows(res) + "\n\nBy segment length, pooled over the test worlds: a strapdown integration drifts quadratically "
             "in time, learned frame-to-frame odometry about linearly, so their order can change with the "
             "length.\n\n" + length_table(res))))
         sections.append(Section("Where the fused model stands",

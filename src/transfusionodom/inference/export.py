@@ -201,6 +201,9 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
               "outputs": {"translation": ["pairs", 3], "rotation": ["pairs", int(module.cfg.model.rotation_dim)],
                           "log_var": ["pairs", 6]},
               "batch_size": batch_size, "threads": torch.get_num_threads(), "tolerance": TOLERANCE}
+    if getattr(module.model.head, "weighted", False):
+        result["gyro_stats"] = ("fixed: the training values (model.prior_fusion=inverse_variance; tfodom predict and "
+                                "the Predictor estimate them on each recording, so their poses differ)")
     result.update(compare(module, OnnxModel(blob), batches))
     result["within_tolerance"] = all(v <= TOLERANCE for v in result["max_abs_diff"].values())
     result.update(speed_in_matmul_terms(module.cfg, result["pairs_per_s"]))
@@ -211,4 +214,6 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
     log(f"wrote {out / 'model.onnx'} and {out / 'export.json'}: max |ONNX - PyTorch| on {result['pairs']} pairs: "
         f"translation {d['translation']:.2e}, rotation {d['rotation']:.2e}, log_var {d['log_var']:.2e}; "
         f"pairs/s: PyTorch {s['pytorch']}, ONNX Runtime {s['onnxruntime']}")
+    if "gyro_stats" in result:
+        log(f"note: the graph weighs its priors with the gyro's bias and variance of the training data, {result['gyro_stats'][7:]}")
     return result

@@ -43,21 +43,48 @@ def _calib_tr(data: Path, seq: str) -> Optional[np.ndarray]:
 
 def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], out: str | Path, fn: PairFn,
                     batch_size: int = 32, cache: str | None = None, workers: int = 1,
-                    progress: bool = True, calibration=None, rebuild_cache: bool = False) -> dict[str, Path]:
+                    progress: bool = True, calibration=None, rebuild_cache: bool = False,
+                    priors_out: str | Path | None = None) -> dict[str, Path]:
     """Pre-process ``data`` with ``cfg``, predict ``seqs`` with ``fn``, write NN.txt, the sigma and
     the covariance files (module docstring) into ``out``; ``calibration`` scales the sigmas
-    (a :class:`~transfusionodom.uncertainty.calibration.Calibration`; None: raw).
+    (a :class:`~transfusionodom.uncertainty.calibration.Calibration`; None: raw). ``priors_out``: also
+    write the priors-alone prediction of the same pass there (``fn`` from ``model_pair_fn(...,
+    with_priors_only=True)``), as ``tfodom predict --priors-only`` would.
 
     Returns ``{seq: path of NN.txt}``. One writer at a time per ``out`` (a lock beside it).
     """
     data, out = Path(data), Path(out)
     with folder_lock(out, "prediction folder"):
         return _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, workers, progress,
-                               calibration, rebuild_cache)
+                               calibration, rebuild_cache, None if priors_out is None else Path(priors_out))
+
+
+def _write_prediction(out: Path, seq: str, data: Path, rel, s, lidar, calibration, made: list) -> Path:
+    """One sequence's poses (cam0 where a calib.txt gives Tr), sigma and covariance files into ``out``."""
+    if calibration is not None:   # the gyro-bias estimate (transfusionodom.uncertainty.bias)
+        rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
+    bad = np.nonzero(~(np.isfinite(rel).all(axis=(1, 2)) & np.isfinite(s).all(axis=1)))[0]
+    if bad.size:   # never a NaN into a trajectory: the inputs of these pairs were not finite
+        raise UserError(f"sequence {seq}: the prediction of {bad.size} pairs is not finite (first: pair "
+                        f"{int(bad[0])}); their inputs hold NaN or inf (tfodom inspect {data})", data)
+    poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
+    Tr = _calib_tr(data, seq)
+    if Tr is not None:
+        poses = geometry.cam_from_velo(poses, Tr)
+    texts = uncertainty_texts(seq, rel, s, calibration, None if lidar is None else lidar["sigma"])
+    written = None
+    for name, text in [*texts.items(), (f"{seq}.txt", None)]:
+        if not (out / name).exists():
+            made.append(out / name)
+        if text is None:
+            written = write_poses(out / name, poses)
+        else:
+            write_text(out / name, text)
+    return written
 
 
 def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, workers, progress, calibration,
-                    rebuild_cache) -> dict[str, Path]:
+                    rebuild_cache, priors_out) -> dict[str, Path]:
     all_pairs = sequence_pairs(cfg, norm_stats, data, seqs, cache, workers, progress, rebuild_cache)
     written: dict[str, Path] = {}
     made: list[Path] = []          # files this call created: removed again if it fails half-way
@@ -65,24 +92,12 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
         for seq in seqs:
             rel, s, lidar = predict_pairs(all_pairs[seq], fn, batch_size, desc=f"predict {seq}", progress=progress,
                                           with_lidar=True)
-            if calibration is not None:   # the gyro-bias estimate (transfusionodom.uncertainty.bias)
-                rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
-            bad = np.nonzero(~(np.isfinite(rel).all(axis=(1, 2)) & np.isfinite(s).all(axis=1)))[0]
-            if bad.size:   # never a NaN into a trajectory: the inputs of these pairs were not finite
-                raise UserError(f"sequence {seq}: the prediction of {bad.size} pairs is not finite (first: pair "
-                                f"{int(bad[0])}); their inputs hold NaN or inf (tfodom inspect {data})", data)
-            poses = geometry.chain(rel)  # (N, 4, 4) LiDAR frame of frame 0
-            Tr = _calib_tr(data, seq)
-            if Tr is not None:
-                poses = geometry.cam_from_velo(poses, Tr)
-            texts = uncertainty_texts(seq, rel, s, calibration, None if lidar is None else lidar["sigma"])
-            for name, text in [*texts.items(), (f"{seq}.txt", None)]:
-                if not (out / name).exists():
-                    made.append(out / name)
-                if text is None:
-                    written[seq] = write_poses(out / name, poses)
-                else:
-                    write_text(out / name, text)
+            written[seq] = _write_prediction(out, seq, data, rel, s, lidar, calibration, made)
+            if priors_out is not None:
+                if lidar is None or "T_priors" not in lidar:
+                    raise ValueError("priors_out needs fn = model_pair_fn(..., with_priors_only=True) of a model with priors")
+                priors_out.mkdir(parents=True, exist_ok=True)
+                _write_prediction(priors_out, seq, data, lidar["T_priors"], s, lidar, calibration, made)
     except BaseException:
         for p in made:
             p.unlink(missing_ok=True)

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from transfusionodom import config as config_mod
 from transfusionodom.data.windows import SequencePairs, collate_windows
 from transfusionodom.errors import UserError
+from transfusionodom.inference import adapt
 from transfusionodom.model.network import optimize_for_inference
 from transfusionodom.precision import announce, inference_precision
 from transfusionodom.preprocess.cache import ensure_cache, load_cache
@@ -46,7 +47,7 @@ def check_priors_only(module, where: str | Path) -> None:
 
 
 def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "fp32",
-                  compile: bool = False, priors_only: bool = False) -> PairFn:
+                  compile: bool = False, priors_only: bool = False, with_priors_only: bool = False) -> PairFn:
     """The network as a :data:`PairFn` (no autograd).
 
     ``precision="fp32"``: the model as trained. ``"bf16"``: the fast inference path measured by
@@ -59,11 +60,16 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     Gauss-Newton sigmas (B, 6)}``
     (``model.lidar_prior``; None without it): the reference of the gyro-bias estimate
     (:mod:`transfusionodom.uncertainty.bias`) and a feature of the sigma calibration.
+    With ``model.prior_fusion=inverse_variance`` the function also has ``priors(batch)`` and
+    ``default_stats``, and :func:`predict_pairs` passes it each batch's priors and the gyro's bias and
+    variance estimated on the recording (``fn(batch, extra)``; :mod:`transfusionodom.inference.adapt`).
+    ``with_priors_only``: the third output also holds ``"T_priors"`` (B, 4, 4), the poses of ``priors_only``
+    from the same forward pass (the head outputs both), so one pass predicts a model and its priors alone.
     ``priors_only``: the decoders' motion correction switched off (:attr:`PoseHead.priors_only
     <transfusionodom.model.heads.PoseHead>`): poses from the head's mean and fitted priors alone, log-variances
     still from its decoders; refused (:class:`UserError`) for a model without a prior.
     """
-    if priors_only:
+    if priors_only or with_priors_only:
         check_priors_only(module, "tfodom predict")
     dev = torch.device(device)
     if precision not in ("fp32", "bf16", "auto") and not (precision == "fp16" and dev.type == "cuda"):
@@ -78,19 +84,40 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
         net = torch.compile(net, dynamic=False)
 
     @torch.no_grad()
-    def fn(batch: dict):
+    def fn(batch: dict, extra: dict | None = None):
         inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
         if low is not None:
             inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
+        inputs.update({k: v.to(dev) for k, v in (extra or {}).items()})   # precomputed priors, gyro stats
         with torch.autocast(device_type=dev.type, dtype=low or torch.bfloat16, enabled=low is not None):
             out = net(inputs)
         T, s = module.pairs_from_output(out)
         lidar = out.get("lidar_prior")
         icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(), "t": lidar[:, :3].float().cpu(),
                                           "sigma": out["lidar_prior_sigma"].float().cpu()}
+        if with_priors_only and icp is not None:
+            icp["T_priors"] = module.criterion.relative_poses(
+                {"translation": out["translation_priors"], "rotation": out["rotation_priors"]}, torch.float64).cpu()
         return T.cpu(), s.cpu(), icp
 
+    if adapt.is_weighted(net):   # the gyro's bias and variance are estimated on the recording (predict_pairs)
+        fn.priors = lambda batch: adapt.prior_batch(net, {k: v.to(dev) for k, v in
+                                                          flatten_inputs(batch["inputs"]).items()})
+        fn.default_stats = (net.head.gyro_bias.detach().cpu(), net.head.gyro_var.detach().cpu())
     return fn
+
+
+def _weighted_extras(loader, fn) -> list[dict]:
+    """Models with ``model.prior_fusion=inverse_variance``: each batch's priors (the ICP's one run) and
+    the gyro's causal per-pair bias and variance over the recording (:mod:`.adapt`)."""
+    pre = [fn.priors(batch) for batch in loader]
+    bias, var = adapt.causal_gyro_stats(torch.cat([p["sources"].cpu() for p in pre], dim=1), fn.default_stats)
+    extras, a = [], 0
+    for p in pre:
+        b = a + p["sources"].shape[1]
+        extras.append({k: v for k, v in p.items() if k != "sources"} | {"gyro_bias": bias[a:b], "gyro_var": var[a:b]})
+        a = b
+    return extras
 
 
 def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict",
@@ -102,9 +129,10 @@ def predict_pairs(pairs, fn: PairFn, batch_size: int = 32, desc: str = "predict"
     or ONNX).
     """
     loader = DataLoader(pairs, batch_size=batch_size, shuffle=False, collate_fn=collate_windows)
+    extras = _weighted_extras(loader, fn) if hasattr(fn, "priors") else None
     Ts, ss, ls = [], [], []
-    for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
-        T, s, *lidar = fn(batch)
+    for k, batch in enumerate(tqdm(loader, desc=desc, unit="batch", disable=not progress)):
+        T, s, *lidar = fn(batch) if extras is None else fn(batch, extras[k])
         Ts.append(T.double().numpy())
         ss.append(s.float().numpy())
         ls.append(lidar[0] if lidar else None)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from transfusionodom.errors import UserError
+from transfusionodom.inference.adapt import RunningGyroStats
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
 from transfusionodom.inference.runner import model_pair_fn
@@ -100,6 +101,9 @@ class Predictor:
         self.covariance = np.zeros((6, 6))
         self._cross = np.zeros((6, 6))      # Cov(pose, the sequence's shared error): covariance.propagate
         self._bias = StreamingBias(self.calibration.rotation_bias)   # the gyro-bias estimate, restarted
+        # model.prior_fusion=inverse_variance: the gyro's bias and variance on this recording, restarted
+        default = getattr(self._fn, "default_stats", None)
+        self._gyro = None if default is None else RunningGyroStats(default)
 
     def _maps(self, scan: np.ndarray) -> dict[str, np.ndarray]:
         m = scan_maps(np.asarray(scan, dtype=np.float32), self.params)
@@ -147,7 +151,15 @@ class Predictor:
         if not time > self._prev_time:
             raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
         win, ok = self._imu_window(self._prev_time, time)
-        T, s, *lidar = self._fn({"inputs": self._inputs(cur, win)})
+        batch = {"inputs": self._inputs(cur, win)}
+        if self._gyro is None:
+            T, s, *lidar = self._fn(batch)
+        else:   # inverse_variance: the ICP runs once, the gyro's stats come from the earlier pairs
+            pre = self._fn.priors(batch)
+            bias, var = self._gyro.current()
+            T, s, *lidar = self._fn(batch, {k: v for k, v in pre.items() if k != "sources"}
+                                    | {"gyro_bias": bias, "gyro_var": var})
+            self._gyro.add(pre["sources"].cpu())
         rel = T[0].double().numpy()
         icp = lidar[0] if lidar else None
         warm = None

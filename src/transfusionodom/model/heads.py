@@ -31,6 +31,12 @@ with two columns (the ICP's and the gyro's rotation) adds both, each with its ow
 start at the least-squares combination of the columns on the training motion
 (``training.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
 
+Uncertainty-weighted rotation (``model.prior_fusion=inverse_variance``, with both priors): per pair, the
+rotation prior is the inverse-variance mean of the ICP's rotation (its Gauss-Newton variance times a
+fitted scale) and the gyro's (gain ``beta``, plus a bias and a variance estimated from its disagreement
+with the ICP on the recording at hand: ``priors.weighting``), and ``alpha * (fused - mean)`` is added;
+the decoders also read the ICP's weight and its standardised log-sigmas.
+
 With a prior the decoders' output is a correction, so its standardisation is the prior's: the same fit
 sets ``correction_scale`` (per axis) to the RMS of the training motion's residual after the fitted
 prior, over the motion's own spread. Without it, a decoder moving by its usual step adds the noise of a
@@ -41,6 +47,10 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
+from transfusionodom.model.priors.weighting import PRIOR_FUSIONS, fuse_rotation
+
+FUSED_PRIOR_AXES = (0, 1, 2, 3, 4, 5, 3, 4, 5)     # the ICP's six columns, then the gyro's three
 
 
 class PoseHead(nn.Module):
@@ -53,7 +63,7 @@ class PoseHead(nn.Module):
     """
 
     def __init__(self, in_features: int, width: int, rotation_dim: int = 3, multi_task: bool = True,
-                 separate_f2g: bool = False, prior_axes: tuple[int, ...] = ()):
+                 separate_f2g: bool = False, prior_axes: tuple[int, ...] = (), prior_fusion: str = "gain"):
         super().__init__()
         self.proj: nn.Module = nn.Identity()
         if in_features != width:
@@ -63,9 +73,17 @@ class PoseHead(nn.Module):
             raise ValueError("model.lidar_prior / model.imu_prior need a 3-number rotation (not quaternions)")
         if any(not 0 <= a < 6 for a in prior_axes):
             raise ValueError(f"prior_axes {prior_axes} must be output axes 0-5")
+        if prior_fusion not in PRIOR_FUSIONS:
+            raise ValueError(f"model.prior_fusion {prior_fusion!r} is not one of {', '.join(PRIOR_FUSIONS)}")
+        if prior_fusion == "inverse_variance" and prior_axes != FUSED_PRIOR_AXES:
+            raise ValueError("model.prior_fusion=inverse_variance weighs the ICP's rotation against the gyro's: "
+                             "it needs both model.lidar_prior and model.imu_prior")
         self.prior = bool(prior_axes)
         self.prior_axes = prior_axes
-        dec_in = width + len(prior_axes)
+        self.prior_fusion = prior_fusion
+        self.weighted = prior_fusion == "inverse_variance"
+        # inverse_variance: the decoders also read the ICP's weight (3) and standardised log-sigmas (6)
+        dec_in = width + len(prior_axes) + (9 if self.weighted else 0)
         self.translation = nn.Linear(dec_in, 3)
         self.rotation = nn.Linear(dec_in, rotation_dim)
         if prior_axes:
@@ -76,6 +94,14 @@ class PoseHead(nn.Module):
             # fitted (training.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
             # is a rotation error of lr x the pair's rotation, more than the gyro's own error
             self.register_buffer("prior_gain", 1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
+        if self.weighted:
+            # columns 0-5 of prior_gain: alpha of [t_icp, fused rotation]; 6-8: beta of the gyro
+            self.prior_gain.fill_(1.0)
+            self.register_buffer("icp_var_scale", torch.ones(3))      # Gauss-Newton variance -> the ICP's
+            self.register_buffer("gyro_bias", torch.zeros(3))         # rad a pair, added to beta * gyro
+            self.register_buffer("gyro_var", torch.full((3,), 1e-6))  # rad^2 a pair
+            self.register_buffer("log_sigma_mean", torch.zeros(6))    # the decoders' view of the ICP's sigmas
+            self.register_buffer("log_sigma_std", torch.ones(6))
         self.multi_task = multi_task
         decoders = [self.translation, self.rotation]
         if multi_task:
@@ -146,9 +172,35 @@ class PoseHead(nn.Module):
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def forward(self, maps: list[torch.Tensor], prior: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    @torch.no_grad()
+    def set_gyro_stats(self, bias: torch.Tensor, var: torch.Tensor) -> None:
+        """``inverse_variance``: the gyro's bias (3,) and variance (3,) a pair (``priors.weighting.gyro_stats``)."""
+        self.gyro_bias.copy_(bias)
+        self.gyro_var.copy_(var)
+
+    def rotation_sources(self, prior: torch.Tensor, sigma: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``inverse_variance``: (N, 9) prior columns, (N, 6) the ICP's Gauss-Newton sigmas -> (N, 3) the
+        ICP's rotation, (N, 3) its variance (scaled), (N, 3) ``beta * gyro`` (LiDAR axes, bias not added)."""
+        prior, sigma = prior.float(), sigma.float()
+        return prior[:, 3:6], self.icp_var_scale * sigma[:, 3:] ** 2, self.prior_gain[6:] * prior[:, 6:]
+
+    def weighted_prior(self, prior: torch.Tensor, sigma: torch.Tensor, gyro_bias: torch.Tensor | None = None,
+                       gyro_var: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``inverse_variance``: the (N, 9) prior columns and (N, 6) the ICP's Gauss-Newton sigmas (and the
+        gyro's bias and variance per pair, (N, 3) each; the fitted buffers without) -> (N, 6) [t_icp, fused
+        rotation] and (N, 3) the ICP's weight on each rotation axis."""
+        icp, var_icp, gyro = self.rotation_sources(prior, sigma)
+        bias = self.gyro_bias if gyro_bias is None else gyro_bias.float()
+        var = self.gyro_var if gyro_var is None else gyro_var.float()
+        rotation, w = fuse_rotation(icp, var_icp, gyro + bias, var)
+        return torch.cat([prior[:, :3].float(), rotation], dim=1), w
+
+    def forward(self, maps: list[torch.Tensor], prior: torch.Tensor | None = None,
+                prior_sigma: torch.Tensor | None = None, gyro_stats: tuple | None = None) -> dict[str, torch.Tensor]:
         """maps: one layer-4 map (N, C_g, H_g, W_g) per group (and ``prior`` (N, P), the prior
-        columns of ``prior_axes``) -> the pose dict."""
+        columns of ``prior_axes``; with ``inverse_variance`` also ``prior_sigma`` (N, 6), the ICP's
+        Gauss-Newton sigmas, and optionally ``gyro_stats`` = ((N, 3) bias, (N, 3) variance) of the gyro
+        estimated on the recording at hand) -> the pose dict."""
         pooled = torch.cat([m.mean(dim=(2, 3)) for m in maps], dim=1)   # (N, sum C_g) = (N, 1024)
         h = self.proj(pooled)                                            # (N, head_width)
         if not self.prior:
@@ -160,15 +212,27 @@ class PoseHead(nn.Module):
             axes = list(self.prior_axes)
             mean, scale = torch.cat([self.t_mean, self.r_mean])[axes], torch.cat([self.t_scale, self.r_scale])[axes]
             offset = prior.float() - mean                                # (N, P), P = len(prior_axes)
-            h = torch.cat([h, (offset / scale).to(h.dtype)], dim=1)
-            # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
-            gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
+            features = [h, (offset / scale).to(h.dtype)]
+            if self.weighted:
+                if prior_sigma is None:
+                    raise ValueError("model.prior_fusion=inverse_variance: forward(maps, prior, prior_sigma) needs "
+                                     "the ICP's sigmas")
+                fused, w = self.weighted_prior(prior, prior_sigma, *(gyro_stats or (None, None)))
+                z = (torch.log(prior_sigma.float().clamp_min(1e-12)) - self.log_sigma_mean) / self.log_sigma_std
+                features += [w.to(h.dtype), z.to(h.dtype)]
+                gained = self.prior_gain[:6] * (fused - torch.cat([self.t_mean, self.r_mean]))
+            else:   # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
+                gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
+            h = torch.cat(features, dim=1)
             c = self.correction_scale
-            if self.priors_only:   # the fitted priors alone, the decoders' correction switched off
-                out = {"translation": self.t_mean + gained[:, :3], "rotation": self.r_mean + gained[:, 3:]}
+            # the fitted priors alone (the decoders' correction switched off), output beside the full motion
+            alone = {"translation_priors": self.t_mean + gained[:, :3], "rotation_priors": self.r_mean + gained[:, 3:]}
+            if self.priors_only:
+                out = {"translation": alone["translation_priors"], "rotation": alone["rotation_priors"]}
             else:
                 out = {"translation": self.t_mean + self.t_scale * c[:3] * self.translation(h).float() + gained[:, :3],
                        "rotation": self.r_mean + self.r_scale * c[3:] * self.rotation(h).float() + gained[:, 3:]}
+            out.update(alone)
         # per-axis output scale (x, y, z, roll, pitch, yaw; a quaternion's x, y, z), for the loss
         out["axis_scale"] = torch.cat([self.t_scale, self.r_scale[-3:]]).float()
         if self.multi_task:

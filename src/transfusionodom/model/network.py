@@ -178,7 +178,7 @@ class TransFusionOdom(nn.Module):
         })
         prior_axes = (tuple(range(6)) if self.lidar_prior != "none" else ()) + ((3, 4, 5) if self.gyro else ())
         self.head = PoseHead(widths[3] * len(self.groups), cfg.head_width, cfg.rotation_dim, cfg.multi_task,
-                             prior_axes=prior_axes)
+                             prior_axes=prior_axes, prior_fusion=str(getattr(cfg, "prior_fusion", "gain")))
         for b in self.branches:
             init_resnet_(b)
 
@@ -187,8 +187,10 @@ class TransFusionOdom(nn.Module):
         if missing:
             raise KeyError(f"model inputs lack {missing} (model built for {self.modalities})")
         priors = self.motion_priors(inputs)
+        # the gyro's bias and variance on the recording at hand (model.prior_fusion=inverse_variance), per pair
+        stats = (inputs["gyro_bias"], inputs["gyro_var"]) if "gyro_bias" in inputs else None
         head_priors = [priors[k] for k in PRIOR_KEYS if k in priors]
-        inputs = encode_pairs(self.pair_input, inputs)
+        inputs = encode_pairs(self.pair_input, {m: inputs[m] for m in self.modalities})
         if self.imu_enlarge is not None:
             inputs = dict(inputs, imu=self.imu_enlarge(inputs["imu"]))   # (N, C, H_IMU, W_IMU)
         feats = [b.stem(inputs) for b in self.branches]          # groups x members x (N, C0, H/4, W/4)
@@ -208,7 +210,8 @@ class TransFusionOdom(nn.Module):
                 tokens.append(info["token_counts"])
             if l < 3:   # v_{l+1} input = v_l + S_l ; IMU_{l+1} input = IMU_l
                 feats = [[x + m for x in xs] if len(xs) > 1 else [m] for xs, m in zip(feats, maps)]
-        out = self.head(maps, torch.cat(head_priors, dim=1) if head_priors else None)
+        out = self.head(maps, torch.cat(head_priors, dim=1) if head_priors else None, priors.get("lidar_prior_sigma"),
+                        stats)
         out.update(priors)             # with the ICP's Gauss-Newton sigmas (calibration only)
         out["smaf_masks"] = masks
         out["token_counts"] = tokens
@@ -223,13 +226,16 @@ class TransFusionOdom(nn.Module):
         ``lidar_prior`` (N, 6) [t, theta] of the ICP (``model.lidar_prior``), ``gyro_prior`` (N, 3)
         theta of the gyroscope (``model.imu_prior``); empty without either. With the ICP also
         ``lidar_prior_sigma`` (N, 6), its Gauss-Newton sigmas, which the head does not read (the
-        sigma calibration does)."""
+        sigma calibration and, with ``model.prior_fusion=inverse_variance``, the head's weighting do).
+        Precomputed priors under the same keys in ``inputs`` are used as they are."""
         priors: dict[str, torch.Tensor] = {}
-        if self.lidar_prior != "none":
+        if self.lidar_prior != "none" and "lidar_prior" in inputs:
+            priors["lidar_prior"], priors["lidar_prior_sigma"] = inputs["lidar_prior"], inputs["lidar_prior_sigma"]
+        elif self.lidar_prior != "none":
             priors["lidar_prior"], priors["lidar_prior_sigma"] = projective_icp(
                 inputs["vertex"], inputs["normal"], *self.fov, with_sigma=True)
         if self.gyro is not None:
-            priors["gyro_prior"] = self.gyro(inputs["imu"])
+            priors["gyro_prior"] = inputs["gyro_prior"] if "gyro_prior" in inputs else self.gyro(inputs["imu"])
         return priors
 
     def describe(self) -> dict:

@@ -26,6 +26,7 @@ from transfusionodom.data.loaders import WindowData, get_rng_state, set_rng_stat
 from transfusionodom.errors import UserError
 from transfusionodom.evaluation.metrics import KITTI_LENGTHS, evaluate_sequence
 from transfusionodom.model.network import PRIOR_KEYS, model_from_config
+from transfusionodom.model.priors import weighting
 from transfusionodom.training.checkpoints import check_same_config
 from transfusionodom.training.loss import OdometryLoss, check_finite
 
@@ -283,17 +284,21 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     with both the ICP and the gyro, the mix that explains the training motion best. Clamped to [0, 3]."""
     head = module.model.head
     picks = np.unique(np.linspace(0, len(train) - 1, min(windows, len(train))).round().astype(int))
-    g, y = [], []
+    g, y, sig = [], [], []
     for k in picks:
         sample = train[int(k)]
         ok = sample["valid"]
         priors = module.model.motion_priors(sample["inputs"])
         g.append(torch.cat([priors[k] for k in PRIOR_KEYS if k in priors], dim=1)[ok])   # (W', P)
+        if "lidar_prior_sigma" in priors:
+            sig.append(priors["lidar_prior_sigma"][ok])
         t, r = geometry.pose_to_representation(sample["f2f"].double(), module.criterion.cfg.f2f_rotation)
         y.append(torch.cat([t, r[..., -3:]], dim=-1).float()[ok])                  # (W', 6)
     g, y = torch.cat(g).double(), torch.cat(y).double()
-    axes = torch.tensor(head.prior_axes)
     mean = torch.cat([head.t_mean, head.r_mean[-3:]]).double()
+    if head.weighted:
+        return _fit_weighted(head, g, torch.cat(sig).double(), y, mean)
+    axes = torch.tensor(head.prior_axes)
     gain = torch.zeros(len(axes), dtype=torch.float64)
     for a in axes.unique().tolist():
         cols = (axes == a).nonzero()[:, 0]
@@ -310,3 +315,37 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     ratio = (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
     head.correction_scale.copy_(torch.where(has, ratio, torch.ones_like(ratio)).float())
     return gain.float()
+
+
+def _slope(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(N, k) x, (N, k) y, both about a mean -> (k,) least-squares slopes of y on x, clamped to [0, 3]."""
+    return ((x * y).sum(0) / (x * x).sum(0).clamp_min(1e-24)).clamp(0.0, 3.0)
+
+
+def _fit_weighted(head, g: torch.Tensor, sigma: torch.Tensor, y: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """``model.prior_fusion=inverse_variance``'s fit on the training pairs (``priors.weighting``): the scale of the ICP's Gauss-Newton variance, the
+    gyro's bias and variance from its disagreement with the ICP (as at run time, where they are estimated
+    again on each recording), the gains alpha of [t_icp, fused rotation], the decoders' view of the ICP's
+    sigmas and the correction scale."""
+    # the gyro's gain is one number for its three axes (it stands for the true scan interval over the
+    # nominal 0.1 s), the least-squares slope on the axis that turns most: on roll and pitch, where the
+    # gyro's noise is as large as the motion, a slope would shrink towards 0
+    axis = 3 + int((y[:, 3:] - mean[3:]).pow(2).mean(0).argmax())
+    beta = _slope(g[:, axis + 3:axis + 4] - mean[axis], y[:, axis:axis + 1] - mean[axis]).expand(3)
+    head.prior_gain.copy_(torch.cat([torch.ones(6, dtype=beta.dtype), beta]).float())
+    head.icp_var_scale.copy_(weighting.median_ratio_scale(y[:, 3:] - g[:, 3:6], sigma[:, 3:] ** 2).float())
+    stats = weighting.gyro_stats(g[:, 3:6].float(), head.icp_var_scale * sigma[:, 3:].float() ** 2,
+                                 beta.float() * g[:, 6:].float())
+    if stats is not None:
+        head.set_gyro_stats(*stats)
+    fused, _ = head.weighted_prior(g.float(), sigma.float())
+    alpha = _slope(fused.double() - mean, y - mean)
+    head.prior_gain[:6].copy_(alpha.float())
+    log_sigma = torch.log(sigma.clamp_min(1e-12))
+    head.log_sigma_mean.copy_(log_sigma.mean(0).float())
+    head.log_sigma_std.copy_(log_sigma.std(0).clamp_min(1e-3).float())
+    residual = (y - mean) - alpha * (fused.double() - mean)
+    spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
+    head.correction_scale.copy_((residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12))
+                                .clamp(CORRECTION_MIN, 1.0).float())
+    return head.prior_gain.clone()
