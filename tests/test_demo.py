@@ -328,6 +328,7 @@ def test_the_report_says_where_the_calibration_was_fitted():
 
     overrides = pipeline.recipe_text("small")          # what demo.json records for the report
     assert "train+val" in calibration_fit_text(overrides) and "95.45 % quantile" in calibration_fit_text(overrides)
+    assert "4 of the training worlds" in calibration_fit_text(overrides)
     plain = calibration_fit_text(["optim.lr=1e-3"])
     assert "validation world's pairs" in plain and "RMS" in plain and "quantile" not in plain
 
@@ -335,12 +336,13 @@ def test_the_report_says_where_the_calibration_was_fitted():
 # The demo's learned models before their recipe moved into configs/demo/*.yaml (computed with the
 # Python tuples it had): what each resolved config changes in its base config, data and split aside.
 RECIPE = {"calibration.bin_quantile": 0.9545, "calibration.checkpoints": ["last"], "calibration.fit_on": "train+val",
+          "calibration.train_worlds": 4,
           "loss.nll_beta": 1.0, "optim.lr": 0.001, "optim.warmup_steps": 20, "trainer.log_every_n_steps": 2}
 OLD_RECIPES = {"fused": {**RECIPE, "model.imu_prior": "gyro", "model.lidar_prior": "point_to_plane"},
                "lidar_only": {**RECIPE, "data.modalities": ["vertex", "normal"], "model.lidar_prior": "point_to_plane"},
                "imu_only": {**RECIPE, "data.modalities": ["imu"], "model.imu_prior": "gyro"}}
 OLD_OVERRIDES_TEXT = ["trainer.log_every_n_steps=2", "optim.lr=1e-3", "optim.warmup_steps=20", "loss.nll_beta=1.0",
-                      "calibration.fit_on=train+val", "calibration.bin_quantile=0.9545", "calibration.checkpoints=[last]",
+                      "calibration.fit_on=train+val", "calibration.train_worlds=4", "calibration.bin_quantile=0.9545", "calibration.checkpoints=[last]",
                       "model.lidar_prior=point_to_plane (fused, LiDAR-only)", "model.imu_prior=gyro (fused, IMU-only)"]
 
 

@@ -356,3 +356,16 @@ def test_one_pass_writes_a_model_and_its_priors_alone_as_two_passes_do(fake_data
     full, _ = read_poses(tmp_path / "full1" / "00.txt")
     prior, _ = read_poses(tmp_path / "prior1" / "00.txt")
     assert np.abs(full - prior).max() > 0.05            # the decoders' correction is large in this model
+
+
+def test_one_pass_priors_alone_of_a_model_with_the_gyro_prior_only(fake_data, tmp_path):
+    """An IMU-only model (gyro prior, no ICP): the one pass writes its priors alone too, as --priors-only does."""
+    torch.manual_seed(3)
+    module = OdometryModule(tiny("data.modalities=[imu]", "model.imu_prior=gyro")).eval()
+    predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "full", model_pair_fn(module, with_priors_only=True),
+                    priors_out=tmp_path / "prior1", progress=False)
+    predict_dataset(module.cfg, {}, fake_data, ["00"], tmp_path / "prior2", model_pair_fn(module, priors_only=True),
+                    progress=False)
+    a, _ = read_poses(tmp_path / "prior1" / "00.txt")
+    b, _ = read_poses(tmp_path / "prior2" / "00.txt")
+    assert np.abs(a - b).max() < 1e-9

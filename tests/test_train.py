@@ -468,3 +468,23 @@ def test_correction_scale_is_the_residual_spread_after_the_prior(monkeypatch):
     # least squares shrinks the noisy prior's gain to 1 / (1 + 0.3^2): the residual is 0.3 / sqrt(1.09)
     assert abs(float(c[0]) - 0.3 / 1.09 ** 0.5) < 0.05, c
     assert float(c[5]) < 0.02
+
+
+def test_calibration_train_worlds_picks_evenly_spread_training_sequences():
+    from transfusionodom.data.loaders import calibration_train_seqs
+
+    seqs = [f"{k:02d}" for k in range(16)]
+    assert calibration_train_seqs(seqs, 0) == seqs and calibration_train_seqs(seqs, 16) == seqs
+    assert calibration_train_seqs(seqs, 4) == ["00", "05", "10", "15"]
+    assert calibration_train_seqs(seqs, 1) == ["00"]
+
+
+def test_calibration_pairs_name_only_the_training_worlds_they_hold():
+    from types import SimpleNamespace
+
+    from transfusionodom.inference.calibrate import calibration_pairs
+
+    cfg = tiny_cfg("calibration.fit_on=train+val", "data.train_seqs=[00,01,02,03]", "data.val_seqs=[04]")
+    data = SimpleNamespace(train_pairs=[1, 2, 3], val_pairs=[4], train_pair_seqs=["01", "03"])
+    pairs, seqs = calibration_pairs(cfg, data)
+    assert seqs == ["01", "03", "04"] and len(pairs) == 4

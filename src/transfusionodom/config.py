@@ -167,6 +167,9 @@ class CalibrationConfig:
     :mod:`transfusionodom.uncertainty.calibration`)."""
     method: str = "isotonic"           # isotonic (monotone map raw -> calibrated sigma) | variance_scale
     fit_on: str = "val"                # val (the validation pairs) | train+val (also every training pair)
+    # train+val (and the ICP's offsets, the turn term): 0 = every training sequence; N = N of them, evenly
+    # spread over data.train_seqs (each calibrated checkpoint predicts these pairs once more)
+    train_worlds: int = 0
     bins: int = 8                      # isotonic: equal-count bins of the raw sigma per axis (knots)
     # isotonic: a bin's sigma from its q-quantile of |error| (q = 0.9545: half of it), not its RMS, so a few
     # pairs far out do not widen the bin; 0 = the RMS. Needs bins of some hundred pairs (fit_on=train+val)

@@ -49,6 +49,7 @@ _RANGES: dict[tuple[str, str], tuple] = {
     ("optim", "grad_clip"): (0.0, True, None, False),
     ("optim", "ema_decay"): (0.0, True, 1.0, False),
     ("calibration", "turn_pairs"): (0, True, None, False),
+    ("calibration", "train_worlds"): (0, True, None, False),
     ("calibration", "bin_quantile"): (0.0, True, 1.0, False),
     ("trainer", "num_nodes"): (1, True, None, False),
     ("trainer", "max_epochs"): (-1, True, None, False),

@@ -240,9 +240,21 @@ def build_data(cfg: Config, norm_stats: Optional[dict] = None, workers: int = 1,
     val_pairs = ConcatDataset(pairs) if pairs else None
     # every training pair (views of the cached arrays): calibration.fit_on=train+val, and the ICP's
     # rotation offset of the gyro-bias estimate (training.trainer.offset_pairs)
-    train_pairs = ConcatDataset([dm.pairs_dataset(s) for s in dm.train_seqs]) if dm.train_seqs else None
+    cal_seqs = calibration_train_seqs(dm.train_seqs, int(getattr(cfg.calibration, "train_worlds", 0) or 0))
+    train_pairs = ConcatDataset([dm.pairs_dataset(s) for s in cal_seqs]) if cal_seqs else None
     data = WindowData(dm.train_set, dm.val_set, val_pairs, batch_size=int(cfg.optim.batch_size), seed=cfg.seed,
                       num_workers=int(cfg.data.num_workers), collate_fn=collate_windows,
                       pair_batch_size=int(cfg.optim.batch_size) * int(cfg.data.window))
     data.train_pairs = train_pairs
+    data.train_pair_seqs = list(cal_seqs)
     return data, dm.normalization_stats
+
+
+def calibration_train_seqs(train_seqs, worlds: int) -> list[str]:
+    """The training sequences whose pairs the calibration reads (``calibration.train_worlds``): all when
+    ``worlds`` is 0 or not fewer than them, else ``worlds`` of them evenly spread, in order."""
+    seqs = list(train_seqs)
+    if worlds <= 0 or worlds >= len(seqs):
+        return seqs
+    picks = np.unique(np.linspace(0, len(seqs) - 1, worlds).round().astype(int))
+    return [seqs[int(k)] for k in picks]

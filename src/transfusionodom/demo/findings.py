@@ -266,7 +266,10 @@ def calibration_fit_text(overrides) -> str:
     """Where the demo's calibration was fitted and how its bins are set, from its ``calibration.*`` overrides."""
     kv = dict(o.split("=", 1) for o in overrides if str(o).startswith("calibration.") and "=" in str(o))
     q = float(kv.get("calibration.bin_quantile", 0.0))
-    where = ("every pair of the training and validation worlds (`calibration.fit_on=train+val`)"
+    worlds = int(kv.get("calibration.train_worlds", 0) or 0)
+    train = (f"{worlds} of the training worlds (`calibration.train_worlds`)" if worlds > 0
+             else "the training worlds")
+    where = (f"every pair of {train} and the validation world (`calibration.fit_on=train+val`)"
              if kv.get("calibration.fit_on") == "train+val" else "the validation world's pairs")
     how = (f"each bin of the map set by its {100 * q:.2f} % quantile of |error| (`calibration.bin_quantile`), so "
            "that the few pairs where the model fails do not widen it for the rest" if q > 0

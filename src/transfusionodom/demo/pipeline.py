@@ -187,8 +187,9 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             else:
                 st.run(f"predict {name} and {row}", predict_checkpoint, ck, data, split.test, pred_root / name,
                        False, progress, None, pred_root / row)
-                pred_dirs[row] = pred_root / row
             pred_dirs[name] = pred_root / name
+            if row is not None:
+                pred_dirs[row] = pred_root / row
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
             st.log(f"prediction {name} FAILED: {exc}")

@@ -263,11 +263,12 @@ def check_options(cfg: Config, method, family, bins, bin_quantile, offset_seqs, 
 def calibration_pairs(cfg: Config, data) -> tuple[object, list[str]]:
     """The pairs the end-of-training calibration is fitted on (``calibration.fit_on``) and their
     sequences: the validation pairs, and for ``train+val`` also every pair of the training
-    sequences (``data.train_pairs``, set by :func:`~transfusionodom.data.loaders.build_data`)."""
+    sequences (``data.train_pairs``, set by :func:`~transfusionodom.data.loaders.build_data`; those of
+    ``calibration.train_worlds``)."""
     seqs = list(cfg.data.val_seqs)
     train = getattr(data, "train_pairs", None)
     if cfg.calibration.fit_on == "train+val" and train is not None and len(train):
-        return ConcatDataset([train, data.val_pairs]), list(cfg.data.train_seqs) + seqs
+        return ConcatDataset([train, data.val_pairs]), list(getattr(data, "train_pair_seqs", cfg.data.train_seqs)) + seqs
     return data.val_pairs, seqs
 
 

@@ -62,7 +62,7 @@ def predict_dataset(cfg, norm_stats: dict, data: str | Path, seqs: list[str], ou
 def _write_prediction(out: Path, seq: str, data: Path, rel, s, lidar, calibration, made: list) -> Path:
     """One sequence's poses (cam0 where a calib.txt gives Tr), sigma and covariance files into ``out``."""
     if calibration is not None:   # the gyro-bias estimate (transfusionodom.uncertainty.bias)
-        rel = calibration.correct(rel, None if lidar is None else lidar["theta"])
+        rel = calibration.correct(rel, None if lidar is None else lidar.get("theta"))
     bad = np.nonzero(~(np.isfinite(rel).all(axis=(1, 2)) & np.isfinite(s).all(axis=1)))[0]
     if bad.size:   # never a NaN into a trajectory: the inputs of these pairs were not finite
         raise UserError(f"sequence {seq}: the prediction of {bad.size} pairs is not finite (first: pair "
@@ -71,7 +71,7 @@ def _write_prediction(out: Path, seq: str, data: Path, rel, s, lidar, calibratio
     Tr = _calib_tr(data, seq)
     if Tr is not None:
         poses = geometry.cam_from_velo(poses, Tr)
-    texts = uncertainty_texts(seq, rel, s, calibration, None if lidar is None else lidar["sigma"])
+    texts = uncertainty_texts(seq, rel, s, calibration, None if lidar is None else lidar.get("sigma"))
     written = None
     for name, text in [*texts.items(), (f"{seq}.txt", None)]:
         if not (out / name).exists():
@@ -94,7 +94,7 @@ def _predict_locked(cfg, norm_stats, data, seqs, out, fn, batch_size, cache, wor
                                           with_lidar=True)
             written[seq] = _write_prediction(out, seq, data, rel, s, lidar, calibration, made)
             if priors_out is not None:
-                if lidar is None or "T_priors" not in lidar:
+                if not lidar or "T_priors" not in lidar:
                     raise ValueError("priors_out needs fn = model_pair_fn(..., with_priors_only=True) of a model with priors")
                 priors_out.mkdir(parents=True, exist_ok=True)
                 _write_prediction(priors_out, seq, data, lidar["T_priors"], s, lidar, calibration, made)

@@ -95,7 +95,8 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
         lidar = out.get("lidar_prior")
         icp = None if lidar is None else {"theta": lidar[:, 3:].float().cpu(), "t": lidar[:, :3].float().cpu(),
                                           "sigma": out["lidar_prior_sigma"].float().cpu()}
-        if with_priors_only and icp is not None:
+        if with_priors_only:   # a model with the gyro prior alone has no ICP outputs, only these poses
+            icp = icp if icp is not None else {}
             icp["T_priors"] = module.criterion.relative_poses(
                 {"translation": out["translation_priors"], "rotation": out["rotation_priors"]}, torch.float64).cpu()
         return T.cpu(), s.cpu(), icp

@@ -11,6 +11,7 @@ loss:
   nll_beta: 1.0                   # beta-NLL: sharp turns are fitted rather than given a large sigma
 calibration:
   fit_on: train+val               # enough pairs for the quantile of every bin
+  train_worlds: 4                 # ... from 4 of the training worlds (1200 pairs + validation: ~200 a bin), not all 16
   bin_quantile: 0.9545            # a bin's sigma from its 2-sigma quantile: a few failed pairs do not widen it
   checkpoints: [last]             # only the checkpoint the demo predicts with
 model:
