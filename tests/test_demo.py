@@ -382,4 +382,4 @@ def test_the_report_lists_the_demos_overrides_as_before():
 
     text = pipeline.recipe_text("small", ["seed=3"])
     old = [o.replace("optim.lr=1e-3", "optim.lr=0.001") for o in OLD_OVERRIDES_TEXT]
-    assert text == [*cpu_overrides(), *old[:7], "seed=3", *old[7:]]
+    assert text == [*cpu_overrides(), *old[:8], "seed=3", *old[8:]]
