@@ -24,7 +24,7 @@ WINDOW = 200          # pairs (20 s at 10 Hz): long enough for a robust spread, 
 
 def is_weighted(net) -> bool:
     """Whether ``net``'s head weighs its rotation priors by their variances."""
-    return bool(getattr(net.head, "weighted", False))
+    return bool(getattr(getattr(net, "head", None), "weighted", False))
 
 
 @torch.no_grad()
