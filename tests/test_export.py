@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,13 +52,19 @@ def test_export_writes_onnx_that_matches_pytorch_within_1e4(exported):
     assert not list(out.glob(".*"))      # no temporary files left
 
 
-def test_predict_onnx_gives_the_pytorch_trajectory(exported, tmp_path):
-    root, ckpt, out = exported
+def predict_both_ways(root, ckpt, onnx, tmp_path) -> tuple[Path, Path]:
+    """``tfodom predict`` of sequence 00 with the checkpoint (fp32) and with its ONNX export: the two
+    prediction folders."""
     a, b = tmp_path / "pt", tmp_path / "ort"
     assert main(["predict", "--checkpoint", str(ckpt), "--precision", "fp32", "--data", str(root), "--seqs", "00",
                  "--out", str(a)]) == 0
-    assert main(["predict", "--onnx", str(out / "model.onnx"), "--data", str(root), "--seqs", "00",
-                 "--out", str(b)]) == 0
+    assert main(["predict", "--onnx", str(onnx), "--data", str(root), "--seqs", "00", "--out", str(b)]) == 0
+    return a, b
+
+
+def test_predict_onnx_gives_the_pytorch_trajectory(exported, tmp_path):
+    root, ckpt, out = exported
+    a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)
     pa, _ = read_poses(a / "00.txt")
     pb, _ = read_poses(b / "00.txt")
     assert pa.shape == pb.shape == (14, 4, 4)

@@ -38,6 +38,7 @@ def test_projection_of_points_at_the_origin_is_pixel_column_of_azimuth_zero():
 def test_export_of_a_model_with_priors_passes_its_check_and_predicts_the_pytorch_trajectory(tmp_path, priors):
     sys.path.insert(0, str(Path(__file__).parent))
     from test_baselines import _write_dataset
+    from test_export import predict_both_ways
 
     root = tmp_path / "data"
     _write_dataset(root)
@@ -50,11 +51,7 @@ def test_export_of_a_model_with_priors_passes_its_check_and_predicts_the_pytorch
                  "--pairs", "8", "--batch-size", "3"]) == 0
     info = json.loads((out / "export.json").read_text())
     assert info["within_tolerance"] and all(v <= 1e-4 for v in info["max_abs_diff"].values())
-    a, b = tmp_path / "pt", tmp_path / "ort"
-    assert main(["predict", "--checkpoint", str(ckpt), "--precision", "fp32", "--data", str(root), "--seqs", "00",
-                 "--out", str(a)]) == 0
-    assert main(["predict", "--onnx", str(out / "model.onnx"), "--data", str(root), "--seqs", "00",
-                 "--out", str(b)]) == 0
+    a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)
     pa, _ = read_poses(a / "00.txt")
     pb, _ = read_poses(b / "00.txt")
     assert np.isfinite(pa).all() and np.abs(pa - pb).max() < 1e-4

@@ -16,7 +16,7 @@ from transfusionodom.demo.findings import comparisons, prior_checks
 from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, PRIOR_ROWS, REPORT_S, SHORT_LABELS, plan_budget,
                                        reliance_every, reserve_seconds)
-from transfusionodom.demo.real import drive_scans, predict_checkpoint, run_real
+from transfusionodom.demo.real import drive_scans, run_real
 from transfusionodom.demo.report import attention_report_parts, rebuild_report
 from transfusionodom.errors import UserError
 from transfusionodom.evaluation.baselines import write_baseline
@@ -182,11 +182,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     for name, ck in ckpts.items():
         row = PRIOR_ROWS.get(name)   # the reference: the model's fitted priors alone, from the same pass
         try:
-            if row is None:
-                st.run(f"predict {name}", cases.predict_case, ck, data, split.test, pred_root / name, progress)
-            else:
-                st.run(f"predict {name} and {row}", predict_checkpoint, ck, data, split.test, pred_root / name,
-                       False, progress, None, pred_root / row)
+            st.run(f"predict {name}" + (f" and {row}" if row else ""), cases.predict_case, ck, data, split.test,
+                   pred_root / name, progress, priors_out=None if row is None else pred_root / row)
             pred_dirs[name] = pred_root / name
             if row is not None:
                 pred_dirs[row] = pred_root / row

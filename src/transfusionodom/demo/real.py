@@ -8,8 +8,8 @@ there, and returns what the report needs for ``demo.json``. Nothing is fitted or
 
 :func:`real_table` and :func:`real_checks` turn that entry into the report's table and the issue's
 acceptance lines (computed, each held or not); :func:`default_drive` is the drive ``tfodom demo`` takes
-when none is named; :func:`predict_checkpoint` is the prediction both the test worlds' priors-alone rows
-and this section use.
+when none is named. Both this section and the test worlds predict with
+:func:`transfusionodom.experiments.cases.predict_case`.
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
-from transfusionodom.inference.predict import predict_dataset
-from transfusionodom.inference.runner import has_priors, model_pair_fn
+from transfusionodom.experiments.cases import predict_case
+from transfusionodom.inference.runner import has_priors
 from transfusionodom.interpret import uncertainty
 from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.kitti_raw import read_raw_drive
@@ -60,18 +60,6 @@ def drive_scans(drive: Path) -> int:
     return len(read_raw_drive(Path(drive)).scan_files)
 
 
-def predict_checkpoint(checkpoint: Path, data: Path, seqs, out: Path, priors_only: bool = False,
-                       progress: bool = False, module=None, priors_out: Path | None = None) -> Path:
-    """``tfodom predict [--priors-only]`` of ``checkpoint`` (or the loaded ``module``) on ``seqs`` of ``data``
-    into ``out`` (fp32, the checkpoint's calibration); ``priors_out``: the priors alone of the same pass
-    there too."""
-    module = module or load_module(checkpoint)
-    predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
-                    model_pair_fn(module, priors_only=priors_only, with_priors_only=priors_out is not None),
-                    progress=progress, calibration=module.calibration, priors_out=priors_out)
-    return Path(out)
-
-
 def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) -> dict:
     """The real section into ``out/real``: import, predict (models, priors alone, KISS-ICP), evaluate.
 
@@ -91,8 +79,8 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
         try:
             module = load_module(ck)
             row = REAL_PRIOR_ROWS.get(name) if has_priors(module) else None   # its priors alone, in the same pass
-            preds[name] = predict_checkpoint(ck, data, [SEQ], root / "pred" / name, module=module,
-                                             priors_out=None if row is None else root / "pred" / row)
+            preds[name] = predict_case(ck, data, [SEQ], root / "pred" / name, module=module,
+                                       priors_out=None if row is None else root / "pred" / row)
             if row is not None:
                 preds[row] = root / "pred" / row
         except Exception as exc:   # one model failing must not lose the others
@@ -157,19 +145,17 @@ def real_checks(real: dict) -> list[str]:
     lt, lr = _value(real, "lidar_only", "rpe_trans_rmse"), _value(real, "lidar_only", "rpe_rot_rmse_deg")
     kt = _value(real, "kiss-icp", "rpe_trans_rmse")
     pt, pr = _value(real, "fused_priors", "rpe_trans_rmse"), _value(real, "fused_priors", "rpe_rot_rmse_deg")
-    lines = []
-    miss = need("fused", "lidar_only")
-    lines.append("- fused RPE translation <= 1.01 x LiDAR-only's: " + (miss or (
-        f"{ft:.4f} m vs {lt:.4f} m — {word(ft <= SLACK * lt)}")))
-    miss = need("fused", "kiss-icp")
-    lines.append("- fused RPE translation <= 0.9 x KISS-ICP's: " + (miss or (
-        f"{ft:.4f} m vs {0.9 * kt:.4f} m (KISS-ICP {kt:.4f} m) — {word(ft <= 0.9 * kt)}")))
-    miss = need("fused", "lidar_only")
-    lines.append("- fused RPE rotation <= 1.01 x LiDAR-only's: " + (miss or (
-        f"{fr:.3f}° vs {lr:.3f}° — {word(fr <= SLACK * lr)}")))
-    miss = need("fused", "fused_priors")
-    lines.append("- fused no worse than its priors alone (1.01 x, translation and rotation): " + (miss or (
-        f"{ft:.4f} m vs {pt:.4f} m, {fr:.3f}° vs {pr:.3f}° — {word(ft <= SLACK * pt and fr <= SLACK * pr)}")))
+    checks = [  # (the line's claim, the methods it needs, its figures and verdict once they exist)
+        ("fused RPE translation <= 1.01 x LiDAR-only's", ("fused", "lidar_only"),
+         lambda: f"{ft:.4f} m vs {lt:.4f} m — {word(ft <= SLACK * lt)}"),
+        ("fused RPE translation <= 0.9 x KISS-ICP's", ("fused", "kiss-icp"),
+         lambda: f"{ft:.4f} m vs {0.9 * kt:.4f} m (KISS-ICP {kt:.4f} m) — {word(ft <= 0.9 * kt)}"),
+        ("fused RPE rotation <= 1.01 x LiDAR-only's", ("fused", "lidar_only"),
+         lambda: f"{fr:.3f}° vs {lr:.3f}° — {word(fr <= SLACK * lr)}"),
+        ("fused no worse than its priors alone (1.01 x, translation and rotation)", ("fused", "fused_priors"),
+         lambda: f"{ft:.4f} m vs {pt:.4f} m, {fr:.3f}° vs {pr:.3f}° — {word(ft <= SLACK * pt and fr <= SLACK * pr)}"),
+    ]
+    lines = [f"- {claim}: " + (need(*names) or text()) for claim, names, text in checks]
     cov = real.get("coverage")
     if not cov:
         lines.append("- calibrated coverage: not computed (no fused prediction with sigmas on the drive)")

@@ -250,12 +250,16 @@ def build_case_data(cfg):
 # --------------------------------------------------------------------------- prediction
 
 
-def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False) -> Path:
-    """``tfodom predict``'s work: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and
-    covariance files."""
-    module = predict.load_module(checkpoint)
+def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, progress: bool = False,
+                 priors_only: bool = False, module=None, priors_out: Optional[Path] = None) -> Path:
+    """``tfodom predict [--priors-only]``'s work for ``checkpoint`` (or the loaded ``module``), fp32 with the
+    checkpoint's calibration: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and
+    covariance files; ``priors_out``: the priors alone of the same pass there too."""
+    module = module or predict.load_module(checkpoint)
     predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
-                            predict.model_pair_fn(module), progress=progress, calibration=module.calibration)
+                            predict.model_pair_fn(module, priors_only=priors_only,
+                                                  with_priors_only=priors_out is not None),
+                            progress=progress, calibration=module.calibration, priors_out=priors_out)
     return Path(out)
 
 

@@ -6,7 +6,8 @@ the :data:`WINDOW` pairs before it (causal, so ``tfodom predict`` and the stream
 :class:`~transfusionodom.inference.stream.Predictor` give the same poses); until :data:`MIN_PAIRS`
 earlier pairs exist, the values fitted on the training data are used. No ground truth is read.
 
-- :func:`prior_batch`: the priors of a batch (the ICP runs once; the network then reads them).
+- :func:`prior_batch`: the priors of a batch (the ICP runs once; the network then reads them,
+  with :func:`extra_inputs`).
 - :func:`causal_gyro_stats`: per-pair bias and variance over a whole recording.
 - :class:`RunningGyroStats`: the same, one pair at a time.
 """
@@ -34,6 +35,12 @@ def prior_batch(net, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
     priors = net.motion_priors(inputs)
     cols = torch.cat([priors["lidar_prior"], priors["gyro_prior"]], dim=1)
     return dict(priors, sources=torch.stack(net.head.rotation_sources(cols, priors["lidar_prior_sigma"]), dim=0))
+
+
+def extra_inputs(priors: dict[str, torch.Tensor], bias: torch.Tensor, var: torch.Tensor) -> dict[str, torch.Tensor]:
+    """What the network reads beside a batch (``fn(batch, extra)``): its precomputed priors
+    (:func:`prior_batch`, without ``sources``) and the gyro's bias and variance for its pairs."""
+    return {k: v for k, v in priors.items() if k != "sources"} | {"gyro_bias": bias, "gyro_var": var}
 
 
 def causal_gyro_stats(sources: torch.Tensor, default: tuple[torch.Tensor, torch.Tensor],

@@ -83,9 +83,12 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     if compile:
         net = torch.compile(net, dynamic=False)
 
+    def batch_inputs(batch: dict) -> dict[str, torch.Tensor]:
+        return {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
+
     @torch.no_grad()
     def fn(batch: dict, extra: dict | None = None):
-        inputs = {k: v.to(dev) for k, v in flatten_inputs(batch["inputs"]).items()}  # (B*1, C, H, W)
+        inputs = batch_inputs(batch)
         if low is not None:
             inputs = {k: v.contiguous(memory_format=torch.channels_last) for k, v in inputs.items()}
         inputs.update({k: v.to(dev) for k, v in (extra or {}).items()})   # precomputed priors, gyro stats
@@ -102,8 +105,7 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
         return T.cpu(), s.cpu(), icp
 
     if adapt.is_weighted(net):   # the gyro's bias and variance are estimated on the recording (predict_pairs)
-        fn.priors = lambda batch: adapt.prior_batch(net, {k: v.to(dev) for k, v in
-                                                          flatten_inputs(batch["inputs"]).items()})
+        fn.priors = lambda batch: adapt.prior_batch(net, batch_inputs(batch))
         fn.default_stats = (net.head.gyro_bias.detach().cpu(), net.head.gyro_var.detach().cpu())
     return fn
 
@@ -116,7 +118,7 @@ def _weighted_extras(loader, fn) -> list[dict]:
     extras, a = [], 0
     for p in pre:
         b = a + p["sources"].shape[1]
-        extras.append({k: v for k, v in p.items() if k != "sources"} | {"gyro_bias": bias[a:b], "gyro_var": var[a:b]})
+        extras.append(adapt.extra_inputs(p, bias[a:b], var[a:b]))
         a = b
     return extras
 

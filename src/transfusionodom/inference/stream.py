@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from transfusionodom.errors import UserError
-from transfusionodom.inference.adapt import RunningGyroStats
+from transfusionodom.inference.adapt import RunningGyroStats, extra_inputs
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
 from transfusionodom.inference.runner import model_pair_fn
@@ -157,8 +157,7 @@ class Predictor:
         else:   # inverse_variance: the ICP runs once, the gyro's stats come from the earlier pairs
             pre = self._fn.priors(batch)
             bias, var = self._gyro.current()
-            T, s, *lidar = self._fn(batch, {k: v for k, v in pre.items() if k != "sources"}
-                                    | {"gyro_bias": bias, "gyro_var": var})
+            T, s, *lidar = self._fn(batch, extra_inputs(pre, bias, var))
             self._gyro.add(pre["sources"].cpu())
         rel = T[0].double().numpy()
         icp = lidar[0] if lidar else None

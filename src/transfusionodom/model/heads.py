@@ -80,7 +80,6 @@ class PoseHead(nn.Module):
                              "it needs both model.lidar_prior and model.imu_prior")
         self.prior = bool(prior_axes)
         self.prior_axes = prior_axes
-        self.prior_fusion = prior_fusion
         self.weighted = prior_fusion == "inverse_variance"
         # inverse_variance: the decoders also read the ICP's weight (3) and standardised log-sigmas (6)
         dec_in = width + len(prior_axes) + (9 if self.weighted else 0)

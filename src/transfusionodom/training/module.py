@@ -310,11 +310,17 @@ def fit_prior_gain(module: OdometryModule, train: Dataset, windows: int = PRIOR_
     # the decoders' correction in units of what the prior leaves: residual RMS / the motion's spread
     onehot = head.prior_onehot.double()                                               # (P, 6) column -> axis
     residual = (y - mean) - ((g - mean[axes]) * gain) @ onehot                       # (N, 6)
-    spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
     has = onehot.sum(0) > 0
-    ratio = (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
+    ratio = _correction_ratio(head, residual)
     head.correction_scale.copy_(torch.where(has, ratio, torch.ones_like(ratio)).float())
     return gain.float()
+
+
+def _correction_ratio(head, residual: torch.Tensor) -> torch.Tensor:
+    """(N, 6) training residual after the fitted prior -> (6,) its RMS over the motion's spread per axis,
+    clamped to [CORRECTION_MIN, 1]: the decoders' correction in units of what the prior leaves."""
+    spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
+    return (residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12)).clamp(CORRECTION_MIN, 1.0)
 
 
 def _slope(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -344,8 +350,5 @@ def _fit_weighted(head, g: torch.Tensor, sigma: torch.Tensor, y: torch.Tensor, m
     log_sigma = torch.log(sigma.clamp_min(1e-12))
     head.log_sigma_mean.copy_(log_sigma.mean(0).float())
     head.log_sigma_std.copy_(log_sigma.std(0).clamp_min(1e-3).float())
-    residual = (y - mean) - alpha * (fused.double() - mean)
-    spread = torch.cat([head.t_scale, head.r_scale[-3:]]).double()
-    head.correction_scale.copy_((residual.pow(2).mean(0).sqrt() / spread.clamp_min(1e-12))
-                                .clamp(CORRECTION_MIN, 1.0).float())
+    head.correction_scale.copy_(_correction_ratio(head, (y - mean) - alpha * (fused.double() - mean)).float())
     return head.prior_gain.clone()
