@@ -43,6 +43,20 @@ def test_prior_checks_compare_the_learned_models_with_their_priors_alone():
     assert "fused: priors alone" in old[0] and "LiDAR-only: ICP prior alone" in old[1]
 
 
+def test_gate_lines_state_what_each_model_keeps_and_the_errors_behind_it():
+    gate = {"kept": [0.0, 0.25, 1.0, 0.0, 0.0, 0.5], "pairs": 399, "seqs": ["16"],
+            "rms_priors": [0.003, 0.004, 0.0, 1e-4, 0.0, 2e-4], "rms_full": [0.006, 0.008, 0.0, 2e-4, 0.0, 2e-4],
+            "rms_gated": [0.003, 0.0035, 0.0, 1e-4, 0.0, 1.5e-4]}
+    lines = findings.gate_lines({"fused": gate, "imu_only": None})
+    assert len(lines) == 1 and lines[0].startswith("- TransFusionOdom (fused): kept x 0.00, y 0.25, z 1.00, roll 0.00")
+    assert "on 399 pairs of 16" in lines[0]
+    assert "translation 5.0 / 10.0 / 4.6 mm" in lines[0]            # norms over x, y, z: 5 / 10 / 4.61
+    assert f"rotation {math.degrees(math.hypot(1e-4, 2e-4)):.4f} /" in lines[0]
+    text = report.gate_text({"fused": gate})
+    assert "calibration.correction_gate" in text and lines[0] in text
+    assert report.gate_text({}) == "" and findings.gate_lines({"fused": None}) == []
+
+
 def _real_entry(fused_t=0.050, fused_r=0.10, cov=(0.6, 0.9)):
     def m(t, r):
         return {"ate_rmse": 0.2, "ate_rmse_aligned": 0.1, "rpe_trans_rmse": t, "rpe_rot_rmse_deg": r}

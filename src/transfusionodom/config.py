@@ -187,6 +187,9 @@ class CalibrationConfig:
     # most, turn_pairs pairs of them (predicted once more per calibrated checkpoint); [] or 0 turns it off
     turn_axes: list = field(default_factory=lambda: ["roll", "pitch", "yaw"])
     turn_pairs: int = 800
+    # models with a prior: before the sigmas, fit per axis the fraction of the decoders' correction kept,
+    # on the validation pairs (transfusionodom.inference.gate); false keeps all of it
+    correction_gate: bool = True
 
 
 @dataclass

@@ -129,6 +129,24 @@ def prior_checks(result: dict) -> list[str]:
     return lines
 
 
+def gate_lines(gates: dict) -> list[str]:
+    """Per model with a stored correction gate (:mod:`transfusionodom.inference.gate`): the fraction of its
+    decoders' correction kept per axis and the RMS errors, on the held-out pairs it was fitted on, of its
+    priors alone, the full model and the gated one (translation mm and rotation deg, norms over the axes)."""
+    lines = []
+    for name, g in gates.items():
+        if not g:
+            continue
+        kept = ", ".join(f"{a} {k:.2f}" for a, k in zip(("x", "y", "z", "roll", "pitch", "yaw"), g["kept"]))
+        norm = lambda v, sl, f: f * math.sqrt(sum(x * x for x in v[sl]))      # noqa: E731
+        t = " / ".join(f"{norm(g[k], slice(0, 3), 1e3):.1f}" for k in ("rms_priors", "rms_full", "rms_gated"))
+        r = " / ".join(f"{norm(g[k], slice(3, 6), 180 / math.pi):.4f}" for k in ("rms_priors", "rms_full", "rms_gated"))
+        lines.append(f"- {LABELS.get(name, name)}: kept {kept} (on {g['pairs']} pairs of "
+                     f"{', '.join(g.get('seqs') or []) or 'validation'}; RMS error there, priors alone / learned in "
+                     f"full / kept: translation {t} mm, rotation {r} deg)")
+    return lines
+
+
 def length_pairs(a: dict, b: dict) -> dict[str, tuple[float, float]]:
     """{length: (t_rel of a, t_rel of b)} over the segment lengths both have (pooled ``all`` entries)."""
     out = {}

@@ -12,7 +12,7 @@ import shutil
 from pathlib import Path
 
 from transfusionodom.config import load_config, to_dict
-from transfusionodom.demo.findings import comparisons, prior_checks
+from transfusionodom.demo.findings import comparisons, gate_lines, prior_checks
 from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, PRIOR_ROWS, REPORT_S, SHORT_LABELS, plan_budget,
                                        reliance_every, reserve_seconds)
@@ -29,6 +29,7 @@ from transfusionodom.experiments.simulate import SimSpec, default_spec, simulate
 from transfusionodom.experiments.splits import usable_split
 from transfusionodom.experiments.summary import json_safe
 from transfusionodom.fsutil import write_text
+from transfusionodom.inference.gate import stored_gate
 from transfusionodom.interpret import attention, uncertainty
 from transfusionodom.interpret.reliance import reliance_report
 from transfusionodom.preprocess.cache import ensure_cache
@@ -175,6 +176,9 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             ckpts[name], runs[name] = Path(entry["checkpoint"]), out / "runs" / name
         else:
             state["failures"].append(f"training {name}: {entry['error']}")
+    state["gates"] = {name: stored_gate(ck) for name, ck in ckpts.items()}
+    for line in gate_lines(state["gates"]):
+        st.log("correction gate: " + line.lstrip("- "))
 
     # predictions
     pred_root = out / "pred"

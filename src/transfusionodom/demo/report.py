@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from transfusionodom.demo.findings import (calibration_fit_text, calibration_word, coinciding_rows, comparisons, first_method,
-                                           length_table, lidar_checks, metrics_tables, missing_lengths,
+                                           gate_lines, length_table, lidar_checks, metrics_tables, missing_lengths,
                                            prior_checks, uncertainty_table)
 from transfusionodom.demo.plan import LABELS
 from transfusionodom.demo.real import real_text
@@ -21,6 +21,16 @@ from transfusionodom.errors import UserError
 from transfusionodom.evaluation.report import Section, fmt, markdown_table, write_report
 from transfusionodom.experiments.run_context import machine_line
 from transfusionodom.interpret import reliance
+
+
+
+def gate_text(gates: dict) -> str:
+    """The report's lines on how much of each learned correction the held-out gate kept ('' without one)."""
+    lines = gate_lines(gates)
+    return ("" if not lines else "\n\nHow much of each learned correction is kept: per axis, the least-squares fraction "
+            "that explains what the priors alone miss on the validation world, fitted after training "
+            "(`calibration.correction_gate`; 0 = the decoders add nothing there, 1 = all of their correction):\n\n"
+            + "\n".join(lines))
 
 
 def _rel(p: Path, base: Path) -> str:
@@ -58,7 +68,7 @@ def build_report(out: Path, state: dict) -> tuple[Path, Path]:
                                 + "\n\nDoes the learned part earn its place? Each model against its own fitted "
                                   "priors alone (the same model with its decoders' motion correction switched "
                                   "off, `tfodom predict --priors-only`), computed from this run:\n\n"
-                                + "\n".join(prior_checks(res))))
+                                + "\n".join(prior_checks(res)) + gate_text(state.get("gates") or {})))
         traj = [(out / "eval" / "plots" / f"{s}_trajectory.png", f"Sequence {s}: every method against ground truth")
                 for s in res["sequences"]]
         traj.append((out / "eval" / "plots" / "all_errors_vs_length.png", "Errors against segment length, pooled"))

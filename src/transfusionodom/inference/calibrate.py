@@ -11,7 +11,9 @@ module runs the model (and its ICP) to get the errors and raw sigmas they are fi
 - :func:`calibrate_after_fit`: the calibration after training, ``fit(..., after_fit=calibrate_after_fit)``:
   ``best.ckpt`` and ``last.ckpt`` (``calibration.checkpoints``, each with its own weights) are calibrated
   with the configured method on the validation pairs (``calibration.fit_on: train+val``: also on every
-  training pair), when the data module has validation pairs and validation ran (:func:`calibrate_run`).
+  training pair), when the data module has validation pairs and validation ran (:func:`calibrate_run`);
+  first, with ``calibration.correction_gate``, the correction gate of a model with a prior is fitted on
+  the validation pairs (:func:`transfusionodom.inference.gate.gate_checkpoint`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from transfusionodom.data.windows import collate_windows
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_path
 from transfusionodom.inference.checkpoint import load_module
+from transfusionodom.inference.gate import gate_checkpoint
 from transfusionodom.inference.runner import model_pair_fn, predict_pairs, sequence_pairs
 from transfusionodom.model.priors.icp import projective_icp
 from transfusionodom.training.checkpoints import read_checkpoint
@@ -335,6 +338,10 @@ def calibrate_after_fit(cfg: Config, run_dir: str | Path, data, trainer) -> dict
         trainer.save_checkpoint(str(last), weights_only=False)
     if not trainer.is_global_zero:
         return {}
+    names = [f"{n}.ckpt" for n in cfg.calibration.checkpoints]
+    if cfg.calibration.correction_gate:      # on the validation pairs alone: the network trained on the others
+        for name in names:
+            if (Path(run_dir) / "checkpoints" / name).is_file():
+                gate_checkpoint(Path(run_dir) / "checkpoints" / name, val, cfg.data.val_seqs)
     pairs, seqs = calibration_pairs(cfg, data)
-    return calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data),
-                         names=[f"{n}.ckpt" for n in cfg.calibration.checkpoints])
+    return calibrate_run(run_dir, pairs, seqs, offset_pairs(data), turn_pairs_of(cfg, data), names=names)

@@ -41,6 +41,8 @@ With a prior the decoders' output is a correction, so its standardisation is the
 sets ``correction_scale`` (per axis) to the RMS of the training motion's residual after the fitted
 prior, over the motion's own spread. Without it, a decoder moving by its usual step adds the noise of a
 motion-sized output to a prior that is far better (docs/notes/2026-12-17-demo-runs-15-36.md).
+After training, ``correction_kept`` (per axis, in [0, 1]) scales the correction by how much of it
+predicts the priors' error on held-out pairs (:mod:`transfusionodom.inference.gate`).
 """
 
 from __future__ import annotations
@@ -122,6 +124,9 @@ class PoseHead(nn.Module):
         # with a prior: the decoders' part is a correction, scaled to the prior's residual spread
         # (set by training.module.fit_prior_gain; 1 = the motion's own spread)
         self.register_buffer("correction_scale", torch.ones(6))
+        # the fraction of the correction kept per axis, fitted on held-out pairs after training
+        # (inference.gate, calibration.correction_gate); 1 = all of it
+        self.register_buffer("correction_kept", torch.ones(6))
         # the reference of every claim about the learned part (``tfodom predict --priors-only``): True zeroes
         # the decoders' motion correction, so a head with a prior predicts mean + the gained prior alone
         # (the log-variance decoders still run); a switch, not a weight (not saved, off after loading)
@@ -166,7 +171,7 @@ class PoseHead(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints written before the output standardisation existed hold no scales:
         # they load as the identity standardisation they were trained with
-        for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale"):
+        for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale", "correction_kept"):
             state_dict.setdefault(prefix + name, getattr(self, name).new_full(
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
@@ -223,7 +228,7 @@ class PoseHead(nn.Module):
             else:   # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
                 gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
             h = torch.cat(features, dim=1)
-            c = self.correction_scale
+            c = self.correction_scale * self.correction_kept
             # the fitted priors alone (the decoders' correction switched off), output beside the full motion
             alone = {"translation_priors": self.t_mean + gained[:, :3], "rotation_priors": self.r_mean + gained[:, 3:]}
             if self.priors_only:

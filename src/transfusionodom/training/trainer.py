@@ -172,10 +172,12 @@ def _fit_locked(cfg, run_dir: Path, data, norm_stats, resume, callbacks, logger,
 
 def start_from_weights(module: OdometryModule, train, refit_prior_gains: bool = True) -> str:
     """After loading a checkpoint's weights into a new run: refit the priors' gains on ``train`` (the
-    decoders' correction scale is kept, the decoders were trained with it); returns a line saying what."""
+    decoders' correction scale is kept, the decoders were trained with it; the held-out correction gate is
+    reset to keep all of the correction); returns a line saying what."""
     head = module.model.head
     if not getattr(head, "prior", False):
         return "weights loaded (the model has no prior)"
+    head.correction_kept.fill_(1.0)      # the decoders train in full; the gate is fitted again after training
     before = [round(float(v), 3) for v in head.prior_gain]
     if not refit_prior_gains or train is None or not len(train):
         return f"weights loaded, prior gains kept {before}"
