@@ -413,13 +413,14 @@ def test_pair_input_difference_is_the_stack_model_on_recoded_inputs():
 
 
 def test_solve_spd_equals_torch_solve():
-    from transfusionodom.model.priors.icp import solve_spd
+    from transfusionodom.model.priors.icp import solve_spd, solve_spd_elementwise
 
     g = torch.Generator().manual_seed(1)
     M = torch.randn(4, 6, 6, generator=g, dtype=torch.float64)
     A = M @ M.transpose(1, 2) + 0.1 * torch.eye(6, dtype=torch.float64)
     b = torch.randn(4, 6, generator=g, dtype=torch.float64)
     torch.testing.assert_close(solve_spd(A, b), torch.linalg.solve(A, b[..., None])[..., 0])
+    torch.testing.assert_close(solve_spd_elementwise(A, b), torch.linalg.solve(A, b[..., None])[..., 0])
 
 
 def _room_scan(R: torch.Tensor, t: torch.Tensor, H: int = 32, W: int = 256, fov=(3.0, -25.0),

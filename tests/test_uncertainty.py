@@ -176,3 +176,20 @@ def test_error_offset_tells_a_constant_bias_from_random_errors():
     assert off["roll"] == pytest.approx(5 / np.sqrt(26), abs=0.02)      # mean / RMS = b / sqrt(b^2 + s^2)
     assert off["pitch"] == pytest.approx(-1.0)
     assert off["yaw"] == 0.0
+
+
+def test_component_jacobian_is_the_derivative_of_the_twist_in_the_components():
+    from transfusionodom.geometry import np_pose_from_euler, np_se3_log
+    from transfusionodom.uncertainty.covariance import component_jacobian
+
+    rng = np.random.default_rng(3)
+    c = np.concatenate([rng.normal(0, 2.0, (8, 3)), rng.uniform(-1.4, 1.4, (8, 3))], 1)   # far from identity
+    rel = np_pose_from_euler(c)
+    J = component_jacobian(rel)
+    h, inv = 1e-6, np.linalg.inv(rel)
+    for j in range(6):                         # central differences of xi = log(T^-1 T(c + d))
+        d = np.zeros(6)
+        d[j] = h
+        num = (np_se3_log(inv @ np_pose_from_euler(c + d)) - np_se3_log(inv @ np_pose_from_euler(c - d))) / (2 * h)
+        assert np.abs(J[:, :, j] - num).max() < 1e-6, j
+    assert np.allclose(component_jacobian(np.eye(4)[None]), np.eye(6))

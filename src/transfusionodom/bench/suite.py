@@ -1,4 +1,4 @@
-"""``tfodom bench --what model|preprocess|simulator|loader|evaluate|all``: measured speed.
+"""``tfodom bench --what model|preprocess|simulator|loader|evaluate|all|pipeline``: measured speed.
 
 The model part (:mod:`transfusionodom.bench.model`) times, per config (paper and small by default):
 
@@ -17,9 +17,11 @@ The model part (:mod:`transfusionodom.bench.model`) times, per config (paper and
   predictions of real pairs (:func:`bf16_accuracy`).
 
 The other parts call the benchmark of their stage (:data:`OTHERS`); ``gpu`` is the CUDA check
-(:mod:`transfusionodom.bench.gpu`). Numbers depend on the machine and on whatever else runs on it;
-every result records the thread count and the load average at the start. :func:`run_suite` runs the
-parts asked for; the command's options live in :mod:`transfusionodom.cli.bench`.
+(:mod:`transfusionodom.bench.gpu`); ``pipeline`` times odometry end to end on a recording
+(:mod:`transfusionodom.bench.pipeline`, not part of ``all``: it needs ``--data``). Numbers depend on the
+machine and on whatever else runs on it; every result records the thread count and the load average at
+the start. :func:`run_suite` runs the parts asked for; the command's options live in
+:mod:`transfusionodom.cli.bench`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from transfusionodom.bench.evaluate import bench_evaluate
 from transfusionodom.bench.gpu import gpu_check
 from transfusionodom.bench.loader import bench_loader
 from transfusionodom.bench.model import bench_model, bf16_accuracy, timed_dtypes
+from transfusionodom.bench.pipeline import bench_pipeline
 from transfusionodom.bench.preprocess import bench_preprocess
 from transfusionodom.fsutil import write_text
 from transfusionodom.sim import bench_simulator
@@ -75,7 +78,9 @@ def run_suite(what: str = "model", *, precision: str = "auto", configs: Sequence
     for part in parts:
         print(f"[{part}]", flush=True)
         log = lambda s: print(s, flush=True)  # noqa: E731
-        if part == "model":
+        if part == "pipeline":
+            results["pipeline"] = bench_pipeline(data, checkpoint, seqs, repeats, log)
+        elif part == "model":
             configs = configs if configs is not None else ([] if checkpoint else ["paper.yaml", "small.yaml"])
             results["model"] = bench_model(configs, batches, train_batch, compile_too, repeats, log,
                                            precision) if configs else {}

@@ -8,13 +8,13 @@ from pathlib import Path
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import check_output
 
-WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu")
+WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu", "pipeline")
 BENCH_PRECISIONS = ("auto", "all", "fp32", "bf16")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--what", choices=WHAT, default="model",
-                        help="which benchmark (default: model; all = every CPU part; gpu = the CUDA check)")
+                        help="which benchmark (default: model; all = every CPU part; gpu = the CUDA check; pipeline = end-to-end frames/s of tfodom predict, the streaming Predictor and KISS-ICP on --data)")
     parser.add_argument("--precision", choices=BENCH_PRECISIONS, default="auto",
                         help="model modes to time: auto (default: fp32, and bf16 where the CPU runs it natively), "
                              "all (bf16 even where emulated: slow), fp32, bf16")
@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default="", help="pre-processed cache folder for --what loader")
     parser.add_argument("--checkpoint", default="", help="a trained checkpoint: also measure bf16 against fp32 "
                         "on its predictions of --data / --seqs")
-    parser.add_argument("--data", default="", help="dataset root for --checkpoint")
+    parser.add_argument("--data", default="", help="dataset root for --checkpoint; for --what pipeline a KITTI raw "
+                        "drive as KITTI ships it or a dataset root")
     parser.add_argument("--seqs", nargs="+", default=[], help="sequences for --checkpoint")
     parser.add_argument("--pairs", type=int, default=256, help="pairs per sequence for --checkpoint (default 256)")
     parser.add_argument("--out", default="", help="also write the results as JSON to this file")
@@ -53,10 +54,15 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.cache and not Path(args.cache).is_dir():
         raise UserError("cache folder not found", args.cache)
+    if args.what == "pipeline":
+        if not args.data:
+            raise UserError("--what pipeline needs --data DIR (a KITTI raw drive or a dataset root)", "tfodom bench")
+        if not Path(args.data).is_dir():
+            raise UserError("--data: folder not found", args.data)
     if args.checkpoint:
         if not Path(args.checkpoint).is_file():
             raise UserError("checkpoint not found", args.checkpoint)
-        if not args.data or not args.seqs:
+        if args.what != "pipeline" and (not args.data or not args.seqs):
             raise UserError("--checkpoint needs --data DIR and --seqs NN ...", args.checkpoint)
     return run_suite(args.what, precision=args.precision, configs=args.configs, batches=args.batches,
                      train_batch=args.train_batch, compile_too=args.compile, repeats=args.repeats, cache=args.cache,

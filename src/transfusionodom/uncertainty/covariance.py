@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from transfusionodom.errors import UserError, first_line
-from transfusionodom.geometry import np_hat, np_pose_from_euler, np_se3_log
+from transfusionodom.geometry import np_hat
 from transfusionodom.uncertainty.poses import pose_components
 
 PAIR_COV_HEADER = ("# per-pair covariance (diagonal) of the relative pose of pair i (frame i -> i+1), LiDAR frame of frame i\n"
@@ -65,20 +65,21 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
-def component_jacobian(rel: np.ndarray, h: float = 1e-6) -> np.ndarray:
+def component_jacobian(rel: np.ndarray) -> np.ndarray:
     """``J = d xi / d c`` (N, 6, 6) at each relative pose (N, 4, 4): how a change of the components
     ``c = [x, y, z, roll, pitch, yaw]`` moves the right-perturbation twist ``xi = log(T_bar^-1 T(c))``.
-    Central differences in float64."""
+
+    Exact, in closed form: at ``c`` the log has unit derivative, so ``d rho = R^T dt`` and ``d phi`` is
+    the body-frame angular rate of ``R = Rz(yaw) Ry(pitch) Rx(roll)``:
+    ``[1, 0, -sin p; 0, cos r, sin r cos p; 0, -sin r, cos r cos p] [dr, dp, dy]``."""
     rel = np.asarray(rel, dtype=np.float64)
-    c0 = pose_components(rel)                      # (N, 6)
-    inv = np.linalg.inv(rel)
+    c = pose_components(rel)                       # (N, 6)
+    sr, cr, sp, cp = np.sin(c[..., 3]), np.cos(c[..., 3]), np.sin(c[..., 4]), np.cos(c[..., 4])
     J = np.zeros(rel.shape[:-2] + (6, 6))
-    for j in range(6):
-        d = np.zeros(6)
-        d[j] = h
-        plus = np_se3_log(inv @ np_pose_from_euler(c0 + d))
-        minus = np_se3_log(inv @ np_pose_from_euler(c0 - d))
-        J[..., :, j] = (plus - minus) / (2 * h)
+    J[..., :3, :3] = np.swapaxes(rel[..., :3, :3], -1, -2)
+    J[..., 3, 3], J[..., 3, 5] = 1.0, -sp
+    J[..., 4, 4], J[..., 4, 5] = cr, sr * cp
+    J[..., 5, 4], J[..., 5, 5] = -sr, cr * cp
     return J
 
 

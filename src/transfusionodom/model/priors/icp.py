@@ -38,8 +38,16 @@ POINT_STRIDE = 2                        # frame i+1 points used: every 2nd colum
 
 def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(N, k, k) symmetric positive-definite A, (N, k) b -> (N, k) x = A^-1 b by a Cholesky
-    factorisation written out in elementwise operations (k = 6 here): the same numbers as
-    ``torch.linalg.solve``, but exportable to ONNX, which has no linear solver."""
+    factorisation: ``torch.linalg``'s, and while exporting to ONNX (which has no linear solver)
+    :func:`solve_spd_elementwise`, the same numbers to float rounding."""
+    if torch.onnx.is_in_onnx_export():
+        return solve_spd_elementwise(A, b)
+    L, _ = torch.linalg.cholesky_ex(A)
+    return torch.cholesky_solve(b[..., None], L)[..., 0]
+
+
+def solve_spd_elementwise(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """:func:`solve_spd` written out in elementwise operations (k = 6 here): exportable to ONNX."""
     k = A.shape[-1]
     L = [[None] * k for _ in range(k)]
     for i in range(k):
@@ -145,7 +153,10 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
     # the last iteration's covariance: var(r) / count * (mean J J^T)^-1, its diagonal by six solves
     var_r = (w * r * r).sum(1) / count[:, 0]
     A = Hm + DAMPING * eye6
-    diag = torch.stack([solve_spd(A, eye6[k].expand(N, 6))[:, k] for k in range(6)], dim=1)
+    if torch.onnx.is_in_onnx_export():
+        diag = torch.stack([solve_spd(A, eye6[k].expand(N, 6))[:, k] for k in range(6)], dim=1)
+    else:
+        diag = torch.diagonal(torch.cholesky_inverse(torch.linalg.cholesky_ex(A)[0]), dim1=-2, dim2=-1)
     sd = torch.sqrt((diag * (var_r / count[:, 0])[:, None]).clamp(min=1e-24))
     scale = torch.tensor([1.0, 1.0, 1.0, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M],
                          dtype=sd.dtype, device=sd.device)

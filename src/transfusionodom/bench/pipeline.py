@@ -1,0 +1,156 @@
+"""End-to-end odometry speed on one recording (``tfodom bench --what pipeline --data DIR``).
+
+Three ways to turn a recording into poses, each timed from the scans on disk to the poses in memory or
+on disk, on the same CPU in the same run:
+
+- ``tfodom predict``: load the checkpoint, pre-process every scan into a fresh cache (projection,
+  normals, IMU windows), predict every pair in batches (the ICP prior included) and write the files;
+- the streaming :class:`~transfusionodom.inference.stream.Predictor`: read each scan and the IMU
+  rows since the previous one and call ``step`` (pre-processing, ICP and network at batch 1);
+- the same Predictor on the model exported to ONNX Runtime (``tfodom export``'s graph, exported
+  untimed; skipped without the onnx extra);
+- KISS-ICP (its default threads: every core), reading the same scans.
+
+``DIR`` is a KITTI raw drive as KITTI ships it (imported first, untimed: ``tfodom import kitti-raw``
+with its scans linked) or a dataset root (the first of ``seqs``, default its first sequence).
+Without a checkpoint the model is the demo's fused one freshly built (``demo/fused.yaml``: its speed,
+not its accuracy). Each method runs ``repeats`` times (at most 3); the median counts. Every line gives
+frames/s and its ratio to KISS-ICP as ``N.Nx KISS-ICP``; the header names the fp32 matrix-product
+figure of the same run (GFLOP/s, 4096^2), the yardstick of every other ``tfodom bench`` speed.
+"""
+
+from __future__ import annotations
+
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from transfusionodom import precision as hardware
+from transfusionodom.config import load_config
+from transfusionodom.evaluation.baselines import detect_sensor, kiss_icp, kiss_options
+from transfusionodom.errors import UserError
+from transfusionodom.inference.checkpoint import load_module
+from transfusionodom.inference.export import export
+from transfusionodom.inference.onnx import require_onnx
+from transfusionodom.inference.predict import predict_dataset
+from transfusionodom.inference.runner import model_pair_fn
+from transfusionodom.inference.stream import Predictor
+from transfusionodom.io.importers.kitti_raw import import_kitti_raw
+from transfusionodom.io.sources import list_sequences, open_sequence
+from transfusionodom.preprocess import ProjectionParams, scan_maps
+from transfusionodom.training.module import OdometryModule
+
+DEFAULT_MODEL = "demo/fused.yaml"
+METHODS = ("tfodom predict", "streaming Predictor", "streaming Predictor, ONNX Runtime", "KISS-ICP")
+
+
+def ratio_text(fps: float, kiss_fps: float) -> str:
+    """``N.Nx KISS-ICP``."""
+    return f"{fps / kiss_fps:.1f}x KISS-ICP"
+
+
+def _recording(data: Path, seqs: Sequence[str], work: Path) -> tuple[Path, str, str]:
+    """(dataset root, sequence, what it is) in ``work``: a dataset root's entries linked there (not its
+    cache: nothing is written into the dataset), a KITTI raw drive imported there."""
+    if (data / "sequences").is_dir():
+        names = list(seqs) or list_sequences("kitti", data)
+        (work / "data").mkdir()
+        for entry in data.iterdir():
+            if entry.name != "cache":
+                (work / "data" / entry.name).symlink_to(entry.resolve())
+        return work / "data", names[0], f"sequence {names[0]} of {data}"
+    prov = import_kitti_raw(data, work / "data", progress=False)     # not a drive: one line, exit 2
+    return work / "data", "00", f"KITTI raw drive {prov['drive']}_{prov['kind']}"
+
+
+def _module(checkpoint: str):
+    if checkpoint:
+        return load_module(checkpoint), checkpoint
+    torch.manual_seed(0)
+    return OdometryModule(load_config(DEFAULT_MODEL)).eval(), f"{DEFAULT_MODEL}, freshly built (speed only)"
+
+
+def _onnx_model(module, checkpoint: str, root: Path, seq: str, work: Path) -> Path | str:
+    """The model exported to ONNX in ``work`` (checked by the export against PyTorch), or why not."""
+    try:
+        require_onnx()
+    except UserError as exc:
+        return str(exc)
+    if not checkpoint:
+        checkpoint = str(work / "fresh.ckpt")
+        torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, checkpoint)
+    export(checkpoint, work / "onnx", data=str(root), seq=seq, n_pairs=4, batch_size=2, log=lambda line: None)
+    return work / "onnx" / "model.onnx"
+
+
+def _median_s(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(max(1, min(int(repeats), 3))):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] = (), repeats: int = 3,
+                   log: Callable[[str], None] = print) -> dict:
+    """Frames/s of :data:`METHODS` on one recording (module docstring); returns
+    ``{"recording", "model", "frames", "threads", "methods": {name: {"seconds", "fps", "x_kiss"}}}``."""
+    data = Path(data)
+    with tempfile.TemporaryDirectory(prefix="tfodom-bench-") as tmp:
+        work = Path(tmp)
+        root, seq_name, what = _recording(data, seqs, work)
+        module, model_name = _module(checkpoint)
+        cfg, stats = module.cfg, module.hparams.get("norm_stats") or {}
+        imu_source = cfg.data.imu_source if "imu" in cfg.data.modalities else "none"
+        seq = open_sequence("kitti", root, seq_name, imu_source=imu_source)
+        n = len(seq)
+        scan_maps(seq.scan(0), ProjectionParams.from_config(cfg.preprocess))   # compile / load the projection
+        secs = {}
+
+        def kiss():
+            kiss_icp((seq.scan(i) for i in range(n)), kiss_options(detect_sensor(root)))
+
+        def predict():
+            run = Path(tempfile.mkdtemp(dir=work))
+            m = load_module(checkpoint) if checkpoint else module
+            predict_dataset(m.cfg, stats, root, [seq_name], run / "pred", model_pair_fn(m), cache=str(run / "cache"),
+                            progress=False, calibration=getattr(m, "calibration", None))
+            shutil.rmtree(run)
+
+        def stream(onnx: Path | None = None):
+            p = Predictor.from_onnx(onnx) if onnx else (Predictor.from_checkpoint(checkpoint) if checkpoint
+                                                         else Predictor(module))
+            for i in range(n):
+                t_prev = seq.times[i - 1] if i else -np.inf
+                imu = None if seq.imu is None else seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])]
+                p.step(seq.scan(i), imu, seq.times[i])
+
+        onnx = _onnx_model(module, checkpoint, root, seq_name, work)
+        runs = {"tfodom predict": predict, "streaming Predictor": stream, "KISS-ICP": kiss}
+        if isinstance(onnx, Path):
+            runs["streaming Predictor, ONNX Runtime"] = lambda: stream(onnx)
+        for name in METHODS:
+            if name in runs:
+                secs[name] = _median_s(runs[name], repeats)
+    kiss_fps = n / secs["KISS-ICP"]
+    out = {"recording": what, "model": model_name, "frames": n, "threads": torch.get_num_threads(),
+           "repeats": max(1, min(int(repeats), 3)), "matmul_fp32_gflops": round(
+               hardware.matmul_gflops(torch.float32, 4096, max(1, min(int(repeats), 3))), 1), "methods": {}}
+    log(f"  {what}, {n} frames; model {model_name}; torch {out['threads']} threads (fp32 matmul "
+        f"{out['matmul_fp32_gflops']} GFLOP/s), KISS-ICP every core; median of {out['repeats']} runs each")
+    for name in METHODS:
+        if name not in secs:
+            out["methods"][name] = {"skipped": onnx}
+            log(f"  {name}: skipped ({onnx})")
+            continue
+        fps = n / secs[name]
+        out["methods"][name] = {"seconds": secs[name], "fps": fps, "x_kiss": fps / kiss_fps}
+        log(f"  {name}: {fps:.1f} frames/s, {secs[name]:.2f} s ({ratio_text(fps, kiss_fps)})")
+    return out
