@@ -159,6 +159,9 @@ class TrainerConfig:
     val_check_interval: Optional[int] = None  # validate every N optimiser steps (across epochs) instead
     checkpoint_every_n_steps: int = 200
     deterministic: bool = False
+    # train the network with channels-last activations and weights: the same numbers to float rounding,
+    # a 14 % shorter demo step on a 2-core AVX2 CPU (docs/notes/2026-12-22-correction-gate-and-streaming.md)
+    channels_last: bool = True
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""``tfodom bench --what model|preprocess|simulator|loader|evaluate|all|pipeline``: measured speed.
+"""``tfodom bench --what model|step|preprocess|simulator|loader|evaluate|all|pipeline``: measured speed.
 
 The model part (:mod:`transfusionodom.bench.model`) times, per config (paper and small by default):
 
@@ -16,7 +16,9 @@ The model part (:mod:`transfusionodom.bench.model`) times, per config (paper and
   weights and, with ``--checkpoint CKPT --data DIR --seqs ...``, on a trained model's
   predictions of real pairs (:func:`bf16_accuracy`).
 
-The other parts call the benchmark of their stage (:data:`OTHERS`); ``gpu`` is the CUDA check
+``step`` splits one training step of the demo's recipe (``--configs``' first, default ``demo/fused.yaml``)
+into data loading, ICP prior, convolutions, BatchNorm, Transformer, loss, optimiser and Lightning overhead
+(:mod:`transfusionodom.bench.step`, ``--repeats`` steps). The other parts call the benchmark of their stage (:data:`OTHERS`); ``gpu`` is the CUDA check
 (:mod:`transfusionodom.bench.gpu`); ``pipeline`` times odometry end to end on a recording
 (:mod:`transfusionodom.bench.pipeline`, not part of ``all``: it needs ``--data``). Numbers depend on the
 machine and on whatever else runs on it; every result records the thread count and the load average at
@@ -39,10 +41,11 @@ from transfusionodom.bench.loader import bench_loader
 from transfusionodom.bench.model import bench_model, bf16_accuracy, timed_dtypes
 from transfusionodom.bench.pipeline import bench_pipeline
 from transfusionodom.bench.preprocess import bench_preprocess
+from transfusionodom.bench.step import DEFAULT_CONFIG, bench_step
 from transfusionodom.fsutil import write_text
 from transfusionodom.sim import bench_simulator
 
-PARTS = ("model", "preprocess", "simulator", "loader", "evaluate")      # what ``all`` runs
+PARTS = ("model", "step", "preprocess", "simulator", "loader", "evaluate")      # what ``all`` runs
 
 OTHERS: dict[str, Callable] = {"preprocess": bench_preprocess, "simulator": bench_simulator,
                                "loader": bench_loader, "evaluate": bench_evaluate}
@@ -74,11 +77,14 @@ def run_suite(what: str = "model", *, precision: str = "auto", configs: Sequence
     print(f"CPU: {cpu.describe()}; {torch.get_num_threads()} threads; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
     parts = list(PARTS) if what == "all" else [what]
+    asked = list(configs or [])           # --configs as given (the model part fills in its defaults)
     results: dict = {"cpu": {"model": cpu.model, "flags": cpu.flags}}
     for part in parts:
         print(f"[{part}]", flush=True)
         log = lambda s: print(s, flush=True)  # noqa: E731
-        if part == "pipeline":
+        if part == "step":
+            results["step"] = bench_step(asked[0] if asked else DEFAULT_CONFIG, steps=repeats, log=log)
+        elif part == "pipeline":
             results["pipeline"] = bench_pipeline(data, checkpoint, seqs, repeats, log)
         elif part == "model":
             configs = configs if configs is not None else ([] if checkpoint else ["paper.yaml", "small.yaml"])

@@ -8,13 +8,15 @@ from pathlib import Path
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import check_output
 
-WHAT = ("model", "preprocess", "simulator", "loader", "evaluate", "all", "gpu", "pipeline")
+WHAT = ("model", "step", "preprocess", "simulator", "loader", "evaluate", "all", "gpu", "pipeline")
 BENCH_PRECISIONS = ("auto", "all", "fp32", "bf16")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--what", choices=WHAT, default="model",
-                        help="which benchmark (default: model; all = every CPU part; gpu = the CUDA check; pipeline = end-to-end frames/s of tfodom predict, the streaming Predictor and KISS-ICP on --data)")
+                        help="which benchmark (default: model; step = where a training step of the demo recipe "
+                             "goes; all = every CPU part; gpu = the CUDA check; pipeline = end-to-end frames/s of "
+                             "tfodom predict, the streaming Predictor and KISS-ICP on --data)")
     parser.add_argument("--precision", choices=BENCH_PRECISIONS, default="auto",
                         help="model modes to time: auto (default: fp32, and bf16 where the CPU runs it natively), "
                              "all (bf16 even where emulated: slow), fp32, bf16")

@@ -99,7 +99,7 @@ class OdometryModule(L.LightningModule):
 
     def shared_step(self, batch: dict, batch_idx: int, stage: str) -> torch.Tensor:
         """One window batch -> loss; logs every term under ``stage/``."""
-        inputs = flatten_inputs(batch["inputs"])  # (B*W, C, H, W)
+        inputs = self.memory_layout(flatten_inputs(batch["inputs"]))  # (B*W, C, H, W)
         if stage == "train":
             inputs = self.drop_imu(inputs)
         out = self.model(inputs)  # (B*W, ...)
@@ -131,7 +131,7 @@ class OdometryModule(L.LightningModule):
             self.shared_step(batch, batch_idx, "val")
             return
         # dataloader 1: consecutive pairs of the validation sequences, for val/t_rel and val/r_rel
-        T, s = self.predict_pairs(flatten_inputs(batch["inputs"]))  # (B, 4, 4), (B, 6)
+        T, s = self.predict_pairs(self.memory_layout(flatten_inputs(batch["inputs"])))  # (B, 4, 4), (B, 6)
         seq_ids = torch.as_tensor([self.cfg.data.val_seqs.index(str(x)) for x in batch["seq"]], device=T.device)
         self._val_pairs.append((seq_ids, batch["start"].to(T.device), T, batch["f2f"].flatten(0, 1).double()))
 
@@ -209,6 +209,18 @@ class OdometryModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         check_same_config(checkpoint["hyper_parameters"]["config"], self.hparams["config"], "checkpoint")
         self._rng_to_restore = checkpoint.get("rng_states")
+
+    def memory_layout(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``trainer.channels_last``: the (N, C, H, W) inputs in channels-last memory, as the network's."""
+        if not getattr(self.cfg.trainer, "channels_last", False):
+            return inputs
+        return {k: v.contiguous(memory_format=torch.channels_last) if v.dim() == 4 else v for k, v in inputs.items()}
+
+    def on_fit_start(self) -> None:
+        # trainer.channels_last: the weights in channels-last memory (in place: the optimiser keeps its
+        # parameters); a checkpoint's state_dict loads into either layout
+        if getattr(self.cfg.trainer, "channels_last", False):
+            self.model.to(memory_format=torch.channels_last)
 
     def on_train_start(self) -> None:
         # restore the RNG exactly as it was when the checkpoint was taken (after loops, loaders

@@ -1,0 +1,178 @@
+"""Where a training step's time goes (``tfodom bench --what step``), for a config as the demo trains it.
+
+On a small simulated world (one 80-frame town, HDL-64 at 512 columns as the demo's) pre-processed into a
+temporary cache, with the config's own data module, batch size, optimiser and training precision
+(``trainer.precision``, resolved for this CPU), one training step is split into:
+
+- **data loading**: the next batch from the training loader (``data.num_workers`` as configured);
+- **ICP prior**: the priors the head adds (the point-to-plane ICP and the gyro's rotation), no gradient;
+- **forward** and **backward** of the network (the priors passed in), split by a profiled pass into
+  **convolutions**, **BatchNorm**, **Transformer** (matrix products, softmax, LayerNorm and their
+  gradients) and **other network** (elementwise, pooling, copies), in the shares of their self CPU times;
+- **loss** (forward; its gradient is in backward) and **optimiser** (``zero_grad`` + ``step``);
+- **Lightning overhead**: the median step of a Lightning ``fit`` of the same module and data (logging, the
+  step's checkpoint writes, hooks) minus the median of the manual step above.
+
+Medians over ``steps`` steps after ``warmup``. The step's FLOPs (3x the forward's of ``model-info``,
+priors not counted) over its time give GFLOP/s and % of the fp32 (or bf16, where training runs bf16)
+matrix product timed in the same run.
+"""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from transfusionodom.bench.model import matmul_figures, percent_of
+from transfusionodom.config import load_config
+from transfusionodom.data.loaders import build_data
+from transfusionodom.model.info import model_info
+from transfusionodom.sim import simulate
+from transfusionodom.training.module import OdometryModule, flatten_inputs
+from transfusionodom.training.trainer import build_trainer, resolve_precision
+
+DEFAULT_CONFIG = "demo/fused.yaml"
+PHASES = ("data loading", "ICP prior", "convolutions", "BatchNorm", "Transformer", "other network", "loss",
+          "optimiser", "Lightning overhead")
+TRANSFORMER_OPS = ("addmm", "bmm", "aten::mm", "matmul", "softmax", "layer_norm", "scaled_dot_product", "linear")
+
+
+def op_category(name: str) -> str:
+    """A profiler op (or autograd node) name -> convolutions | BatchNorm | Transformer | other network."""
+    low = name.lower()
+    if "conv" in low:
+        return "convolutions"
+    if "batch_norm" in low or "batchnorm" in low:
+        return "BatchNorm"
+    if any(k in low for k in TRANSFORMER_OPS) or "mmbackward" in low:
+        return "Transformer"
+    return "other network"
+
+
+class _StepClock(Callback):
+    def __init__(self):
+        self.starts: list[float] = []
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        self.starts.append(time.perf_counter())
+
+
+def _optimizer(module: OdometryModule) -> torch.optim.Optimizer:
+    """The optimiser ``configure_optimizers`` builds (AdamW, the same parameter groups), without the
+    schedule (which needs a Trainer; it only sets the learning rate)."""
+    o = module.cfg.optim
+    groups = [{"params": [p for p in module.model.parameters() if p.requires_grad], "weight_decay": o.weight_decay}]
+    if list(module.criterion.parameters()):
+        groups.append({"params": list(module.criterion.parameters()), "weight_decay": 0.0})
+    return torch.optim.AdamW(groups, lr=o.lr)
+
+
+def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, frames: int = 80,
+               log: Callable[[str], None] = print, overrides: tuple[str, ...] = ()) -> dict:
+    """The breakdown of one training step of ``config`` (module docstring): ``{"config", "batch_pairs",
+    "precision", "step_s", "lightning_step_s", "phases": {phase: seconds}, "percent": {phase: %},
+    "gflops", "percent_of_matmul", "matmul"}``."""
+    steps, warmup = max(1, int(steps)), max(1, int(warmup))
+    with tempfile.TemporaryDirectory(prefix="tfodom-step-") as tmp:
+        tmp = Path(tmp)
+        simulate(tmp / "data", seqs=("00",), frames=frames, seed=0, columns=512)
+        cfg = load_config(config, [f"data.root={tmp / 'data'}", "data.train_seqs=[00]", "data.val_seqs=[]",
+                                   f"data.cache={tmp / 'cache'}", "trainer.accelerator=cpu", "trainer.devices=1",
+                                   *overrides])
+        precision = resolve_precision(cfg.trainer.precision, "cpu")
+        low = "bf16" in str(precision)
+        data, stats = build_data(cfg)[:2]
+        torch.manual_seed(0)
+        module = OdometryModule(cfg, stats).train()
+        module.on_fit_start()                          # trainer.channels_last, as in training
+        net, opt = module.model, _optimizer(module)
+        loader = data.train_dataloader()
+        it = iter(loader)
+
+        def next_batch():
+            nonlocal it
+            try:
+                return next(it)
+            except StopIteration:
+                it = iter(loader)
+                return next(it)
+
+        def one(profile=None) -> dict:
+            t = [time.perf_counter()]
+            batch = next_batch()
+            t.append(time.perf_counter())
+            inputs = module.memory_layout(flatten_inputs(batch["inputs"]))
+            with torch.no_grad():
+                inputs.update(net.motion_priors(inputs))
+            t.append(time.perf_counter())
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+                if profile is not None:
+                    profile.__enter__()
+                out = net(inputs)
+                t.append(time.perf_counter())
+                loss = module.criterion(out, batch["f2f"], batch["f2g"], batch.get("valid"))["loss"]
+            t.append(time.perf_counter())
+            opt.zero_grad(set_to_none=True)
+            t0 = time.perf_counter()
+            loss.backward()
+            t.append(time.perf_counter())
+            if profile is not None:
+                profile.__exit__(None, None, None)
+            opt.step()
+            t.append(time.perf_counter())
+            d = [b - a for a, b in zip(t, t[1:])]
+            return {"data loading": d[0], "ICP prior": d[1], "forward": d[2], "loss": d[3],
+                    "backward": t[5] - t0, "optimiser": d[4] - (t[5] - t0) + d[5]}
+
+        for _ in range(warmup):
+            one()
+        timed = [one() for _ in range(steps)]
+        shares: dict[str, float] = {}
+        for _ in range(min(steps, 3)):                 # the forward + backward's split by op
+            prof = torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU])
+            one(prof)
+            for evt in prof.key_averages():
+                cat = op_category(evt.key)
+                shares[cat] = shares.get(cat, 0.0) + float(evt.self_cpu_time_total)
+        med = {k: statistics.median(s[k] for s in timed) for k in timed[0]}
+        manual_step = statistics.median(sum(s.values()) for s in timed)
+
+        clock = _StepClock()
+        torch.manual_seed(0)
+        lit = OdometryModule(cfg, stats)
+        trainer = build_trainer(cfg, tmp / "run", callbacks=[clock], logger=False, validate_trajectory=False,
+                                max_steps=warmup + steps + 1, max_epochs=-1, limit_val_batches=0,
+                                enable_progress_bar=False)
+        trainer.fit(lit, datamodule=data)
+        gaps = [b - a for a, b in zip(clock.starts, clock.starts[1:])][warmup:]
+        lightning_step = statistics.median(gaps) if gaps else float("nan")
+
+    net_s = med["forward"] + med["backward"]
+    total_share = sum(shares.values()) or 1.0
+    phases = {"data loading": med["data loading"], "ICP prior": med["ICP prior"]}
+    for cat in ("convolutions", "BatchNorm", "Transformer", "other network"):
+        phases[cat] = net_s * shares.get(cat, 0.0) / total_share
+    phases.update({"loss": med["loss"], "optimiser": med["optimiser"],
+                   "Lightning overhead": max(lightning_step - manual_step, 0.0)})
+    step_s = sum(phases.values())
+    pairs = int(cfg.optim.batch_size) * int(cfg.data.window)
+    dtype = "bf16" if low else "fp32"
+    matmul = matmul_figures(3)
+    gflops = 3 * model_info(cfg)["gflops_per_pair"] * pairs / step_s
+    res = {"config": config, "batch_pairs": pairs, "precision": str(precision), "threads": torch.get_num_threads(),
+           "steps": steps, "step_s": step_s, "lightning_step_s": lightning_step, "manual_step_s": manual_step,
+           "phases": phases, "percent": {k: 100.0 * v / step_s for k, v in phases.items()},
+           "gflops": gflops, "percent_of_matmul": percent_of(gflops, matmul, dtype), "matmul": matmul,
+           "matmul_dtype": dtype}
+    log(f"  {config}: {pairs} pairs a step, {precision}, {res['threads']} threads: {step_s:.3f} s a step "
+        f"(Lightning's own {lightning_step:.3f} s), {gflops:.1f} GFLOP/s = {res['percent_of_matmul']} % of the "
+        f"{dtype} matmul ({matmul['gflops'][dtype]} GFLOP/s, same run)")
+    for k in PHASES:
+        log(f"    {k:<20} {1e3 * phases[k]:8.1f} ms  {res['percent'][k]:5.1f} %")
+    return res
