@@ -16,7 +16,7 @@ def test_profiler_ops_fall_into_the_named_parts():
 
 
 def test_a_tiny_step_is_split_into_parts_that_add_up():
-    icp = {}
+    icp, res_reused = {}, None
     for prior in ("point_to_plane", "none"):
         lines = []
         res = bench_step("tiny.yaml", steps=2, warmup=1, frames=12, log=lines.append,
@@ -30,6 +30,9 @@ def test_a_tiny_step_is_split_into_parts_that_add_up():
         assert res["percent_of_matmul"] == pytest.approx(100 * res["gflops"] / res["matmul"]["gflops"]["fp32"],
                                                          abs=0.06)
         assert lines[0].startswith("  tiny.yaml: 8 pairs a step, 32-true") and "% of the fp32 matmul" in lines[0]
-        assert len(lines) == 1 + len(PHASES)
+        assert len(lines) == 1 + len(PHASES) + (prior != "none")    # + the ICP's reuse line
+        assert (res["icp_reused_s"] is None) == (prior == "none")
         icp[prior] = ph["ICP prior"]
+        res_reused = res if prior != "none" else res_reused
+    assert res_reused["icp_reused_s"] < icp["point_to_plane"]   # handing over is cheaper than computing
     assert icp["point_to_plane"] > 5 * icp["none"]              # the ICP is where its time is counted

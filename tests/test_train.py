@@ -488,3 +488,34 @@ def test_calibration_pairs_name_only_the_training_worlds_they_hold():
     data = SimpleNamespace(train_pairs=[1, 2, 3], val_pairs=[4], train_pair_seqs=["01", "03"])
     pairs, seqs = calibration_pairs(cfg, data)
     assert seqs == ["01", "03", "04"] and len(pairs) == 4
+
+
+def test_reused_icp_priors_train_to_the_same_weights(tmp_path):
+    from transfusionodom.model.priors.icp import projective_icp
+    from transfusionodom.training.icp_memo import IcpMemo
+
+    runs = {}
+    for reuse in (True, False):
+        cfg = tiny_cfg("model.lidar_prior=point_to_plane", f"trainer.reuse_icp={str(reuse).lower()}",
+                       "trainer.max_steps=6", "trainer.max_epochs=50", "optim.batch_size=2", "trainer.precision=32-true")
+        torch.manual_seed(0)
+        runs[reuse], _ = fit(cfg, tmp_path / str(reuse), data_for(cfg, n_train=6), logger=False,
+                             enable_progress_bar=False, limit_val_batches=0)
+    memo = runs[True].icp_memo
+    assert runs[False].icp_memo is None
+    # 6 pairs in 5 windows of 2, 2 windows a batch: the first epoch computes, the later ones reuse
+    assert set(memo.table) == {("00", i) for i in range(6)} and memo.reused >= 3 and memo.computed >= 1
+    data = data_for(tiny_cfg(), n_train=6).train
+    for k in range(len(data)):                    # each remembered pair is that pair's own ICP
+        w = data[k]
+        motion, sigma = projective_icp(w["inputs"]["vertex"], w["inputs"]["normal"], *runs[True].model.fov,
+                                       with_sigma=True)
+        for j in range(2):
+            torch.testing.assert_close(memo.table[("00", w["start"] + j)], torch.cat([motion[j], sigma[j]]),
+                                       rtol=1e-5, atol=1e-6)
+    a, b = runs[True].state_dict(), runs[False].state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+    assert not IcpMemo.applies(tiny_cfg("model.lidar_prior=point_to_plane", "data.augment_reverse=true"),
+                               runs[True].model)

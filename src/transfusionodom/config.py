@@ -162,6 +162,9 @@ class TrainerConfig:
     # train the network with channels-last activations and weights: the same numbers to float rounding,
     # a 14 % shorter demo step on a 2-core AVX2 CPU (docs/notes/2026-12-22-correction-gate-and-streaming.md)
     channels_last: bool = True
+    # each pair's ICP prior computed once per run and reused at every later epoch (no gradient, the same
+    # numbers; not with data.augment_reverse / augment_mirror): training.icp_memo
+    reuse_icp: bool = True
 
 
 @dataclass

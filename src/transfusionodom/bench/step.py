@@ -5,7 +5,9 @@ temporary cache, with the config's own data module, batch size, optimiser and tr
 (``trainer.precision``, resolved for this CPU), one training step is split into:
 
 - **data loading**: the next batch from the training loader (``data.num_workers`` as configured);
-- **ICP prior**: the priors the head adds (the point-to-plane ICP and the gyro's rotation), no gradient;
+- **ICP prior**: the priors the head adds (the point-to-plane ICP and the gyro's rotation), no gradient,
+  computed as in a run's first epoch (with ``trainer.reuse_icp`` later epochs reuse it: the time of that
+  hand-over is given beside);
 - **forward** and **backward** of the network (the priors passed in), split by a profiled pass into
   **convolutions**, **BatchNorm**, **Transformer** (matrix products, softmax, LayerNorm and their
   gradients) and **other network** (elementwise, pooling, copies), in the shares of their self CPU times;
@@ -13,7 +15,8 @@ temporary cache, with the config's own data module, batch size, optimiser and tr
 - **Lightning overhead**: the median step of a Lightning ``fit`` of the same module and data (logging, the
   step's checkpoint writes, hooks) minus the median of the manual step above.
 
-Medians over ``steps`` steps after ``warmup``. The step's FLOPs (3x the forward's of ``model-info``,
+Medians over ``steps`` steps after ``warmup``; with ``trainer.reuse_icp`` also the step of the later epochs
+(``later_epochs``: the ICP handed over instead of computed). The step's FLOPs (3x the forward's of ``model-info``,
 priors not counted) over its time give GFLOP/s and % of the fp32 (or bf16, where training runs bf16)
 matrix product timed in the same run.
 """
@@ -34,6 +37,7 @@ from transfusionodom.config import load_config
 from transfusionodom.data.loaders import build_data
 from transfusionodom.model.info import model_info
 from transfusionodom.sim import simulate
+from transfusionodom.training.icp_memo import IcpMemo
 from transfusionodom.training.module import OdometryModule, flatten_inputs
 from transfusionodom.training.trainer import build_trainer, resolve_precision
 
@@ -141,11 +145,20 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
                 cat = op_category(evt.key)
                 shares[cat] = shares.get(cat, 0.0) + float(evt.self_cpu_time_total)
         med = {k: statistics.median(s[k] for s in timed) for k in timed[0]}
+        reused_s = None
+        if IcpMemo.applies(cfg, net):                  # trainer.reuse_icp: the ICP from the second epoch on
+            memo, batch = IcpMemo(), next_batch()
+            inputs = module.memory_layout(flatten_inputs(batch["inputs"]))
+            memo.priors(net, batch, inputs)
+            t0 = time.perf_counter()
+            memo.priors(net, batch, inputs)
+            reused_s = time.perf_counter() - t0
         manual_step = statistics.median(sum(s.values()) for s in timed)
 
         clock = _StepClock()
         torch.manual_seed(0)
         lit = OdometryModule(cfg, stats)
+        lit.icp_memo = None                            # the ICP computed at every step, as in the manual loop
         trainer = build_trainer(cfg, tmp / "run", callbacks=[clock], logger=False, validate_trajectory=False,
                                 max_steps=warmup + steps + 1, max_epochs=-1, limit_val_batches=0,
                                 enable_progress_bar=False)
@@ -169,10 +182,16 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
            "steps": steps, "step_s": step_s, "lightning_step_s": lightning_step, "manual_step_s": manual_step,
            "phases": phases, "percent": {k: 100.0 * v / step_s for k, v in phases.items()},
            "gflops": gflops, "percent_of_matmul": percent_of(gflops, matmul, dtype), "matmul": matmul,
-           "matmul_dtype": dtype}
+           "matmul_dtype": dtype, "icp_reused_s": reused_s}
     log(f"  {config}: {pairs} pairs a step, {precision}, {res['threads']} threads: {step_s:.3f} s a step "
         f"(Lightning's own {lightning_step:.3f} s), {gflops:.1f} GFLOP/s = {res['percent_of_matmul']} % of the "
         f"{dtype} matmul ({matmul['gflops'][dtype]} GFLOP/s, same run)")
     for k in PHASES:
         log(f"    {k:<20} {1e3 * phases[k]:8.1f} ms  {res['percent'][k]:5.1f} %")
+    if reused_s is not None:
+        later = step_s - phases["ICP prior"] + reused_s
+        res["later_epochs"] = {"step_s": later, "percent_of_matmul": percent_of(gflops * step_s / later, matmul, dtype)}
+        log(f"    (the ICP prior as computed in a run's first epoch; trainer.reuse_icp hands it over from the "
+            f"second on in {1e3 * reused_s:.1f} ms: {later:.3f} s a step, "
+            f"{res['later_epochs']['percent_of_matmul']} % of the {dtype} matmul)")
     return res

@@ -28,6 +28,7 @@ from transfusionodom.evaluation.metrics import KITTI_LENGTHS, evaluate_sequence
 from transfusionodom.model.network import PRIOR_KEYS, model_from_config
 from transfusionodom.model.priors import weighting
 from transfusionodom.training.checkpoints import check_same_config
+from transfusionodom.training.icp_memo import IcpMemo
 from transfusionodom.training.loss import OdometryLoss, check_finite
 
 
@@ -83,6 +84,8 @@ class OdometryModule(L.LightningModule):
         self.calibration = None
         self._val_pairs: list[tuple[torch.Tensor, ...]] = []
         self._rng_to_restore: Optional[dict] = None
+        # trainer.reuse_icp: each pair's ICP prior computed once per run (training.icp_memo)
+        self.icp_memo = IcpMemo() if IcpMemo.applies(self.cfg, self.model) else None
 
     # ---- the science
 
@@ -99,7 +102,7 @@ class OdometryModule(L.LightningModule):
 
     def shared_step(self, batch: dict, batch_idx: int, stage: str) -> torch.Tensor:
         """One window batch -> loss; logs every term under ``stage/``."""
-        inputs = self.memory_layout(flatten_inputs(batch["inputs"]))  # (B*W, C, H, W)
+        inputs = self.batch_inputs(batch)  # (B*W, C, H, W)
         if stage == "train":
             inputs = self.drop_imu(inputs)
         out = self.model(inputs)  # (B*W, ...)
@@ -131,7 +134,7 @@ class OdometryModule(L.LightningModule):
             self.shared_step(batch, batch_idx, "val")
             return
         # dataloader 1: consecutive pairs of the validation sequences, for val/t_rel and val/r_rel
-        T, s = self.predict_pairs(self.memory_layout(flatten_inputs(batch["inputs"])))  # (B, 4, 4), (B, 6)
+        T, s = self.predict_pairs(self.batch_inputs(batch))  # (B, 4, 4), (B, 6)
         seq_ids = torch.as_tensor([self.cfg.data.val_seqs.index(str(x)) for x in batch["seq"]], device=T.device)
         self._val_pairs.append((seq_ids, batch["start"].to(T.device), T, batch["f2f"].flatten(0, 1).double()))
 
@@ -209,6 +212,14 @@ class OdometryModule(L.LightningModule):
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         check_same_config(checkpoint["hyper_parameters"]["config"], self.hparams["config"], "checkpoint")
         self._rng_to_restore = checkpoint.get("rng_states")
+
+    def batch_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
+        """A window batch's network inputs (B*W, C, H, W) in the training memory layout, with the ICP
+        prior from :attr:`icp_memo` (when there is one)."""
+        inputs = self.memory_layout(flatten_inputs(batch["inputs"]))
+        if self.icp_memo is not None and "seq" in batch and "start" in batch:
+            inputs.update(self.icp_memo.priors(self.model, batch, inputs))
+        return inputs
 
     def memory_layout(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``trainer.channels_last``: the (N, C, H, W) inputs in channels-last memory, as the network's."""
