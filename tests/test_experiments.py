@@ -311,3 +311,18 @@ def test_learning_curve_overfit_check_trains_and_scores_one_training_world(tmp_p
     doc = json.loads((out / "learning_curve.json").read_text())
     assert doc["overfit"] and doc["train_worlds"] == doc["dev_worlds"] == ["00"]
     assert list(doc["runs"][0]["points"][-1]["worlds"]) == ["00"]
+
+
+def test_a_time_budget_pays_the_icp_prior_in_the_first_epoch_only():
+    assert cases.steps_within(100.0, 1.0) == 100                        # no memo: every step pays it
+    assert cases.steps_within(100.0, 1.0, 0.2, epoch=200) == 100        # the run never leaves epoch 1
+    assert cases.steps_within(100.0, 1.0, 0.2, epoch=20) == 20 + 100    # 80 s left at 0.8 s a step
+    assert cases.steps_within(0.5, 1.0, 0.2, epoch=20) == 1
+
+    class Data:
+        train = list(range(65))                                         # 65 windows
+
+    from transfusionodom.config import load_config
+
+    cfg = load_config("tiny.yaml", ["optim.batch_size=32"])
+    assert cases.epoch_steps(Data(), cfg) == 3 and cases.epoch_steps(object(), cfg) == 1

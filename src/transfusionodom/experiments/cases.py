@@ -182,8 +182,8 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     if data is None:
         data, norm_stats = build_case_data(cfg)
     probe = Path(run_dir) / "probe"
-    fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps, max_epochs=-1,
-        max_time=None, enable_progress_bar=False)   # no after_fit: the probe's checkpoints are thrown away
+    module, _ = fit(cfg, probe, data, norm_stats, callbacks=[timer], logger=False, max_steps=probe_steps,
+                    max_epochs=-1, max_time=None, enable_progress_bar=False)   # no after_fit: checkpoints thrown away
     shutil.rmtree(probe, ignore_errors=True)
     step_s = float(np.median(timer.times[1:] or timer.times)) if timer.times else 1.0
     left = float(seconds) - (time.perf_counter() - t0)
@@ -195,8 +195,25 @@ def time_to_steps(cfg, run_dir: Path, seconds: float, probe_steps: int = 4,
     fixed = min(SETUP_S, 0.25 * left) + validation_cost_s(data, step_s, pairs_per_step, validations, calibrated, icp,
                                                           len(turn) if turn is not None else 0,
                                                           cfg.calibration.fit_on == "train+val")
-    steps = max(1, int(0.97 * (left - fixed) / step_s))      # 3 % for steps slower than the probe's
+    train_s = 0.97 * (left - fixed)                           # 3 % for steps slower than the probe's
+    memo = getattr(module, "icp_memo", None)                  # trainer.reuse_icp: the ICP only in epoch 1
+    icp_s = min(memo.seconds_per_batch(), 0.9 * step_s) if memo is not None else 0.0
+    steps = steps_within(train_s, step_s, icp_s, epoch_steps(data, cfg))
     return Budget("steps", steps, cap_s=max(left, 1.0)), step_s
+
+
+def epoch_steps(data, cfg) -> int:
+    """Optimiser steps of one training epoch of ``data`` (its training windows over ``optim.batch_size``)."""
+    n = len(getattr(data, "train", None) or [])
+    return max(1, math.ceil(n / max(1, int(cfg.optim.batch_size))))
+
+
+def steps_within(seconds: float, step_s: float, icp_s: float = 0.0, epoch: int = 1) -> int:
+    """Steps that fit in ``seconds`` when a step takes ``step_s``, of which ``icp_s`` is the ICP prior that
+    only the first epoch's ``epoch`` steps compute (``trainer.reuse_icp``; 0: every step pays it all)."""
+    if icp_s <= 0 or seconds <= epoch * step_s:
+        return max(1, int(seconds / step_s))
+    return max(1, int(epoch + (seconds - epoch * step_s) / (step_s - icp_s)))
 
 
 def train_case(cfg, run_dir: Path, budget: Budget, progress: bool = True, checkpoint: str = "best",

@@ -14,6 +14,8 @@ its own) and is not saved with checkpoints; 48 bytes a pair.
 
 from __future__ import annotations
 
+import time
+
 import torch
 
 from transfusionodom.model.priors.icp import projective_icp
@@ -27,6 +29,11 @@ class IcpMemo:
         self.table: dict[tuple[str, int], torch.Tensor] = {}
         self.computed = 0
         self.reused = 0
+        self.seconds = 0.0        # spent running the ICP (the ``computed`` batches)
+
+    def seconds_per_batch(self) -> float:
+        """Mean seconds of one computed batch's ICP (0 before the first)."""
+        return self.seconds / self.computed if self.computed else 0.0
 
     @staticmethod
     def applies(cfg, net) -> bool:
@@ -45,7 +52,9 @@ class IcpMemo:
             both = torch.stack([self.table[k] for k in keys])
             self.reused += 1
         else:
+            t0 = time.perf_counter()
             motion, sigma = projective_icp(vertex, inputs["normal"], *net.fov, with_sigma=True)
+            self.seconds += time.perf_counter() - t0
             both = torch.cat([motion, sigma], dim=1).detach().cpu()
             self.table.update(zip(keys, both.unbind(0)))
             self.computed += 1
