@@ -24,7 +24,6 @@ from __future__ import annotations
 import shutil
 import statistics
 import tempfile
-import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 
 from transfusionodom import precision as hardware
+from transfusionodom.bench.timing import time_calls
 from transfusionodom.config import load_config
 from transfusionodom.evaluation.baselines import detect_sensor, kiss_icp, kiss_options
 from transfusionodom.errors import UserError
@@ -89,20 +89,11 @@ def _onnx_model(module, checkpoint: str, root: Path, seq: str, work: Path) -> Pa
     return work / "onnx" / "model.onnx"
 
 
-def _median_s(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(max(1, min(int(repeats), 3))):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] = (), repeats: int = 3,
                    log: Callable[[str], None] = print) -> dict:
     """Frames/s of :data:`METHODS` on one recording (module docstring); returns
     ``{"recording", "model", "frames", "threads", "methods": {name: {"seconds", "fps", "x_kiss"}}}``."""
-    data = Path(data)
+    data, runs_each = Path(data), max(1, min(int(repeats), 3))
     with tempfile.TemporaryDirectory(prefix="tfodom-bench-") as tmp:
         work = Path(tmp)
         root, seq_name, what = _recording(data, seqs, work)
@@ -138,11 +129,11 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
             runs["streaming Predictor, ONNX Runtime"] = lambda: stream(onnx)
         for name in METHODS:
             if name in runs:
-                secs[name] = _median_s(runs[name], repeats)
+                secs[name] = statistics.median(time_calls(runs[name], runs_each))
     kiss_fps = n / secs["KISS-ICP"]
     out = {"recording": what, "model": model_name, "frames": n, "threads": torch.get_num_threads(),
-           "repeats": max(1, min(int(repeats), 3)), "matmul_fp32_gflops": round(
-               hardware.matmul_gflops(torch.float32, 4096, max(1, min(int(repeats), 3))), 1), "methods": {}}
+           "repeats": runs_each, "matmul_fp32_gflops": round(hardware.matmul_gflops(torch.float32, 4096, runs_each), 1),
+           "methods": {}}
     log(f"  {what}, {n} frames; model {model_name}; torch {out['threads']} threads (fp32 matmul "
         f"{out['matmul_fp32_gflops']} GFLOP/s), KISS-ICP every core; median of {out['repeats']} runs each")
     for name in METHODS:

@@ -67,16 +67,6 @@ class _StepClock(Callback):
         self.starts.append(time.perf_counter())
 
 
-def _optimizer(module: OdometryModule) -> torch.optim.Optimizer:
-    """The optimiser ``configure_optimizers`` builds (AdamW, the same parameter groups), without the
-    schedule (which needs a Trainer; it only sets the learning rate)."""
-    o = module.cfg.optim
-    groups = [{"params": [p for p in module.model.parameters() if p.requires_grad], "weight_decay": o.weight_decay}]
-    if list(module.criterion.parameters()):
-        groups.append({"params": list(module.criterion.parameters()), "weight_decay": 0.0})
-    return torch.optim.AdamW(groups, lr=o.lr)
-
-
 def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, frames: int = 80,
                log: Callable[[str], None] = print, overrides: tuple[str, ...] = ()) -> dict:
     """The breakdown of one training step of ``config`` (module docstring): ``{"config", "batch_pairs",
@@ -95,7 +85,7 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
         torch.manual_seed(0)
         module = OdometryModule(cfg, stats).train()
         module.on_fit_start()                          # trainer.channels_last, as in training
-        net, opt = module.model, _optimizer(module)
+        net, opt = module.model, module.optimizer()   # without the schedule: it only sets the rate
         loader = data.train_dataloader()
         it = iter(loader)
 
@@ -108,31 +98,35 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
                 return next(it)
 
         def one(profile=None) -> dict:
+            secs = dict.fromkeys(("data loading", "ICP prior", "forward", "loss", "backward", "optimiser"), 0.0)
             t = [time.perf_counter()]
+
+            def lap(phase):               # the time since the last lap goes to ``phase``
+                t.append(time.perf_counter())
+                secs[phase] += t[-1] - t[-2]
+
             batch = next_batch()
-            t.append(time.perf_counter())
+            lap("data loading")
             inputs = module.memory_layout(flatten_inputs(batch["inputs"]))
             with torch.no_grad():
                 inputs.update(net.motion_priors(inputs))
-            t.append(time.perf_counter())
+            lap("ICP prior")
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
                 if profile is not None:
                     profile.__enter__()
                 out = net(inputs)
-                t.append(time.perf_counter())
+                lap("forward")
                 loss = module.criterion(out, batch["f2f"], batch["f2g"], batch.get("valid"))["loss"]
-            t.append(time.perf_counter())
+            lap("loss")
             opt.zero_grad(set_to_none=True)
-            t0 = time.perf_counter()
+            lap("optimiser")
             loss.backward()
-            t.append(time.perf_counter())
+            lap("backward")
             if profile is not None:
                 profile.__exit__(None, None, None)
             opt.step()
-            t.append(time.perf_counter())
-            d = [b - a for a, b in zip(t, t[1:])]
-            return {"data loading": d[0], "ICP prior": d[1], "forward": d[2], "loss": d[3],
-                    "backward": t[5] - t0, "optimiser": d[4] - (t[5] - t0) + d[5]}
+            lap("optimiser")
+            return secs
 
         for _ in range(warmup):
             one()

@@ -137,7 +137,7 @@ def gate_lines(gates: dict) -> list[str]:
     for name, g in gates.items():
         if not g:
             continue
-        kept = ", ".join(f"{a} {k:.2f}" for a, k in zip(("x", "y", "z", "roll", "pitch", "yaw"), g["kept"]))
+        kept = ", ".join(f"{a} {k:.2f}" for a, k in zip(AXES, g["kept"]))
         norm = lambda v, sl, f: f * math.sqrt(sum(x * x for x in v[sl]))      # noqa: E731
         t = " / ".join(f"{norm(g[k], slice(0, 3), 1e3):.1f}" for k in ("rms_priors", "rms_full", "rms_gated"))
         r = " / ".join(f"{norm(g[k], slice(3, 6), 180 / math.pi):.4f}" for k in ("rms_priors", "rms_full", "rms_gated"))

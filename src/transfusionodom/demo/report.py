@@ -23,7 +23,6 @@ from transfusionodom.experiments.run_context import machine_line
 from transfusionodom.interpret import reliance
 
 
-
 def gate_text(gates: dict) -> str:
     """The report's lines on how much of each learned correction the held-out gate kept ('' without one)."""
     lines = gate_lines(gates)

@@ -31,7 +31,6 @@ from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.runner import has_priors, model_pair_fn, predict_pairs
 from transfusionodom.training.checkpoints import DIGEST_KEY, read_checkpoint, weights_digest
 
-AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 MIN_PAIRS = 20            # fewer held-out pairs than this: the gate is not fitted (all kept)
 
 

@@ -160,7 +160,8 @@ class OdometryModule(L.LightningModule):
 
     # ---- optimiser and schedule
 
-    def configure_optimizers(self):
+    def optimizer(self) -> torch.optim.Optimizer:
+        """AdamW over the network (``optim.weight_decay``) and the loss's learned weights (none), at ``optim.lr``."""
         o = self.cfg.optim
         if o.optimizer != "adamw":
             raise UserError(f"optim.optimizer={o.optimizer!r}: only 'adamw' is implemented", "config")
@@ -168,7 +169,11 @@ class OdometryModule(L.LightningModule):
         loss_params = list(self.criterion.parameters())
         if loss_params:  # learned s_x, s_q: no weight decay (it would pull them to sigma = 1)
             groups.append({"params": loss_params, "weight_decay": 0.0})
-        opt = torch.optim.AdamW(groups, lr=o.lr)
+        return torch.optim.AdamW(groups, lr=o.lr)
+
+    def configure_optimizers(self):
+        o = self.cfg.optim
+        opt = self.optimizer()
         if o.scheduler == "none":
             return opt
         total = self._total_steps()

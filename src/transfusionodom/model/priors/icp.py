@@ -46,6 +46,15 @@ def solve_spd(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.cholesky_solve(b[..., None], L)[..., 0]
 
 
+def spd_inverse_diagonal(A: torch.Tensor) -> torch.Tensor:
+    """(N, k, k) symmetric positive-definite A -> (N, k) the diagonal of A^-1: from ``torch.linalg``'s
+    Cholesky factor, and while exporting to ONNX by k solves of :func:`solve_spd`."""
+    if torch.onnx.is_in_onnx_export():
+        eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+        return torch.stack([solve_spd(A, eye[k].expand(A.shape[0], -1))[:, k] for k in range(A.shape[-1])], dim=1)
+    return torch.diagonal(torch.cholesky_inverse(torch.linalg.cholesky_ex(A)[0]), dim1=-2, dim2=-1)
+
+
 def solve_spd_elementwise(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """:func:`solve_spd` written out in elementwise operations (k = 6 here): exportable to ONNX."""
     k = A.shape[-1]
@@ -150,13 +159,10 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
     theta = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=1)
     if iterations < 1:
         return torch.cat([t, theta], dim=1), vertex.new_ones(N, 6)
-    # the last iteration's covariance: var(r) / count * (mean J J^T)^-1, its diagonal by six solves
+    # the last iteration's covariance: var(r) / count * (mean J J^T)^-1, its diagonal
     var_r = (w * r * r).sum(1) / count[:, 0]
     A = Hm + DAMPING * eye6
-    if torch.onnx.is_in_onnx_export():
-        diag = torch.stack([solve_spd(A, eye6[k].expand(N, 6))[:, k] for k in range(6)], dim=1)
-    else:
-        diag = torch.diagonal(torch.cholesky_inverse(torch.linalg.cholesky_ex(A)[0]), dim1=-2, dim2=-1)
+    diag = spd_inverse_diagonal(A)
     sd = torch.sqrt((diag * (var_r / count[:, 0])[:, None]).clamp(min=1e-24))
     scale = torch.tensor([1.0, 1.0, 1.0, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M, 1.0 / MOMENT_SCALE_M],
                          dtype=sd.dtype, device=sd.device)
