@@ -4,7 +4,10 @@
 predicts it with every learned model of the run, with each model's fitted priors alone (the decoders'
 correction switched off: ``tfodom predict --priors-only``) and with KISS-ICP, evaluates ATE and the
 frame-to-frame RPE (a short drive has no KITTI devkit segment) and the fused model's calibrated sigmas
-there, and returns what the report needs for ``demo.json``. Nothing is fitted or chosen on the drive.
+there, and returns what the report needs for ``demo.json``. The same predictions are also evaluated against
+the devkit poses re-timed to the scans' clock (:mod:`transfusionodom.evaluation.gt_clock`: a sync drive's OXTS
+stamps are 90-120 ms apart, its scans evenly spaced), reported beside the devkit figures, which stay the ones
+the acceptance lines use. Nothing is fitted or chosen on the drive.
 
 :func:`real_table` and :func:`real_checks` turn that entry into the report's table and the issue's
 acceptance lines (computed, each held or not); :func:`default_drive` is the drive ``tfodom demo`` takes
@@ -23,6 +26,7 @@ from transfusionodom.demo.findings import word
 from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
+from transfusionodom.evaluation.gt_clock import write_retimed
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.experiments.cases import predict_case
@@ -65,7 +69,9 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
 
     Returns the ``demo.json`` entry: ``drive``, ``frames``, ``path_length_m``, ``methods`` ({name: ATE,
     RPE translation / rotation}), ``coverage`` (the fused model's sigmas on the drive), ``figures``,
-    ``failures`` (a method that failed is named there and left out).
+    ``failures`` (a method that failed is named there and left out), and ``scan_clock`` (when the drive
+    has raw stamps: :func:`transfusionodom.evaluation.gt_clock.write_retimed`'s summary with the same
+    ``methods`` and ``coverage`` against the devkit poses re-timed to the scans' clock).
     """
     out = Path(out)
     root = out / "real"
@@ -95,20 +101,37 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
         return entry
     res = evaluate_dirs(data / "poses", preds, [SEQ], root / "eval")
     entry["path_length_m"] = float(res["path_length_m"][SEQ])
-    entry["methods"] = {n: {k: float(m["sequences"][SEQ][k])
-                            for k in ("ate_rmse", "ate_rmse_aligned", "rpe_trans_rmse", "rpe_rot_rmse_deg")}
-                        for n, m in res["methods"].items()}
+    entry["methods"] = _methods(res)
     plots = root / "eval" / "plots"   # the report's figures, relative to ``out`` (a moved run still finds them)
     entry["figures"] = [str(p.relative_to(out)) for p in (plots / f"{SEQ}_trajectory.png", plots / f"{SEQ}_rpe.png")
                         if p.is_file()]
-    if "fused" in preds:
-        try:
-            cal = uncertainty.evaluate_sequence(preds["fused"], data / "poses", SEQ, root / "uncertainty")
-            entry["coverage"] = {"n": int(cal["n"]), "inside": cal["inside"], "nll": cal["nll"]["all"],
-                                 "raw_inside": (cal.get("raw") or {}).get("inside")}
-        except Exception as exc:
-            entry["failures"].append(f"coverage: {exc.__class__.__name__}: {exc}"[:300])
+    entry["coverage"] = _coverage(preds, data / "poses", root / "uncertainty", entry["failures"])
+    clock = write_retimed(data, SEQ, data / "poses_scan_clock")
+    if clock is not None:   # the same predictions against the devkit poses re-timed to the scans' clock
+        res = evaluate_dirs(data / "poses_scan_clock", preds, [SEQ], root / "eval_scan_clock", plots=False)
+        entry["scan_clock"] = {**clock, "methods": _methods(res),
+                               "coverage": _coverage(preds, data / "poses_scan_clock",
+                                                     root / "uncertainty_scan_clock", entry["failures"])}
     return entry
+
+
+def _methods(res: dict) -> dict:
+    return {n: {k: float(m["sequences"][SEQ][k])
+                for k in ("ate_rmse", "ate_rmse_aligned", "rpe_trans_rmse", "rpe_rot_rmse_deg")}
+            for n, m in res["methods"].items()}
+
+
+def _coverage(preds: dict, gt_dir: Path, out: Path, failures: list) -> dict | None:
+    """The fused model's calibrated (and raw) coverage against ``gt_dir``; None without a fused prediction."""
+    if "fused" not in preds:
+        return None
+    try:
+        cal = uncertainty.evaluate_sequence(preds["fused"], gt_dir, SEQ, out)
+    except Exception as exc:
+        failures.append(f"coverage: {exc.__class__.__name__}: {exc}"[:300])
+        return None
+    return {"n": int(cal["n"]), "inside": cal["inside"], "nll": cal["nll"]["all"],
+            "raw_inside": (cal.get("raw") or {}).get("inside")}
 
 
 def _value(real: dict, name: str, key: str) -> float:
@@ -186,6 +209,23 @@ def real_text(real: dict) -> str:
         body += (f"\nThe fused model's sigmas on the drive ({cov['n']} pairs; NLL {cov['nll']:.2f}): share of "
                  "the f2f errors inside 1 / 2 / 3 σ (Gaussian 68 / 95 / 99.7):\n\n" + coverage_table(cov))
     body += "\nThe issue's acceptance lines on the real drive, computed:\n\n" + "\n".join(real_checks(real))
+    if real.get("scan_clock"):
+        body += "\n\n" + scan_clock_text(real["scan_clock"])
     if real.get("failures"):
         body += "\n\nFailed on the drive: " + "; ".join(real["failures"])
     return body
+
+
+def scan_clock_text(sc: dict) -> str:
+    """The drive against the devkit poses re-timed to the scans' clock (markdown): why, the table, the lines."""
+    lo, med, hi = sc["intervals_ms"]
+    text = (f"**Against the ground truth re-timed to the scans' clock.** The OXTS records of this drive are "
+            f"{lo:.0f}-{hi:.0f} ms apart (median {med:.0f} ms), its scans evenly spaced; the devkit takes record k "
+            f"as the pose of scan k, so its frame-to-frame motion carries the car's speed times that mismatch "
+            f"(RMS {sc['offset_ms']:.1f} ms here). The same predictions against the devkit poses interpolated at "
+            f"the scans' clock ({sc['source']}; `transfusionodom.evaluation.gt_clock`), for reading only — the "
+            "acceptance lines above use the devkit's poses:\n\n" + real_table(sc))
+    if sc.get("coverage"):
+        text += ("\nThe fused model's sigmas against it (share inside 1 / 2 / 3 σ):\n\n"
+                 + coverage_table(sc["coverage"]))
+    return text + "\n\nThe same lines against it:\n\n" + "\n".join(real_checks(sc))

@@ -227,9 +227,10 @@ def load_results(run_dir: Path) -> dict:
             state[key] = _nan_for_null(state[key])
     real = state.get("real")
     if isinstance(real, dict):   # its metrics back to NaN, its absent coverage left None
-        for key in ("methods", "coverage"):
-            if real.get(key):
-                real[key] = _nan_for_null(real[key])
+        for part in (real, real.get("scan_clock") or {}):
+            for key in ("methods", "coverage"):
+                if part.get(key):
+                    part[key] = _nan_for_null(part[key])
     if "metrics_all" in state:
         res = read(run_dir / "eval" / "metrics.json")
         res["methods"] = _nan_for_null(res.get("methods", {}))
