@@ -137,9 +137,6 @@ def _checkpoint(tmp_path: Path, name: str, modalities: str, imu_prior: str) -> P
         for dec in (head.translation, head.rotation):
             dec.weight.normal_(0.0, 0.2)
             dec.bias.normal_(0.0, 0.5)
-    if imu_prior == "gyro":                     # as tfodom train leaves it: gains for a one-sample-a-scan IMU too
-        head.prior_gain_sparse.mul_(0.5)
-        head.sparse_fitted.fill_(1.0)
     path = tmp_path / f"{name}.ckpt"
     torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
     return path
@@ -164,13 +161,12 @@ def test_real_section_on_the_shared_kitti_drive(tmp_path):
     assert entry["methods"]["lidar_only_prior"]["rpe_trans_rmse"] < entry["methods"]["lidar_only"]["rpe_trans_rmse"]
     cov = entry["coverage"]
     assert cov["n"] == 21 and 0.0 <= cov["inside"]["all"]["1"] <= cov["inside"]["all"]["2"] <= 1.0
-    assert entry["sparse_imu"] == ["fused"]     # the drive's OXTS is 10 Hz: the fused model's sparse-IMU gains
     sc = entry["scan_clock"]     # the drive's OXTS stamps are 90-120 ms apart; this copy's Velodyne stamps are the OXTS ones
     assert sc["source"] == "regular clock fitted to the stamps" and sc["intervals_ms"][0] < 95 < 115 < sc["intervals_ms"][2]
     assert list(sc["methods"]) == list(entry["methods"]) and sc["coverage"]["n"] == 21
     # against the scans' clock KISS-ICP's frame-to-frame error halves (measured 0.061 -> 0.027 m)
     assert sc["methods"]["kiss-icp"]["rpe_trans_rmse"] < 0.6 * entry["methods"]["kiss-icp"]["rpe_trans_rmse"]
     text = real.real_text(json.loads(json.dumps(entry)))
-    assert "re-timed to the scans' clock" in text and "sparse-IMU gains" in text and text.count("fused RPE rotation <= 1.01") == 2
+    assert "re-timed to the scans' clock" in text and text.count("fused RPE rotation <= 1.01") == 2
     assert "| LiDAR-only: ICP prior alone |" in text and len(real.real_checks(entry)) == 6
     assert all((tmp_path / "demo" / f).is_file() for f in entry["figures"])

@@ -89,8 +89,6 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
                                        priors_out=None if row is None else root / "pred" / row)
             if row is not None:
                 preds[row] = root / "pred" / row
-            if module.model.head.sparse_imu:   # the drive's IMU at <= 20 Hz: predicted with its sparse-IMU gains
-                entry.setdefault("sparse_imu", []).append(name)
         except Exception as exc:   # one model failing must not lose the others
             entry["failures"].append(f"{name}: {exc.__class__.__name__}: {exc}"[:300])
             log(f"real drive: {name} FAILED: {exc}")
@@ -205,10 +203,6 @@ def real_text(real: dict) -> str:
             "\"priors alone\" is the same model with its decoders' motion correction switched off (`tfodom predict "
             "--priors-only`). The drive is too short for a KITTI devkit segment: ATE (RMSE, m, without and with "
             "alignment) and the frame-to-frame RPE (RMSE per frame). Nothing is fitted or chosen on it.\n\n")
-    if real.get("sparse_imu"):
-        head += (f"The drive's IMU runs at 10 Hz, so {', '.join(LABELS.get(n, n) for n in real['sparse_imu'])} "
-                 "predicted it with the sparse-IMU gains and gate fitted on its training and validation pairs cut "
-                 "to one IMU sample a scan.\n\n")
     body = head + real_table(real)
     cov = real.get("coverage")
     if cov:
