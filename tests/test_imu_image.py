@@ -95,6 +95,24 @@ def test_savgol_keeps_the_time_column_and_handles_short_streams():
         savgol_filter_stream(x, 3, 3)
 
 
+def test_savgol_window_is_a_span_of_time_whatever_the_rate():
+    """11 samples of a 100 Hz stream are 0.11 s: a 10 Hz stream (KITTI sync) is left as it is, instead of a
+    cubic fitted over 1.1 s flattening a 2 Hz roll oscillation; a 50 Hz stream gets 5 samples."""
+    t10 = np.arange(60) / 10.0
+    wobble = np.column_stack([t10, *[np.sin(2 * np.pi * 2.0 * t10 + k) for k in range(6)]])
+    np.testing.assert_array_equal(savgol_filter_stream(wobble, 11, 3), wobble)
+    t100 = np.arange(300) / 100.0
+    x = np.column_stack([t100, sines(t100) + np.random.default_rng(3).normal(0, 0.1, (300, 6))])
+    from scipy.signal import savgol_filter
+
+    np.testing.assert_allclose(savgol_filter_stream(x, 11, 3)[:, 1:], savgol_filter(x[:, 1:], 11, 3, axis=0, mode="interp"))
+    half = x[::2]                                             # 50 Hz: the same 0.1 s span is 5 samples
+    np.testing.assert_allclose(savgol_filter_stream(half, 11, 3)[:, 1:],
+                               savgol_filter(half[:, 1:], 5, 3, axis=0, mode="interp"))
+    # without a time column the window stays in samples
+    assert not np.allclose(savgol_filter_stream(wobble[:, 1:], 11, 3), wobble[:, 1:])
+
+
 def test_normaliser_standardises_and_round_trips_through_json():
     rs = np.random.default_rng(4)
     mean, std = np.array([0.1, -0.2, 9.81, 0.0, 0.01, -0.3]), np.array([0.5, 0.4, 0.2, 0.01, 0.02, 0.05])

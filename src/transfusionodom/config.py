@@ -58,7 +58,7 @@ class PreprocessConfig:
     max_range: float = 120.0
     # IMU image (eq. 3)
     imu_gamma: int = 10                # IMU samples per scan pair after resampling
-    savgol_window: int = 11            # Savitzky-Golay window (samples of the 100 Hz stream)
+    savgol_window: int = 11            # Savitzky-Golay window: samples of a 100 Hz stream (0.11 s at any rate)
     savgol_order: int = 3
     imu_height: int = 0                # 0 -> the LiDAR image height
     imu_width: int = 0                 # 0 -> the LiDAR image width

@@ -69,14 +69,20 @@ def resample_imu(t: np.ndarray, samples: np.ndarray, t0: float, t1: float, gamma
     return (1.0 - a) * samples[k] + a * samples[k + 1]                      # (gamma, C)
 
 
+SAVGOL_RATE_HZ = 100.0
+"""The rate ``preprocess.savgol_window`` is counted in (KITTI extract's OXTS, the simulator's IMU)."""
+
+
 def savgol_filter_stream(samples: np.ndarray, window: int = 11, order: int = 3) -> np.ndarray:
     """Savitzky-Golay filter (scipy.signal.savgol_filter) along time (axis 0) of a stream.
 
     ``samples`` is (K, 6) ``[ax..wz]`` or (K, 7) ``[t, ax..wz]`` (the time column is
-    returned unchanged). ``window`` is in samples (odd, > order); the filter assumes
-    uniform sampling (e.g. the 100 Hz OXTS stream). A stream shorter than the window is
-    filtered with the longest odd window that fits, and returned unfiltered if even that
-    is not longer than ``order``.
+    returned unchanged). ``window`` is in samples of a :data:`SAVGOL_RATE_HZ` stream (odd, > order),
+    i.e. a span of time: with a time column it is scaled to the stream's own rate (1 / median spacing;
+    rounded, then down to odd), so a 10 Hz stream (KITTI sync) is not smoothed over 1.1 s, which would
+    remove the motion itself; a window that comes out no longer than ``order`` leaves the stream unfiltered.
+    The filter assumes uniform sampling. A stream shorter than the window is filtered with the longest odd
+    window that fits, and returned unfiltered if even that is not longer than ``order``.
     """
     from scipy.signal import savgol_filter
 
@@ -88,6 +94,12 @@ def savgol_filter_stream(samples: np.ndarray, window: int = 11, order: int = 3) 
         raise ValueError(f"samples must be (K, 6) or (K, 7), got {x.shape}")
     first = x.shape[1] - 6                       # 1 when a time column leads
     K = x.shape[0]
+    if first and K >= 2:
+        dt = np.diff(x[:, 0])
+        dt = dt[dt > 0]
+        if dt.size:                                  # the same span of time at this stream's rate
+            window = int(round(window / (SAVGOL_RATE_HZ * float(np.median(dt)))))
+            window -= 0 if window % 2 else 1
     w = min(window, K if K % 2 else K - 1)
     if w <= order:
         return x

@@ -23,7 +23,7 @@ from pathlib import Path
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 MANIFEST = "manifest.json"
 # PreprocessConfig fields applied when the cache is read (not baked into the arrays)
 LOAD_TIME_FIELDS = ("imu_height", "imu_width", "imu_channels")
