@@ -219,11 +219,13 @@ def real_text(real: dict) -> str:
 def scan_clock_text(sc: dict) -> str:
     """The drive against the devkit poses re-timed to the scans' clock (markdown): why, the table, the lines."""
     lo, med, hi = sc["intervals_ms"]
+    scans = ("evenly spaced, as a spinning LiDAR's are" if sc["source"].startswith("regular")
+             else "on their own stamps")
     text = (f"**Against the ground truth re-timed to the scans' clock.** The OXTS records of this drive are "
-            f"{lo:.0f}-{hi:.0f} ms apart (median {med:.0f} ms), its scans evenly spaced; the devkit takes record k "
-            f"as the pose of scan k, so its frame-to-frame motion carries the car's speed times that mismatch "
-            f"(RMS {sc['offset_ms']:.1f} ms here). The same predictions against the devkit poses interpolated at "
-            f"the scans' clock ({sc['source']}; `transfusionodom.evaluation.gt_clock`), for reading only — the "
+            f"{lo:.0f}-{hi:.0f} ms apart (median {med:.0f} ms), its scans {scans}; the devkit takes record k as the "
+            f"pose of scan k, so its frame-to-frame motion carries the car's speed times the mismatch (RMS "
+            f"{sc['offset_ms']:.1f} ms here). The same predictions against the devkit poses interpolated at the "
+            f"scans' clock ({sc['source']}; `transfusionodom.evaluation.gt_clock`), for reading only — the "
             "acceptance lines above use the devkit's poses:\n\n" + real_table(sc))
     if sc.get("coverage"):
         text += ("\nThe fused model's sigmas against it (share inside 1 / 2 / 3 σ):\n\n"
