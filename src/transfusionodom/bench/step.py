@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from lightning.pytorch.callbacks import Callback
 
 from transfusionodom.bench.model import matmul_figures, percent_of
 from transfusionodom.config import load_config
@@ -39,7 +38,7 @@ from transfusionodom.model.info import model_info
 from transfusionodom.sim import simulate
 from transfusionodom.training.icp_memo import IcpMemo
 from transfusionodom.training.module import OdometryModule, flatten_inputs
-from transfusionodom.training.trainer import build_trainer, resolve_precision
+from transfusionodom.training.trainer import StepTimer, build_trainer, resolve_precision
 
 DEFAULT_CONFIG = "demo/fused.yaml"
 PHASES = ("data loading", "ICP prior", "convolutions", "BatchNorm", "Transformer", "other network", "loss",
@@ -57,14 +56,6 @@ def op_category(name: str) -> str:
     if any(k in low for k in TRANSFORMER_OPS) or "mmbackward" in low:
         return "Transformer"
     return "other network"
-
-
-class _StepClock(Callback):
-    def __init__(self):
-        self.starts: list[float] = []
-
-    def on_train_batch_start(self, trainer, module, batch, batch_idx):
-        self.starts.append(time.perf_counter())
 
 
 def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, frames: int = 80,
@@ -149,7 +140,7 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
             reused_s = time.perf_counter() - t0
         manual_step = statistics.median(sum(s.values()) for s in timed)
 
-        clock = _StepClock()
+        clock = StepTimer()
         torch.manual_seed(0)
         lit = OdometryModule(cfg, stats)
         lit.icp_memo = None                            # the ICP computed at every step, as in the manual loop

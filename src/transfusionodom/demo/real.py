@@ -26,7 +26,7 @@ from transfusionodom.demo.findings import word
 from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
-from transfusionodom.evaluation.gt_clock import write_retimed
+from transfusionodom.evaluation.gt_clock import FITTED, write_retimed
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.experiments.cases import predict_case
@@ -219,8 +219,7 @@ def real_text(real: dict) -> str:
 def scan_clock_text(sc: dict) -> str:
     """The drive against the devkit poses re-timed to the scans' clock (markdown): why, the table, the lines."""
     lo, med, hi = sc["intervals_ms"]
-    scans = ("evenly spaced, as a spinning LiDAR's are" if sc["source"].startswith("regular")
-             else "on their own stamps")
+    scans = "evenly spaced, as a spinning LiDAR's are" if sc["source"] == FITTED else "on their own stamps"
     text = (f"**Against the ground truth re-timed to the scans' clock.** The OXTS records of this drive are "
             f"{lo:.0f}-{hi:.0f} ms apart (median {med:.0f} ms), its scans {scans}; the devkit takes record k as the "
             f"pose of scan k, so its frame-to-frame motion carries the car's speed times the mismatch (RMS "

@@ -35,6 +35,8 @@ from transfusionodom.io.formats import read_poses, write_poses
 
 SAME_CLOCK_S = 1e-4
 """Velodyne and OXTS stamps closer than this everywhere are taken to be one clock (the OXTS one)."""
+FITTED, VELODYNE = "regular clock fitted to the stamps", "velodyne stamps"
+"""The two sources of the scan clock (:func:`scan_clock`'s ``"source"``)."""
 
 
 def regular_clock(t: np.ndarray) -> np.ndarray:
@@ -75,8 +77,8 @@ def scan_clock(data: Path, seq: str) -> dict | None:
     """The OXTS stamps and the scan clock of an imported raw drive's sequence ``seq``, or None when ``data``
     holds no raw stamps for it (a simulated or odometry dataset).
 
-    Returns ``{"oxts": (N,) s, "scans": (N,) s, "source": "velodyne stamps" | "regular clock fitted to the
-    stamps", "intervals_ms": [min, median, max] of the OXTS intervals, "offset_ms": RMS of scans - oxts}``.
+    Returns ``{"oxts": (N,) s, "scans": (N,) s, "source": VELODYNE | FITTED, "intervals_ms": [min, median,
+    max] of the OXTS intervals, "offset_ms": RMS of scans - oxts}``.
     """
     table = Path(data) / "raw" / "drives.json"
     if not table.is_file():
@@ -97,7 +99,7 @@ def scan_clock(data: Path, seq: str) -> dict | None:
     scans = regular_clock(t_oxts) if same else t_velo
     dt = np.diff(t_oxts) * 1e3
     return {"oxts": t_oxts, "scans": scans,
-            "source": "regular clock fitted to the stamps" if same else "velodyne stamps",
+            "source": FITTED if same else VELODYNE,
             "intervals_ms": [float(dt.min()), float(np.median(dt)), float(dt.max())],
             "offset_ms": float(np.sqrt(np.mean((scans - t_oxts) ** 2)) * 1e3)}
 

@@ -24,7 +24,6 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 import yaml
-from lightning.pytorch.callbacks import Callback
 
 from transfusionodom.config import load_config, resolve_config_path, to_dict
 from transfusionodom.data.loaders import build_data
@@ -35,7 +34,7 @@ from transfusionodom.experiments.splits import Split, usable_split
 from transfusionodom.inference import predict
 from transfusionodom.inference.calibrate import calibrate_after_fit, turn_pairs_of
 from transfusionodom.preprocess.cache import ensure_cache
-from transfusionodom.training.trainer import fit
+from transfusionodom.training.trainer import StepTimer, fit
 from transfusionodom.uncertainty.calibration import bias_axes_of
 
 # --------------------------------------------------------------------------- configs
@@ -101,21 +100,6 @@ def cpu_overrides() -> list[str]:
 
 
 # --------------------------------------------------------------------------- training
-
-
-class StepTimer(Callback):
-    """Lightning callback: wall time of each optimiser step (for budgets and reports)."""
-
-    def __init__(self):
-        self.times: list[float] = []
-        self._t = None
-
-    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
-        self._t = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-        if self._t is not None:
-            self.times.append(time.perf_counter() - self._t)
 
 
 @dataclass

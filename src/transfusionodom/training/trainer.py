@@ -15,6 +15,7 @@ import json
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
@@ -41,6 +42,24 @@ def resolve_precision(precision: str, accelerator: str) -> str:
     """``trainer.precision`` -> Lightning's precision; ``auto`` is chosen by the hardware and said
     in one line (:func:`transfusionodom.precision.training_precision`)."""
     return announce(training_precision(precision, accelerator), "training")
+
+
+class StepTimer(Callback):
+    """Lightning callback: wall time of each optimiser step (``times``: batch start to batch end, for budgets
+    and reports) and the time each step started (``starts``: their gaps hold everything between steps too)."""
+
+    def __init__(self):
+        self.times: list[float] = []
+        self.starts: list[float] = []
+        self._t = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self._t = time.perf_counter()
+        self.starts.append(self._t)
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if self._t is not None:
+            self.times.append(time.perf_counter() - self._t)
 
 
 def build_trainer(cfg: Config, run_dir: str | Path, callbacks: Iterable[Callback] = (), logger: bool = True,
