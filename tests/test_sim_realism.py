@@ -230,3 +230,45 @@ def test_losses_drop_far_dark_returns_and_glass_but_keep_near_ones():
     assert np.sum(rb < 12) > 0.95 * np.sum(ra < 12)
     far_a, far_b = np.sum((ra > 45) & (a[:, 2] < -1.0)), np.sum((rb > 45) & (b[:, 2] < -1.0))
     assert far_a > 50 and far_b < 0.5 * far_a          # far ground (dark asphalt/grass) fades out
+
+
+# ----------------------------------------------------------------------------- vibration
+
+
+def test_body_vibration_has_its_rate_level_and_band_and_stops_at_a_standstill():
+    from transfusionodom.sim.realism import VIBRATION_BAND, VIBRATION_RATE_RMS, body_vibration
+
+    t = np.arange(0.0, 40.0, 0.005)
+    speed = np.where(t < 20.0, 15.0, 0.0)
+    ang = body_vibration(np.random.default_rng(3), t, speed)
+    rate = np.gradient(ang, t, axis=0)
+    moving, still = t < 20.0, t >= 20.0
+    rms = np.sqrt((rate[moving][200:-200] ** 2).mean(0))
+    assert np.allclose(rms, VIBRATION_RATE_RMS, rtol=0.1)
+    assert np.abs(ang[still]).max() == 0.0
+    assert np.abs(ang).max() < np.deg2rad(0.1)                      # small angles, large rates
+    spec = np.abs(np.fft.rfft(ang[moving], axis=0)) ** 2
+    f = np.fft.rfftfreq(moving.sum(), 0.005)
+    inside = (f >= VIBRATION_BAND[0] - 0.5) & (f <= VIBRATION_BAND[1] + 0.5)
+    assert spec[inside].sum() > 0.95 * spec.sum()
+
+
+def test_vibration_is_aliased_by_a_10_hz_gyro_but_leaves_the_drive_unchanged():
+    plain = ground_truth("00", 80, seed=5151, realism=Realism(imu_rate=10))
+    vib = ground_truth("00", 80, seed=5151, realism=Realism(imu_rate=10, vibration=True))
+    p0, p1 = plain.trajectory.position(plain.times), vib.trajectory.position(vib.times)
+    assert np.abs(p0 - p1).max() < 1e-6                               # the same drive, own random stream
+    assert np.array_equal(plain.imu_times, vib.imu_times)
+
+    def gyro_error(sc):   # trapezoid of the two scan-time samples against the true relative rotation
+        w = simulate_imu(sc.trajectory, sc.times, None, np.random.default_rng(0))[:, 4:7]
+        P = sc.poses()
+        e = []
+        for i in range(len(sc.times) - 1):
+            R = P[i, :3, :3].T @ P[i + 1, :3, :3]
+            true = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+            e.append(true - 0.5 * (w[i] + w[i + 1]) * (sc.times[i + 1] - sc.times[i]))
+        return np.sqrt(np.mean(np.square(e), 0))
+
+    e0, e1 = gyro_error(plain), gyro_error(vib)
+    assert e1[0] > 2 * e0[0] and e1[1] > 2 * e0[1]                   # roll and pitch

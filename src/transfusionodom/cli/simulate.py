@@ -36,13 +36,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--degenerate", action="store_true", help="tunnels, featureless walls and open fields")
     g.add_argument("--beams", default=None, help="uniform (default) | kitti (HDL-64E S2 two-block table)")
     g.add_argument("--losses", action="store_true", help="returns lost to glass and range")
+    g.add_argument("--vibration", action="store_true", help="road-excited body vibration, 4-15 Hz (town preset)")
 
 
 def realism_from_args(args: argparse.Namespace) -> Realism:
     """The --realism preset (or none) with the single switches applied on top."""
     base = Realism.kitti(10 if args.realism == "kitti-sync" else 100) if args.realism else Realism()
     d = base.to_dict()
-    for flag in ("sweep", "imu_extrinsic", "degenerate", "losses"):
+    for flag in ("sweep", "imu_extrinsic", "degenerate", "losses", "vibration"):
         d[flag] = d[flag] or bool(getattr(args, flag))
     for opt in ("imu_rate", "imu_profile", "imu_latency", "beams"):
         if getattr(args, opt) is not None:

@@ -12,6 +12,10 @@
   reading stamped t is the state at t - latency); ``imu_extrinsic`` (the IMU sits where KITTI's
   ``calib_imu_to_velo.txt`` puts it, rotated and offset from the LiDAR).
 * ``degenerate``: tunnels, long featureless walls and open fields along the road (:mod:`.degenerate`).
+* ``vibration``: road-excited body vibration (town preset): small-angle roll, pitch and yaw shaking in
+  the 4-15 Hz band (wheel hop and the body's higher modes), its rate RMS growing with speed
+  (:data:`VIBRATION_RATE_RMS` at 15 m/s). It is part of the true motion, so the LiDAR sees it and the
+  IMU reads it; a 10 Hz point-sampled gyro aliases it, a 100 Hz one resolves it.
 * ``beams="kitti"``: the HDL-64E S2's two blocks (+2 to -8.33 deg at 1/3 deg, -8.83 to -24.33 deg at
   1/2 deg); ``losses``: see-through glass and range-limited returns of dark surfaces.
 """
@@ -45,6 +49,10 @@ HDL64_KITTI_EL = tuple(np.r_[np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24
 OXTS_NOISE = ImuNoise(accel_noise_density=0.02, gyro_noise_density=np.deg2rad(0.2) / 60.0,
                       accel_bias_walk=1e-3, gyro_bias_walk=1e-5, accel_bias_init=0.05,
                       gyro_bias_init=np.deg2rad(0.01))
+# Body vibration (an assumed road-vehicle level, not fitted to any drive): angular-rate RMS per axis
+# (roll, pitch, yaw) at 15 m/s, band-limited to VIBRATION_BAND; angles stay ~0.01 deg.
+VIBRATION_RATE_RMS = np.deg2rad([0.6, 0.6, 0.2])   # rad/s
+VIBRATION_BAND = (4.0, 15.0)                        # Hz
 SYNC_JITTER = 0.002       # s, +- on each 10 Hz OXTS stamp around its scan time
 GLASS_LOSS = 0.85         # probability that a window pane lets the beam through (no return)
 RANGE_AT_10PCT = 50.0     # m: HDL-64E range on 10 % reflectance (pavement); scales with sqrt(reflectance)
@@ -62,6 +70,7 @@ class Realism:
     degenerate: bool = False
     beams: str = "uniform"
     losses: bool = False
+    vibration: bool = False
 
     def __post_init__(self):
         if self.imu_rate not in IMU_RATES:
@@ -77,7 +86,7 @@ class Realism:
     def kitti(cls, imu_rate: int = 10) -> "Realism":
         """Every effect on, the IMU as a KITTI sync (10 Hz) or extract (100 Hz) drive gives it."""
         return cls(sweep=True, imu_rate=imu_rate, imu_profile="oxts", imu_latency=0.005, imu_extrinsic=True,
-                   degenerate=True, beams="kitti", losses=True)
+                   degenerate=True, beams="kitti", losses=True, vibration=True)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "Realism":
@@ -140,6 +149,22 @@ def imu_noise(profile: str, scale: float) -> ImuNoise | None:
     """The noise levels of a profile scaled by ``scale`` (0: None, the exact IMU)."""
     base = OXTS_NOISE if profile == "oxts" else ImuNoise()
     return base.scaled(scale) if scale > 0 else None
+
+
+def body_vibration(rng: np.random.Generator, t: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """(N, 3) roll, pitch, yaw offsets (rad) on the uniform time grid ``t`` (s): white noise band-passed to
+    :data:`VIBRATION_BAND` in the frequency domain, scaled so that its rate has :data:`VIBRATION_RATE_RMS`
+    at 15 m/s, times ``speed / 15`` (none at a standstill)."""
+    t = np.asarray(t, np.float64)
+    dt = float(t[1] - t[0])
+    f = np.fft.rfftfreq(len(t), dt)
+    keep = (f >= VIBRATION_BAND[0]) & (f <= VIBRATION_BAND[1])
+    spec = np.fft.rfft(rng.standard_normal((3, len(t))), axis=1) * keep
+    angle = np.fft.irfft(spec, n=len(t), axis=1)
+    rate_spec = spec * (2j * np.pi * f)
+    rate_rms = np.sqrt((np.fft.irfft(rate_spec, n=len(t), axis=1) ** 2).mean(1))
+    angle *= (VIBRATION_RATE_RMS / np.maximum(rate_rms, 1e-30))[:, None]
+    return (angle * (np.clip(speed, 0.0, None) / 15.0)).T
 
 
 def sync_times(rng: np.random.Generator, scan_times: np.ndarray) -> np.ndarray:

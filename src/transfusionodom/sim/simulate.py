@@ -101,9 +101,9 @@ def _seeds(seed: int, seq: str) -> list[np.random.SeedSequence]:
 
 
 def _realism_rngs(seed: int, seq: str) -> list[np.random.Generator]:
-    """degenerate stretches, 10 Hz IMU clock: a sixth child, so the other five streams are unchanged."""
+    """degenerate stretches, 10 Hz IMU clock, body vibration: a sixth child, so the other five streams are unchanged."""
     s = np.random.SeedSequence([int(seed), zlib.crc32(seq.encode())]).spawn(6)[5]
-    return [np.random.default_rng(c) for c in s.spawn(2)]
+    return [np.random.default_rng(c) for c in s.spawn(3)]
 
 
 def _replay_poses(kitti_root: Path, seq: str) -> np.ndarray:
@@ -136,14 +136,15 @@ def ground_truth(seq: str, frames: int, seed: int = 0, preset: str = "town", rea
         raise UserError(f"--frames {frames}: a sequence needs at least 2 frames")
     s_world, s_traj, s_clock, _, _ = _seeds(seed, seq)
     r_world, r_traj, r_clock = (np.random.default_rng(s) for s in (s_world, s_traj, s_clock))
-    r_deg, r_sync = _realism_rngs(seed, seq)
+    r_deg, r_sync, r_vib = _realism_rngs(seed, seq)
     r_deg = r_deg if realism.degenerate else None
     info: dict = {}
     if preset == "town":
         times = np.arange(frames) * SCAN_PERIOD
         times[1:] += r_clock.uniform(-SCAN_JITTER, SCAN_JITTER, frames - 1)
         terrain = SmoothTerrain.random(r_traj)
-        traj, path = town_trajectory(r_traj, float(times[-1]), terrain, SENSOR_HEIGHT)
+        traj, path = town_trajectory(r_traj, float(times[-1]), terrain, SENSOR_HEIGHT,
+                                     vibration_rng=r_vib if realism.vibration else None)
         world = build_world(r_world, path, terrain=terrain, degenerate_rng=r_deg)
         Tr = kitti_tr(TOWN_TR_SEQ)
         info["tr"] = f"kitti_tr('{TOWN_TR_SEQ}')"

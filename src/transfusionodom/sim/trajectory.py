@@ -12,7 +12,8 @@ Two generators:
   slip): a C2 speed profile 0-15 m/s with accelerations and stops, curvature as a function of
   arc length with smooth (clothoid-like) entries into turns of radii 8-250 m; the driver slows
   down ahead of each turn to keep the lateral acceleration near 2.5 m/s^2, height and attitude from the terrain's slope, plus small
-  suspension motion (pitch under braking, roll in turns, speed-scaled oscillations).
+  suspension motion (pitch under braking, roll in turns, speed-scaled oscillations) and, with
+  ``vibration_rng``, road-excited body vibration (:func:`.realism.body_vibration`).
 * :func:`replay_trajectory`: a real KITTI ground truth (Velodyne frame), lightly smoothed so
   that it has derivatives.
 """
@@ -24,6 +25,8 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.interpolate import make_interp_spline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
+
+from transfusionodom.sim.realism import body_vibration
 
 GRAVITY = np.array([0.0, 0.0, -9.81])  # world frame, m/s^2
 
@@ -146,8 +149,10 @@ def _speed_limit(s: np.ndarray, kappa: np.ndarray) -> np.ndarray:
 
 
 def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_height: float,
-                    margin: float = 1.0, dt: float = 0.005) -> tuple[Trajectory, np.ndarray]:
-    """A drive of ``duration`` s (plus ``margin`` s either side) over ``terrain``.
+                    margin: float = 1.0, dt: float = 0.005,
+                    vibration_rng: np.random.Generator | None = None) -> tuple[Trajectory, np.ndarray]:
+    """A drive of ``duration`` s (plus ``margin`` s either side) over ``terrain``; with
+    ``vibration_rng`` the body also vibrates (its own stream: the drive is the same without it).
 
     Returns the trajectory and the driven path (M, 2) in the world xy plane.
     """
@@ -180,8 +185,12 @@ def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_h
     osc *= v / 15.0
     pitch = -np.arctan(slope_f) - 0.004 * a_long + osc[0]
     roll = np.arctan(slope_l) + 0.006 * a_lat + osc[1]
+    euler = np.c_[roll, pitch, yaw]
     step = 4  # knots every 20 ms
-    traj = Trajectory(t[::step], np.c_[x, y, z][::step], np.c_[roll, pitch, yaw][::step])
+    if vibration_rng is not None:
+        step = 1  # knots every 5 ms: the 15 Hz band is resolved
+        euler = euler + body_vibration(vibration_rng, t, v)
+    traj = Trajectory(t[::step], np.c_[x, y, z][::step], euler[::step])
     return traj, np.c_[x, y][::step]
 
 
