@@ -383,3 +383,11 @@ def test_the_report_lists_the_demos_overrides_as_before():
     text = pipeline.recipe_text("small", ["seed=3"])
     old = [o.replace("optim.lr=1e-3", "optim.lr=0.001") for o in OLD_OVERRIDES_TEXT]
     assert text == [*cpu_overrides(), *old[:8], "seed=3", *old[8:]]
+
+
+def test_the_demo_command_simulates_the_default_worlds(monkeypatch, tmp_path):
+    seen = {}
+    monkeypatch.setattr(pipeline, "demo", lambda out, minutes, fresh, config, spec, *rest: seen.update(spec=spec))
+    assert main(["demo", "--out", str(tmp_path / "d"), "--real", "none"]) == 0
+    assert seen["spec"] == simulate.default_spec()            # a second run reuses the worlds either way
+    assert seen["spec"].realism == simulate.DEMO_REALISM and simulate.DEMO_REALISM["vibration"]

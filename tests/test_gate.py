@@ -120,4 +120,9 @@ def test_tfodom_train_gates_a_model_with_priors_on_its_validation_world(tmp_path
     stored = read_checkpoint(ck)
     assert stored["state_dict"]["model.head.correction_kept"].tolist() == pytest.approx(g["kept"])
     assert "calibration" in stored                      # the sigmas were calibrated after the gate
+    # the fused model also fitted gains for a one-sample-a-scan IMU, and gated them on the same pairs
+    sd = stored["state_dict"]
+    assert float(sd["model.head.sparse_fitted"]) == 1.0 and g["sparse_imu"]["pairs"] == 15
+    assert sd["model.head.correction_kept_sparse"].tolist() == pytest.approx(g["sparse_imu"]["kept"])
+    assert not torch.equal(sd["model.head.prior_gain_sparse"], sd["model.head.prior_gain"])
     assert stored_gate(tmp_path / "kept" / "checkpoints" / "last.ckpt") is None

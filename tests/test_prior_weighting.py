@@ -84,7 +84,7 @@ def test_fit_sets_gyro_gain_icp_scale_and_gyro_variance(monkeypatch):
     pitch do not move here), its variance (3 x the ICP's sigma / 0.9)^2."""
     from test_train import SyntheticWindows, _patch_priors
 
-    from transfusionodom.training.module import start_head_at_prior
+    from transfusionodom.training.prior_fit import start_head_at_prior
 
     cfg = tiny(*WEIGHTED)
     module = OdometryModule(cfg)

@@ -407,7 +407,7 @@ def _patch_priors(monkeypatch, module, cfg, estimate):
 
 def test_lidar_prior_gain_starts_at_the_slope_of_the_motion_on_the_step(monkeypatch):
     """A geometric step that sees half of every deviation from the mean motion gets gain 2."""
-    from transfusionodom.training.module import start_head_at_prior
+    from transfusionodom.training.prior_fit import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane")
     module = OdometryModule(cfg)
@@ -423,7 +423,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     """With the ICP and the gyro both on the rotation axes, an exact gyro and an ICP rotation that
     is pure noise: the gyro's yaw gain goes to 1, the ICP's to 0, the ICP's forward gain stays 1
     (the synthetic motion moves only x and yaw)."""
-    from transfusionodom.training.module import start_head_at_prior
+    from transfusionodom.training.prior_fit import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane", "model.imu_prior=gyro")
     module = OdometryModule(cfg)
@@ -442,7 +442,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
     torch.testing.assert_close(gain[[0, 8]], torch.ones(2), atol=0.02, rtol=0)
     assert gain[5].abs() < 0.05
     # x and yaw are explained exactly: their corrections get the smallest scale
-    from transfusionodom.training.module import CORRECTION_MIN
+    from transfusionodom.training.prior_fit import CORRECTION_MIN
     c = module.model.head.correction_scale
     torch.testing.assert_close(c[[0, 5]], torch.full((2,), CORRECTION_MIN), atol=2e-3, rtol=0)
 
@@ -450,7 +450,7 @@ def test_two_priors_on_a_rotation_axis_get_the_least_squares_mix(monkeypatch):
 def test_correction_scale_is_the_residual_spread_after_the_prior(monkeypatch):
     """An ICP whose x is the motion plus noise of 0.3 x the motion's spread: x's correction scale is
     0.3 (the decoder's output is in units of what the prior leaves), yaw's exact prior gets the floor."""
-    from transfusionodom.training.module import start_head_at_prior
+    from transfusionodom.training.prior_fit import start_head_at_prior
 
     cfg = tiny_cfg("model.lidar_prior=point_to_plane")
     module = OdometryModule(cfg)

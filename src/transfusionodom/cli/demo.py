@@ -8,7 +8,7 @@ from pathlib import Path
 from transfusionodom.config import load_config
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import check_output, no_empty_leftovers
-from transfusionodom.experiments.simulate import TEST_FRAMES, VAL_FRAMES, SimSpec
+from transfusionodom.experiments.simulate import DEMO_REALISM, TEST_FRAMES, VAL_FRAMES, SimSpec
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"real drive for the report: {drive}")
     spec = SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                    frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
-                   columns=args.columns)
+                   columns=args.columns, realism=dict(DEMO_REALISM))
     with no_empty_leftovers(args.out):
         pipeline.demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
                       args.attention_pairs, args.overrides, args.threads, args.lanes, drive)

@@ -16,7 +16,7 @@ from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
 from transfusionodom.inference.predict import predict_dataset
 from transfusionodom.inference.extra_outputs import check_exports, write_exports
-from transfusionodom.inference.imu_rate import warn_imu_rate
+from transfusionodom.inference.imu_rate import use_imu_regime, warn_imu_rate
 from transfusionodom.inference.runner import check_priors_only, model_pair_fn
 from transfusionodom.io.sources import list_sequences
 
@@ -98,10 +98,15 @@ def run(args: argparse.Namespace) -> int:
         if args.priors_only:
             check_priors_only(module, args.checkpoint)
         check_out(args)
-        fn = model_pair_fn(module, args.device, args.precision, args.compile, priors_only=args.priors_only)
     seqs = [check_name(s.zfill(2) if s.isdigit() else s, "--seqs")
             for s in args.seqs or default_seqs(module, args.data)]
-    warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
+    if not args.onnx:   # the sparse-IMU gains on a 10 Hz IMU, before the pair function copies the model
+        use_imu_regime(module, args.data, seqs)
+        if not module.model.head.sparse_imu:
+            warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
+        fn = model_pair_fn(module, args.device, args.precision, args.compile, priors_only=args.priors_only)
+    else:
+        warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
     check_exports(args.map, args.bag_out, args.rerun)
     if args.map_voxel < 0 or args.map_every < 1:
         raise UserError("--map-voxel must be >= 0 and --map-every >= 1", "tfodom predict")

@@ -18,6 +18,7 @@ path the data module uses); :func:`collate_windows` then passes it through.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Iterable
 
 import numpy as np
@@ -27,7 +28,7 @@ from torch.utils.data import Dataset, default_collate
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import warn
 from transfusionodom.preprocess.cache import CachedSequence
-from transfusionodom.preprocess.imu_image import ImuNormalizer, imu_image
+from transfusionodom.preprocess.imu_image import ImuNormalizer, endpoint_ramp, imu_image
 
 LIDAR = ("vertex", "normal")
 IMAGES = ("rgb", "depth")
@@ -136,7 +137,9 @@ class WindowDataset(Dataset):
             LiDAR and IMU modalities only.
 
     ``index`` holds ``(sequence, start)``; ``reversed`` and ``mirrored`` (same length) say
-    which entries are played backwards and which are mirrored.
+    which entries are played backwards and which are mirrored. ``sparse_imu`` (an attribute, off; see
+    :func:`sparse_imu_view`) gives every pair's IMU as a one-sample-a-scan IMU would
+    (:func:`~transfusionodom.preprocess.imu_image.endpoint_ramp`).
     """
 
     def __init__(self, seqs, window: int = 8, stride: int = 4,
@@ -193,6 +196,7 @@ class WindowDataset(Dataset):
             self.index += list(self.index)
             self.reversed += list(self.reversed)
             self.mirrored += [True] * n
+        self.sparse_imu = False
         if batched:
             self.__getitems__ = self.get_batch   # the DataLoader fetcher looks this name up
 
@@ -226,6 +230,8 @@ class WindowDataset(Dataset):
         for m in self.modalities:
             if m == "imu":
                 raw = np.asarray(s.imu[s0:s0 + W])                                  # (W, gamma, 6)
+                if self.sparse_imu:
+                    raw = endpoint_ramp(raw)
                 if back:
                     raw = raw[::-1, ::-1] * REVERSE_IMU
                 if flip:
@@ -335,3 +341,23 @@ def collate_windows(items) -> dict:
         return out
     with single_thread():
         return default_collate(items)
+
+
+@contextmanager
+def sparse_imu_view(dataset):
+    """Inside the block, every :class:`WindowDataset` in ``dataset`` (itself, or inside a ``Subset`` /
+    ``ConcatDataset``) gives its pairs' IMU as a one-sample-a-scan IMU (KITTI sync) would; restored after."""
+    found, stack = [], [dataset]
+    while stack:
+        d = stack.pop()
+        if isinstance(d, WindowDataset):
+            found.append(d)
+        stack += list(getattr(d, "datasets", [])) + ([d.dataset] if hasattr(d, "dataset") else [])
+    before = [d.sparse_imu for d in found]
+    try:
+        for d in found:
+            d.sparse_imu = True
+        yield dataset
+    finally:
+        for d, b in zip(found, before):
+            d.sparse_imu = b

@@ -33,6 +33,7 @@ from transfusionodom.experiments.scoring import load_gt, load_pred, per_frame_ro
 from transfusionodom.experiments.splits import Split, usable_split
 from transfusionodom.inference import predict
 from transfusionodom.inference.calibrate import calibrate_after_fit, turn_pairs_of
+from transfusionodom.inference.imu_rate import use_imu_regime
 from transfusionodom.preprocess.cache import ensure_cache
 from transfusionodom.training.trainer import StepTimer, fit
 from transfusionodom.uncertainty.calibration import bias_axes_of
@@ -257,6 +258,7 @@ def predict_case(checkpoint: Path, data: Path, seqs: Sequence[str], out: Path, p
     checkpoint's calibration: ``out/NN.txt`` (cam0, chained from the identity), the (calibrated) sigma and
     covariance files; ``priors_out``: the priors alone of the same pass there too."""
     module = module or predict.load_module(checkpoint)
+    use_imu_regime(module, data, list(seqs), quiet=True)     # its sparse-IMU gains on a 10 Hz IMU
     predict.predict_dataset(module.cfg, module.hparams.get("norm_stats") or {}, data, list(seqs), out,
                             predict.model_pair_fn(module, priors_only=priors_only,
                                                   with_priors_only=priors_out is not None),

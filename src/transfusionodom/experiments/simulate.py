@@ -89,10 +89,16 @@ TEST_FRAMES = 1300
 VAL_FRAMES = 400
 
 
+DEMO_REALISM = {"vibration": True}
+"""The realism switches of the demo's worlds (docs/simulator.md): the body vibration, which a 10 Hz gyro
+aliases, so that the sparse-IMU gains learn what KITTI sync's one OXTS sample a scan misses."""
+
+
 def default_spec() -> SimSpec:
-    """The demo's worlds: 16 training worlds of 300 frames, one validation world, two unseen test worlds."""
+    """The demo's worlds: 16 training worlds of 300 frames, one validation world, two unseen test worlds,
+    with :data:`DEMO_REALISM`."""
     return SimSpec(n_train=16, n_val=1, n_test=2, frames_train=300, frames_test=TEST_FRAMES,
-                   frames_val=VAL_FRAMES, seed=7, columns=512)
+                   frames_val=VAL_FRAMES, seed=7, columns=512, realism=dict(DEMO_REALISM))
 
 
 def test_seed(spec) -> int:

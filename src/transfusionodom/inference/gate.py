@@ -10,7 +10,9 @@ keeps the least-squares fraction of the correction that explains what the priors
 so a correction that predicts the priors' error keeps ~1 of itself, one that is noise ~0, and the
 model on those pairs is never worse than its priors alone (in the squared error the fit minimises).
 Vectors are [t (m), log R (rad)] of the relative poses, the head's axes to first order.
-``gamma`` goes into :attr:`PoseHead.correction_kept <transfusionodom.model.heads.PoseHead>`; the sigma
+``gamma`` goes into :attr:`PoseHead.correction_kept <transfusionodom.model.heads.PoseHead>` (and, for a model
+with sparse-IMU gains, a second gamma fitted on the same pairs with their IMU cut to the two scan-time
+samples into ``correction_kept_sparse``, its figures under ``"sparse_imu"``); the sigma
 calibration then runs on the gated model. The fit and its figures are stored in the checkpoint
 (``ckpt["correction_gate"]``) for the report.
 
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from transfusionodom.data.windows import sparse_imu_view
 from transfusionodom.fsutil import atomic_path
 from transfusionodom.geometry import so3_log
 from transfusionodom.inference.checkpoint import load_module
@@ -83,8 +86,15 @@ def gate_checkpoint(path: str | Path, pairs, seqs=()) -> dict:
     gate = fit_gate(*gate_vectors(module, pairs))
     gate["seqs"] = [str(s) for s in seqs]
     ckpt = read_checkpoint(path)
-    key = "model.head.correction_kept"
-    ckpt["state_dict"][key] = torch.tensor(gate["kept"], dtype=head.correction_kept.dtype)
+    ckpt["state_dict"]["model.head.correction_kept"] = torch.tensor(gate["kept"], dtype=head.correction_kept.dtype)
+    if float(getattr(head, "sparse_fitted", 0.0)):   # the same pairs with a one-sample-a-scan IMU, its own gains
+        head.correction_kept_sparse.fill_(1.0)
+        head.sparse_imu = True
+        with sparse_imu_view(pairs):
+            gate["sparse_imu"] = fit_gate(*gate_vectors(module, pairs))
+        head.sparse_imu = False
+        ckpt["state_dict"]["model.head.correction_kept_sparse"] = torch.tensor(gate["sparse_imu"]["kept"],
+                                                                               dtype=head.correction_kept.dtype)
     if DIGEST_KEY in ckpt:
         ckpt[DIGEST_KEY] = weights_digest(ckpt["state_dict"])
     ckpt["correction_gate"] = gate

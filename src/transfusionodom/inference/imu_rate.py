@@ -9,7 +9,10 @@ statistics (``norm_stats["imu_rate_hz"]``, kept in the checkpoint and ``RUN_DIR/
 
 - :func:`imu_rate_hz`: the rate of one IMU stream (1 / median sample spacing);
 - :func:`dataset_imu_rate`: the median rate over a few sequences of a data set (None without an IMU);
-- :func:`rate_mismatch`: the warning's text, or None; :func:`warn_imu_rate`: warn once.
+- :func:`rate_mismatch`: the warning's text, or None; :func:`warn_imu_rate`: warn once;
+- :func:`set_imu_regime`: a model with sparse-IMU gains (``PoseHead.sparse_imu``) uses them on data whose
+  IMU runs at or below :data:`~transfusionodom.preprocess.imu_image.SPARSE_IMU_HZ` (KITTI sync: 10 Hz);
+  :func:`use_imu_regime` does it for a data set and says so on stderr.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import numpy as np
 
 from transfusionodom.errors import UserError
 from transfusionodom.io.sources import open_sequence
+from transfusionodom.preprocess.imu_image import SPARSE_IMU_HZ
 from transfusionodom.preprocess.manifest import source_options
 
 RATE_TOLERANCE = 1.25      # a ratio of the two rates beyond this (either way) is warned about
@@ -79,3 +83,23 @@ def warn_imu_rate(norm_stats: Optional[dict], cfg, root: str | Path, seqs) -> Op
         _warned.add(msg)
         print(f"tfodom: warning: {msg}", file=sys.stderr, flush=True)
     return msg
+
+
+def set_imu_regime(model, data_hz: Optional[float]) -> bool:
+    """Switch ``model``'s head (a :class:`~transfusionodom.model.network.TransFusionOdom`) to its sparse-IMU
+    gains when it has them and ``data_hz`` <= SPARSE_IMU_HZ, else to the gains of the IMU as recorded;
+    returns whether the sparse ones are on."""
+    head = model.head
+    sparse = bool(float(getattr(head, "sparse_fitted", 0.0))) and data_hz is not None and data_hz <= SPARSE_IMU_HZ
+    head.sparse_imu = sparse
+    return sparse
+
+
+def use_imu_regime(module, root: str | Path, seqs, quiet: bool = False) -> Optional[float]:
+    """:func:`set_imu_regime` for the data set at ``root`` (its median IMU rate over ``seqs``), one line on
+    stderr when the sparse gains are on (unless ``quiet``); returns the rate (None without an IMU)."""
+    hz = dataset_imu_rate(module.cfg, root, seqs)
+    if set_imu_regime(module.model, hz) and not quiet:
+        print(f"tfodom: the IMU of {root} runs at {hz:.3g} Hz: the model uses its sparse-IMU gains (fitted on its "
+              "training pairs cut to one IMU sample a scan)", file=sys.stderr, flush=True)
+    return hz

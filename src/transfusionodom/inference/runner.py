@@ -107,6 +107,7 @@ def model_pair_fn(module, device: str | torch.device = "cpu", precision: str = "
     if adapt.is_weighted(net):   # the gyro's bias and variance are estimated on the recording (predict_pairs)
         fn.priors = lambda batch: adapt.prior_batch(net, batch_inputs(batch))
         fn.default_stats = (net.head.gyro_bias.detach().cpu(), net.head.gyro_var.detach().cpu())
+    fn.model = net    # the network it runs (a copy under priors_only / low precision): its head's switches
     return fn
 
 

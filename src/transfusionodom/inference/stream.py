@@ -20,6 +20,7 @@ from transfusionodom.errors import UserError
 from transfusionodom.inference.adapt import RunningGyroStats, extra_inputs
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
+from transfusionodom.inference.imu_rate import imu_rate_hz, set_imu_regime
 from transfusionodom.inference.runner import model_pair_fn
 from transfusionodom.preprocess import scan_maps
 from transfusionodom.preprocess.imu_image import (ImuNormalizer, imu_image, imu_input_size, resample_imu,
@@ -151,6 +152,8 @@ class Predictor:
         if not time > self._prev_time:
             raise UserError(f"scan time {time:.6f} s is not after the previous scan ({self._prev_time:.6f} s)")
         win, ok = self._imu_window(self._prev_time, time)
+        if hasattr(self._fn, "model"):   # the sparse-IMU gains while the IMU runs at <= 20 Hz (KITTI sync)
+            set_imu_regime(self._fn.model, imu_rate_hz(self._imu))
         batch = {"inputs": self._inputs(cur, win)}
         if self._gyro is None:
             T, s, *lidar = self._fn(batch)

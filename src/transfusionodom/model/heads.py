@@ -29,7 +29,7 @@ Gyro prior (``model.imu_prior=gyro``, not in the paper): the pair's rotation fro
 ``prior_axes`` names the output axis (0-5: x, y, z, roll, pitch, yaw) of every prior column; an axis
 with two columns (the ICP's and the gyro's rotation) adds both, each with its own gain, and the gains
 start at the least-squares combination of the columns on the training motion
-(``training.module.fit_prior_gain``), which weights each estimate by how well it explains the motion.
+(``training.prior_fit.fit_prior_gain``), which weights each estimate by how well it explains the motion.
 
 Uncertainty-weighted rotation (``model.prior_fusion=inverse_variance``, with both priors): per pair, the
 rotation prior is the inverse-variance mean of the ICP's rotation (its Gauss-Newton variance times a
@@ -43,6 +43,14 @@ prior, over the motion's own spread. Without it, a decoder moving by its usual s
 motion-sized output to a prior that is far better (docs/notes/2026-12-17-demo-runs-15-36.md).
 After training, ``correction_kept`` (per axis, in [0, 1]) scales the correction by how much of it
 predicts the priors' error on held-out pairs (:mod:`transfusionodom.inference.gate`).
+
+A sparse IMU (gain fusion with both priors): a 10 Hz IMU (KITTI sync's OXTS) gives a pair one sample at
+each scan, and the gyro's rotation from two samples is several times worse than from ten. The head holds
+a second set of gains and kept fractions for it (``prior_gain_sparse``, ``correction_kept_sparse``),
+fitted on the same training and validation pairs with their IMU cut to the two scan-time samples
+(``preprocess.imu_image.endpoint_ramp``); the switch ``sparse_imu`` (set per recording from its IMU rate,
+``inference.imu_rate.use_imu_regime``) picks them. ``sparse_fitted`` is 0 in a checkpoint written before
+that fit, and the switch then changes nothing.
 """
 
 from __future__ import annotations
@@ -92,9 +100,11 @@ class PoseHead(nn.Module):
             onehot = torch.zeros(len(prior_axes), 6)
             onehot[torch.arange(len(prior_axes)), torch.tensor(prior_axes)] = 1.0
             self.register_buffer("prior_onehot", onehot, persistent=False)
-            # fitted (training.module.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
+            # fitted (training.prior_fit.fit_prior_gain), not learned: an Adam step moves a gain by ~lr, which
             # is a rotation error of lr x the pair's rotation, more than the gyro's own error
             self.register_buffer("prior_gain", 1.0 / onehot.sum(0)[torch.tensor(prior_axes)])
+            self.register_buffer("prior_gain_sparse", self.prior_gain.clone())
+            self.register_buffer("sparse_fitted", torch.zeros(()))
         if self.weighted:
             # columns 0-5 of prior_gain: alpha of [t_icp, fused rotation]; 6-8: beta of the gyro
             self.prior_gain.fill_(1.0)
@@ -122,15 +132,18 @@ class PoseHead(nn.Module):
         self.register_buffer("r_mean", torch.zeros(rotation_dim))
         self.register_buffer("r_scale", torch.ones(rotation_dim))
         # with a prior: the decoders' part is a correction, scaled to the prior's residual spread
-        # (set by training.module.fit_prior_gain; 1 = the motion's own spread)
+        # (set by training.prior_fit.fit_prior_gain; 1 = the motion's own spread)
         self.register_buffer("correction_scale", torch.ones(6))
         # the fraction of the correction kept per axis, fitted on held-out pairs after training
         # (inference.gate, calibration.correction_gate); 1 = all of it
         self.register_buffer("correction_kept", torch.ones(6))
+        self.register_buffer("correction_kept_sparse", torch.ones(6))
         # the reference of every claim about the learned part (``tfodom predict --priors-only``): True zeroes
         # the decoders' motion correction, so a head with a prior predicts mean + the gained prior alone
         # (the log-variance decoders still run); a switch, not a weight (not saved, off after loading)
         self.priors_only = False
+        # the sparse-IMU gains and kept fractions (module docstring); a switch, like priors_only
+        self.sparse_imu = False
 
     def add_f2g_log_var(self) -> None:
         """``loss.separate_f2g_log_var``: a second pair of log-variance decoders (width -> 3 + 3),
@@ -171,9 +184,13 @@ class PoseHead(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints written before the output standardisation existed hold no scales:
         # they load as the identity standardisation they were trained with
-        for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale", "correction_kept"):
+        for name in ("t_mean", "t_scale", "r_mean", "r_scale", "correction_scale", "correction_kept",
+                     "correction_kept_sparse"):
             state_dict.setdefault(prefix + name, getattr(self, name).new_full(
                 getattr(self, name).shape, 0.0 if name.endswith("mean") else 1.0))
+        if self.prior and prefix + "prior_gain" in state_dict:   # before the sparse-IMU fit: the one set of gains
+            state_dict.setdefault(prefix + "prior_gain_sparse", state_dict[prefix + "prior_gain"].clone())
+            state_dict.setdefault(prefix + "sparse_fitted", torch.zeros(()))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
@@ -226,9 +243,10 @@ class PoseHead(nn.Module):
                 features += [w.to(h.dtype), z.to(h.dtype)]
                 gained = self.prior_gain[:6] * (fused - torch.cat([self.t_mean, self.r_mean]))
             else:   # (N, 6): summed per output axis (elementwise, so no autocast lowers it to bf16)
-                gained = ((self.prior_gain * offset)[:, :, None] * self.prior_onehot).sum(1)
+                gain = self.prior_gain_sparse if self.sparse_imu else self.prior_gain
+                gained = ((gain * offset)[:, :, None] * self.prior_onehot).sum(1)
             h = torch.cat(features, dim=1)
-            c = self.correction_scale * self.correction_kept
+            c = self.correction_scale * (self.correction_kept_sparse if self.sparse_imu else self.correction_kept)
             # the fitted priors alone (the decoders' correction switched off), output beside the full motion
             alone = {"translation_priors": self.t_mean + gained[:, :3], "rotation_priors": self.r_mean + gained[:, 3:]}
             if self.priors_only:

@@ -73,6 +73,22 @@ SAVGOL_RATE_HZ = 100.0
 """The rate ``preprocess.savgol_window`` is counted in (KITTI extract's OXTS, the simulator's IMU)."""
 
 
+SPARSE_IMU_HZ = 20.0
+"""An IMU at or below this rate gives a pair (10 Hz scans) at most two or three samples (KITTI sync's OXTS:
+one a scan): the pose head then uses its sparse-IMU gains (``model.heads.PoseHead.sparse_imu``)."""
+
+
+def endpoint_ramp(windows: np.ndarray) -> np.ndarray:
+    """(..., gamma, 6) resampled windows -> the same pairs as a one-sample-a-scan IMU gives them: each
+    window the straight line between its first and last rows (the samples at the two scan times), which
+    is what :func:`resample_imu` makes of a pair with no sample strictly inside it (KITTI sync)."""
+    w = np.asarray(windows)
+    gamma = w.shape[-2]
+    s = np.linspace(0.0, 1.0, gamma, dtype=w.dtype).reshape((1,) * (w.ndim - 2) + (gamma, 1))
+    first, last = w[..., :1, :], w[..., -1:, :]
+    return first + s * (last - first)
+
+
 def savgol_filter_stream(samples: np.ndarray, window: int = 11, order: int = 3) -> np.ndarray:
     """Savitzky-Golay filter (scipy.signal.savgol_filter) along time (axis 0) of a stream.
 

@@ -31,7 +31,8 @@ from transfusionodom.precision import announce, training_precision
 from transfusionodom.training.checkpoints import (AtomicCheckpointIO, LastCheckpoint, check_same_config, load_weights,
                                                   newest_checkpoint, read_checkpoint, remove_partial_writes)
 from transfusionodom.training.loss import NonFiniteLossError
-from transfusionodom.training.module import OdometryModule, fit_prior_gain, start_head_at_prior
+from transfusionodom.training.module import OdometryModule
+from transfusionodom.training.prior_fit import fit_prior_gain, start_head_at_prior
 from transfusionodom.training.progress import ValidationLines, quiet_third_party
 
 # (cfg, run_dir, data module, trainer) -> anything: run by fit at the end of training
