@@ -10,7 +10,7 @@ TORCH  ?= torch==2.13.0
 TORCH_INDEX ?=
 export MPLBACKEND := Agg
 
-.PHONY: install test test-slow demo bench gpu-check clean
+.PHONY: install test test-slow demo weights bench gpu-check clean
 
 install: $(STAMP)
 
@@ -33,6 +33,14 @@ test-slow: $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/tfodom demo --out runs/demo
+
+# the shipped weights (weights/): the demo's recipe with a long budget on training worlds of seed
+# WEIGHTS_SEED (test worlds WEIGHTS_SEED + 1000, never the demo's 1007); ~WEIGHTS_MINUTES on a 2-core CPU
+WEIGHTS_SEED    ?= 21
+WEIGHTS_MINUTES ?= 60
+weights: $(STAMP)
+	$(VENV)/bin/tfodom demo --out runs/weights --seed $(WEIGHTS_SEED) --minutes $(WEIGHTS_MINUTES) --real none --weights none --fresh
+	$(VENV)/bin/tfodom weights --run runs/weights --out weights
 
 bench: $(STAMP)
 	$(VENV)/bin/tfodom bench --what all

@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "uncertainty": ("transfusionodom.cli.uncertainty", "per-axis error vs predicted sigma and calibration"),
     "experiment": ("transfusionodom.cli.experiment", "the paper's experiments (ablation, rotation, modalities) and learning-curve"),
     "demo": ("transfusionodom.cli.demo", "the end-to-end demo: simulate, train, predict, evaluate, report"),
+    "weights": ("transfusionodom.cli.weights", "the shipped weights of a finished demo run (make weights)"),
     "bench": ("transfusionodom.cli.bench", "speed benchmarks (model, preprocess, simulator, loader)"),
 }
 

@@ -42,6 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(ATE, RPE, the fused model's calibrated coverage). Default: the first drive under "
                         "../shared/data/kitti-raw beside the repository when there is one, else none; "
                         "'none': no real section")
+    p.add_argument("--weights", default=None, metavar="DIR",
+                   help="shipped weights (`make weights`: a manifest.json and <model>.ckpt files) to predict beside "
+                        "the models the demo trains, as rows '<model>: shipped weights'. Default: the checkout's "
+                        "weights/ when it has a manifest; 'none': no such rows")
     p.add_argument("--report-only", type=Path, default=None, metavar="RUN_DIR",
                    help="run nothing: rewrite RUN_DIR/report.md and report.html from the finished run's "
                         "demo.json and eval/metrics.json")
@@ -61,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
                 raise UserError(f"override {ov!r} is not key=value")
         check_config(args.config, args.overrides)
         check_output(args.out)
-    from transfusionodom.demo import pipeline, real, report   # torch and lightning: not for `--help`
+    from transfusionodom.demo import pipeline, real, report, weights   # torch and lightning: not for `--help`
 
     if args.report_only is not None:
         md, html = report.rebuild_report(args.report_only)
@@ -83,10 +87,22 @@ def run(args: argparse.Namespace) -> int:
     if drive is not None:
         real.drive_scans(drive)   # refused now (one line, exit 2), not after the minutes of training
         print(f"real drive for the report: {drive}")
+    if args.weights is None:
+        ships = weights.shipped()
+    elif args.weights.strip().lower() == "none":
+        ships = {}
+    else:
+        ships = weights.shipped(Path(args.weights))
+        if not ships:
+            raise UserError("no shipped weights there (no manifest.json; make weights writes one)", args.weights)
+    for path in ships.values():   # a bad or changed file is refused now, not after the training
+        weights.read_checkpoint(path)
+    if ships:
+        print(f"shipped weights for the report: {', '.join(str(p) for p in ships.values())}")
     spec = SimSpec(n_train=args.train_worlds, n_val=1, n_test=2, frames_train=args.frames,
                    frames_test=args.test_frames, frames_val=args.val_frames, seed=args.seed,
                    columns=args.columns, realism=dict(DEMO_REALISM))
     with no_empty_leftovers(args.out):
         pipeline.demo(args.out, args.minutes, args.fresh, args.config, spec, not args.no_progress,
-                      args.attention_pairs, args.overrides, args.threads, args.lanes, drive)
+                      args.attention_pairs, args.overrides, args.threads, args.lanes, drive, ships)
     return 0

@@ -15,7 +15,7 @@ from transfusionodom.config import load_config, to_dict
 from transfusionodom.demo.findings import comparisons, gate_lines, prior_checks
 from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, PRIOR_ROWS, REPORT_S, SHORT_LABELS, plan_budget,
-                                       reliance_every, reserve_seconds)
+                                       reliance_every, reserve_seconds, shipped_labels)
 from transfusionodom.demo.real import drive_scans, run_real
 from transfusionodom.demo.report import attention_report_parts, rebuild_report
 from transfusionodom.errors import UserError
@@ -106,11 +106,19 @@ def _text(value) -> str:
     return "[" + ",".join(str(v) for v in value) + "]" if isinstance(value, list) else str(value)
 
 
+def realism_text(spec: SimSpec) -> str:
+    """The simulator's realism switches of ``spec`` that are on, for the report's data line."""
+    on = [k for k, v in (getattr(spec, "realism", None) or {}).items() if v]
+    return f" (realism on: {', '.join(on)})" if on else ""
+
+
 def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "small", spec: SimSpec | None = None,
          progress: bool = True, attention_pairs: int = 40, extra_overrides=(), threads: int | None = None,
-         lanes: int | None = None, real: Path | None = None) -> dict:
+         lanes: int | None = None, real: Path | None = None, shipped: dict[str, Path] | None = None) -> dict:
     """Run the demo into ``out``; returns the state written to ``out/demo.json``. ``real``: a KITTI raw
-    drive for the report's real section (:mod:`.real`; None: no such section)."""
+    drive for the report's real section (:mod:`.real`; None: no such section). ``shipped``: ``{model:
+    checkpoint}`` of shipped weights (:mod:`.weights`) predicted beside the trained models, as rows
+    ``<model>_shipped``."""
     out = Path(out)
     budget_s = float(minutes) * 60.0
     spec = spec or default_spec()
@@ -135,7 +143,7 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     meta = json.loads((Path(data) / "dataset.json").read_text())
     lengths = {s: meta["sequences"][s].get("path_length_m") for s in split.all() if s in meta["sequences"]}
     state["data_text"] = (f"simulated town worlds (`{data}`), LiDAR {spec.lidar} with {spec.columns} columns + "
-                          f"100 Hz IMU; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
+                          f"100 Hz IMU{realism_text(spec)}; train {', '.join(split.train)} ({spec.frames_train} frames each) and "
                           f"validation {', '.join(split.val)} ({spec.val_frames()} frames), seed {spec.seed}; unseen test {', '.join(split.test)} "
                           f"({spec.frames_test} frames, seed {test_seed(spec)}); path lengths "
                           + ", ".join(f"{s}: {v:.0f} m" for s, v in lengths.items() if v is not None) + ".")
@@ -145,10 +153,12 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     cfg_f, _ = learned_config("fused", base, split, data, extra_overrides)
     state["overrides"] = recipe_text(base, extra_overrides)
     st.run("pre-process (cache)", ensure_cache, cfg_f, split.all(), progress=progress, rebuild=True)
-    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s, real_frames)
+    shipped = dict(shipped or {})
+    shipped_labels(shipped)
+    reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s, real_frames, len(shipped))
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
     state["plan"] = "Plan: " + plan.describe() + (
-        f" (of it {reserve - reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s):.0f} s for "
+        f" (of it {reserve - reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s, 0, len(shipped)):.0f} s for "
         f"the real drive's {real_frames} scans)" if real_frames else "") + "."
     st.log(state["plan"])
     p, m = cfg_f.preprocess, cfg_f.model
@@ -194,6 +204,14 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
         except Exception as exc:
             state["failures"].append(f"prediction {name}: {exc.__class__.__name__}: {exc}"[:300])
             st.log(f"prediction {name} FAILED: {exc}")
+    for name, ck in shipped.items():   # the shipped weights, trained longer on other worlds
+        row = f"{name}_shipped"
+        try:
+            st.run(f"predict {row}", cases.predict_case, ck, data, split.test, pred_root / row, progress)
+            pred_dirs[row] = pred_root / row
+        except Exception as exc:
+            state["failures"].append(f"prediction {row}: {exc.__class__.__name__}: {exc}"[:300])
+            st.log(f"prediction {row} FAILED: {exc}")
     base_info = st.run("baselines", run_baselines, data, split.test, pred_root, GEOMETRIC, st.log)
     state["baselines"] = base_info
     for name, inf in base_info.items():
@@ -219,7 +237,8 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
             state["failures"].append(f"uncertainty: {exc.__class__.__name__}: {exc}"[:300])
     if real is not None and ckpts:
         try:
-            state["real"] = st.run("real drive", run_real, real, out, ckpts, st.log)
+            state["real"] = st.run("real drive", run_real, real, out,
+                                   {**ckpts, **{f"{n}_shipped": ck for n, ck in shipped.items()}}, st.log)
             state["failures"] += [f"real drive: {f}" for f in state["real"]["failures"]]
         except Exception as exc:
             state["failures"].append(f"real drive: {exc.__class__.__name__}: {exc}"[:300])

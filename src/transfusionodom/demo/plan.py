@@ -116,14 +116,28 @@ frame the HDL-64 scan's projection, three predictions with their ICP (the priors
 passes), KISS-ICP and the evaluation."""
 
 
-def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float, real_frames: int = 0) -> float:
+SHIPPED_FRAME_S = 0.008
+"""Seconds a test frame (and a real scan) for each shipped model the demo predicts (``demo.weights``;
+measured: 0.007 s a frame for the fused model's prediction, its ICP included, on a 2-core AMD EPYC)."""
+
+
+def shipped_labels(names) -> None:
+    """Add the report's names of the shipped weights' rows (``<model>_shipped``) to :data:`LABELS`."""
+    for n in names:
+        LABELS.setdefault(f"{n}_shipped", f"{SHORT_LABELS.get(n, n)}: shipped weights")
+
+
+def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float, real_frames: int = 0,
+                    shipped: int = 0) -> float:
     """Time kept for what follows training: 30 s + 0.10 s per test frame (the predictions with their ICP,
     KISS-ICP, the input reliance, the evaluation; the priors-alone rows come from the models' own prediction
     passes) + 0.25 s per attention pair, at most 40 % of the whole budget; about 40 % more than measured, for a
     loaded machine. With ``real_frames`` (the real drive's scans) also :data:`REAL_BASE_S` +
-    :data:`REAL_FRAME_S` a scan, outside the 40 % cap (a fixed cost of a few seconds a scan)."""
+    :data:`REAL_FRAME_S` a scan, outside the 40 % cap (a fixed cost of a few seconds a scan); with ``shipped``
+    models to predict too, :data:`SHIPPED_FRAME_S` a frame each, outside the cap."""
     real = REAL_BASE_S + REAL_FRAME_S * real_frames if real_frames else 0.0
-    return min(0.4 * total_s, 30.0 + 0.10 * test_frames + 0.25 * attention_pairs) + real
+    extra = SHIPPED_FRAME_S * (test_frames + real_frames) * int(shipped)
+    return min(0.4 * total_s, 30.0 + 0.10 * test_frames + 0.25 * attention_pairs) + real + extra
 
 
 VALIDATIONS = 4
