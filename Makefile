@@ -35,11 +35,13 @@ demo: $(STAMP)
 	$(VENV)/bin/tfodom demo --out runs/demo
 
 # the shipped weights (weights/): the demo's recipe with a long budget on training worlds of seed
-# WEIGHTS_SEED (test worlds WEIGHTS_SEED + 1000, never the demo's 1007); ~WEIGHTS_MINUTES on a 2-core CPU
+# WEIGHTS_SEED (test worlds WEIGHTS_SEED + 1000, never the demo's 1007), WEIGHTS_WORLDS of them (the demo: 16);
+# ~WEIGHTS_MINUTES on a 2-core CPU, ~10 GB under runs/weights
 WEIGHTS_SEED    ?= 21
+WEIGHTS_WORLDS  ?= 40
 WEIGHTS_MINUTES ?= 60
 weights: $(STAMP)
-	$(VENV)/bin/tfodom demo --out runs/weights --seed $(WEIGHTS_SEED) --minutes $(WEIGHTS_MINUTES) --real none --weights none --fresh
+	$(VENV)/bin/tfodom demo --out runs/weights --seed $(WEIGHTS_SEED) --train-worlds $(WEIGHTS_WORLDS) --minutes $(WEIGHTS_MINUTES) --real none --weights none --fresh
 	$(VENV)/bin/tfodom weights --run runs/weights --out weights
 
 bench: $(STAMP)
