@@ -55,3 +55,32 @@ def test_export_of_a_model_with_priors_passes_its_check_and_predicts_the_pytorch
     pa, _ = read_poses(a / "00.txt")
     pb, _ = read_poses(b / "00.txt")
     assert np.isfinite(pa).all() and np.abs(pa - pb).max() < 1e-4
+
+
+def test_an_export_compared_on_a_10_hz_recording_carries_the_sparse_imu_gains(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_export import predict_both_ways
+
+    from transfusionodom.sim import Realism, simulate
+
+    root = tmp_path / "sync"
+    simulate(root, seqs=("00",), frames=12, seed=0, columns=128, workers=1, realism=Realism(imu_rate=10))
+    torch.manual_seed(0)
+    module = OdometryModule(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"]))
+    head = module.model.head
+    head.prior_gain_sparse.copy_(torch.linspace(0.2, 1.5, head.prior_gain.numel()))   # unlike the 100 Hz ones
+    head.sparse_fitted.fill_(1.0)
+    ckpt = tmp_path / "model.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    out = tmp_path / "onnx"
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--data", str(root), "--seq", "00",
+                 "--pairs", "6", "--batch-size", "3"]) == 0
+    info = json.loads((out / "export.json").read_text())
+    assert info["imu_gains"].startswith("sparse-IMU") and info["within_tolerance"]
+    a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)   # predict --checkpoint: sparse gains too
+    pa, _ = read_poses(a / "00.txt")
+    pb, _ = read_poses(b / "00.txt")
+    assert np.abs(pa - pb).max() < 1e-4
+    other = tmp_path / "onnx100"   # compared on the default (100 Hz) simulated sequence: the recorded gains
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(other), "--pairs", "4", "--batch-size", "2"]) == 0
+    assert json.loads((other / "export.json").read_text())["imu_gains"].startswith("as recorded")

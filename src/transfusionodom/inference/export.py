@@ -36,6 +36,7 @@ from transfusionodom.fsutil import atomic_path, write_text
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import META_CONFIG, META_STATS, OUTPUTS, OnnxModel, require_onnx
 from transfusionodom.inference.runner import sequence_pairs
+from transfusionodom.inference.imu_rate import dataset_imu_rate, set_imu_regime
 from transfusionodom.model.info import model_info
 from transfusionodom.precision import matmul_gflops
 from transfusionodom.training.module import flatten_inputs
@@ -192,6 +193,8 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
         pairs = sequence_pairs(module.cfg, module.hparams.get("norm_stats") or {}, root, [name],
                                progress=False)[name]
         batches = _pair_batches(pairs, n_pairs, batch_size)
+        hz = dataset_imu_rate(module.cfg, root, [name])
+    sparse = set_imu_regime(module.model, hz)   # the gains tfodom predict --checkpoint uses on this data
     if not batches:
         raise UserError(f"sequence {name} has no pairs to compare on", root)
     example = {k: torch.cat([v, v])[:2] for k, v in batches[0].items()}   # N = 2: no batch-1 special case
@@ -201,6 +204,10 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
               "outputs": {"translation": ["pairs", 3], "rotation": ["pairs", int(module.cfg.model.rotation_dim)],
                           "log_var": ["pairs", 6]},
               "batch_size": batch_size, "threads": torch.get_num_threads(), "tolerance": TOLERANCE}
+    if bool(float(getattr(module.model.head, "sparse_fitted", 0.0))):
+        result["imu_gains"] = (f"sparse-IMU (the compared data's IMU runs at {hz:.3g} Hz)" if sparse else
+                               "as recorded (100 Hz-class IMU); for a <= 20 Hz IMU (KITTI sync) export with --data "
+                               "on such a recording, which bakes the sparse-IMU gains into the graph")
     if getattr(module.model.head, "weighted", False):
         result["gyro_stats"] = ("fixed: the training values (model.prior_fusion=inverse_variance; tfodom predict and "
                                 "the Predictor estimate them on each recording, so their poses differ)")
@@ -214,6 +221,8 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
     log(f"wrote {out / 'model.onnx'} and {out / 'export.json'}: max |ONNX - PyTorch| on {result['pairs']} pairs: "
         f"translation {d['translation']:.2e}, rotation {d['rotation']:.2e}, log_var {d['log_var']:.2e}; "
         f"pairs/s: PyTorch {s['pytorch']}, ONNX Runtime {s['onnxruntime']}")
+    if "imu_gains" in result:
+        log(f"the graph's prior gains: {result['imu_gains']}")
     if "gyro_stats" in result:
         log(f"note: the graph weighs its priors with the gyro's bias and variance of the training data, {result['gyro_stats'][7:]}")
     return result
