@@ -199,7 +199,8 @@ def real_text(real: dict) -> str:
     head = (f"KITTI raw drive `{real['name']}` ({real['frames']} scans, {real.get('path_length_m', float('nan')):.1f} m; "
             "ground truth: the OXTS poses of the raw devkit; a sync drive's OXTS IMU gives one or two samples a "
             "pair, not the 100 Hz the models were trained on), imported as KITTI ships it (`tfodom import "
-            "kitti-raw`). Every model of this run, trained on simulated worlds only, predicts it as is; "
+            "kitti-raw`). Every model of this run, trained on simulated worlds only, predicts it as is (a fused "
+            "model with its sparse-IMU gains, fitted on its training pairs cut to one IMU sample a scan); "
             "\"priors alone\" is the same model with its decoders' motion correction switched off (`tfodom predict "
             "--priors-only`). The drive is too short for a KITTI devkit segment: ATE (RMSE, m, without and with "
             "alignment) and the frame-to-frame RPE (RMSE per frame). Nothing is fitted or chosen on it.\n\n")
