@@ -91,3 +91,23 @@ def test_the_demo_predicts_shipped_weights_in_their_own_rows(tiny_run, tmp_path)
     predict_case(tiny_run / "runs" / "fused" / "checkpoints" / "last.ckpt", out / "data", TINY_SPEC.split().test[:1],
                  b_dir, False)
     assert a == (b_dir / f"{TINY_SPEC.split().test[0]}.txt").read_text()
+
+
+@pytest.mark.skipif(not (weights.REPO_WEIGHTS / "manifest.json").is_file(), reason="no weights/ in this checkout")
+def test_the_checkouts_shipped_weights_load_and_were_not_trained_on_the_demos_test_worlds():
+    from transfusionodom.experiments.simulate import default_spec, test_seed
+
+    manifest = json.loads((weights.REPO_WEIGHTS / "manifest.json").read_text())
+    found = weights.shipped()
+    assert set(found) == set(plan.LEARNED)
+    demo_test = test_seed(default_spec())
+    assert manifest["seed"] != demo_test and manifest["test_seed"] != demo_test
+    assert manifest["realism"] == default_spec().realism           # the worlds the demo simulates
+    for m, path in found.items():
+        assert path.stat().st_size <= weights.MAX_BYTES
+        ck = read_checkpoint(path)                                   # digest checked
+        assert ck[DIGEST_KEY] == manifest["models"][m]["sha256"]
+        module = load_module(path)
+        assert ("imu" in module.cfg.data.modalities) == (m != "lidar_only")      # the model the file names
+        assert ("vertex" in module.cfg.data.modalities) == (m != "imu_only")
+        assert "correction_gate" in ck and manifest["models"][m]["steps"] > 1000
