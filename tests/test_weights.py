@@ -49,7 +49,9 @@ def test_tfodom_weights_ships_slim_checked_models_with_log_and_evaluation(tiny_r
         rows = list(csv.DictReader(open(dst / f"{m}_training_log.csv")))
         assert len(rows) == entry["log_rows"] > 0
         assert any(r["tag"].startswith("train/") for r in rows) and all(int(r["step"]) >= 0 for r in rows)
-    assert (dst / "evaluation.md").read_text() == (tiny_run / "report.md").read_text()
+    report, shipped_md = (tiny_run / "report.md").read_text(), (dst / "evaluation.md").read_text()
+    assert "![" in report and "![" not in shipped_md                   # the figures stay with the run
+    assert [l for l in report.splitlines() if not l.startswith("![")] == shipped_md.splitlines()
     assert weights.shipped(dst) == {m: dst / e["file"] for m, e in manifest["models"].items()}
     assert "manifest:" in capsys.readouterr().out
 

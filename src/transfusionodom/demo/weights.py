@@ -9,7 +9,8 @@ every learned model of the run, ``weights/`` then holds:
   checkpoint is: ``training.checkpoints.read_checkpoint``). At most :data:`MAX_BYTES` each;
 - ``<model>_training_log.csv``: its TensorBoard scalars as ``tag,step,value`` rows;
 
-and, once for the run, ``evaluation.md`` (the run's own report: its test worlds, seed ``seed + 1000``)
+and, once for the run, ``evaluation.md`` (the run's own report without its figures: its test worlds, seed
+``seed + 1000``)
 and ``manifest.json`` (seed, steps, budget, machine, commit, digests, bytes).
 
 :func:`shipped` lists the files of a weights folder whose manifest names them; the demo predicts them
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 from pathlib import Path
 
 import torch
@@ -63,6 +63,11 @@ def write_log(run_dir: Path, dst: Path) -> int:
     return len(rows)
 
 
+def evaluation_text(report: str) -> str:
+    """The run's report.md without its figure lines (the figures stay with the run, not in ``weights/``)."""
+    return "".join(line for line in report.splitlines(keepends=True) if not line.startswith("!["))
+
+
 def ship(run: Path, out: Path) -> dict:
     """Write the shipped weights of the demo run ``run`` (a ``tfodom demo --out`` folder) into ``out``;
     returns the manifest. A run without ``demo.json`` or without any trained model is refused."""
@@ -91,7 +96,7 @@ def ship(run: Path, out: Path) -> dict:
         manifest["models"][m] = {"file": f"{m}.ckpt", "bytes": size, "sha256": ck.get(DIGEST_KEY),
                                  "steps": training[m].get("steps"), "log_rows": rows}
     if (run / "report.md").is_file():
-        shutil.copyfile(run / "report.md", out / "evaluation.md")
+        write_text(out / "evaluation.md", evaluation_text((run / "report.md").read_text()))
     write_text(out / "manifest.json", json.dumps(manifest, indent=1) + "\n")
     return manifest
 
