@@ -32,6 +32,14 @@ def test_projection_of_points_at_the_origin_is_pixel_column_of_azimuth_zero():
     assert ((idx % 16) == (ahead % 16)).all()
 
 
+def _export(module, tmp_path, *args) -> tuple[Path, Path, dict]:
+    """Save ``module`` as a checkpoint, ``tfodom export`` it with ``args``: (checkpoint, export folder, export.json)."""
+    ckpt, out = tmp_path / "model.ckpt", tmp_path / "onnx"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), *args]) == 0
+    return ckpt, out, json.loads((out / "export.json").read_text())
+
+
 @pytest.mark.parametrize("priors", [["model.lidar_prior=point_to_plane"],
                                     ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"]],
                          ids=["icp", "icp+gyro"])
@@ -44,12 +52,7 @@ def test_export_of_a_model_with_priors_passes_its_check_and_predicts_the_pytorch
     _write_dataset(root)
     torch.manual_seed(0)
     module = OdometryModule(load_config("tiny.yaml", ["data.imu_source=mat", *priors]))
-    ckpt = tmp_path / "model.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
-    out = tmp_path / "onnx"
-    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--data", str(root), "--seq", "0",
-                 "--pairs", "8", "--batch-size", "3"]) == 0
-    info = json.loads((out / "export.json").read_text())
+    ckpt, out, info = _export(module, tmp_path, "--data", str(root), "--seq", "0", "--pairs", "8", "--batch-size", "3")
     assert info["within_tolerance"] and all(v <= 1e-4 for v in info["max_abs_diff"].values())
     a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)
     pa, _ = read_poses(a / "00.txt")
@@ -70,12 +73,7 @@ def test_an_export_compared_on_a_10_hz_recording_carries_the_sparse_imu_gains(tm
     head = module.model.head
     head.prior_gain_sparse.copy_(torch.linspace(0.2, 1.5, head.prior_gain.numel()))   # unlike the 100 Hz ones
     head.sparse_fitted.fill_(1.0)
-    ckpt = tmp_path / "model.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
-    out = tmp_path / "onnx"
-    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--data", str(root), "--seq", "00",
-                 "--pairs", "6", "--batch-size", "3"]) == 0
-    info = json.loads((out / "export.json").read_text())
+    ckpt, out, info = _export(module, tmp_path, "--data", str(root), "--seq", "00", "--pairs", "6", "--batch-size", "3")
     assert info["imu_gains"].startswith("sparse-IMU") and info["within_tolerance"]
     a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)   # predict --checkpoint: sparse gains too
     pa, _ = read_poses(a / "00.txt")
