@@ -16,7 +16,7 @@ from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.inference.onnx import OnnxModel
 from transfusionodom.inference.predict import predict_dataset
 from transfusionodom.inference.extra_outputs import check_exports, write_exports
-from transfusionodom.inference.imu_rate import use_imu_regime, warn_imu_rate
+from transfusionodom.inference.imu_rate import dataset_imu_rate, use_imu_regime, warn_imu_rate
 from transfusionodom.inference.runner import check_priors_only, model_pair_fn
 from transfusionodom.io.sources import list_sequences
 
@@ -100,13 +100,12 @@ def run(args: argparse.Namespace) -> int:
         check_out(args)
     seqs = [check_name(s.zfill(2) if s.isdigit() else s, "--seqs")
             for s in args.seqs or default_seqs(module, args.data)]
+    hz = dataset_imu_rate(module.cfg, args.data, seqs)
     if not args.onnx:   # the sparse-IMU gains on a 10 Hz IMU, before the pair function copies the model
-        use_imu_regime(module, args.data, seqs)
-        if not module.model.head.sparse_imu:
-            warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
+        use_imu_regime(module, args.data, seqs, data_hz=hz)
         fn = model_pair_fn(module, args.device, args.precision, args.compile, priors_only=args.priors_only)
-    else:
-        warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs)
+    if args.onnx or not module.model.head.sparse_imu:   # a model on its sparse gains was fitted for that rate
+        warn_imu_rate(module.hparams.get("norm_stats"), module.cfg, args.data, seqs, data_hz=hz)
     check_exports(args.map, args.bag_out, args.rerun)
     if args.map_voxel < 0 or args.map_every < 1:
         raise UserError("--map-voxel must be >= 0 and --map-every >= 1", "tfodom predict")

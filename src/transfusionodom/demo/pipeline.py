@@ -15,7 +15,7 @@ from transfusionodom.config import load_config, to_dict
 from transfusionodom.demo.findings import comparisons, gate_lines, prior_checks
 from transfusionodom.demo.lanes import train_learned, train_two_lanes, unimodal_budget
 from transfusionodom.demo.plan import (GEOMETRIC, LABELS, LEARNED, PRIOR_ROWS, REPORT_S, SHORT_LABELS, plan_budget,
-                                       reliance_every, reserve_seconds, shipped_labels)
+                                       reliance_every, reserve_seconds)
 from transfusionodom.demo.real import drive_scans, run_real
 from transfusionodom.demo.report import attention_report_parts, rebuild_report
 from transfusionodom.errors import UserError
@@ -154,7 +154,6 @@ def demo(out: Path, minutes: float = 15.0, fresh: bool = False, base: str = "sma
     state["overrides"] = recipe_text(base, extra_overrides)
     st.run("pre-process (cache)", ensure_cache, cfg_f, split.all(), progress=progress, rebuild=True)
     shipped = dict(shipped or {})
-    shipped_labels(shipped)
     reserve = reserve_seconds(spec.n_test * spec.frames_test, attention_pairs, budget_s, real_frames, len(shipped))
     plan = plan_budget(budget_s, st.elapsed(), reserve, lanes)
     state["plan"] = "Plan: " + plan.describe() + (

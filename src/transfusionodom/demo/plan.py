@@ -32,6 +32,8 @@ REAL_PRIOR_ROWS = {**PRIOR_ROWS, "imu_only": "imu_only_prior"}
 """The same on the real drive, for every learned model with a prior."""
 LABELS.update({"fused_priors": "fused: priors alone", "lidar_only_prior": "LiDAR-only: ICP prior alone",
                "imu_only_prior": "IMU-only: gyro prior alone"})
+LABELS.update({f"{n}_shipped": f"{SHORT_LABELS[n]}: shipped weights" for n in LEARNED})
+"""The rows of the shipped weights (``demo.weights``), ``<model>_shipped``."""
 
 
 @dataclass
@@ -119,12 +121,6 @@ passes), KISS-ICP and the evaluation."""
 SHIPPED_FRAME_S = 0.008
 """Seconds a test frame (and a real scan) for each shipped model the demo predicts (``demo.weights``;
 measured: 0.007 s a frame for the fused model's prediction, its ICP included, on a 2-core AMD EPYC)."""
-
-
-def shipped_labels(names) -> None:
-    """Add the report's names of the shipped weights' rows (``<model>_shipped``) to :data:`LABELS`."""
-    for n in names:
-        LABELS.setdefault(f"{n}_shipped", f"{SHORT_LABELS.get(n, n)}: shipped weights")
 
 
 def reserve_seconds(test_frames: int, attention_pairs: int, total_s: float, real_frames: int = 0,

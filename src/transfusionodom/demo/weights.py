@@ -39,9 +39,9 @@ KEEP = ("state_dict", "hyper_parameters", DIGEST_KEY, "correction_gate", "calibr
 REPO_WEIGHTS = Path(__file__).resolve().parents[3] / "weights"   # a checkout's weights/ (absent when installed)
 
 
-def strip_checkpoint(src: Path, dst: Path) -> int:
-    """Write ``src`` (a training checkpoint) to ``dst`` with :data:`KEEP` only; returns its size in bytes.
-    A result over :data:`MAX_BYTES` is refused (nothing written)."""
+def strip_checkpoint(src: Path, dst: Path) -> tuple[int, str | None]:
+    """Write ``src`` (a training checkpoint) to ``dst`` with :data:`KEEP` only; returns its size in bytes and
+    the weights' digest. A result over :data:`MAX_BYTES` is refused (nothing written)."""
     ckpt = read_checkpoint(src)
     slim = {k: ckpt[k] for k in KEEP if k in ckpt}
     with atomic_path(dst) as tmp:
@@ -50,7 +50,7 @@ def strip_checkpoint(src: Path, dst: Path) -> int:
         if size > MAX_BYTES:
             raise UserError(f"the weights of {src} take {size / 1e6:.1f} MB, over the {MAX_BYTES / 1e6:.0f} MB "
                             "a shipped model may take", dst)
-    return size
+    return size, slim.get(DIGEST_KEY)
 
 
 def write_log(run_dir: Path, dst: Path) -> int:
@@ -90,10 +90,9 @@ def ship(run: Path, out: Path) -> dict:
                       "realism": spec.get("realism"), "provenance": state.get("provenance"),
                       "budget_s": state.get("budget_s"), "data": state.get("data_text"), "models": {}}
     for m in models:
-        size = strip_checkpoint(run / "runs" / m / "checkpoints" / "last.ckpt", out / f"{m}.ckpt")
+        size, digest = strip_checkpoint(run / "runs" / m / "checkpoints" / "last.ckpt", out / f"{m}.ckpt")
         rows = write_log(run / "runs" / m, out / f"{m}_training_log.csv")
-        ck = read_checkpoint(out / f"{m}.ckpt")
-        manifest["models"][m] = {"file": f"{m}.ckpt", "bytes": size, "sha256": ck.get(DIGEST_KEY),
+        manifest["models"][m] = {"file": f"{m}.ckpt", "bytes": size, "sha256": digest,
                                  "steps": training[m].get("steps"), "log_rows": rows}
     if (run / "report.md").is_file():
         write_text(out / "evaluation.md", evaluation_text((run / "report.md").read_text()))

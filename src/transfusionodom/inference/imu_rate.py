@@ -72,13 +72,15 @@ def rate_mismatch(trained_hz: Optional[float], data_hz: Optional[float]) -> Opti
             "training data (expect a larger error; train or fine-tune at this rate: tfodom train --init)")
 
 
-def warn_imu_rate(norm_stats: Optional[dict], cfg, root: str | Path, seqs) -> Optional[str]:
-    """Warn once per process (both rates in the message) when the data's IMU rate differs from the
-    checkpoint's, one line on stderr; returns the message or None."""
+def warn_imu_rate(norm_stats: Optional[dict], cfg, root: str | Path, seqs,
+                  data_hz: Optional[float] = None) -> Optional[str]:
+    """Warn once per process (both rates in the message) when the data's IMU rate (``data_hz`` when the
+    caller has it, else read from ``root``) differs from the checkpoint's, one line on stderr; returns the
+    message or None."""
     trained = (norm_stats or {}).get(RATE_KEY)
     if not trained:
         return None
-    msg = rate_mismatch(float(trained), dataset_imu_rate(cfg, root, seqs))
+    msg = rate_mismatch(float(trained), dataset_imu_rate(cfg, root, seqs) if data_hz is None else data_hz)
     if msg and msg not in _warned:
         _warned.add(msg)
         print(f"tfodom: warning: {msg}", file=sys.stderr, flush=True)
@@ -95,10 +97,12 @@ def set_imu_regime(model, data_hz: Optional[float]) -> bool:
     return sparse
 
 
-def use_imu_regime(module, root: str | Path, seqs, quiet: bool = False) -> Optional[float]:
-    """:func:`set_imu_regime` for the data set at ``root`` (its median IMU rate over ``seqs``), one line on
-    stderr when the sparse gains are on (unless ``quiet``); returns the rate (None without an IMU)."""
-    hz = dataset_imu_rate(module.cfg, root, seqs)
+def use_imu_regime(module, root: str | Path, seqs, quiet: bool = False,
+                   data_hz: Optional[float] = None) -> Optional[float]:
+    """:func:`set_imu_regime` for the data set at ``root`` (its median IMU rate over ``seqs``, or ``data_hz``
+    when the caller has read it), one line on stderr when the sparse gains are on (unless ``quiet``);
+    returns the rate (None without an IMU)."""
+    hz = dataset_imu_rate(module.cfg, root, seqs) if data_hz is None else data_hz
     if set_imu_regime(module.model, hz) and not quiet:
         print(f"tfodom: the IMU of {root} runs at {hz:.3g} Hz: the model uses its sparse-IMU gains (fitted on its "
               "training pairs cut to one IMU sample a scan)", file=sys.stderr, flush=True)
