@@ -45,7 +45,7 @@ def test_tfodom_weights_ships_slim_checked_models_with_log_and_evaluation(tiny_r
         assert all(torch.equal(full["state_dict"][k], v) for k, v in slim["state_dict"].items())
         assert slim.get("calibration") == full.get("calibration") and slim.get("correction_gate") == full.get("correction_gate")
         module = load_module(dst / entry["file"])                   # loads for inference as it is
-        assert module.calibration is not None
+        assert module.calibration.is_identity == (slim.get("calibration") is None)   # its calibration kept
         rows = list(csv.DictReader(open(dst / f"{m}_training_log.csv")))
         assert len(rows) == entry["log_rows"] > 0
         assert any(r["tag"].startswith("train/") for r in rows) and all(int(r["step"]) >= 0 for r in rows)
