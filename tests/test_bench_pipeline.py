@@ -31,6 +31,7 @@ def test_pipeline_on_a_dataset_with_a_checkpoint(tmp_path):
     res = bench_pipeline(data, str(ckpt), ["01"], repeats=1, log=lines.append)
     assert res["frames"] == 8 and res["model"] == str(ckpt) and res["recording"].startswith("sequence 01 of")
     assert list(res["methods"]) == list(METHODS)
+    assert res["methods"].pop("streaming Predictor, torch.compile") == {"skipped": "not asked (tfodom bench --compile)"}
     kiss = res["methods"]["KISS-ICP"]["fps"]
     for name, m in res["methods"].items():
         assert m["fps"] > 0 and m["fps"] == pytest.approx(8 / m["seconds"])
@@ -47,7 +48,8 @@ def test_pipeline_on_the_real_drive_through_the_command(tmp_path, capsys):
     res = json.loads(out.read_text())["pipeline"]
     assert res["frames"] == 22 and "2011_09_26_drive_0048_sync" in res["recording"]
     assert "demo/fused.yaml, freshly built" in res["model"]
-    for name in METHODS:
+    assert "  streaming Predictor, torch.compile: skipped (not asked" in text
+    for name in (m for m in METHODS if not m.endswith("torch.compile")):
         assert re.search(rf"  {re.escape(name)}: \d+\.\d frames/s, \d+\.\d\d s \(\d+\.\dx KISS-ICP\)", text), name
     assert res["methods"]["KISS-ICP"]["x_kiss"] == pytest.approx(1.0)
 

@@ -369,3 +369,22 @@ def test_one_pass_priors_alone_of_a_model_with_the_gyro_prior_only(fake_data, tm
     a, _ = read_poses(tmp_path / "prior1" / "00.txt")
     b, _ = read_poses(tmp_path / "prior2" / "00.txt")
     assert np.abs(a - b).max() < 1e-9
+
+
+def test_compiled_streaming_predictor_gives_the_eager_poses_and_keeps_its_graph_across_reset(fake_data):
+    from transfusionodom.io.sources import open_sequence
+
+    module = _prior_model(("vertex", "normal"), gyro=False)
+    seq = open_sequence("kitti", fake_data, "00")
+    n = min(len(seq), 4)
+    eager = Predictor(module, precision="fp32")
+    compiled = Predictor(module, precision="fp32", compile=True)
+    assert compiled._fn.model is not module.model                # the network runs through torch.compile
+    runs = []
+    for p in (eager, compiled, compiled):                          # the compiled one twice: reset keeps its graph
+        p.reset()
+        runs.append([p.step(seq.scan(i), None, seq.times[i]) for i in range(n)])
+    for other in runs[1:]:
+        assert np.abs(np.stack([r.pose for r in other]) - np.stack([r.pose for r in runs[0]])).max() < 1e-6
+        assert np.allclose(np.stack([r.sigma for r in other[1:]]), np.stack([r.sigma for r in runs[0][1:]]), rtol=1e-5)
+    assert np.abs(runs[0][-1].pose[:3, 3]).max() > 1e-3          # it moved: the comparison is not of identities

@@ -9,6 +9,10 @@ on disk, on the same CPU in the same run:
   rows since the previous one and call ``step`` (pre-processing, ICP and network at batch 1);
 - the same Predictor on the model exported to ONNX Runtime (``tfodom export``'s graph, exported
   untimed; skipped without the onnx extra);
+- with ``compile``, the same Predictor with its network through ``torch.compile``: built and run over the
+  recording once untimed (the graph is built on the first pair; ``compile_s`` says how long that pass took),
+  then timed from :meth:`~transfusionodom.inference.stream.Predictor.reset` on, as a robot that compiled at
+  start-up runs;
 - KISS-ICP (its default threads: every core), reading the same scans.
 
 ``DIR`` is a KITTI raw drive as KITTI ships it (imported first, untimed: ``tfodom import kitti-raw``
@@ -47,7 +51,8 @@ from transfusionodom.preprocess import ProjectionParams, scan_maps
 from transfusionodom.training.module import OdometryModule
 
 DEFAULT_MODEL = "demo/fused.yaml"
-METHODS = ("tfodom predict", "streaming Predictor", "streaming Predictor, ONNX Runtime", "KISS-ICP")
+METHODS = ("tfodom predict", "streaming Predictor", "streaming Predictor, ONNX Runtime",
+           "streaming Predictor, torch.compile", "KISS-ICP")
 
 
 def ratio_text(fps: float, kiss_fps: float) -> str:
@@ -90,9 +95,10 @@ def _onnx_model(module, checkpoint: str, root: Path, seq: str, work: Path) -> Pa
 
 
 def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] = (), repeats: int = 3,
-                   log: Callable[[str], None] = print) -> dict:
-    """Frames/s of :data:`METHODS` on one recording (module docstring); returns
-    ``{"recording", "model", "frames", "threads", "methods": {name: {"seconds", "fps", "x_kiss"}}}``."""
+                   log: Callable[[str], None] = print, compile: bool = False) -> dict:
+    """Frames/s of :data:`METHODS` on one recording (module docstring; the torch.compile line only with
+    ``compile``); returns ``{"recording", "model", "frames", "threads", "methods": {name: {"seconds", "fps",
+    "x_kiss"}}}`` (``compile_s`` too on the compiled line; a skipped method ``{"skipped": why}``)."""
     data, runs_each = Path(data), max(1, min(int(repeats), 3))
     with tempfile.TemporaryDirectory(prefix="tfodom-bench-") as tmp:
         work = Path(tmp)
@@ -115,9 +121,12 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
                             progress=False, calibration=getattr(m, "calibration", None))
             shutil.rmtree(run)
 
-        def stream(onnx: Path | None = None):
-            p = Predictor.from_onnx(onnx) if onnx else (Predictor.from_checkpoint(checkpoint) if checkpoint
-                                                         else Predictor(module))
+        def stream(onnx: Path | None = None, p: Predictor | None = None):
+            if p is not None:
+                p.reset()
+            else:
+                p = Predictor.from_onnx(onnx) if onnx else (Predictor.from_checkpoint(checkpoint) if checkpoint
+                                                             else Predictor(module))
             for i in range(n):
                 t_prev = seq.times[i - 1] if i else -np.inf
                 imu = None if seq.imu is None else seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])]
@@ -127,6 +136,11 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         runs = {"tfodom predict": predict, "streaming Predictor": stream, "KISS-ICP": kiss}
         if isinstance(onnx, Path):
             runs["streaming Predictor, ONNX Runtime"] = lambda: stream(onnx)
+        compile_s = None
+        if compile:
+            compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
+            compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
+            runs["streaming Predictor, torch.compile"] = lambda: stream(p=compiled)
         for name in METHODS:
             if name in runs:
                 secs[name] = statistics.median(time_calls(runs[name], runs_each))
@@ -138,10 +152,15 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         f"{out['matmul_fp32_gflops']} GFLOP/s), KISS-ICP every core; median of {out['repeats']} runs each")
     for name in METHODS:
         if name not in secs:
-            out["methods"][name] = {"skipped": onnx}
-            log(f"  {name}: skipped ({onnx})")
+            why = "not asked (tfodom bench --compile)" if name.endswith("torch.compile") else onnx
+            out["methods"][name] = {"skipped": why}
+            log(f"  {name}: skipped ({why})")
             continue
         fps = n / secs[name]
         out["methods"][name] = {"seconds": secs[name], "fps": fps, "x_kiss": fps / kiss_fps}
-        log(f"  {name}: {fps:.1f} frames/s, {secs[name]:.2f} s ({ratio_text(fps, kiss_fps)})")
+        built = ""
+        if name.endswith("torch.compile"):
+            out["methods"][name]["compile_s"] = compile_s
+            built = f"; its first, compiling pass {compile_s:.1f} s, untimed"
+        log(f"  {name}: {fps:.1f} frames/s, {secs[name]:.2f} s ({ratio_text(fps, kiss_fps)}){built}")
     return out

@@ -85,7 +85,7 @@ def run_suite(what: str = "model", *, precision: str = "auto", configs: Sequence
         if part == "step":
             results["step"] = bench_step(asked[0] if asked else DEFAULT_CONFIG, steps=repeats, log=log)
         elif part == "pipeline":
-            results["pipeline"] = bench_pipeline(data, checkpoint, seqs, repeats, log)
+            results["pipeline"] = bench_pipeline(data, checkpoint, seqs, repeats, log, compile=compile_too)
         elif part == "model":
             configs = configs if configs is not None else ([] if checkpoint else ["paper.yaml", "small.yaml"])
             results["model"] = bench_model(configs, batches, train_batch, compile_too, repeats, log,

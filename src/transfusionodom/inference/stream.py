@@ -63,13 +63,20 @@ class Predictor:
     ``priors_only=True`` predicts with the decoders' motion correction switched off: the model's fitted
     priors alone (``tfodom predict --priors-only``; the sigmas still come from its log-variance decoders);
     refused for a model without a prior.
+
+    ``compile=True`` runs the network through ``torch.compile`` (one graph at batch 1, built on the first
+    pair: a minute or more on a laptop CPU, the same poses to float rounding). :meth:`reset` keeps the
+    compiled graph, so one Predictor serves many recordings at the compiled speed.
     """
 
     def __init__(self, module, device: str | torch.device = "cpu", imu_history: int = 64, precision: str = "auto",
-                 priors_only: bool = False):
+                 priors_only: bool = False, compile: bool = False):
         onnx = isinstance(module, OnnxModel)   # runs on the CPU in float32
         if priors_only and onnx:
             raise UserError("priors_only: an ONNX model is a fixed graph with its decoders in it; "
+                            "use the checkpoint (Predictor.from_checkpoint)", "Predictor")
+        if compile and onnx:
+            raise UserError("compile: an ONNX model runs in ONNX Runtime, torch.compile does not apply; "
                             "use the checkpoint (Predictor.from_checkpoint)", "Predictor")
         self.priors_only = bool(priors_only)
         self.module = module if onnx else module.eval().to(device)
@@ -79,7 +86,7 @@ class Predictor:
         self.normalizer = ImuNormalizer.from_dict(stats) if stats else ImuNormalizer.identity()
         self.params = ProjectionParams.from_config(self.cfg.preprocess)
         self.imu_history = int(imu_history)
-        self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision,
+        self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision, compile=compile,
                                                                priors_only=self.priors_only)
         self.calibration = getattr(module, "calibration", None) or IDENTITY   # ONNX models: uncalibrated
         self.reset()
