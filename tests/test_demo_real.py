@@ -170,3 +170,9 @@ def test_real_section_on_the_shared_kitti_drive(tmp_path):
     assert "re-timed to the scans' clock" in text and text.count("fused RPE rotation <= 1.01") == 2
     assert "| LiDAR-only: ICP prior alone |" in text and len(real.real_checks(entry)) == 6
     assert all((tmp_path / "demo" / f).is_file() for f in entry["figures"])
+    # who carries the error: the ground truth's own x noise is the OXTS clock's, which re-timing removes
+    who, who_sc = entry["who_errs"], sc["who_errs"]
+    assert list(who) == ["lidar_only_prior", "kiss-icp", "reference", "fused_sigma"]
+    assert who["reference"][0] > 0.03 and not who_sc["reference"][0] > 0.5 * who["reference"][0]
+    assert all(v > 0 for v in who["fused_sigma"])
+    assert text.count("**Who carries the error**") == 2 and "| the ground truth itself |" in text

@@ -12,7 +12,8 @@ on disk, on the same CPU in the same run:
 - with ``compile``, the same Predictor with its network through ``torch.compile``: built and run over the
   recording once untimed (the graph is built on the first pair; ``compile_s`` says how long that pass took),
   then timed from :meth:`~transfusionodom.inference.stream.Predictor.reset` on, as a robot that compiled at
-  start-up runs;
+  start-up runs; the eager Predictor timed the same way (built once, from ``reset``) rides along as
+  ``eager_from_reset_fps``, the like-for-like figure (the plain line includes loading the checkpoint);
 - KISS-ICP (its default threads: every core), reading the same scans.
 
 ``DIR`` is a KITTI raw drive as KITTI ships it (imported first, untimed: ``tfodom import kitti-raw``
@@ -136,11 +137,14 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         runs = {"tfodom predict": predict, "streaming Predictor": stream, "KISS-ICP": kiss}
         if isinstance(onnx, Path):
             runs["streaming Predictor, ONNX Runtime"] = lambda: stream(onnx)
-        compile_s = None
+        compile_s = eager_s = None
         if compile:
             compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
             compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
             runs["streaming Predictor, torch.compile"] = lambda: stream(p=compiled)
+            eager = Predictor(load_module(checkpoint) if checkpoint else module)
+            stream(p=eager)                                                # warm, as the compiled one is
+            eager_s = statistics.median(time_calls(lambda: stream(p=eager), runs_each))
         for name in METHODS:
             if name in runs:
                 secs[name] = statistics.median(time_calls(runs[name], runs_each))
@@ -160,7 +164,8 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         out["methods"][name] = {"seconds": secs[name], "fps": fps, "x_kiss": fps / kiss_fps}
         built = ""
         if name.endswith("torch.compile"):
-            out["methods"][name]["compile_s"] = compile_s
-            built = f"; its first, compiling pass {compile_s:.1f} s, untimed"
+            out["methods"][name].update(compile_s=compile_s, eager_from_reset_fps=n / eager_s)
+            built = (f"; timed from reset after its compiling pass ({compile_s:.1f} s, untimed): the eager "
+                     f"Predictor timed the same way {n / eager_s:.1f} frames/s")
         log(f"  {name}: {fps:.1f} frames/s, {secs[name]:.2f} s ({ratio_text(fps, kiss_fps)}){built}")
     return out

@@ -21,19 +21,24 @@ import math
 import shutil
 from pathlib import Path
 
+import numpy as np
+
 from transfusionodom.axes import AXES
 from transfusionodom.demo.findings import word
 from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
 from transfusionodom.evaluation.gt_clock import FITTED, write_retimed
+from transfusionodom.evaluation.reference_noise import who_errs
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.experiments.cases import predict_case
 from transfusionodom.inference.runner import has_priors
 from transfusionodom.interpret import uncertainty
 from transfusionodom.io.importers.kitti_raw import import_kitti_raw
+from transfusionodom.io.formats import read_calib
 from transfusionodom.io.kitti_raw import read_raw_drive
+from transfusionodom.inference.outputs import read_sigmas
 
 SEQ = "00"
 SHARED_DRIVES = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "kitti-raw"
@@ -43,6 +48,8 @@ SLACK = 1.01
 """The issue's 1 % slack on the real drive's comparisons with the learned models and the priors."""
 COVERAGE_1SIGMA, COVERAGE_2SIGMA = (0.45, 0.85), 0.85
 """The real drive's calibrated-coverage acceptance: 45-85 % of the errors inside 1 sigma, >= 85 % inside 2."""
+HAT = ("lidar_only_prior", "kiss-icp")
+"""The two odometries of the three-cornered hat beside the ground truth: the ICP alone and KISS-ICP."""
 
 
 def default_drive(root: Path = SHARED_DRIVES) -> Path | None:
@@ -106,13 +113,34 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
     entry["figures"] = [str(p.relative_to(out)) for p in (plots / f"{SEQ}_trajectory.png", plots / f"{SEQ}_rpe.png")
                         if p.is_file()]
     entry["coverage"] = _coverage(preds, data / "poses", root / "uncertainty", entry["failures"])
+    entry["who_errs"] = _who_errs(preds, data, data / "poses", entry["failures"])
     clock = write_retimed(data, SEQ, data / "poses_scan_clock")
     if clock is not None:   # the same predictions against the devkit poses re-timed to the scans' clock
         res = evaluate_dirs(data / "poses_scan_clock", preds, [SEQ], root / "eval_scan_clock", plots=False)
         entry["scan_clock"] = {**clock, "methods": _methods(res),
                                "coverage": _coverage(preds, data / "poses_scan_clock",
-                                                     root / "uncertainty_scan_clock", entry["failures"])}
+                                                     root / "uncertainty_scan_clock", entry["failures"]),
+                               "who_errs": _who_errs(preds, data, data / "poses_scan_clock", entry["failures"])}
     return entry
+
+
+def _who_errs(preds: dict, data: Path, gt_dir: Path, failures: list) -> dict | None:
+    """The three-cornered hat of :data:`HAT` and ``gt_dir`` (per-pair sd per axis of each, m / deg) and the
+    fused model's median calibrated sigma per axis beside it; None without both odometries."""
+    if not all(n in preds for n in HAT):
+        return None
+    try:
+        Tr = read_calib(data / "sequences" / SEQ / "calib.txt")["Tr"]
+        sd = who_errs(gt_dir / f"{SEQ}.txt", *(preds[n] / f"{SEQ}.txt" for n in HAT), Tr)
+        sigma = read_sigmas(preds["fused"] / f"{SEQ}_sigma.txt") if "fused" in preds else None
+    except Exception as exc:
+        failures.append(f"three-cornered hat: {exc.__class__.__name__}: {exc}"[:300])
+        return None
+    deg = [1.0, 1.0, 1.0] + [math.degrees(1.0)] * 3
+    rows = {name: [float(v * k) for v, k in zip(r, deg)] for name, r in zip((*HAT, "reference"), sd)}
+    if sigma is not None:
+        rows["fused_sigma"] = [float(v * k) for v, k in zip(np.median(sigma, axis=0), deg)]
+    return rows
 
 
 def _methods(res: dict) -> dict:
@@ -191,6 +219,24 @@ def real_checks(real: dict) -> list[str]:
     return lines
 
 
+WHO_LABELS = {"lidar_only_prior": "ICP prior alone", "kiss-icp": "KISS-ICP", "reference": "the ground truth itself",
+              "fused_sigma": "fused model's calibrated σ (median)"}
+
+
+def who_errs_table(who: dict) -> str:
+    """The three-cornered hat's per-pair sd per axis (markdown; "—" where the drive cannot resolve it)."""
+    def cell(v: float, a: int) -> str:
+        return "—" if not math.isfinite(v) else (f"{v:.4f}" if a < 3 else f"{v:.3f}")
+    rows = [[WHO_LABELS.get(n, n), *(cell(v, a) for a, v in enumerate(vals))] for n, vals in who.items()]
+    return markdown_table(["per-pair sd", *(f"{a} {'m' if i < 3 else '°'}" for i, a in enumerate(AXES))], rows)
+
+
+WHO_TEXT = ("\n**Who carries the error** (three-cornered hat: the mean squares of the per-pair differences of the ICP "
+            "alone, KISS-ICP and the ground truth give each one's own; `transfusionodom.evaluation.reference_noise`). "
+            "An error the two LiDAR odometries share (the scans' own distortion) is counted as the ground truth's; "
+            "\"—\": smaller than this short drive resolves.\n\n")
+
+
 def real_text(real: dict) -> str:
     """The real section's body (markdown): what ran, the table, the coverage and the acceptance lines."""
     if not real.get("methods"):
@@ -209,6 +255,8 @@ def real_text(real: dict) -> str:
     if cov:
         body += (f"\nThe fused model's sigmas on the drive ({cov['n']} pairs; NLL {cov['nll']:.2f}): share of "
                  "the f2f errors inside 1 / 2 / 3 σ (Gaussian 68 / 95 / 99.7):\n\n" + coverage_table(cov))
+    if real.get("who_errs"):
+        body += WHO_TEXT + who_errs_table(real["who_errs"]) + "\n"
     body += "\nThe issue's acceptance lines on the real drive, computed:\n\n" + "\n".join(real_checks(real))
     if real.get("scan_clock"):
         body += "\n\n" + scan_clock_text(real["scan_clock"])
@@ -230,4 +278,6 @@ def scan_clock_text(sc: dict) -> str:
     if sc.get("coverage"):
         text += ("\nThe fused model's sigmas against it (share inside 1 / 2 / 3 σ):\n\n"
                  + coverage_table(sc["coverage"]))
+    if sc.get("who_errs"):
+        text += "\n" + WHO_TEXT + who_errs_table(sc["who_errs"])
     return text + "\n\nThe same lines against it:\n\n" + "\n".join(real_checks(sc))
