@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from transfusionodom.evaluation.reference_noise import hat_sd, hat_variances, who_errs
+from transfusionodom.uncertainty.reference_noise import hat_sd, hat_variances, who_errs
 from transfusionodom.geometry import cam_from_velo, chain, euler_to_matrix
 from transfusionodom.io.formats import write_poses
 

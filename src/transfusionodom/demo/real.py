@@ -29,7 +29,7 @@ from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
 from transfusionodom.evaluation.gt_clock import FITTED, write_retimed
-from transfusionodom.evaluation.reference_noise import who_errs
+from transfusionodom.uncertainty.reference_noise import who_errs
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.experiments.cases import predict_case
@@ -232,7 +232,7 @@ def who_errs_table(who: dict) -> str:
 
 
 WHO_TEXT = ("\n**Who carries the error** (three-cornered hat: the mean squares of the per-pair differences of the ICP "
-            "alone, KISS-ICP and the ground truth give each one's own; `transfusionodom.evaluation.reference_noise`). "
+            "alone, KISS-ICP and the ground truth give each one's own; `transfusionodom.uncertainty.reference_noise`). "
             "An error the two LiDAR odometries share (the scans' own distortion) is counted as the ground truth's; "
             "\"—\": smaller than this short drive resolves.\n\n")
 
