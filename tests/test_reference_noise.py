@@ -1,4 +1,4 @@
-"""The three-cornered hat (evaluation.reference_noise): each estimate's own per-pair error from three."""
+"""The three-cornered hat (uncertainty.reference_noise): each estimate's own per-pair error from three."""
 
 from __future__ import annotations
 
