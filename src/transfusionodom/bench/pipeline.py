@@ -137,17 +137,18 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         runs = {"tfodom predict": predict, "streaming Predictor": stream, "KISS-ICP": kiss}
         if isinstance(onnx, Path):
             runs["streaming Predictor, ONNX Runtime"] = lambda: stream(onnx)
-        compile_s = eager_s = None
-        if compile:
-            compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
-            compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
-            runs["streaming Predictor, torch.compile"] = lambda: stream(p=compiled)
-            eager = Predictor(load_module(checkpoint) if checkpoint else module)
-            stream(p=eager)                                                # warm, as the compiled one is
-            eager_s = statistics.median(time_calls(lambda: stream(p=eager), runs_each))
         for name in METHODS:
             if name in runs:
                 secs[name] = statistics.median(time_calls(runs[name], runs_each))
+        compile_s = eager_s = None
+        if compile:   # last, once every eager line is timed: the compiled kernels' threads linger afterwards
+            eager = Predictor(load_module(checkpoint) if checkpoint else module)
+            stream(p=eager)                                                # warm, as the compiled one will be
+            eager_s = statistics.median(time_calls(lambda: stream(p=eager), runs_each))
+            compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
+            compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
+            secs["streaming Predictor, torch.compile"] = statistics.median(
+                time_calls(lambda: stream(p=compiled), runs_each))
     kiss_fps = n / secs["KISS-ICP"]
     out = {"recording": what, "model": model_name, "frames": n, "threads": torch.get_num_threads(),
            "repeats": runs_each, "matmul_fp32_gflops": round(hardware.matmul_gflops(torch.float32, 4096, runs_each), 1),
