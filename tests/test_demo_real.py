@@ -13,6 +13,7 @@ import torch
 from transfusionodom.cli import main
 from transfusionodom.config import load_config
 from transfusionodom.demo import findings, real, report
+from transfusionodom.experiments.summary import json_safe
 from transfusionodom.training.module import OdometryModule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -166,7 +167,7 @@ def test_real_section_on_the_shared_kitti_drive(tmp_path):
     assert list(sc["methods"]) == list(entry["methods"]) and sc["coverage"]["n"] == 21
     # against the scans' clock KISS-ICP's frame-to-frame error halves (measured 0.061 -> 0.027 m)
     assert sc["methods"]["kiss-icp"]["rpe_trans_rmse"] < 0.6 * entry["methods"]["kiss-icp"]["rpe_trans_rmse"]
-    text = real.real_text(json.loads(json.dumps(entry)))
+    text = real.real_text(json.loads(json.dumps(json_safe(entry))))      # as demo.json stores it (NaN: null)
     assert "re-timed to the scans' clock" in text and text.count("fused RPE rotation <= 1.01") == 2
     assert "| LiDAR-only: ICP prior alone |" in text and len(real.real_checks(entry)) == 6
     assert all((tmp_path / "demo" / f).is_file() for f in entry["figures"])
@@ -174,5 +175,6 @@ def test_real_section_on_the_shared_kitti_drive(tmp_path):
     who, who_sc = entry["who_errs"], sc["who_errs"]
     assert list(who) == ["lidar_only_prior", "kiss-icp", "reference", "fused_sigma"]
     assert who["reference"][0] > 0.03 and not who_sc["reference"][0] > 0.5 * who["reference"][0]
+    assert any(not math.isfinite(v) for v in who["lidar_only_prior"])    # an axis 21 pairs do not resolve: "—"
     assert all(v > 0 for v in who["fused_sigma"])
     assert text.count("**Who carries the error**") == 2 and "| the ground truth itself |" in text

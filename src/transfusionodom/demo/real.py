@@ -225,8 +225,8 @@ WHO_LABELS = {"lidar_only_prior": "ICP prior alone", "kiss-icp": "KISS-ICP", "re
 
 def who_errs_table(who: dict) -> str:
     """The three-cornered hat's per-pair sd per axis (markdown; "—" where the drive cannot resolve it)."""
-    def cell(v: float, a: int) -> str:
-        return "—" if not math.isfinite(v) else (f"{v:.4f}" if a < 3 else f"{v:.3f}")
+    def cell(v: float | None, a: int) -> str:   # None: demo.json's form of NaN
+        return "—" if v is None or not math.isfinite(v) else (f"{v:.4f}" if a < 3 else f"{v:.3f}")
     rows = [[WHO_LABELS.get(n, n), *(cell(v, a) for a, v in enumerate(vals))] for n, vals in who.items()]
     return markdown_table(["per-pair sd", *(f"{a} {'m' if i < 3 else '°'}" for i, a in enumerate(AXES))], rows)
 
