@@ -37,6 +37,13 @@ def test_pipeline_on_a_dataset_with_a_checkpoint(tmp_path):
         assert m["fps"] > 0 and m["fps"] == pytest.approx(8 / m["seconds"])
         assert m["x_kiss"] == pytest.approx(m["fps"] / kiss)
         assert any(ln.startswith(f"  {name}: ") and ln.endswith(f"({ratio_text(m['fps'], kiss)})") for ln in lines)
+        if name.startswith("streaming"):     # also loaded once and timed from reset, on the line below its own
+            warm = m["from_reset_fps"]
+            assert warm > 0 and m["from_reset_x_kiss"] == pytest.approx(warm / kiss)
+            below = lines[lines.index(next(ln for ln in lines if ln.startswith(f"  {name}: "))) + 1]
+            assert below == f"    loaded once, timed from reset: {warm:.1f} frames/s ({ratio_text(warm, kiss)})"
+        else:
+            assert "from_reset_fps" not in m
     assert not any(p.name.startswith("cache") for p in data.rglob("*"))      # the timed caches were temporary
 
 

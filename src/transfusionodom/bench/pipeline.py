@@ -12,9 +12,12 @@ on disk, on the same CPU in the same run:
 - with ``compile``, the same Predictor with its network through ``torch.compile``: built and run over the
   recording once untimed (the graph is built on the first pair; ``compile_s`` says how long that pass took),
   then timed from :meth:`~transfusionodom.inference.stream.Predictor.reset` on, as a robot that compiled at
-  start-up runs; the eager Predictor timed the same way (built once, from ``reset``) rides along as
-  ``eager_from_reset_fps``, the like-for-like figure (the plain line includes loading the checkpoint);
+  start-up runs (the like-for-like figures of the other two streaming lines are their ``from_reset_fps``);
 - KISS-ICP (its default threads: every core), reading the same scans.
+
+The two streaming lines above are also timed as a robot runs them after start-up: one Predictor loaded once,
+warmed by one pass, then timed from :meth:`~transfusionodom.inference.stream.Predictor.reset`
+(``from_reset_fps``, printed on a line of its own below the method's).
 
 ``DIR`` is a KITTI raw drive as KITTI ships it (imported first, untimed: ``tfodom import kitti-raw``
 with its scans linked) or a dataset root (the first of ``seqs``, default its first sequence).
@@ -99,7 +102,8 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
                    log: Callable[[str], None] = print, compile: bool = False) -> dict:
     """Frames/s of :data:`METHODS` on one recording (module docstring; the torch.compile line only with
     ``compile``); returns ``{"recording", "model", "frames", "threads", "methods": {name: {"seconds", "fps",
-    "x_kiss"}}}`` (``compile_s`` too on the compiled line; a skipped method ``{"skipped": why}``)."""
+    "x_kiss"}}}`` (``from_reset_fps`` / ``from_reset_x_kiss`` too on the streaming lines, ``compile_s`` on the
+    compiled one; a skipped method ``{"skipped": why}``)."""
     data, runs_each = Path(data), max(1, min(int(repeats), 3))
     with tempfile.TemporaryDirectory(prefix="tfodom-bench-") as tmp:
         work = Path(tmp)
@@ -140,11 +144,17 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         for name in METHODS:
             if name in runs:
                 secs[name] = statistics.median(time_calls(runs[name], runs_each))
-        compile_s = eager_s = None
+        # the streaming lines again, loaded once and warmed, timed from reset (as a robot runs after start-up)
+        persistent = {"streaming Predictor": lambda: Predictor(load_module(checkpoint) if checkpoint else module)}
+        if isinstance(onnx, Path):
+            persistent["streaming Predictor, ONNX Runtime"] = lambda: Predictor.from_onnx(onnx)
+        reset_s = {}
+        for name, make in persistent.items():
+            p = make()
+            stream(p=p)
+            reset_s[name] = statistics.median(time_calls(lambda p=p: stream(p=p), runs_each))
+        compile_s = None
         if compile:   # last, once every eager line is timed: the compiled kernels' threads linger afterwards
-            eager = Predictor(load_module(checkpoint) if checkpoint else module)
-            stream(p=eager)                                                # warm, as the compiled one will be
-            eager_s = statistics.median(time_calls(lambda: stream(p=eager), runs_each))
             compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
             compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
             secs["streaming Predictor, torch.compile"] = statistics.median(
@@ -165,8 +175,11 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         out["methods"][name] = {"seconds": secs[name], "fps": fps, "x_kiss": fps / kiss_fps}
         built = ""
         if name.endswith("torch.compile"):
-            out["methods"][name].update(compile_s=compile_s, eager_from_reset_fps=n / eager_s)
-            built = (f"; timed from reset after its compiling pass ({compile_s:.1f} s, untimed): the eager "
-                     f"Predictor timed the same way {n / eager_s:.1f} frames/s")
+            out["methods"][name]["compile_s"] = compile_s
+            built = f"; loaded once, timed from reset after its compiling pass ({compile_s:.1f} s, untimed)"
         log(f"  {name}: {fps:.1f} frames/s, {secs[name]:.2f} s ({ratio_text(fps, kiss_fps)}){built}")
+        if name in reset_s:
+            warm = n / reset_s[name]
+            out["methods"][name].update(from_reset_fps=warm, from_reset_x_kiss=warm / kiss_fps)
+            log(f"    loaded once, timed from reset: {warm:.1f} frames/s ({ratio_text(warm, kiss_fps)})")
     return out
