@@ -259,6 +259,9 @@ def test_vibration_is_aliased_by_a_10_hz_gyro_but_leaves_the_drive_unchanged():
     p0, p1 = plain.trajectory.position(plain.times), vib.trajectory.position(vib.times)
     assert np.abs(p0 - p1).max() < 1e-6                               # the same drive, own random stream
     assert np.array_equal(plain.imu_times, vib.imu_times)
+    # ... through the same world: built along the same path whatever the trajectory's knot spacing
+    assert np.array_equal(plain.world.prims, vib.world.prims) and plain.world.labels == vib.world.labels
+    assert np.array_equal(plain.world.grid.height, vib.world.grid.height)
 
     def gyro_error(sc):   # trapezoid of the two scan-time samples against the true relative rotation
         w = simulate_imu(sc.trajectory, sc.times, None, np.random.default_rng(0))[:, 4:7]

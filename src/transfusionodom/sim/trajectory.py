@@ -191,7 +191,7 @@ def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_h
         step = 1  # knots every 5 ms: the 15 Hz band is resolved
         euler = euler + body_vibration(vibration_rng, t, v)
     traj = Trajectory(t[::step], np.c_[x, y, z][::step], euler[::step])
-    return traj, np.c_[x, y][::step]
+    return traj, np.c_[x, y][::4]   # the world is built along the same path with or without the vibration
 
 
 def replay_trajectory(poses_velo: np.ndarray, times: np.ndarray, smooth_frames: float = 1.5) -> Trajectory:
