@@ -119,9 +119,12 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
         def kiss():
             kiss_icp((seq.scan(i) for i in range(n)), kiss_options(detect_sensor(root)))
 
+        def loaded():   # the model as a fresh start would have it: loaded again from its checkpoint
+            return load_module(checkpoint) if checkpoint else module
+
         def predict():
             run = Path(tempfile.mkdtemp(dir=work))
-            m = load_module(checkpoint) if checkpoint else module
+            m = loaded()
             predict_dataset(m.cfg, stats, root, [seq_name], run / "pred", model_pair_fn(m), cache=str(run / "cache"),
                             progress=False, calibration=getattr(m, "calibration", None))
             shutil.rmtree(run)
@@ -130,8 +133,7 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
             if p is not None:
                 p.reset()
             else:
-                p = Predictor.from_onnx(onnx) if onnx else (Predictor.from_checkpoint(checkpoint) if checkpoint
-                                                             else Predictor(module))
+                p = Predictor.from_onnx(onnx) if onnx else Predictor(loaded())
             for i in range(n):
                 t_prev = seq.times[i - 1] if i else -np.inf
                 imu = None if seq.imu is None else seq.imu[(seq.imu[:, 0] > t_prev) & (seq.imu[:, 0] <= seq.times[i])]
@@ -145,7 +147,7 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
             if name in runs:
                 secs[name] = statistics.median(time_calls(runs[name], runs_each))
         # the streaming lines again, loaded once and warmed, timed from reset (as a robot runs after start-up)
-        persistent = {"streaming Predictor": lambda: Predictor(load_module(checkpoint) if checkpoint else module)}
+        persistent = {"streaming Predictor": lambda: Predictor(loaded())}
         if isinstance(onnx, Path):
             persistent["streaming Predictor, ONNX Runtime"] = lambda: Predictor.from_onnx(onnx)
         reset_s = {}
@@ -155,7 +157,7 @@ def bench_pipeline(data: str | Path, checkpoint: str = "", seqs: Sequence[str] =
             reset_s[name] = statistics.median(time_calls(lambda p=p: stream(p=p), runs_each))
         compile_s = None
         if compile:   # last, once every eager line is timed: the compiled kernels' threads linger afterwards
-            compiled = Predictor(load_module(checkpoint) if checkpoint else module, compile=True)
+            compiled = Predictor(loaded(), compile=True)
             compile_s = time_calls(lambda: stream(p=compiled), 1)[0]      # builds the graph: untimed
             secs["streaming Predictor, torch.compile"] = statistics.median(
                 time_calls(lambda: stream(p=compiled), runs_each))

@@ -29,16 +29,16 @@ from transfusionodom.demo.plan import LABELS, REAL_PRIOR_ROWS
 from transfusionodom.evaluation.baselines import write_baseline
 from transfusionodom.evaluation.evaluate import evaluate_dirs
 from transfusionodom.evaluation.gt_clock import FITTED, write_retimed
-from transfusionodom.uncertainty.reference_noise import who_errs
 from transfusionodom.evaluation.report import fmt, markdown_table
 from transfusionodom.inference.checkpoint import load_module
 from transfusionodom.experiments.cases import predict_case
+from transfusionodom.inference.outputs import read_sigmas
 from transfusionodom.inference.runner import has_priors
 from transfusionodom.interpret import uncertainty
-from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.formats import read_calib
+from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.kitti_raw import read_raw_drive
-from transfusionodom.inference.outputs import read_sigmas
+from transfusionodom.uncertainty.reference_noise import who_errs
 
 SEQ = "00"
 SHARED_DRIVES = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "kitti-raw"
@@ -136,10 +136,10 @@ def _who_errs(preds: dict, data: Path, gt_dir: Path, failures: list) -> dict | N
     except Exception as exc:
         failures.append(f"three-cornered hat: {exc.__class__.__name__}: {exc}"[:300])
         return None
-    deg = [1.0, 1.0, 1.0] + [math.degrees(1.0)] * 3
-    rows = {name: [float(v * k) for v, k in zip(r, deg)] for name, r in zip((*HAT, "reference"), sd)}
+    units = np.r_[1.0, 1.0, 1.0, np.degrees(np.ones(3))]          # m, and rad -> deg
+    rows = {name: (r * units).tolist() for name, r in zip((*HAT, "reference"), sd)}
     if sigma is not None:
-        rows["fused_sigma"] = [float(v * k) for v, k in zip(np.median(sigma, axis=0), deg)]
+        rows["fused_sigma"] = (np.median(sigma, axis=0) * units).tolist()
     return rows
 
 

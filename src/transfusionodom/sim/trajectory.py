@@ -186,12 +186,12 @@ def town_trajectory(rng: np.random.Generator, duration: float, terrain, sensor_h
     pitch = -np.arctan(slope_f) - 0.004 * a_long + osc[0]
     roll = np.arctan(slope_l) + 0.006 * a_lat + osc[1]
     euler = np.c_[roll, pitch, yaw]
-    step = 4  # knots every 20 ms
+    step = path_step = 4  # knots every 20 ms; the world is built along the path at this spacing, vibration or not
     if vibration_rng is not None:
         step = 1  # knots every 5 ms: the 15 Hz band is resolved
         euler = euler + body_vibration(vibration_rng, t, v)
     traj = Trajectory(t[::step], np.c_[x, y, z][::step], euler[::step])
-    return traj, np.c_[x, y][::4]   # the world is built along the same path with or without the vibration
+    return traj, np.c_[x, y][::path_step]
 
 
 def replay_trajectory(poses_velo: np.ndarray, times: np.ndarray, smooth_frames: float = 1.5) -> Trajectory:
