@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -169,7 +170,15 @@ def test_real_section_on_the_shared_kitti_drive(tmp_path):
     assert sc["methods"]["kiss-icp"]["rpe_trans_rmse"] < 0.6 * entry["methods"]["kiss-icp"]["rpe_trans_rmse"]
     text = real.real_text(json.loads(json.dumps(json_safe(entry))))      # as demo.json stores it (NaN: null)
     assert "re-timed to the scans' clock" in text and text.count("fused RPE rotation <= 1.01") == 2
-    assert "| LiDAR-only: ICP prior alone |" in text and len(real.real_checks(entry)) == 6
+    assert "| LiDAR-only: ICP prior alone |" in text and len(real.real_checks(entry)) == 7
+    # the coverage with the ground truth's own noise added: wider sigmas, never less inside
+    ref = cov["with_reference"]["inside"]
+    assert all(ref[a][k] >= cov["inside"][a][k] for a in ref for k in ("1", "2", "3"))
+    d = np.load(tmp_path / "demo" / "real" / "uncertainty" / "00_uncertainty.npz")
+    sd_ref = np.nan_to_num(np.array(entry["who_errs"]["reference"]) / np.r_[1, 1, 1, np.degrees(np.ones(3))])
+    inside_x = np.mean(np.abs(d["errors"][:, 0]) < np.hypot(d["sigmas"][:, 0], sd_ref[0]))
+    assert ref["x"]["1"] == pytest.approx(inside_x)         # sigma and the reference's sd in quadrature
+    assert text.count("for reading, not an acceptance line") == 2 and "the ground truth's own noise %" in text
     assert all((tmp_path / "demo" / f).is_file() for f in entry["figures"])
     # who carries the error: the ground truth's own x noise is the OXTS clock's, which re-timing removes
     who, who_sc = entry["who_errs"], sc["who_errs"]

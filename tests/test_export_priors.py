@@ -82,3 +82,52 @@ def test_an_export_compared_on_a_10_hz_recording_carries_the_sparse_imu_gains(tm
     other = tmp_path / "onnx100"   # compared on the default (100 Hz) simulated sequence: the recorded gains
     assert main(["export", "--checkpoint", str(ckpt), "--out", str(other), "--pairs", "4", "--batch-size", "2"]) == 0
     assert json.loads((other / "export.json").read_text())["imu_gains"].startswith("as recorded")
+
+
+def test_a_calibrated_model_exports_its_calibration_and_icp_outputs_and_streams_as_the_checkpoint(tmp_path):
+    """The graph outputs the ICP prior's estimate and sigmas and carries the calibration (the gyro-bias estimate
+    included), so ONNX Runtime gives the checkpoint's calibrated sigmas and bias-corrected poses, batch and
+    streaming."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_export import predict_both_ways
+
+    from transfusionodom.inference.calibrate import calibrate_module
+    from transfusionodom.inference.checkpoint import load_module
+    from transfusionodom.inference.onnx import OnnxModel
+    from transfusionodom.inference.predict import Predictor, read_sigmas, sequence_pairs
+    from transfusionodom.io.sources import open_sequence
+    from transfusionodom.sim import simulate
+
+    root = tmp_path / "sim"
+    simulate(root, seqs=("00",), frames=12, seed=3, columns=128, workers=1)
+    torch.manual_seed(0)
+    module = OdometryModule(load_config("tiny.yaml", ["model.lidar_prior=point_to_plane", "model.imu_prior=gyro"])).eval()
+    cal = calibrate_module(module, sequence_pairs(module.cfg, {}, root, ["00"], None, 1, False, False)["00"], ["00"])
+    cal.rotation_bias.warmup = 2                     # the estimate acts within this short sequence
+    assert cal.rotation_bias.active and cal.needs_icp
+    ckpt, out = tmp_path / "model.ckpt", tmp_path / "onnx"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "calibration": cal.to_dict()}, ckpt)
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out), "--data", str(root), "--seq", "00",
+                 "--pairs", "6", "--batch-size", "3"]) == 0
+    info = json.loads((out / "export.json").read_text())
+    assert info["within_tolerance"] and set(info["max_abs_diff"]) >= {"lidar_prior", "lidar_prior_sigma"}
+    assert info["calibration"] == "the checkpoint's, in the metadata"
+    onnx = OnnxModel(out / "model.onnx")
+    assert onnx.has_icp and onnx.calibration.to_dict() == cal.to_dict()
+    a, b = predict_both_ways(root, ckpt, out / "model.onnx", tmp_path)
+    pa, pb = read_poses(a / "00.txt")[0], read_poses(b / "00.txt")[0]
+    assert np.abs(pa - pb).max() < 1e-4
+    sa, sb = read_sigmas(a / "00_sigma.txt"), read_sigmas(b / "00_sigma.txt")
+    assert np.allclose(sa, sb, rtol=1e-4)
+    seq = open_sequence("kitti", root, "00")
+    ort, pt = Predictor(onnx), Predictor(load_module(ckpt), precision="fp32")
+    for i in range(len(seq)):
+        imu = seq.imu[(seq.imu[:, 0] > (seq.times[i - 1] if i else -np.inf)) & (seq.imu[:, 0] <= seq.times[i])]
+        r_ort, r_pt = ort.step(seq.scan(i), imu, seq.times[i]), pt.step(seq.scan(i), imu, seq.times[i])
+        if i:
+            assert np.abs(r_ort.pose - r_pt.pose).max() < 1e-4
+            assert np.allclose(r_ort.sigma, r_pt.sigma, rtol=1e-4)
+            assert not np.allclose(r_ort.sigma, r_ort.sigma_raw, rtol=1e-3)   # calibrated, not raw
+    assert ort._bias.count == pt._bias.count == len(seq) - 1
+    assert np.abs(ort._bias.sum - pt._bias.sum).max() < 1e-5 and np.abs(ort._bias.sum).max() > 0

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from transfusionodom.uncertainty.reference_noise import hat_sd, hat_variances, who_errs
+from transfusionodom.uncertainty.poses import pair_errors
+from transfusionodom.uncertainty.reference_noise import hat_sd, hat_variances, who_errs, with_reference
 from transfusionodom.geometry import cam_from_velo, chain, euler_to_matrix
 from transfusionodom.io.formats import write_poses
 
@@ -53,6 +54,23 @@ def test_an_unresolved_axis_is_nan_and_mismatched_inputs_are_refused():
     T = _poses(np.zeros((5, 6)))
     with pytest.raises(ValueError, match="same pairs"):
         hat_variances(T, T, T[:4])
+
+
+def test_honest_sigmas_cover_errors_against_a_noisy_reference_once_the_hats_reference_noise_is_added():
+    rng = np.random.default_rng(5)
+    own = np.array([0.004, 0.002, 0.001, 1e-4, 1e-4, 2e-4])       # the estimate's own error sd: its sigmas
+    ref = np.array([0.02, 0.004, 0.006, 8e-4, 8e-4, 1e-4])        # the reference's, several times larger
+    est, other, truth_ref = _three(rng, 4000, np.stack([own, 2 * own, ref]))
+    err = pair_errors(est, truth_ref)                             # what an evaluation against the reference sees
+    sig = np.tile(own, (len(err), 1))
+    alone = (np.abs(err) < sig).mean(0)
+    assert alone[:5].max() < 0.5 and alone[[0, 3, 4]].max() < 0.25    # the sigmas alone cannot cover it
+    sd_ref = hat_sd(hat_variances(est, other, truth_ref))[2]
+    inside = (np.abs(err) < with_reference(sig, sd_ref)).mean(0)
+    np.testing.assert_allclose(inside, 0.683, atol=0.04)
+    with pytest.raises(ValueError, match="reference_sd"):
+        with_reference(sig, -ref)
+    assert np.array_equal(with_reference(sig, np.full(6, np.nan)), sig)   # unresolved axes add nothing
 
 
 def test_who_errs_reads_kitti_pose_files_in_the_cam0_frame(tmp_path):

@@ -38,7 +38,7 @@ from transfusionodom.interpret import uncertainty
 from transfusionodom.io.formats import read_calib
 from transfusionodom.io.importers.kitti_raw import import_kitti_raw
 from transfusionodom.io.kitti_raw import read_raw_drive
-from transfusionodom.uncertainty.reference_noise import who_errs
+from transfusionodom.uncertainty.reference_noise import who_errs, with_reference
 
 SEQ = "00"
 SHARED_DRIVES = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "kitti-raw"
@@ -114,14 +114,33 @@ def run_real(drive: Path, out: Path, checkpoints: dict[str, Path], log=print) ->
                         if p.is_file()]
     entry["coverage"] = _coverage(preds, data / "poses", root / "uncertainty", entry["failures"])
     entry["who_errs"] = _who_errs(preds, data, data / "poses", entry["failures"])
+    _add_reference_coverage(entry["coverage"], entry["who_errs"], root / "uncertainty")
     clock = write_retimed(data, SEQ, data / "poses_scan_clock")
     if clock is not None:   # the same predictions against the devkit poses re-timed to the scans' clock
         res = evaluate_dirs(data / "poses_scan_clock", preds, [SEQ], root / "eval_scan_clock", plots=False)
-        entry["scan_clock"] = {**clock, "methods": _methods(res),
-                               "coverage": _coverage(preds, data / "poses_scan_clock",
-                                                     root / "uncertainty_scan_clock", entry["failures"]),
-                               "who_errs": _who_errs(preds, data, data / "poses_scan_clock", entry["failures"])}
+        entry["scan_clock"] = sc = {**clock, "methods": _methods(res),
+                                    "coverage": _coverage(preds, data / "poses_scan_clock",
+                                                          root / "uncertainty_scan_clock", entry["failures"]),
+                                    "who_errs": _who_errs(preds, data, data / "poses_scan_clock", entry["failures"])}
+        _add_reference_coverage(sc["coverage"], sc["who_errs"], root / "uncertainty_scan_clock")
     return entry
+
+
+UNITS = np.r_[1.0, 1.0, 1.0, np.degrees(np.ones(3))]
+"""m, and rad -> deg: the hat's table is in m and degrees."""
+
+
+def _add_reference_coverage(cov: dict | None, who: dict | None, unc_dir: Path) -> None:
+    """``cov["with_reference"]``: the fused model's calibrated coverage once the ground truth's own per-pair
+    noise (the hat's ``reference`` row, from the ICP alone and KISS-ICP: not from the fused model) is added
+    to its sigmas in quadrature (:func:`~transfusionodom.uncertainty.reference_noise.with_reference`); for
+    reading beside the acceptance line, which takes the sigmas alone."""
+    if not cov or not who or "reference" not in who:
+        return
+    d = np.load(unc_dir / f"{SEQ}_uncertainty.npz")
+    ref = np.array([np.nan if v is None else v for v in who["reference"]], dtype=np.float64) / UNITS
+    cal = uncertainty.calibration(d["errors"], with_reference(d["sigmas"], ref))
+    cov["with_reference"] = {"inside": cal["inside"], "nll": cal["nll"]["all"]}
 
 
 def _who_errs(preds: dict, data: Path, gt_dir: Path, failures: list) -> dict | None:
@@ -136,10 +155,9 @@ def _who_errs(preds: dict, data: Path, gt_dir: Path, failures: list) -> dict | N
     except Exception as exc:
         failures.append(f"three-cornered hat: {exc.__class__.__name__}: {exc}"[:300])
         return None
-    units = np.r_[1.0, 1.0, 1.0, np.degrees(np.ones(3))]          # m, and rad -> deg
-    rows = {name: (r * units).tolist() for name, r in zip((*HAT, "reference"), sd)}
+    rows = {name: (r * UNITS).tolist() for name, r in zip((*HAT, "reference"), sd)}
     if sigma is not None:
-        rows["fused_sigma"] = (np.median(sigma, axis=0) * units).tolist()
+        rows["fused_sigma"] = (np.median(sigma, axis=0) * UNITS).tolist()
     return rows
 
 
@@ -181,8 +199,11 @@ def coverage_table(cov: dict) -> str:
         ok = isinstance(inside, dict) and isinstance(inside.get(a), dict)
         return " / ".join(f"{100 * inside[a][k]:.0f}" for k in ("1", "2", "3")) if ok else "-"
 
-    rows = [[a, cell(cov.get("raw_inside"), a), cell(cov["inside"], a)] for a in (*AXES, "all")]
-    return markdown_table(["axis", "raw inside 1/2/3 σ %", "calibrated inside 1/2/3 σ %"], rows)
+    ref = (cov.get("with_reference") or {}).get("inside")
+    rows = [[a, cell(cov.get("raw_inside"), a), cell(cov["inside"], a), *([cell(ref, a)] if ref else [])]
+            for a in (*AXES, "all")]
+    return markdown_table(["axis", "raw inside 1/2/3 σ %", "calibrated inside 1/2/3 σ %",
+                           *(["calibrated + the ground truth's own noise %"] if ref else [])], rows)
 
 
 def real_checks(real: dict) -> list[str]:
@@ -216,6 +237,11 @@ def real_checks(real: dict) -> list[str]:
     lines.append(f"- calibrated coverage of the fused model's pairs (all axes, {cov['n']} pairs) at 1 σ in "
                  f"{100 * lo:.0f}-{100 * hi:.0f} %: {100 * c1:.1f} % — {word(lo <= c1 <= hi)}")
     lines.append(f"- ... at 2 σ >= {100 * COVERAGE_2SIGMA:.0f} %: {100 * c2:.1f} % — {word(c2 >= COVERAGE_2SIGMA)}")
+    ref = (cov.get("with_reference") or {}).get("inside")
+    if ref:
+        lines.append(f"- for reading, not an acceptance line: the same sigmas with the ground truth's own per-pair "
+                     f"noise (the three-cornered hat's, from the ICP alone and KISS-ICP) added: {100 * ref['all']['1']:.1f} % "
+                     f"at 1 σ, {100 * ref['all']['2']:.1f} % at 2 σ")
     return lines
 
 

@@ -5,9 +5,10 @@
 - ``OUT/model.onnx``: the network in float32 (opset 17, legacy TorchScript exporter), one input
   per modality of the checkpoint (``vertex`` (N,6,H,W), ``normal`` (N,6,H,W), ``imu``
   (N,C,Hi,Wi), ...; N = pairs, the dynamic axis) and three outputs ``translation`` (N,3),
-  ``rotation`` (N,3|4), ``log_var`` (N,6) (raw, before bounding). The checkpoint's config and IMU
-  normalisation statistics travel in the model's metadata (:class:`~transfusionodom.inference.onnx.OnnxModel`
-  reads them).
+  ``rotation`` (N,3|4), ``log_var`` (N,6) (raw, before bounding), plus ``lidar_prior`` (N,6) and
+  ``lidar_prior_sigma`` (N,6) for a model with the ICP prior. The checkpoint's config, IMU
+  normalisation statistics and sigma calibration travel in the model's metadata
+  (:class:`~transfusionodom.inference.onnx.OnnxModel` reads them).
 - ``OUT/export.json``: the largest absolute difference between ONNX Runtime and PyTorch on each
   output, over real pairs (the first ``n_pairs`` of a sequence: the caller's ``data`` / ``seq``, or
   what its ``sample_data`` gives; ``tfodom export`` without ``--data`` simulates a short sequence), and
@@ -34,7 +35,8 @@ from transfusionodom.data.windows import collate_windows
 from transfusionodom.errors import UserError
 from transfusionodom.fsutil import atomic_path, write_text
 from transfusionodom.inference.checkpoint import load_module
-from transfusionodom.inference.onnx import META_CONFIG, META_STATS, OUTPUTS, OnnxModel, require_onnx
+from transfusionodom.inference.onnx import (ICP_OUTPUTS, META_CALIBRATION, META_CONFIG, META_STATS, OUTPUTS, OnnxModel,
+                                            require_onnx)
 from transfusionodom.inference.runner import sequence_pairs
 from transfusionodom.inference.imu_rate import dataset_imu_rate, set_imu_regime
 from transfusionodom.model.info import model_info
@@ -48,16 +50,21 @@ OPSET = 17
 SampleData = Callable[[object], ContextManager[tuple[Path, str, str]]]
 
 
-class _PoseOutputs(torch.nn.Module):
-    """The network with positional inputs (ONNX has no dict inputs) and the three pose outputs."""
+def graph_outputs(module) -> tuple[str, ...]:
+    """The outputs ``module``'s graph gets: the pose outputs, and the ICP prior's where the model has it."""
+    return OUTPUTS + (ICP_OUTPUTS if getattr(module.model, "lidar_prior", "none") != "none" else ())
 
-    def __init__(self, net: torch.nn.Module, names: list[str]):
+
+class _PoseOutputs(torch.nn.Module):
+    """The network with positional inputs (ONNX has no dict inputs) and the outputs ``outputs``."""
+
+    def __init__(self, net: torch.nn.Module, names: list[str], outputs: tuple[str, ...]):
         super().__init__()
-        self.net, self.names = net, list(names)
+        self.net, self.names, self.outputs = net, list(names), tuple(outputs)
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
         out = self.net(dict(zip(self.names, inputs)))
-        return tuple(out[k] for k in OUTPUTS)
+        return tuple(out[k] for k in self.outputs)
 
 
 def _pool_matrix(n_in: int, n_out: int) -> torch.Tensor:
@@ -95,21 +102,26 @@ def _exportable_pooling() -> Iterator[None]:
 
 def onnx_bytes(module, example: dict[str, torch.Tensor]) -> bytes:
     """Trace ``module.model`` (an OdometryModule's network, eval mode, float32) on ``example``
-    ({modality: (N, C, H, W)}, N >= 2) -> the bytes of model.onnx, config and stats in its metadata."""
+    ({modality: (N, C, H, W)}, N >= 2) -> the bytes of model.onnx, config, stats and calibration in its
+    metadata."""
     import warnings
 
     onnx, _ = require_onnx()
     names = [m for m in module.cfg.data.modalities if m in example]
-    wrapper = _PoseOutputs(module.model.eval(), names).eval()
-    axes = {k: {0: "pairs"} for k in (*names, *OUTPUTS)}
+    outputs = graph_outputs(module)
+    wrapper = _PoseOutputs(module.model.eval(), names, outputs).eval()
+    axes = {k: {0: "pairs"} for k in (*names, *outputs)}
     buf = io.BytesIO()
     with torch.no_grad(), _exportable_pooling(), warnings.catch_warnings():
         warnings.simplefilter("ignore")   # tracer warnings about sizes turned into constants (intended)
         torch.onnx.export(wrapper, tuple(example[k] for k in names), buf, input_names=names,
-                          output_names=list(OUTPUTS), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
+                          output_names=list(outputs), dynamic_axes=axes, opset_version=OPSET, dynamo=False)
     model = onnx.load_from_string(buf.getvalue())
     meta = {META_CONFIG: json.dumps(config_mod.to_dict(module.cfg)),
             META_STATS: json.dumps(module.hparams.get("norm_stats") or {})}
+    cal = getattr(module, "calibration", None)
+    if cal is not None and not cal.is_identity:
+        meta[META_CALIBRATION] = json.dumps(cal.to_dict())
     onnx.helper.set_model_props(model, meta)
     return model.SerializeToString()
 
@@ -120,7 +132,7 @@ def compare(module, onnx_model: OnnxModel, batches: list[dict[str, torch.Tensor]
     Returns ``max_abs_diff`` per output, ``pairs`` and ``pairs_per_s`` of both (first batch
     excluded from the timing as warm-up when there are several).
     """
-    diffs = {k: 0.0 for k in OUTPUTS}
+    diffs = {k: 0.0 for k in onnx_model.outputs}
     seconds = {"pytorch": 0.0, "onnxruntime": 0.0}
     timed = 0
     for i, x in enumerate(batches):
@@ -130,7 +142,7 @@ def compare(module, onnx_model: OnnxModel, batches: list[dict[str, torch.Tensor]
         t1 = time.perf_counter()
         got = onnx_model(x)
         t2 = time.perf_counter()
-        for k in OUTPUTS:
+        for k in onnx_model.outputs:
             diffs[k] = max(diffs[k], float((got[k] - ref[k].float()).abs().max()))
         if i > 0 or len(batches) == 1:
             seconds["pytorch"] += t1 - t0
@@ -202,7 +214,9 @@ def export(checkpoint: str | Path, out: str | Path, data: str | None = None, seq
     result = {"onnx": "model.onnx", "checkpoint": str(checkpoint), "opset": OPSET, "compared_on": described,
               "inputs": {k: ["pairs", *v.shape[1:]] for k, v in example.items()},
               "outputs": {"translation": ["pairs", 3], "rotation": ["pairs", int(module.cfg.model.rotation_dim)],
-                          "log_var": ["pairs", 6]},
+                          "log_var": ["pairs", 6], **{k: ["pairs", 6] for k in graph_outputs(module)[len(OUTPUTS):]}},
+              "calibration": "none" if getattr(module, "calibration", None) is None or module.calibration.is_identity
+              else "the checkpoint's, in the metadata",
               "batch_size": batch_size, "threads": torch.get_num_threads(), "tolerance": TOLERANCE}
     if bool(float(getattr(module.model.head, "sparse_fitted", 0.0))):
         result["imu_gains"] = (f"sparse-IMU (the compared data's IMU runs at {hz:.3g} Hz)" if sparse else

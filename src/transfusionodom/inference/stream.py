@@ -88,7 +88,7 @@ class Predictor:
         self.imu_history = int(imu_history)
         self._fn = module.pair_fn() if onnx else model_pair_fn(self.module, device, precision, compile=compile,
                                                                priors_only=self.priors_only)
-        self.calibration = getattr(module, "calibration", None) or IDENTITY   # ONNX models: uncalibrated
+        self.calibration = getattr(module, "calibration", None) or IDENTITY   # an ONNX model carries its own
         self.reset()
 
     @classmethod

@@ -18,7 +18,10 @@ Contract and limits:
   others' (a short drive, 20 pairs, resolves an axis to tens of per cent); :func:`hat_sd` turns them into
   standard deviations with NaN there;
 - an error that two of the three share (two LiDAR odometries on the same distorted scans; a gyro and the
-  GPS/INS that holds the same gyro) cancels in their difference and is assigned to the third.
+  GPS/INS that holds the same gyro) cancels in their difference and is assigned to the third;
+- :func:`with_reference` adds a reference's per-pair sd to an estimate's sigmas in quadrature: what the
+  errors *measured against that reference* should follow if the sigmas are right for the estimate itself
+  (its own error and the reference's independent). Unresolved (NaN) axes add nothing.
 """
 
 from __future__ import annotations
@@ -53,3 +56,12 @@ def who_errs(gt_file: Path, pred_a: Path, pred_b: Path, Tr: np.ndarray) -> np.nd
     pred_a, pred_b, ground truth (:func:`hat_sd`)."""
     rel = [relative_poses(velo_from_cam(read_poses(p)[0], Tr)) for p in (pred_a, pred_b, gt_file)]
     return hat_sd(hat_variances(*rel))
+
+
+def with_reference(sigmas: np.ndarray, reference_sd: np.ndarray) -> np.ndarray:
+    """(N, 6) sigmas of an estimate and the (6,) per-pair sd of the reference it is scored against ->
+    the (N, 6) sd of the measured errors, ``sqrt(sigma^2 + sd^2)`` (NaN sd: 0, an axis the hat left unresolved)."""
+    ref = np.nan_to_num(np.asarray(reference_sd, dtype=np.float64), nan=0.0)
+    if ref.shape != (6,) or np.any(ref < 0):
+        raise ValueError(f"reference_sd must be 6 numbers >= 0 or NaN, got {reference_sd!r}")
+    return np.sqrt(np.asarray(sigmas, dtype=np.float64) ** 2 + ref ** 2)
