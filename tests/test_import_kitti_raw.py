@@ -217,8 +217,8 @@ def test_the_icp_prior_follows_the_real_drive(real_drive, tmp_path):
     """The LiDAR prior's projective ICP (model.lidar_prior) on the real HDL-64 scans at the small
     config's 32 x 256 images, against the OXTS ground truth: 21 pairs, up to 0.96 m a pair. Measured:
     forward error RMS 0.051 m a pair (KISS-ICP on the full clouds: 0.059 m RMSE a frame; zero motion
-    0.81 m), lateral 0.008 m, rotations 0.3-0.9 mrad (8 iterations down to 0.05 m; with 6 down to
-    0.3 m: 0.053 m, 0.006 m, 0.5-1.0 mrad)."""
+    0.81 m), lateral 0.008 m, rotations 0.3-0.9 mrad (9 step-aware iterations down to 0.05 m; the
+    earlier fixed halving over 8 iterations gave the same to 0.001 m and 0.01 mrad)."""
     from torch.utils.data import DataLoader
 
     from transfusionodom.uncertainty.bias import small_angle

@@ -472,21 +472,31 @@ def test_projective_icp_recovers_a_known_motion_in_a_room_and_zero_for_a_still_p
 
 
 def test_projective_icp_follows_a_fast_pair_whose_step_exceeds_a_small_first_threshold(monkeypatch):
-    """A 2.5 m pair (25 m/s at 10 Hz, KITTI's highway): the walls facing the direction of travel are
-    off by the whole step at zero motion, so the first iteration's threshold must admit them; with
-    the first version's 1.0 m the ICP stalls short of the motion."""
+    """2.5 and 4.5 m pairs (25 and 45 m/s at 10 Hz): the walls facing the direction of travel are off
+    by the whole step at zero motion. The default thresholds follow both. With a first threshold of
+    1.0 m the step-aware threshold (never below STEP_FACTOR x the last translation step) still follows
+    the 2.5 m pair; a fixed halving schedule from 1.0 m (STEP_FACTOR 0) stalls short of it."""
     from transfusionodom import geometry
     from transfusionodom.model.priors import icp as lidar_prior
 
     theta = torch.tensor([0.001, 0.002, -0.01], dtype=torch.float64)
-    t = torch.tensor([2.5, -0.1, 0.02], dtype=torch.float64)
     v0, n0 = _room_scan(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64))
-    v1, n1 = _room_scan(geometry.so3_exp(theta), t)
-    pair_v, pair_n = torch.cat([v0, v1])[None], torch.cat([n0, n1])[None]
-    est = lidar_prior.projective_icp(pair_v, pair_n, 3.0, -25.0)
-    torch.testing.assert_close(est[0, :3], t.float(), atol=0.03, rtol=0)
-    torch.testing.assert_close(est[0, 3:], theta.float(), atol=1e-3, rtol=0)
+
+    def pair(forward):
+        t = torch.tensor([forward, -0.1, 0.02], dtype=torch.float64)
+        v1, n1 = _room_scan(geometry.so3_exp(theta), t)
+        return torch.cat([v0, v1])[None], torch.cat([n0, n1])[None], t
+
+    for forward in (2.5, 4.5):
+        pair_v, pair_n, t = pair(forward)
+        est = lidar_prior.projective_icp(pair_v, pair_n, 3.0, -25.0)
+        torch.testing.assert_close(est[0, :3], t.float(), atol=0.03, rtol=0)
+        torch.testing.assert_close(est[0, 3:], theta.float(), atol=1e-3, rtol=0)
+    pair_v, pair_n, t = pair(2.5)
     monkeypatch.setattr(lidar_prior, "MAX_RESIDUAL_M", (1.0, 0.5, 0.3))
+    followed = lidar_prior.projective_icp(pair_v, pair_n, 3.0, -25.0)
+    torch.testing.assert_close(followed[0, :3], t.float(), atol=0.03, rtol=0)
+    monkeypatch.setattr(lidar_prior, "STEP_FACTOR", 0.0)
     stalled = lidar_prior.projective_icp(pair_v, pair_n, 3.0, -25.0)
     assert abs(float(stalled[0, 0]) - 2.5) > 0.3
 

@@ -384,7 +384,7 @@ def test_compiled_streaming_predictor_gives_the_eager_poses_and_keeps_its_graph_
     for p in (eager, compiled, compiled):                          # the compiled one twice: reset keeps its graph
         p.reset()
         runs.append([p.step(seq.scan(i), None, seq.times[i]) for i in range(n)])
-    for other in runs[1:]:
-        assert np.abs(np.stack([r.pose for r in other]) - np.stack([r.pose for r in runs[0]])).max() < 1e-6
+    for other in runs[1:]:   # float32 kernels fused differently: a few 1e-6 m over 3 pairs
+        assert np.abs(np.stack([r.pose for r in other]) - np.stack([r.pose for r in runs[0]])).max() < 1e-5
         assert np.allclose(np.stack([r.sigma for r in other[1:]]), np.stack([r.sigma for r in runs[0][1:]]), rtol=1e-5)
     assert np.abs(runs[0][-1].pose[:3, 3]).max() > 1e-3          # it moved: the comparison is not of identities

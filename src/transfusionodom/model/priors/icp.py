@@ -8,16 +8,20 @@ Why: the stacked-pair network of the small configs does not learn LiDAR odometry
 measurements behind the iterations and thresholds are in docs/notes/2026-12-16-lidar-motion-and-icp-prior.md.
 
 The first iteration starts from zero motion, so its residual threshold must exceed the largest
-motion of a pair (a plane facing the direction of travel is off by the whole step): 3.0 m covers
-30 m/s at 10 Hz; the thresholds then halve down to 0.05 m (2.5 times the simulated range noise),
-over :data:`ITERATIONS` iterations so that the rotation converges.
+motion of a pair (a plane facing the direction of travel is off by the whole step): 4.0 m covers
+40 m/s at 10 Hz. The thresholds then halve down to 0.05 m (2.5 times the simulated range noise) over
+:data:`ITERATIONS` iterations, but never below :data:`STEP_FACTOR` times the previous iteration's
+translation step: while the estimate still moves by decimetres, the planes that constrain the
+direction of travel are still off by about that much, and a threshold that shrank below it would drop
+them and leave the forward motion short (on development worlds at 1.1-1.4 m a pair, a fixed halving
+from 3.0 m left such pairs 0.2-0.8 m short; at 2-4 m a pair it failed on a third of them).
 
 One iteration, for frame i's maps (a, n_a) and frame i+1's points p under the current estimate
 (R, t): each q = R p + t is projected into frame i's image with the pre-processing's spherical
 projection (H and W from the maps, ``fov_up`` / ``fov_down``), the pixel's point a and normal n
 are its association, and the residual r = n . (a - q) is linear in a small motion (dt, dtheta):
 r ~ n . dt + (q x n) . dtheta. The damped Gauss-Newton step over the pixels with |r| below the
-iteration's threshold (:data:`MAX_RESIDUAL_M`) updates R <- exp(dtheta) R, t <- exp(dtheta) t + dt.
+iteration's threshold updates R <- exp(dtheta) R, t <- exp(dtheta) t + dt.
 Everything is elementwise torch (gathers, a Cholesky solve written out), so it runs in float32
 under any autocast, needs no gradient, and exports to ONNX.
 """
@@ -29,8 +33,9 @@ import math
 import torch
 
 LIDAR_PRIORS = ("none", "point_to_plane")
-ITERATIONS = 8
-MAX_RESIDUAL_M = (3.0, 1.5, 0.75, 0.4, 0.2, 0.1, 0.05)   # per iteration; the last value repeats
+ITERATIONS = 9
+MAX_RESIDUAL_M = (4.0, 2.0, 1.0, 0.5, 0.2, 0.1, 0.05)    # per iteration; the last value repeats
+STEP_FACTOR = 3.0                       # threshold >= this x the previous translation step (m)
 MOMENT_SCALE_M = 10.0                   # q x n is in metres: scaled to ~ n for the solve
 DAMPING = 1e-3                          # times the identity, on the mean normal matrix
 POINT_STRIDE = 2                        # frame i+1 points used: every 2nd column
@@ -145,6 +150,8 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
         n_k = [torch.gather(x, 1, idx) for x in na]
         r = n_k[0] * (a_k[0] - q[0]) + n_k[1] * (a_k[1] - q[1]) + n_k[2] * (a_k[2] - q[2])   # (N, HW)
         limit = MAX_RESIDUAL_M[min(k, len(MAX_RESIDUAL_M) - 1)]
+        if k > 0:
+            limit = torch.clamp(STEP_FACTOR * step, min=limit)                # (N, 1)
         w = (seen_p & (r.abs() <= limit)).to(r.dtype) * torch.gather(seen_a, 1, idx)
         moment = [(q[1] * n_k[2] - q[2] * n_k[1]), (q[2] * n_k[0] - q[0] * n_k[2]), (q[0] * n_k[1] - q[1] * n_k[0])]
         J = torch.stack([*n_k, *(m / MOMENT_SCALE_M for m in moment)], dim=1)   # (N, 6, HW)
@@ -156,6 +163,7 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
         Rd = _small_rotation(d[:, 3:] / MOMENT_SCALE_M)
         R = Rd @ R
         t = (Rd @ t[:, :, None])[..., 0] + d[:, :3]
+        step = torch.sqrt((d[:, :3] * d[:, :3]).sum(1, keepdim=True))
     theta = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=1)
     if iterations < 1:
         return torch.cat([t, theta], dim=1), vertex.new_ones(N, 6)
