@@ -243,26 +243,6 @@ def test_config_key_added_after_checkpoint_is_accepted_at_its_default():
         check_same_config(old, to_dict(tiny_cfg("model.heads=2")), "x")
 
 
-def test_adamw_is_fused_outside_mixed_precision_and_steps_as_the_loop_does():
-    cfg = tiny_cfg()
-    torch.manual_seed(0)
-    a = OdometryModule(cfg, None)
-    b = OdometryModule(cfg, None)
-    b.load_state_dict(a.state_dict())
-    fused, loop = a.optimizer(), b.optimizer(mixed_precision=True)   # mixed: Lightning clips, so no fused kernel
-    assert fused.defaults["fused"] is True and not loop.defaults["fused"]
-    start = [p.detach().clone() for p in a.model.parameters()]
-    for step in range(3):
-        for pa, pb in zip(a.model.parameters(), b.model.parameters()):
-            g = torch.randn_like(pa, generator=torch.Generator().manual_seed(step))
-            pa.grad, pb.grad = g.clone(), g.clone()
-        fused.step()
-        loop.step()
-    diff = max((pa - pb).abs().max().item() for pa, pb in zip(a.model.parameters(), b.model.parameters()))
-    moved = max((pa - p0).abs().max().item() for pa, p0 in zip(a.model.parameters(), start))
-    assert diff < 1e-6 and moved > 1e-4
-
-
 def test_lr_schedule_warms_up_decays_and_stays_constant_without_a_step_bound():
     from transfusionodom.training.module import lr_factor
 

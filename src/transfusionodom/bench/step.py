@@ -79,7 +79,7 @@ def bench_step(config: str = DEFAULT_CONFIG, steps: int = 8, warmup: int = 2, fr
         torch.manual_seed(0)
         module = OdometryModule(cfg, stats).train()
         module.on_fit_start()                          # trainer.channels_last, as in training
-        net, opt = module.model, module.optimizer("mixed" in str(precision))   # no schedule: it only sets the rate
+        net, opt = module.model, module.optimizer()   # without the schedule: it only sets the rate
         loader = data.train_dataloader()
         it = iter(loader)
 

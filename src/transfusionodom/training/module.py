@@ -158,13 +158,8 @@ class OdometryModule(L.LightningModule):
 
     # ---- optimiser and schedule
 
-    def optimizer(self, mixed_precision: bool = False) -> torch.optim.Optimizer:
-        """AdamW over the network (``optim.weight_decay``) and the loss's learned weights (none), at ``optim.lr``.
-
-        PyTorch's fused AdamW (one kernel over all parameters: 5-6 ms a step for the demo's model on a 2-core
-        AMD EPYC against 18-31 ms for the per-parameter loop, the same parameters to 3e-8 after 5 steps) where
-        the parameters are on a CPU or CUDA device and training is not ``*-mixed``: Lightning refuses gradient
-        clipping (``optim.grad_clip``) with a fused optimiser under mixed precision."""
+    def optimizer(self) -> torch.optim.Optimizer:
+        """AdamW over the network (``optim.weight_decay``) and the loss's learned weights (none), at ``optim.lr``."""
         o = self.cfg.optim
         if o.optimizer != "adamw":
             raise UserError(f"optim.optimizer={o.optimizer!r}: only 'adamw' is implemented", "config")
@@ -172,13 +167,11 @@ class OdometryModule(L.LightningModule):
         loss_params = list(self.criterion.parameters())
         if loss_params:  # learned s_x, s_q: no weight decay (it would pull them to sigma = 1)
             groups.append({"params": loss_params, "weight_decay": 0.0})
-        devices = {p.device.type for g in groups for p in g["params"]}
-        fused = not mixed_precision and devices <= {"cpu", "cuda"}
-        return torch.optim.AdamW(groups, lr=o.lr, fused=fused or None)
+        return torch.optim.AdamW(groups, lr=o.lr)
 
     def configure_optimizers(self):
         o = self.cfg.optim
-        opt = self.optimizer(mixed_precision="mixed" in str(self.trainer.precision))
+        opt = self.optimizer()
         if o.scheduler == "none":
             return opt
         total = self._total_steps()
