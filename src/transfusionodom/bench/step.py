@@ -17,7 +17,7 @@ temporary cache, with the config's own data module, batch size, optimiser and tr
 
 Medians over ``steps`` steps after ``warmup``; with ``trainer.reuse_icp`` also the step of the later epochs
 (``later_epochs``: the ICP handed over instead of computed). The step's FLOPs (3x the forward's of ``model-info``,
-priors not counted) over its time give GFLOP/s and % of the fp32 (or bf16, where training runs bf16)
+whose forward includes the ICP prior's) over its time give GFLOP/s and % of the fp32 (or bf16, where training runs bf16)
 matrix product timed in the same run. Beside it, the step's measured roofline (:mod:`transfusionodom.bench.roofline`:
 every ATen operation of one step timed at max(FLOPs / matmul figure, bytes / memory bandwidth), both measured in
 this run), per phase and in all, and the step's time as a percentage of it.

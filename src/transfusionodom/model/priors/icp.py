@@ -142,6 +142,7 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
     seen_p = nonzero(p) & nonzero(npn)
     R = torch.eye(3, dtype=vertex.dtype, device=vertex.device).expand(N, 3, 3)
     t = vertex.new_zeros(N, 3)
+    step = vertex.new_zeros(N, 1)                                            # the last translation step (m)
     eye6 = torch.eye(6, dtype=vertex.dtype, device=vertex.device)
     for k in range(iterations):
         q = [R[:, i, 0:1] * p[0] + R[:, i, 1:2] * p[1] + R[:, i, 2:3] * p[2] + t[:, i:i + 1] for i in range(3)]
@@ -149,9 +150,7 @@ def _icp(vertex: torch.Tensor, normal: torch.Tensor, fov_up: float, fov_down: fl
         a_k = [torch.gather(x, 1, idx) for x in a]
         n_k = [torch.gather(x, 1, idx) for x in na]
         r = n_k[0] * (a_k[0] - q[0]) + n_k[1] * (a_k[1] - q[1]) + n_k[2] * (a_k[2] - q[2])   # (N, HW)
-        limit = MAX_RESIDUAL_M[min(k, len(MAX_RESIDUAL_M) - 1)]
-        if k > 0:
-            limit = torch.clamp(STEP_FACTOR * step, min=limit)                # (N, 1)
+        limit = torch.clamp(STEP_FACTOR * step, min=MAX_RESIDUAL_M[min(k, len(MAX_RESIDUAL_M) - 1)])   # (N, 1)
         w = (seen_p & (r.abs() <= limit)).to(r.dtype) * torch.gather(seen_a, 1, idx)
         moment = [(q[1] * n_k[2] - q[2] * n_k[1]), (q[2] * n_k[0] - q[0] * n_k[2]), (q[0] * n_k[1] - q[1] * n_k[0])]
         J = torch.stack([*n_k, *(m / MOMENT_SCALE_M for m in moment)], dim=1)   # (N, 6, HW)
